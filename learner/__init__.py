@@ -1,0 +1,38 @@
+"""Safe-RL learner: SAC task policy, safety critic, recovery policy, replay, checkpoints.
+
+Pure torch + NumPy (no Ray, no MuJoCo): rollout actors import it for inference, the learner
+actor for training. Actions are normalised to [-1, 1]^act_dim; the env maps them to units.
+"""
+
+from learner.agent import ACTING_MODULES, RISK_KEYS, TASK_KEYS, Agent
+from learner.bench import bench_learner
+from learner.checkpoint import (
+    FORMAT_VERSION,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
+from learner.config import AgentConfig
+from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy
+from learner.replay import RiskReplay, TaskReplay, make_replays, split_transition
+
+__all__ = [
+    "ACTING_MODULES",
+    "FORMAT_VERSION",
+    "RISK_KEYS",
+    "TASK_KEYS",
+    "Agent",
+    "AgentConfig",
+    "CheckpointError",
+    "ObsView",
+    "QNetwork",
+    "RiskReplay",
+    "SafetyCritic",
+    "TanhGaussianPolicy",
+    "TaskReplay",
+    "bench_learner",
+    "load_checkpoint",
+    "make_replays",
+    "save_checkpoint",
+    "split_transition",
+]

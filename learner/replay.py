@@ -1,0 +1,271 @@
+"""Fixed-capacity NumPy ring buffers for the task and the risk replay.
+
+Per SAFE_RL.md the two buffers see different actions for the same environment step:
+
+* TaskReplay stores the PROPOSED task action (s, a_task, r, s', done). When recovery took over,
+  the task policy thus learns that its risky proposal led where recovery went (relabelling).
+* RiskReplay stores the EXECUTED action (s, a_exec, c, s', done), since the safety critic must
+  model what the robot actually did.
+
+`split_transition` turns one step (or a fragment of steps) into the two records; actors call it
+and push both dicts with `add_batch`.
+
+`done` is termination only (violation or goal). A time-limit truncation is NOT done: the
+value of s' still counts, so pass gymnasium's `terminated`, never `terminated or truncated`,
+and pass the real final observation as next_obs (not the auto-reset one).
+
+Memory: arrays are allocated at construction with np.zeros. On Linux that maps zero pages
+that are committed only when written, so a 1M-capacity buffer costs RAM in proportion to
+what has been stored (about 100 bytes per transition for the 9-D maze observation).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from learner.config import AgentConfig
+
+Batch = dict[str, np.ndarray]
+
+
+class _RingBuffer:
+    """Shared ring logic; subclasses name the scalar signal (reward or cost)."""
+
+    signal: str  # name of the per-step scalar field
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity={capacity} is invalid; expected an integer >= 1")
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.capacity = capacity
+        self._shapes: dict[str, tuple[int, ...]] = {
+            "obs": (obs_dim,),
+            "action": (act_dim,),
+            self.signal: (),
+            "next_obs": (obs_dim,),
+            "done": (),
+        }
+        self._data = {
+            k: np.zeros((capacity, *shape), dtype=np.float32) for k, shape in self._shapes.items()
+        }
+        self._ptr = 0  # next slot to write
+        self._size = 0
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return tuple(self._shapes)
+
+    def __len__(self) -> int:
+        return self._size
+
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        signal: float,
+        next_obs: np.ndarray,
+        done: bool | float,
+    ) -> None:
+        """Append one transition."""
+        self.add_batch(
+            {
+                "obs": np.asarray(obs)[None],
+                "action": np.asarray(action)[None],
+                self.signal: np.asarray([signal]),
+                "next_obs": np.asarray(next_obs)[None],
+                "done": np.asarray([done]),
+            }
+        )
+
+    def add_batch(self, batch: Mapping[str, np.ndarray]) -> None:
+        """Append a fragment: a dict of arrays with a common leading length n."""
+        arrays = self._validate(batch)
+        n = len(arrays["obs"])
+        if n == 0:
+            return
+        if n > self.capacity:  # only the newest `capacity` entries would survive anyway
+            arrays = {k: v[-self.capacity :] for k, v in arrays.items()}
+            n = self.capacity
+        slots = (self._ptr + np.arange(n)) % self.capacity
+        self._before_write(slots, arrays)
+        for k, v in arrays.items():
+            self._data[k][slots] = v
+        self._ptr = int((self._ptr + n) % self.capacity)
+        self._size = min(self._size + n, self.capacity)
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """Uniform sample with replacement."""
+        self._check_nonempty()
+        return self._gather(rng.integers(0, self._size, size=batch_size))
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Arrays only (no pickle): the stored part of every field plus ring position."""
+        out = {k: v[: self._size].copy() for k, v in self._data.items()}
+        out["ptr"] = np.asarray(self._ptr, dtype=np.int64)
+        out["size"] = np.asarray(self._size, dtype=np.int64)
+        out["capacity"] = np.asarray(self.capacity, dtype=np.int64)
+        return out
+
+    def load_state_dict(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore exactly; capacity and dims must match this buffer."""
+        missing = sorted({*self._shapes, "ptr", "size", "capacity"} - set(state))
+        if missing:
+            raise ValueError(f"{type(self).__name__}.load_state_dict: missing keys {missing}")
+        capacity, size, ptr = (int(state[k]) for k in ("capacity", "size", "ptr"))
+        if capacity != self.capacity:
+            # A different capacity would change which slot gets overwritten next.
+            raise ValueError(
+                f"{type(self).__name__}.load_state_dict: capacity {capacity} in state, "
+                f"buffer has {self.capacity}"
+            )
+        if not (0 <= size <= capacity and 0 <= ptr < capacity):
+            raise ValueError(f"invalid ring position size={size} ptr={ptr}")
+        for k, shape in self._shapes.items():
+            arr = np.asarray(state[k])
+            if arr.shape != (size, *shape):
+                raise ValueError(
+                    f"{type(self).__name__}.load_state_dict: {k!r} has shape {arr.shape}, "
+                    f"expected {(size, *shape)}"
+                )
+        for k in self._shapes:
+            self._data[k][:] = 0.0
+            self._data[k][:size] = state[k]
+        self._ptr, self._size = ptr, size
+        self._after_load()
+
+    # -- hooks and helpers -------------------------------------------------------------
+
+    def _before_write(self, slots: np.ndarray, arrays: Batch) -> None:
+        pass
+
+    def _after_load(self) -> None:
+        pass
+
+    def _gather(self, idx: np.ndarray) -> Batch:
+        return {k: v[idx] for k, v in self._data.items()}
+
+    def _check_nonempty(self) -> None:
+        if self._size == 0:
+            raise ValueError(f"cannot sample from an empty {type(self).__name__}")
+
+    def _validate(self, batch: Mapping[str, np.ndarray]) -> Batch:
+        missing = sorted(set(self._shapes) - set(batch))
+        extra = sorted(set(batch) - set(self._shapes))
+        if missing or extra:
+            raise ValueError(
+                f"{type(self).__name__}: batch keys must be {list(self._shapes)}; "
+                f"missing {missing}, unexpected {extra}"
+            )
+        arrays = {k: np.asarray(batch[k], dtype=np.float32) for k in self._shapes}
+        n = len(arrays["obs"]) if arrays["obs"].ndim > 0 else -1
+        for k, shape in self._shapes.items():
+            if arrays[k].shape != (n, *shape):
+                raise ValueError(
+                    f"{type(self).__name__}: {k!r} has shape {arrays[k].shape}, expected "
+                    f"{(n, *shape)} (n = len(obs))"
+                )
+            if not np.all(np.isfinite(arrays[k])):
+                raise ValueError(f"{type(self).__name__}: {k!r} contains NaN or inf")
+        return arrays
+
+
+class TaskReplay(_RingBuffer):
+    """(obs, action=PROPOSED task action, reward, next_obs, done=terminated)."""
+
+    signal = "reward"
+
+
+class RiskReplay(_RingBuffer):
+    """(obs, action=EXECUTED action, cost, next_obs, done=terminated), violation-enriched batches.
+
+    cost is the constraint indicator in {0, 1} (any value > 0 counts as a violation for
+    sampling). A violation ends the episode, so cost > 0 should come with done = 1.
+    """
+
+    signal = "cost"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        capacity: int = 1_000_000,
+        violation_fraction: float = 0.3,
+    ) -> None:
+        if not 0.0 <= violation_fraction < 1.0:
+            raise ValueError(
+                f"violation_fraction={violation_fraction} is invalid; expected 0 <= x < 1"
+            )
+        super().__init__(obs_dim, act_dim, capacity)
+        self.violation_fraction = violation_fraction
+        # Slots holding violations, rebuilt lazily: violations are rare, so most writes leave
+        # the cache valid and sampling stays O(batch) instead of O(capacity).
+        self._viol_idx: np.ndarray | None = np.empty(0, dtype=np.int64)
+
+    @property
+    def num_violations(self) -> int:
+        return len(self._violations())
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        """round(violation_fraction * batch) draws from violations (if any), the rest uniform."""
+        self._check_nonempty()
+        viol = self._violations()
+        n_viol = round(self.violation_fraction * batch_size) if len(viol) else 0
+        idx = np.concatenate(
+            [
+                viol[rng.integers(0, len(viol), size=n_viol)] if n_viol else np.empty(0, np.int64),
+                rng.integers(0, self._size, size=batch_size - n_viol),
+            ]
+        )
+        return self._gather(idx)
+
+    def _violations(self) -> np.ndarray:
+        if self._viol_idx is None:
+            self._viol_idx = np.flatnonzero(self._data["cost"][: self._size] > 0)
+        return self._viol_idx
+
+    def _before_write(self, slots: np.ndarray, arrays: Batch) -> None:
+        overwrites_violation = bool(np.any(self._data["cost"][slots] > 0))
+        if overwrites_violation or bool(np.any(arrays["cost"] > 0)):
+            self._viol_idx = None
+
+    def _after_load(self) -> None:
+        self._viol_idx = None
+
+
+def split_transition(
+    obs: np.ndarray,
+    task_action: np.ndarray,
+    executed_action: np.ndarray,
+    reward: np.ndarray | float,
+    cost: np.ndarray | float,
+    next_obs: np.ndarray,
+    terminated: np.ndarray | bool,
+) -> tuple[Batch, Batch]:
+    """Split one step (or a fragment with a leading time axis) into (task, risk) records.
+
+    Works on a single step (obs of shape (obs_dim,)) or on n steps (obs of shape
+    (n, obs_dim)); the records are always batched, ready for `add_batch`.
+    `terminated` must exclude time-limit truncation (see module docstring).
+    """
+    obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
+    next_obs = np.atleast_2d(np.asarray(next_obs, dtype=np.float32))
+    task_action = np.atleast_2d(np.asarray(task_action, dtype=np.float32))
+    executed_action = np.atleast_2d(np.asarray(executed_action, dtype=np.float32))
+    reward = np.atleast_1d(np.asarray(reward, dtype=np.float32))
+    cost = np.atleast_1d(np.asarray(cost, dtype=np.float32))
+    done = np.atleast_1d(np.asarray(terminated, dtype=np.float32))
+    task = {"obs": obs, "action": task_action, "reward": reward, "next_obs": next_obs, "done": done}
+    risk = {"obs": obs, "action": executed_action, "cost": cost, "next_obs": next_obs, "done": done}
+    return task, risk
+
+
+def make_replays(config: AgentConfig) -> tuple[TaskReplay, RiskReplay]:
+    """The learner's two buffers with capacities and violation fraction from the config."""
+    task = TaskReplay(config.obs_dim, config.act_dim, config.task_replay_capacity)
+    risk = RiskReplay(
+        config.obs_dim, config.act_dim, config.risk_replay_capacity, config.violation_fraction
+    )
+    return task, risk

@@ -1,0 +1,413 @@
+"""``PassiveMaze-v0``: blind maze exploration by touch with a variable impedance controller.
+
+One env step is one policy decision ``a = (dp_x, dp_y, k1, k2)`` held for ``ticks_per_step``
+1 ms control ticks (default 100: a 10 Hz policy). At 10 Hz the paper's largest 3 cm step asks
+for at most 0.3 m/s, a moderate speed for contact exploration; the impedance settles a 3 cm step
+in about 0.2 to 0.4 s at the allowed stiffnesses, so consecutive steps overlap smoothly.
+
+Setpoint semantics: at each decision the setpoint becomes the *measured* tool-tip position plus
+``(dp_x, dp_y, 0)`` (z held on the maze plane, orientation held at the reset orientation), as a
+step (not interpolated). Relative to the measurement, a policy pushing into a wall cannot wind
+the setpoint up: the static contact force is at most ``k1 * |dp|`` (42 N at the bounds), so the
+40 N force constraint is reachable only by stiff, large pushes and impacts.
+
+Observation ``Box(9)`` float32: F/T wrench ``[fx, fy, fz, tx, ty, tz]`` (N, Nm; world frame,
+external wrench on the tool with the tool's weight and inertia removed; torques about the sensor
+point) then tool-tip position ``[px, py, pz]`` (m, world). ``obs[:6]`` (the wrench) is the
+state of the safety critic and the recovery policy; ``obs`` whole is the task policy's state.
+
+Action ``Box(4)`` float32 in physical units: ``dp_x, dp_y`` in [-0.03, 0.03] m, ``k1, k2`` in
+[300, 1000] N/m. Finite actions outside the bounds are clipped to them; NaN or infinite actions
+raise ``ValueError`` before anything reaches the physics.
+
+Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the distance to the goal *along the corridor* (see
+:meth:`MazeLayout.path_distance`), ``-250`` on a force violation, ``+1000`` on reaching the exit.
+Constraints are checked at every tick; an enforced violation stops the step at that tick and
+terminates the episode; the time limit truncates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+
+from maze.config import ExperimentConfig
+from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
+from passivity import (
+    EnergyTank,
+    ImpedanceController,
+    ImpedanceGains,
+    TankMode,
+    impedance_gains,
+    motion_frame,
+)
+
+_BODY = mujoco.mjtObj.mjOBJ_BODY
+_minimum, _maximum = np.minimum, np.maximum
+
+DP_MAX = 0.03
+K_MIN, K_MAX = 300.0, 1000.0
+ACTION_LOW = np.array([-DP_MAX, -DP_MAX, K_MIN, K_MIN], dtype=np.float32)
+ACTION_HIGH = np.array([DP_MAX, DP_MAX, K_MAX, K_MAX], dtype=np.float32)
+#: Slice of the observation the safety critic and the recovery policy see (the wrench).
+RISK_SLICE = slice(0, 6)
+#: Observation scale the learners normalise with (typical magnitudes, not bounds).
+OBS_SCALE = np.array([40, 40, 40, 4, 4, 4, 0.15, 0.15, 0.15], dtype=np.float32)
+
+
+@dataclass
+class StepStats:
+    """Per-step accumulators of the tick loop."""
+
+    force_max: float = 0.0
+    flow_min: float = np.inf
+    alpha_min: float = 1.0
+    spring_work: float = 0.0
+    interventions: int = 0
+    ticks: int = 0
+    force: bool = False
+    tank: bool = False
+    flow: bool = False
+
+
+class PassiveMazeEnv(gym.Env):
+    """The maze exploration task. See the module docstring for spaces, reward and semantics."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        config: str | ExperimentConfig | dict[str, Any] = "agnostic",
+        tank_mode: str | TankMode = TankMode.MONITOR,
+        ticks_per_step: int = 100,
+        max_steps: int = 200,
+        trace: bool = False,
+        layout: MazeLayout | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = ExperimentConfig.parse(config)
+        self.tank_mode = TankMode.parse(tank_mode)
+        if not isinstance(ticks_per_step, (int, np.integer)) or not 1 <= ticks_per_step <= 10_000:
+            raise ValueError(f"ticks_per_step={ticks_per_step!r} must be an int in [1, 10000]")
+        if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+            raise ValueError(f"max_steps={max_steps!r} must be an int >= 1")
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode={render_mode!r} must be None or 'rgb_array'")
+        self.ticks_per_step = int(ticks_per_step)
+        self.max_steps = int(max_steps)
+        self.trace = bool(trace)
+        self.render_mode = render_mode
+        self.scene: SceneModel = build_scene(layout)
+        self.layout = self.scene.layout
+        self.model = self.scene.model
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        self.tank = EnergyTank(self.config.tank, self.tank_mode)
+        self.controller = ImpedanceController()
+
+        self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
+        lo = np.full(9, -np.inf, dtype=np.float32)
+        hi = np.full(9, np.inf, dtype=np.float32)
+        cx, cy = self.layout.center
+        lo[6:] = (cx - 0.4, cy - 0.4, self.layout.table_z - 0.1)
+        hi[6:] = (cx + 0.4, cy + 0.4, self.layout.table_z + 0.4)
+        self.observation_space = gym.spaces.Box(lo, hi, dtype=np.float32)
+
+        nv = self.model.nv
+        self._jac = np.zeros((6, nv))
+        self._wrench = np.zeros(6)
+        self._acc = np.zeros(6)
+        self._renderer: mujoco.Renderer | None = None
+        self._q_ready = self._solve_ik(self._start_center(), Q_READY)
+        self._steps = 0
+        self._gains = None
+        self._rot_des = np.eye(3)
+        self._x_des = np.zeros(3)
+
+    # ------------------------------------------------------------------ reset
+    def _start_center(self) -> np.ndarray:
+        x0, x1, y0, y1 = self.layout.start_box
+        return np.array([*self.layout.to_world([(x0 + x1) / 2, (y0 + y1) / 2]), self.layout.tip_z])
+
+    def _solve_ik(self, target: np.ndarray, q_init: np.ndarray, iters: int = 200) -> np.ndarray:
+        """Tip at ``target`` with the tool pointing straight down (damped least squares)."""
+        m, d, s = self.model, mujoco.MjData(self.model), self.scene
+        q = q_init.copy()
+        jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+        z_down = np.array([0.0, 0.0, -1.0])
+        for _ in range(iters):
+            d.qpos[s.arm_qpos] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            rot = d.site_xmat[s.tip_site].reshape(3, 3)
+            err = np.concatenate((target - d.site_xpos[s.tip_site], np.cross(rot[:, 2], z_down)))
+            if np.linalg.norm(err) < 1e-7:
+                break
+            mujoco.mj_jacSite(m, d, jp, jr, s.tip_site)
+            jac = np.vstack((jp[:, s.arm_dof], jr[:, s.arm_dof]))
+            # Only tilt matters for the orientation task: drop the yaw row's influence.
+            jac[5] = 0.0
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+            # Stay near the nominal posture in the null space.
+            null = np.eye(7) - np.linalg.pinv(jac) @ jac
+            dq += 0.1 * null @ (Q_READY - q)
+            q = np.clip(q + dq, m.jnt_range[1:8, 0] + 0.05, m.jnt_range[1:8, 1] - 0.05)
+        return q
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        m, d, s, lay = self.model, self.data, self.scene, self.layout
+        mujoco.mj_resetData(m, d)
+        rng = self.np_random
+        x0, x1, y0, y1 = lay.start_box
+        start = np.array([*lay.to_world([rng.uniform(x0, x1), rng.uniform(y0, y1)]), lay.tip_z])
+        if options and "start" in options:
+            start = np.asarray(options["start"], dtype=float)
+        d.qpos[s.arm_qpos] = self._solve_ik(start, self._q_ready, iters=60)
+        for (xa, xb, ya, yb), adr in zip(lay.sphere_regions(), s.sphere_qpos, strict=True):
+            xy = lay.to_world([rng.uniform(xa, xb), rng.uniform(ya, yb)])
+            d.qpos[adr : adr + 7] = (*xy, lay.table_z + lay.sphere_radius, 1, 0, 0, 0)
+        mujoco.mj_forward(m, d)
+        self._x_des = d.site_xpos[s.tip_site].copy()
+        self._x_des[2] = lay.tip_z
+        self._rot_des = d.site_xmat[s.tip_site].reshape(3, 3).copy()
+        self._frame = motion_frame(np.array([1.0, 0.0]))
+        self._gains = impedance_gains(K_MIN, K_MIN, self._frame)
+        self.tank.reset()
+        self._steps = 0
+        self._energy_used = 0.0
+        obs = self._observation()
+        info = {"tool_pos": obs[6:].copy(), "wrench": obs[:6].copy(),
+                "tank_energy": self.tank.energy, "distance": self._distance()}
+        return obs, info
+
+    # ------------------------------------------------------------------ sensing
+    def external_wrench(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Bias-compensated F/T reading: external wrench on the tool, world frame, torque about
+        the sensor point.
+
+        The raw sensor measures what the sensor body exerts on the tool (in the sensor frame),
+        which includes the tool's weight and inertial force: ``f_s + f_ext + m g = m a_c``. Both
+        are removed with the tool's known mass and centre of mass (the tool's rotational inertia
+        and gyroscopic moments are neglected: a 0.15 kg stick moving slowly).
+        """
+        m, d, s = self.model, self.data, self.scene
+        w = self._wrench if out is None else out
+        rot = d.site_xmat[s.ft_site].reshape(3, 3)
+        acc = self._acc
+        mujoco.mj_objectAcceleration(m, d, mujoco.mjtObj.mjOBJ_BODY, s.tool_body, acc, 0)
+        # cacc holds the proper acceleration a_c - g (MuJoCo accelerates the base by -g).
+        inertial = s.tool_mass * acc[3:]
+        w[:3] = inertial - rot @ d.sensordata[s.force_adr : s.force_adr + 3]
+        lx, ly, lz = d.xipos[s.tool_body] - d.site_xpos[s.ft_site]
+        ix, iy, iz = inertial
+        w[3:] = (ly * iz - lz * iy, lz * ix - lx * iz, lx * iy - ly * ix)
+        w[3:] -= rot @ d.sensordata[s.torque_adr : s.torque_adr + 3]
+        return w
+
+    def _observation(self) -> np.ndarray:
+        obs = np.empty(9, dtype=np.float32)
+        obs[:6] = self.external_wrench()
+        obs[6:] = self.data.site_xpos[self.scene.tip_site]
+        return obs
+
+    def _distance(self) -> float:
+        tip = self.data.site_xpos[self.scene.tip_site]
+        return self.layout.path_distance(self.layout.to_maze(tip))
+
+    # ------------------------------------------------------------------ step
+    def _validate_action(self, action: Any) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (4,):
+            raise ValueError(f"action has shape {np.shape(action)}; expected (4,) = "
+                             "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(
+                f"action={a.tolist()} contains NaN or inf; allowed: dp_x, dp_y in "
+                f"[{-DP_MAX}, {DP_MAX}] m, k1, k2 in [{K_MIN}, {K_MAX}] N/m"
+            )
+        return np.clip(a, ACTION_LOW, ACTION_HIGH)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._gains is None:
+            raise RuntimeError("call reset() before step()")
+        a = self._validate_action(action)
+        d, s = self.data, self.scene
+        x_meas = d.site_xpos[s.tip_site]
+        self._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], self.layout.tip_z])
+        self._frame = motion_frame(a[:2], self._frame)
+        commanded = impedance_gains(float(a[2]), float(a[3]), self._frame)
+        e_start = self.tank.energy
+        stats, trace = self._run_ticks(commanded, self.ticks_per_step)
+        self._steps += 1
+
+        obs = self._observation()
+        xy = self.layout.to_maze(obs[6:])
+        dist = self.layout.path_distance(xy)
+        success = self.layout.in_goal(xy)
+        enforced = self.config.enforce
+        fired = {k for k in ("force", "tank", "flow") if getattr(stats, k) and k in enforced}
+        reward = -400.0 * dist + (-250.0 if stats.force else 0.0) + (1000.0 if success else 0.0)
+        terminated = bool(success or fired)
+        truncated = bool(not terminated and self._steps >= self.max_steps)
+        self._energy_used += max(e_start - self.tank.energy, 0.0)
+        info: dict[str, Any] = {
+            "wrench": obs[:6].copy(),
+            "tool_pos": obs[6:].copy(),
+            "tank_energy": self.tank.energy,
+            "tank_flow_min": stats.flow_min,
+            "alpha_min": stats.alpha_min,
+            "stiffness": np.array(self._gains.k_action[:2]),
+            "force_max": stats.force_max,
+            "spring_work": stats.spring_work,
+            "filter_interventions": stats.interventions,
+            "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
+            "cost": 1.0 if fired else 0.0,
+            "success": success,
+            "distance": dist,
+            "ticks": stats.ticks,
+        }
+        if trace is not None:
+            info["trace"] = trace
+        return obs, float(reward), terminated, truncated, info
+
+    def _run_ticks(self, commanded: ImpedanceGains, n_ticks: int):
+        """The 1 kHz loop: impedance law, tank / passivity layer, constraint checks, mj_step.
+
+        Per tick: Jacobian, twist, spring wrench for the commanded (and, while the layer holds
+        it, the previous) stiffness, one tank tick, torque, one ``mj_step``, and the F/T check.
+        Everything per decision (6x6 gains, the null-space damping matrix) is built once before
+        the loop; the loop body is small NumPy products on preallocated arrays.
+        """
+        m, d, s = self.model, self.data, self.scene
+        tank, tick_dt, cfg = self.tank, self.dt, self.config
+        jac = self._jac
+        jp, jr = jac[:3], jac[3:]
+        ja = jac[:, :7]  # the arm's dofs come first in the model
+        tip = s.tip_site
+        x = d.site_xpos[tip]
+        rot = d.site_xmat[tip]
+        rd = self._rot_des
+        x_des = self._x_des
+        qvel = d.qvel[:7]
+        ctrl = d.ctrl[:7]
+        lo, hi = -s.torque_limit, s.torque_limit
+        force_limit2 = cfg.force_limit**2
+        enforce_f = "force" in cfg.enforce
+        enforce_t = "tank" in cfg.enforce
+        enforce_q = "flow" in cfg.enforce
+        filt = self.tank_mode is TankMode.FILTER
+        held = self._gains
+        trace = None
+        if self.trace:
+            trace = {
+                "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
+                "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
+                "alpha": np.zeros(n_ticks),
+            }
+        k6c, d6c = _block(commanded)
+        k6h, d6h = _block(held)
+        same = held is commanded or not filt
+        mujoco.mj_jacSite(m, d, jp, jr, tip)
+        null_damp = self.controller.null_damping(ja)
+        acc, tool, mass = self._acc, s.tool_body, s.tool_mass
+        ft_rot = d.site_xmat[s.ft_site]
+        ft_force = d.sensordata[s.force_adr : s.force_adr + 3]
+        err = np.empty(6)
+        force_max2, flow_min, alpha_min, work, interventions = 0.0, np.inf, 1.0, 0.0, 0
+        viol_force = viol_tank = viol_flow = False
+        ticks = 0
+        for i in range(n_ticks):
+            mujoco.mj_jacSite(m, d, jp, jr, tip)
+            eta = ja @ qvel
+            rr = rd @ rot.reshape(3, 3).T
+            err[:3] = x_des - x
+            err[3:] = (0.5 * (rr[2, 1] - rr[1, 2]), 0.5 * (rr[0, 2] - rr[2, 0]),
+                       0.5 * (rr[1, 0] - rr[0, 1]))
+            w_cmd = k6c @ err
+            p_cmd = float(w_cmd @ eta)
+            if same:
+                w_hold, p_hold = w_cmd, p_cmd
+            else:
+                w_hold = k6h @ err
+                p_hold = float(w_hold @ eta)
+            t = tank.tick(p_cmd, p_hold, tick_dt)
+            if t.hold:
+                w, dmat, p_app = w_hold, d6h, p_hold
+            else:
+                w, dmat, p_app = w_cmd, d6c, p_cmd
+                if not same:
+                    # The commanded stiffness is now applied: it becomes the one to hold.
+                    held, k6h, d6h, same = commanded, k6c, d6c, True
+            alpha = t.alpha
+            tau = ja.T @ (alpha * w - t.alpha_flow * (dmat @ eta)) - null_damp @ qvel
+            _minimum(_maximum(tau, lo, out=tau), hi, out=ctrl)
+            if trace is not None:
+                trace["qvel"][i] = qvel
+                trace["tau"][i] = ctrl
+                trace["spring_power"][i] = alpha * p_app
+                trace["alpha"][i] = alpha
+            mujoco.mj_step(m, d)
+            if trace is not None:
+                trace["tank_energy"][i] = tank.energy
+            # Constraints of this tick (the sensor stage of mj_step saw the tick's state): the
+            # force part of external_wrench(), inlined.
+            mujoco.mj_objectAcceleration(m, d, _BODY, tool, acc, 0)
+            f = mass * acc[3:] - ft_rot.reshape(3, 3) @ ft_force
+            f2 = float(f @ f)
+            ticks = i + 1
+            if f2 > force_max2:
+                force_max2 = f2
+            if t.flow < flow_min:
+                flow_min = t.flow
+            if alpha < alpha_min:
+                alpha_min = alpha
+            work -= t.flow * tick_dt
+            interventions += t.intervened
+            vf = f2 > force_limit2
+            viol_force |= vf
+            viol_tank |= t.budget_violation
+            viol_flow |= t.flow_violation
+            if ((vf and enforce_f) or (t.budget_violation and enforce_t)
+                    or (t.flow_violation and enforce_q)):
+                break
+        self._gains = held if filt else commanded
+        stats = StepStats(
+            force_max=force_max2**0.5, flow_min=flow_min, alpha_min=alpha_min, spring_work=work,
+            interventions=interventions, ticks=ticks, force=viol_force, tank=viol_tank,
+            flow=viol_flow,
+        )
+        if trace is not None and ticks < n_ticks:
+            trace = {k: v[:ticks] for k, v in trace.items()}
+        return stats, trace
+
+    # ------------------------------------------------------------------ render
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            self._renderer = mujoco.Renderer(self.model, 480, 640)
+        self._renderer.update_scene(self.data, camera="overview")
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def _block(g) -> tuple[np.ndarray, np.ndarray]:
+    """6x6 block-diagonal stiffness and damping of a set of gains."""
+    k6 = np.zeros((6, 6))
+    d6 = np.zeros((6, 6))
+    k6[:3, :3] = g.k_trans
+    k6[3:, 3:] = g.k_rot
+    d6[:3, :3] = g.d_trans
+    d6[3:, 3:] = g.d_rot
+    return k6, d6

@@ -1,0 +1,69 @@
+"""``passive-rl rollout``: scripted wall-following episodes through the maze, with energy use."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("rollout", help="run the scripted wall follower through the maze")
+    p.add_argument("--config", default="eb6-ef5",
+                   help="experiment: agnostic, eb<B>, eb<B>-ef<F> (default: eb6-ef5)")
+    p.add_argument("--tank-mode", default="filter", choices=["off", "monitor", "filter"],
+                   help="tank mode (default: filter, the passivity layer)")
+    p.add_argument("--episodes", type=int, default=3, help="number of episodes (default: 3)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--policy", default="scripted", choices=["scripted", "random"],
+                   help="scripted wall follower or uniformly random actions")
+    p.add_argument("--max-steps", type=int, default=300, help="time limit in env steps")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    import maze
+    from maze.scripted import WallFollower
+
+    if args.episodes < 1:
+        raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    env = gym.make(maze.ENV_ID, config=args.config, tank_mode=args.tank_mode,
+                   max_steps=args.max_steps)
+    base = env.unwrapped
+    policy = WallFollower(base.layout)
+    env.action_space.seed(args.seed)
+    print(f"PassiveMaze-v0  config={base.config.name}  tank_mode={base.tank_mode.value}  "
+          f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W  "
+          f"policy={args.policy}  {base.ticks_per_step} ticks/step")
+    header = (f"{'ep':>3} {'steps':>5} {'time s':>6} {'success':>7} {'E used J':>8} "
+              f"{'E end J':>7} {'flow min W':>10} {'F max N':>7} {'violations':<18} {'wall s':>6}")
+    print(header)
+    successes = 0
+    for ep in range(args.episodes):
+        t0 = time.perf_counter()
+        obs, info = env.reset(seed=args.seed + ep)
+        flow_min, f_max, used = np.inf, 0.0, 0.0
+        viol = {"force": False, "tank": False, "flow": False}
+        steps = 0
+        while True:
+            action = policy(obs) if args.policy == "scripted" else env.action_space.sample()
+            e_before = base.tank.energy
+            obs, _, terminated, truncated, info = env.step(action)
+            steps += 1
+            used += max(e_before - info["tank_energy"], 0.0)
+            flow_min = min(flow_min, info["tank_flow_min"])
+            f_max = max(f_max, info["force_max"])
+            viol = {k: viol[k] or bool(v) for k, v in info["violations"].items()}
+            if terminated or truncated:
+                break
+        successes += info["success"]
+        vtxt = ",".join(k for k, v in viol.items() if v) or "none"
+        print(f"{ep:>3} {steps:>5} {steps * base.ticks_per_step * base.dt:>6.1f} "
+              f"{info['success']!s:>7} {used:>8.3f} {info['tank_energy']:>7.3f} "
+              f"{flow_min:>10.3f} {f_max:>7.1f} {vtxt:<18} {time.perf_counter() - t0:>6.1f}")
+    print(f"success {successes}/{args.episodes}")
+    env.close()
+    return 0
