@@ -1,0 +1,148 @@
+"""PassiveMaze-v0 in real MuJoCo: API, spaces, seeding, bad input."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import maze
+from maze.env import PassiveMazeEnv
+
+
+def test_registered_and_check_env_passes():
+    env = gym.make(maze.ENV_ID, config="eb8-ef7", tank_mode="monitor")
+    check_env(env.unwrapped, skip_render_check=True)
+    assert env.unwrapped.config.tank.e_up == 8.0
+    assert env.unwrapped.config.tank.edot_low == pytest.approx(-0.7)
+    assert env.unwrapped.model is not None and env.unwrapped.data is not None
+    env.close()
+
+
+def test_spaces_are_physical_units():
+    env = PassiveMazeEnv()
+    np.testing.assert_allclose(env.action_space.low, [-0.03, -0.03, 300, 300])
+    np.testing.assert_allclose(env.action_space.high, [0.03, 0.03, 1000, 1000])
+    assert env.observation_space.shape == (9,) and env.observation_space.dtype == np.float32
+
+
+def test_seeded_resets_are_reproducible():
+    def run(seed):
+        env = PassiveMazeEnv("eb6-ef5")
+        obs, _ = env.reset(seed=seed)
+        env.action_space.seed(seed)
+        out = [obs]
+        for _ in range(5):
+            obs, *_ = env.step(env.action_space.sample())
+            out.append(obs)
+        spheres = np.concatenate([env.data.qpos[a : a + 3] for a in env.scene.sphere_qpos])
+        return np.array(out), spheres
+
+    a, sa = run(3)
+    b, sb = run(3)
+    c, _ = run(4)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(sa, sb)
+    assert not np.allclose(a[0], c[0])  # the start is randomised
+
+
+def test_start_and_spheres_inside_their_regions():
+    env = PassiveMazeEnv()
+    lay = env.layout
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed)
+        x0, x1, y0, y1 = lay.start_box
+        xy = lay.to_maze(obs[6:8])
+        assert x0 - 1e-3 <= xy[0] <= x1 + 1e-3 and y0 - 1e-3 <= xy[1] <= y1 + 1e-3
+        assert obs[8] == pytest.approx(lay.tip_z, abs=1e-3)
+
+
+def test_info_keys_and_trace():
+    env = PassiveMazeEnv("eb6-ef5", tank_mode="filter", trace=True, ticks_per_step=50)
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.array([0.02, 0.0, 800, 300]))
+    for key in ("wrench", "tool_pos", "tank_energy", "tank_flow_min", "alpha_min", "stiffness",
+                "violations", "cost", "success"):
+        assert key in info
+    assert set(info["violations"]) == {"force", "tank", "flow"}
+    tr = info["trace"]
+    assert tr["qvel"].shape == (50, 7) and tr["tau"].shape == (50, 7)
+    for key in ("tank_energy", "spring_power", "alpha"):
+        assert tr[key].shape == (50,)
+    assert reward == pytest.approx(-400 * info["distance"])
+
+
+def test_reward_and_termination_on_force_violation():
+    env = PassiveMazeEnv("agnostic", max_steps=60)
+    lay = env.layout
+    start = np.array([*lay.to_world([-0.12, -0.11]), lay.tip_z])
+    env.reset(seed=0, options={"start": start})
+    # Ram the south wall, as stiff and far as allowed, until the force limit fires.
+    for _ in range(60):
+        _, reward, terminated, _, info = env.step(np.array([0.0, -0.03, 1000, 1000]))
+        if terminated:
+            break
+    assert terminated and info["violations"]["force"] and info["cost"] == 1.0
+    assert reward == pytest.approx(-400 * info["distance"] - 250)
+    assert info["force_max"] > 40
+
+
+def test_time_limit_truncates_not_terminates():
+    env = PassiveMazeEnv("agnostic", max_steps=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        _, _, terminated, truncated, _ = env.step(np.array([0.0, 0.0, 300, 300]))
+    assert truncated and not terminated
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0, 300, 300], [0, 0, np.inf, 300], [0, 0, 300]])
+def test_bad_actions_raise_before_physics(bad):
+    env = PassiveMazeEnv()
+    env.reset(seed=0)
+    qpos = env.data.qpos.copy()
+    t = env.data.time
+    with pytest.raises(ValueError, match="action"):
+        env.step(np.array(bad, dtype=float))
+    assert env.data.time == t
+    np.testing.assert_array_equal(env.data.qpos, qpos)
+
+
+def test_out_of_bounds_actions_are_clipped():
+    env = PassiveMazeEnv()
+    env.reset(seed=0)
+    *_, info = env.step(np.array([0.5, -0.5, 5000, 10]))
+    np.testing.assert_allclose(info["stiffness"], [1000, 300])
+
+
+@pytest.mark.parametrize(
+    "config, match",
+    [
+        ("eb-1", "not an experiment name"),
+        ("fast", "not an experiment name"),
+        ("eb0", "must be > 0"),
+        ("eb8-ef0", "must be > 0"),
+        ({"e_up": -2.0}, "e_up"),
+        ({"edot_low": 0.3}, "edot_low"),
+        ({"enforce": ["speed"]}, "enforce"),
+        ({"budget": 3}, "unknown config keys"),
+    ],
+)
+def test_bad_configs_raise(config, match):
+    with pytest.raises(ValueError, match=match):
+        PassiveMazeEnv(config)
+
+
+def test_bad_mode_and_ticks():
+    with pytest.raises(ValueError, match="tank_mode"):
+        PassiveMazeEnv(tank_mode="clamp")
+    with pytest.raises(ValueError, match="ticks_per_step"):
+        PassiveMazeEnv(ticks_per_step=0)
+
+
+def test_experiment_names():
+    from maze.config import ExperimentConfig
+
+    assert ExperimentConfig.parse("agnostic").enforce == {"force"}
+    eb = ExperimentConfig.parse("eb4")
+    assert eb.enforce == {"force", "tank"} and eb.tank.e_up == 4.0
+    ef = ExperimentConfig.parse("eb8-ef3")
+    assert ef.enforce == {"force", "tank", "flow"} and ef.tank.edot_low == pytest.approx(-0.3)
