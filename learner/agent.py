@@ -164,7 +164,7 @@ class Agent:
     def risk(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """Q_risk (max over heads) of a batch of (obs, normalised action) pairs, shape (B,)."""
         o = self._obs_tensor(obs, batched=True)
-        a = torch.as_tensor(np.asarray(action, dtype=np.float32), device=self.device)
+        a = torch.as_tensor(np.ascontiguousarray(action, np.float32), device=self.device)
         if a.shape != (o.shape[0], self.config.act_dim):
             raise ValueError(f"action has shape {tuple(a.shape)}, expected {(o.shape[0], -1)}")
         return self.safety_critic.risk(o, a).cpu().numpy()
@@ -310,7 +310,7 @@ class Agent:
             for name in ACTING_MODULES
             for k, v in getattr(self, name).state_dict().items()
         }
-        tensors = {k: torch.from_numpy(np.asarray(v)) for k, v in weights.items()}
+        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in weights.items()}
         _check_tensors(tensors, expected, what="weights")
         for name in ACTING_MODULES:
             prefix = f"{name}."
@@ -398,7 +398,7 @@ class Agent:
         return ("actor", "qf1", "qf2", "safety_critic", "recovery", *_TARGET_MODULES)
 
     def _obs_tensor(self, obs: np.ndarray, *, batched: bool) -> torch.Tensor:
-        arr = np.asarray(obs, dtype=np.float32)
+        arr = np.ascontiguousarray(obs, dtype=np.float32)
         want = (-1, self.config.obs_dim) if batched else (self.config.obs_dim,)
         if arr.ndim != len(want) or arr.shape[-1] != self.config.obs_dim:
             raise ValueError(f"obs has shape {arr.shape}, expected {want}")
@@ -414,7 +414,8 @@ class Agent:
         if missing:
             raise KeyError(f"batch lacks {missing}; expected keys {list(keys)}")
         out = {
-            k: torch.as_tensor(np.asarray(batch[k], dtype=np.float32), device=self.device)
+            # ascontiguousarray: torch cannot view NumPy arrays with negative strides.
+            k: torch.as_tensor(np.ascontiguousarray(batch[k], np.float32), device=self.device)
             for k in keys
         }
         for k in (keys[2], "done"):  # reward/cost and done: one scalar per transition

@@ -92,9 +92,9 @@ def bench_sim(seconds: float) -> dict[str, float]:
 
 
 def bench_learner_cli(seconds: float) -> None:
-    from learner.bench import bench_learner
-
     import torch
+
+    from learner.bench import bench_learner
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:

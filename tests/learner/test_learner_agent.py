@@ -241,6 +241,6 @@ def test_tanh_gaussian_log_prob_and_bounds() -> None:
     # Reference: density of u = atanh(a) under N(mean, std), times |d atanh / da|.
     u = torch.atanh(action.double())
     ref = torch.distributions.Normal(mean.double(), log_std.exp().double()).log_prob(u)
-    ref = (ref - torch.log1p(-action.double() ** 2)).sum(-1)
+    ref = (ref - torch.log1p(-(action.double() ** 2))).sum(-1)
     torch.testing.assert_close(logp.double(), ref, rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(pi.mode(obs), torch.tanh(mean))

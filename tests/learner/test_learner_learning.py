@@ -3,10 +3,24 @@ recovery policy learn a predictable violation rule."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
+import pytest
 import torch
 
 from learner import Agent, AgentConfig, RiskReplay, TaskReplay
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread() -> Iterator[None]:
+    # These networks are small: a second intra-op thread barely helps, and on a shared
+    # 2-core machine a spinning OpenMP thread made the same test 3-4x slower.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 # -- SAC on a 2-D point mass -----------------------------------------------------------------
 # State: position p in [-1, 1]^2; action: normalised velocity, p' = clip(p + 0.1 a).
@@ -27,7 +41,7 @@ def _step(p: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, float, bool]:
     return p2, -dist, dist < 0.05
 
 
-def _mean_return(policy, episodes: int, seed: int) -> float:  # noqa: ANN001
+def _mean_return(policy, episodes: int, seed: int) -> float:
     rng = np.random.default_rng(seed)
     returns = []
     for _ in range(episodes):
@@ -42,7 +56,6 @@ def _mean_return(policy, episodes: int, seed: int) -> float:  # noqa: ANN001
 
 
 def test_sac_learns_point_mass_to_goal() -> None:
-    torch.set_num_threads(2)
     cfg = AgentConfig(
         obs_dim=2,
         act_dim=2,
@@ -120,7 +133,6 @@ def test_roc_auc_helper() -> None:
 
 
 def test_safety_critic_separates_risky_pairs_and_recovery_lowers_risk() -> None:
-    torch.set_num_threads(2)
     cfg = AgentConfig(hidden=64, obs_scale=SCALE, obs_offset=OFFSET, seed=0)  # tau_safe 2e-4
     agent = Agent(cfg)
     rng = np.random.default_rng(0)

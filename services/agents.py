@@ -1,0 +1,61 @@
+"""Glue between the maze and the learner: the agent configuration for ``PassiveMaze-v0``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from learner import AgentConfig
+from maze import OBS_SCALE, RISK_SLICE, MazeLayout
+
+
+def maze_agent_config(seed: int = 0, **overrides: Any) -> AgentConfig:
+    """Paper hyperparameters, with the observation normalised by the maze's typical scales
+    (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm)."""
+    lay = MazeLayout()
+    offset = np.zeros(9)
+    offset[6:] = (*lay.center, lay.tip_z)
+    return AgentConfig(
+        obs_dim=9,
+        act_dim=4,
+        risk_obs_idx=tuple(range(RISK_SLICE.start, RISK_SLICE.stop)),
+        obs_offset=tuple(float(v) for v in offset),
+        obs_scale=tuple(float(v) for v in OBS_SCALE),
+        seed=seed,
+        **overrides,
+    )
+
+
+def env_spaces_meta() -> dict[str, Any]:
+    """Description of the spaces a maze checkpoint was trained for (stored in its metadata)."""
+    from maze.env import ACTION_HIGH, ACTION_LOW
+
+    return {
+        "env_id": "PassiveMaze-v0",
+        "observation": "wrench fx fy fz [N] tx ty tz [Nm] (world), tool tip px py pz [m]",
+        "action": "normalised [-1, 1]^4 -> dp_x, dp_y [m], k1, k2 [N/m]",
+        "action_low": ACTION_LOW.tolist(),
+        "action_high": ACTION_HIGH.tolist(),
+    }
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (rank statistic; ties get half credit)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    labels = np.asarray(labels) > 0
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if n_pos == 0 or n_neg == 0:
+        raise ValueError(f"AUC needs both classes; got {n_pos} positives, {n_neg} negatives")
+    order = np.argsort(scores, kind="mergesort")
+    ranks = np.empty(len(scores))
+    sorted_scores = scores[order]
+    # Average ranks over ties.
+    i = 0
+    while i < len(scores):
+        j = i
+        while j + 1 < len(scores) and sorted_scores[j + 1] == sorted_scores[i]:
+            j += 1
+        ranks[order[i : j + 1]] = 0.5 * (i + j) + 1
+        i = j + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
