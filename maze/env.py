@@ -28,6 +28,7 @@ terminates the episode; the time limit truncates.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -35,6 +36,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from maze import native
 from maze.config import ExperimentConfig
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
 from passivity import (
@@ -47,6 +49,7 @@ from passivity import (
 )
 
 _BODY = mujoco.mjtObj.mjOBJ_BODY
+_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _minimum, _maximum = np.minimum, np.maximum
 
 DP_MAX = 0.03
@@ -88,6 +91,7 @@ class PassiveMazeEnv(gym.Env):
         trace: bool = False,
         layout: MazeLayout | None = None,
         render_mode: str | None = None,
+        native_loop: bool | None = None,
     ) -> None:
         self.config = ExperimentConfig.parse(config)
         self.tank_mode = TankMode.parse(tank_mode)
@@ -123,6 +127,19 @@ class PassiveMazeEnv(gym.Env):
         self._acc = np.zeros(6)
         self._renderer: mujoco.Renderer | None = None
         self._q_ready = self._solve_ik(self._start_center(), Q_READY)
+        self._kernel = native.load_kernel() if native_loop is not False else None
+        if native_loop is True and self._kernel is None:
+            raise RuntimeError("native_loop=True but the native tick loop could not be built")
+        self._kstruct = native.Kernel()
+        s = self.scene
+        self._kstruct.torque_limit[:] = s.torque_limit
+        self._kstruct.force_limit2 = self.config.force_limit**2
+        self._kstruct.enforce_f = "force" in self.config.enforce
+        self._kstruct.enforce_t = "tank" in self.config.enforce
+        self._kstruct.enforce_q = "flow" in self.config.enforce
+        self._kstruct.tip, self._kstruct.tool_body = s.tip_site, s.tool_body
+        self._kstruct.ft_site, self._kstruct.force_adr = s.ft_site, s.force_adr
+        self._kstruct.tool_mass, self._kstruct.dt = s.tool_mass, self.dt
         self._steps = 0
         self._gains = None
         self._rot_des = np.eye(3)
@@ -278,6 +295,58 @@ class PassiveMazeEnv(gym.Env):
         return obs, float(reward), terminated, truncated, info
 
     def _run_ticks(self, commanded: ImpedanceGains, n_ticks: int):
+        """Run ``n_ticks`` control ticks with the commanded gains (native kernel if built)."""
+        if self._kernel is not None:
+            return self._run_ticks_native(commanded, n_ticks)
+        return self._run_ticks_python(commanded, n_ticks)
+
+    def _run_ticks_native(self, commanded: ImpedanceGains, n_ticks: int):
+        """The loop of :meth:`_run_ticks_python`, in ``maze/kernel.c``."""
+        m, d, s, k = self.model, self.data, self.scene, self._kstruct
+        filt = self.tank_mode is TankMode.FILTER
+        held = self._gains
+        p = self.config.tank
+        k.energy, k.e_up, k.e_low, k.edot_low = self.tank.energy, p.e_up, p.e_low, p.edot_low
+        k.filter = filt
+        k6c, d6c = _block(commanded)
+        k6h, d6h = _block(held)
+        k.k6c[:], k.d6c[:] = k6c.ravel(), d6c.ravel()
+        k.k6h[:], k.d6h[:] = k6h.ravel(), d6h.ravel()
+        k.same = held is commanded or not filt
+        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], s.tip_site)
+        k.nd[:] = self.controller.null_damping(self._jac[:, :7]).ravel()
+        k.x_des[:] = self._x_des
+        k.rd[:] = self._rot_des.ravel()
+        trace = None
+        if self.trace:
+            trace = {
+                "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
+                "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
+                "alpha": np.zeros(n_ticks),
+            }
+            ptr = {key: v.ctypes.data_as(_DOUBLE_P) for key, v in trace.items()}
+            k.tr_qvel, k.tr_tau = ptr["qvel"], ptr["tau"]
+            k.tr_energy, k.tr_power, k.tr_alpha = (
+                ptr["tank_energy"], ptr["spring_power"], ptr["alpha"])
+        else:
+            k.tr_qvel = k.tr_tau = k.tr_energy = k.tr_power = k.tr_alpha = None
+        if self._kernel.run_ticks(m._address, d._address, ctypes.byref(k), n_ticks) != 0:
+            raise MemoryError("native tick loop could not allocate its Jacobian")
+        self.tank.energy = k.energy
+        if filt:
+            self._gains = commanded if (held is commanded or k.switched) else held
+        else:
+            self._gains = commanded
+        stats = StepStats(
+            force_max=k.force_max2**0.5, flow_min=k.flow_min, alpha_min=k.alpha_min,
+            spring_work=k.work, interventions=k.interventions, ticks=k.ticks,
+            force=bool(k.viol_f), tank=bool(k.viol_t), flow=bool(k.viol_q),
+        )
+        if trace is not None and k.ticks < n_ticks:
+            trace = {key: v[: k.ticks] for key, v in trace.items()}
+        return stats, trace
+
+    def _run_ticks_python(self, commanded: ImpedanceGains, n_ticks: int):
         """The 1 kHz loop: impedance law, tank / passivity layer, constraint checks, mj_step.
 
         Per tick: Jacobian, twist, spring wrench for the commanded (and, while the layer holds

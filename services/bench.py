@@ -19,7 +19,11 @@ def run(args: argparse.Namespace) -> int:
     if args.seconds <= 0:
         raise ValueError(f"--seconds={args.seconds} must be > 0")
     if args.what == "sim":
-        bench_sim(args.seconds)
+        from maze.native import load_kernel
+
+        bench_sim(args.seconds, native=False)
+        if load_kernel() is not None:
+            bench_sim(args.seconds, native=True)
     else:
         bench_learner_cli(args.seconds)
     return 0
@@ -35,13 +39,13 @@ def _rate(fn, seconds: float, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bench_sim(seconds: float) -> dict[str, float]:
+def bench_sim(seconds: float, native: bool | None = None) -> dict[str, float]:
     import mujoco
 
     from maze.env import PassiveMazeEnv
     from maze.scripted import WallFollower
 
-    env = PassiveMazeEnv("eb6-ef5", tank_mode="filter", max_steps=10**9)
+    env = PassiveMazeEnv("eb6-ef5", tank_mode="filter", max_steps=10**9, native_loop=native)
     m, d = env.model, env.data
     policy = WallFollower(env.layout)
     chunk = 100
@@ -82,7 +86,8 @@ def bench_sim(seconds: float) -> dict[str, float]:
         "env_steps_per_s": step_rate,
         "ticks_per_step": env.ticks_per_step,
     }
-    print(f"bench sim (same compiled model, one process, {seconds:.0f} s each)")
+    loop = "native kernel" if env._kernel is not None else "Python loop"
+    print(f"bench sim [{loop}] (same compiled model, one process, {seconds:.0f} s each)")
     print(f"  bare mj_step                 {bare_rate:>10,.0f} ticks/s")
     print(f"  controller + filter + step   {full_rate:>10,.0f} ticks/s")
     print(f"  ratio full / bare            {full_rate / bare_rate:>10.2f}")

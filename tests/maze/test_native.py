@@ -1,0 +1,49 @@
+"""The native tick loop equals the Python reference loop, tick by tick."""
+
+import numpy as np
+import pytest
+
+from maze.env import PassiveMazeEnv
+from maze.native import load_kernel
+
+pytestmark = pytest.mark.skipif(load_kernel() is None, reason="no C compiler for the kernel")
+
+ACTIONS = [
+    np.array([0.03, 0.0, 1000, 300]),
+    np.array([-0.03, 0.03, 300, 1000]),  # reversal with a stiffness jump
+    np.array([0.0, -0.03, 1000, 1000]),
+    np.array([0.01, 0.01, 700, 500]),
+    np.array([0.03, -0.03, 1000, 1000]),
+    np.array([0.0, 0.0, 300, 300]),  # release
+] * 4
+
+
+@pytest.mark.parametrize(
+    "config, mode",
+    [("agnostic", "monitor"), ("eb6-ef5", "filter"), ({"e_up": 0.3, "enforce": []}, "filter"),
+     ("eb8-ef7", "monitor")],
+)
+def test_native_equals_python(config, mode):
+    envs = [PassiveMazeEnv(config, tank_mode=mode, trace=True, native_loop=flag)
+            for flag in (False, True)]
+    lay = envs[0].layout
+    start = np.array([*lay.to_world([-0.05, -0.11]), lay.tip_z])  # next to a wall
+    for env in envs:
+        env.reset(seed=1, options={"start": start})
+    for a in ACTIONS:
+        outs = [env.step(a) for env in envs]
+        (o0, r0, te0, tr0, i0), (o1, r1, te1, tr1, i1) = outs
+        np.testing.assert_allclose(o0, o1, atol=1e-6)
+        assert r0 == pytest.approx(r1, abs=1e-6) and (te0, tr0) == (te1, tr1)
+        assert i0["violations"] == i1["violations"] and i0["ticks"] == i1["ticks"]
+        np.testing.assert_allclose(i0["stiffness"], i1["stiffness"])
+        for key in i0["trace"]:
+            np.testing.assert_allclose(i0["trace"][key], i1["trace"][key], atol=1e-6, rtol=1e-6)
+        assert i0["tank_energy"] == pytest.approx(i1["tank_energy"], abs=1e-9)
+        if te0:
+            break
+
+
+def test_native_loop_true_builds():
+    env = PassiveMazeEnv(native_loop=True)
+    assert env._kernel is not None
