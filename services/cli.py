@@ -16,6 +16,9 @@ COMMAND_MODULES = (
     "services.rollout",
     "services.bench",
     "services.offline",
+    "services.pretrain",
+    "services.train",
+    "services.deploy_cli",
 )
 
 

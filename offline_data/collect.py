@@ -1,0 +1,255 @@
+"""Parallel collection of the offline dataset on Ray actors.
+
+Each of N actors owns one ``PassiveMaze-v0`` (config ``agnostic``, tank in ``monitor`` mode, so
+that labels for every configuration can be derived afterwards: see :mod:`offline_data.labels`)
+and one :class:`~offline_data.behaviour.BehaviourPolicy`. An actor produces an endless stream of
+transitions; the driver asks each actor for consecutive fragments of its stream until the
+actor's share of the requested transitions is reached, with at most ``IN_FLIGHT`` requests per
+actor outstanding (bounded object-store use), and a tqdm bar counts transitions.
+
+Determinism: actor ``w``'s stream depends only on ``(seed, w)`` (``numpy.random.SeedSequence``
+with spawn key ``w``) and the share of actor ``w`` only on ``(transitions, workers)``; fragments
+are assembled by (actor, fragment index), never in completion order. The same ``seed`` and
+``workers`` therefore give identical arrays on any machine with the same MuJoCo build. The last
+episode of each actor is cut at its share; it is marked ``truncated`` (like a time limit, not a
+terminal) and ``cut``.
+
+Ray: an existing Ray (``ray.init`` already called, or ``RAY_ADDRESS`` naming a cluster) is used as
+it is; otherwise a local Ray on this machine's CPUs is started and shut down afterwards. Each
+actor takes one CPU. On a cluster, the nodes need this package installed (as in the project's
+image); only fragments of NumPy arrays travel back to the driver, which writes the dataset.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import ray
+from tqdm import tqdm
+
+from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams, BehaviourPolicy
+from offline_data.dataset import ENV_KWARGS, DatasetError, save
+from offline_data.labels import tank_summary
+
+#: Transitions per request to an actor (about 1 s of work) and requests outstanding per actor.
+FRAGMENT = 250
+IN_FLIGHT = 2
+
+#: Per-step columns a worker returns besides the transition itself (documented in dataset.py).
+STEP_COLUMNS = (
+    "cost_force", "cost_tank", "cost_flow", "force_max", "flow_min", "tank_energy",
+    "tank_net", "tank_peak", "tank_trough", "tank_drawdown", "ticks", "success",
+    "behaviour_mode",
+)
+
+
+class WorkerStream:
+    """One worker's env, policy and generators: an endless, deterministic transition stream."""
+
+    def __init__(self, worker: int, seed: int, behaviour: dict[str, Any] | None = None) -> None:
+        from maze.env import PassiveMazeEnv  # MuJoCo only where it runs
+
+        self.worker = int(worker)
+        ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(self.worker,))
+        policy_ss, reset_ss = ss.spawn(2)
+        self.reset_rng = np.random.default_rng(reset_ss)
+        params = BehaviourParams.from_dict(behaviour) if behaviour else DEFAULT_PARAMS
+        # ENV_KWARGS: config agnostic (only force enforced), tank in monitor mode (measures
+        # budget and flow at the deployment values, changes nothing). The trace gives the tick
+        # powers that the budget relabelling needs.
+        self.env = PassiveMazeEnv(**ENV_KWARGS, trace=True)
+        self.policy = BehaviourPolicy(self.env.layout, params, np.random.default_rng(policy_ss))
+        self.episode = -1  # worker-local episode index
+        self.episode_seed = 0
+        self.obs: np.ndarray | None = None
+
+    def _reset(self) -> None:
+        self.episode += 1
+        self.episode_seed = int(self.reset_rng.integers(2**31 - 1))
+        self.obs, _ = self.env.reset(seed=self.episode_seed)
+        self.policy.reset()
+
+    def collect(self, n: int) -> dict[str, np.ndarray]:
+        """The next ``n`` transitions of the stream as a dict of NumPy arrays."""
+        env, dt = self.env, self.env.dt
+        rows: dict[str, list] = {k: [] for k in (
+            "obs", "action", "reward", "next_obs", "terminal", "truncated", "episode_local",
+            "episode_seed", *STEP_COLUMNS)}
+        for _ in range(n):
+            if self.obs is None:
+                self._reset()
+            action = self.policy(self.obs)
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            viol = info["violations"]
+            net, peak, trough, drawdown = tank_summary(info["trace"]["spring_power"], dt)
+            for key, value in (
+                ("obs", self.obs), ("action", action), ("reward", reward),
+                ("next_obs", next_obs), ("terminal", terminated), ("truncated", truncated),
+                ("episode_local", self.episode), ("episode_seed", self.episode_seed),
+                ("cost_force", viol["force"]), ("cost_tank", viol["tank"]),
+                ("cost_flow", viol["flow"]), ("force_max", info["force_max"]),
+                ("flow_min", info["tank_flow_min"]), ("tank_energy", info["tank_energy"]),
+                ("tank_net", net), ("tank_peak", peak), ("tank_trough", trough),
+                ("tank_drawdown", drawdown), ("ticks", info["ticks"]),
+                ("success", info["success"]), ("behaviour_mode", int(self.policy.mode)),
+            ):
+                rows[key].append(value)
+            self.obs = None if (terminated or truncated) else next_obs
+        return _stack(rows)
+
+
+def _stack(rows: dict[str, list]) -> dict[str, np.ndarray]:
+    dtypes = {"obs": np.float32, "action": np.float32, "next_obs": np.float32,
+              "reward": np.float64, "terminal": bool, "truncated": bool,
+              "episode_local": np.int64, "episode_seed": np.int64, "cost_force": bool,
+              "cost_tank": bool, "cost_flow": bool, "ticks": np.int32, "success": bool,
+              "behaviour_mode": np.int8}
+    out = {}
+    for key, values in rows.items():
+        dtype = dtypes.get(key, np.float64)
+        arr = np.asarray(values, dtype=dtype)
+        if key in ("obs", "next_obs"):
+            arr = arr.reshape(-1, 9)
+        elif key == "action":
+            arr = arr.reshape(-1, 4)
+        out[key] = arr
+    return out
+
+
+@ray.remote(num_cpus=1)
+class CollectorActor:
+    """Ray wrapper of :class:`WorkerStream` (one env per actor)."""
+
+    def __init__(self, worker: int, seed: int, behaviour: dict[str, Any] | None = None) -> None:
+        self.stream = WorkerStream(worker, seed, behaviour)
+
+    def collect(self, n: int) -> dict[str, np.ndarray]:
+        return self.stream.collect(n)
+
+
+def shares(transitions: int, workers: int) -> list[int]:
+    """Transitions per worker: as equal as possible, the first ones take the remainder."""
+    base, extra = divmod(transitions, workers)
+    return [base + (w < extra) for w in range(workers)]
+
+
+def assemble(fragments: list[list[dict[str, np.ndarray]]]) -> dict[str, np.ndarray]:
+    """Concatenate per-worker fragment lists into one transition table with global episode ids.
+
+    Episodes keep the order (worker, worker-local episode); each worker's unfinished last
+    episode is cut: ``truncated`` and ``cut`` are set on its last transition.
+    """
+    parts = []
+    next_id = 0
+    for worker, frags in enumerate(fragments):
+        if not frags:
+            continue
+        data = {k: np.concatenate([f[k] for f in frags]) for k in frags[0]}
+        local = data.pop("episode_local")
+        _, episode = np.unique(local, return_inverse=True)
+        data["episode"] = episode.astype(np.int64) + next_id
+        next_id = int(data["episode"][-1]) + 1
+        data["worker"] = np.full(len(local), worker, dtype=np.int16)
+        cut = np.zeros(len(local), dtype=bool)
+        if not (data["terminal"][-1] or data["truncated"][-1]):
+            cut[-1] = True
+            data["truncated"][-1] = True
+        data["cut"] = cut
+        parts.append(data)
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def _init_ray() -> bool:
+    """Connect to ``RAY_ADDRESS`` or start a local Ray; True when this call started it."""
+    if ray.is_initialized():
+        return False
+    if os.environ.get("RAY_ADDRESS"):
+        ray.init(address=os.environ["RAY_ADDRESS"])
+    else:
+        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False)
+    return True
+
+
+def collect_arrays(
+    transitions: int,
+    workers: int = 2,
+    seed: int = 0,
+    progress: bool = True,
+    behaviour: BehaviourParams = DEFAULT_PARAMS,
+    fragment: int = FRAGMENT,
+) -> dict[str, np.ndarray]:
+    """Collect ``transitions`` transitions on ``workers`` Ray actors; returns the table."""
+    if not isinstance(transitions, (int, np.integer)) or transitions < 1:
+        raise ValueError(f"transitions={transitions!r} must be an int >= 1")
+    if not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers={workers!r} must be an int >= 1")
+    if not isinstance(fragment, (int, np.integer)) or fragment < 1:
+        raise ValueError(f"fragment={fragment!r} must be an int >= 1")
+    started = _init_ray()
+    actors = []
+    try:
+        cpus = ray.cluster_resources().get("CPU", 0)
+        if workers > cpus:
+            raise ValueError(
+                f"workers={workers} needs {workers} CPUs (one env per actor) but Ray has {cpus:g}"
+            )
+        share = shares(int(transitions), int(workers))
+        actors = [CollectorActor.remote(w, seed, behaviour.to_dict()) for w in range(workers)]
+        remaining = list(share)
+        fragments: list[list[dict[str, np.ndarray] | None]] = [[] for _ in range(workers)]
+        pending: dict[ray.ObjectRef, tuple[int, int]] = {}
+
+        def submit(w: int) -> None:
+            n = min(fragment, remaining[w])
+            remaining[w] -= n
+            pending[actors[w].collect.remote(n)] = (w, len(fragments[w]))
+            fragments[w].append(None)
+
+        for w in range(workers):
+            for _ in range(IN_FLIGHT):
+                if remaining[w] > 0:
+                    submit(w)
+        with tqdm(total=int(transitions), unit="tr", desc="collect", disable=not progress,
+                  smoothing=0.05) as bar:
+            while pending:
+                [ref], _ = ray.wait(list(pending), num_returns=1)
+                w, i = pending.pop(ref)
+                frag = ray.get(ref)
+                fragments[w][i] = frag
+                bar.update(len(frag["reward"]))
+                if remaining[w] > 0:
+                    submit(w)
+        return assemble(fragments)  # type: ignore[arg-type]
+    finally:
+        for actor in actors:
+            ray.kill(actor)
+        if started:
+            ray.shutdown()
+
+
+def collect(
+    transitions: int,
+    out: str | os.PathLike,
+    workers: int = 2,
+    seed: int = 0,
+    progress: bool = True,
+    behaviour: BehaviourParams = DEFAULT_PARAMS,
+    overwrite: bool = False,
+) -> Path:
+    """Collect an offline dataset and write it atomically to ``out``; returns the path.
+
+    See :mod:`offline_data.dataset` for the format and :mod:`offline_data.labels` for the labels.
+    """
+    out = Path(out)
+    if out.exists() and not overwrite:
+        # Fail before minutes of simulation rather than after.
+        raise DatasetError(out, "already exists; choose another path or overwrite it")
+    t0 = time.perf_counter()
+    arrays = collect_arrays(transitions, workers, seed, progress, behaviour)
+    info = {"seed": int(seed), "workers": int(workers), "fragment": FRAGMENT,
+            "collect_seconds": round(time.perf_counter() - t0, 3)}
+    return save(arrays, out, collection=info, behaviour=behaviour, overwrite=overwrite)

@@ -1,0 +1,50 @@
+"""``passive-rl pretrain`` on a small dataset from the real maze: checkpoint, AUC, errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from learner import load_checkpoint
+from offline_data.behaviour import DEFAULT_PARAMS
+from offline_data.collect import WorkerStream, assemble
+from offline_data.dataset import save
+from services.agents import maze_agent_config, roc_auc
+from services.cli import main
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    stream = WorkerStream(0, seed=5)
+    table = assemble([[stream.collect(300), stream.collect(300)]])
+    return save(table, tmp_path_factory.mktemp("ds") / "data",
+                collection={"seed": 5, "workers": 1, "fragment": 300}, behaviour=DEFAULT_PARAMS)
+
+
+def test_pretrain_writes_a_loadable_checkpoint(dataset, tmp_path, capsys):
+    out = tmp_path / "ckpt"
+    rc = main(["pretrain", "--data", str(dataset), "--config", "eb8", "--out", str(out),
+               "--updates", "150", "--batch-size", "64", "--holdout", "0.3", "--no-progress"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["config"] == "eb8" and res["updates"] == 150 and res["violations"] > 0
+    agent, meta = load_checkpoint(out, expected_config=maze_agent_config())
+    assert agent.risk_updates == 150
+    assert meta["extra"]["experiment"]["name"] == "eb8"
+    assert meta["extra"]["pretrain"]["transitions"] == res["transitions"]
+
+
+def test_pretrain_bad_input(dataset, tmp_path, capsys):
+    assert main(["pretrain", "--data", str(dataset), "--config", "eb0", "--out",
+                 str(tmp_path / "x")]) == 2
+    assert "eb0" in capsys.readouterr().err
+    assert main(["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
+    assert not (tmp_path / "y").exists()
+
+
+def test_roc_auc():
+    assert roc_auc(np.array([0.1, 0.2, 0.8, 0.9]), np.array([0, 0, 1, 1])) == 1.0
+    assert roc_auc(np.array([0.9, 0.8, 0.2, 0.1]), np.array([0, 0, 1, 1])) == 0.0
+    assert roc_auc(np.array([0.5, 0.5]), np.array([0, 1])) == 0.5
+    with pytest.raises(ValueError, match="both classes"):
+        roc_auc(np.array([0.5]), np.array([1]))
