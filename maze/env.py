@@ -20,8 +20,9 @@ Action ``Box(4)`` float32 in physical units: ``dp_x, dp_y`` in [-0.03, 0.03] m, 
 [300, 1000] N/m. Finite actions outside the bounds are clipped to them; NaN or infinite actions
 raise ``ValueError`` before anything reaches the physics.
 
-Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the distance to the goal *along the corridor* (see
-:meth:`MazeLayout.path_distance`), ``-250`` on a force violation, ``+1000`` on reaching the exit.
+Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the geodesic distance to the goal, around the centre
+wall (see :meth:`MazeLayout.path_distance`), ``-250`` on a force violation, ``+1000`` on
+reaching the exit.
 Constraints are checked at every tick; an enforced violation stops the step at that tick and
 terminates the episode; the time limit truncates.
 """

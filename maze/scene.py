@@ -88,22 +88,26 @@ class MazeLayout:
     def to_maze(self, xy_world: np.ndarray) -> np.ndarray:
         return np.asarray(xy_world)[..., :2] - np.asarray(self.center)
 
-    def path_distance(self, xy: np.ndarray) -> float:
-        """Distance to the goal along the corridor for a maze-frame point.
+    @cached_property
+    def divider_tip(self) -> np.ndarray:
+        """The point the shortest path wraps around: the free end of the centre wall, plus the
+        tool radius and a small clearance."""
+        return np.array([self.divider_end + self.wall / 2 + 0.02, 0.0])
 
-        The corridor has three legs (lane A, turnaround, lane B); the point is assigned to the
-        leg whose region contains it, then measured to that leg's end along the centre line plus
-        the remaining legs. Straight-line distance would pull the agent into the centre wall.
+    def path_distance(self, xy: np.ndarray) -> float:
+        """Geodesic distance to the goal (maze frame): the length of the shortest path inside
+        the maze, which is the straight line unless that crosses the centre wall, and otherwise
+        wraps around the wall's free end. Continuous and without local minima along the
+        corridor; the straight-line distance would pull the agent into the centre wall.
         """
         x, y = float(xy[0]), float(xy[1])
-        wp = self.waypoints
-        leg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
-        if x > self.divider_end:  # turnaround: project on the leg between the lanes
-            yc = min(max(y, wp[1, 1]), wp[2, 1])
-            return float(np.hypot(x - self.turn_x, y - yc) + (wp[2, 1] - yc) + leg[2])
-        if y < 0:  # lane A: to the turnaround, then the rest
-            return float(max(self.turn_x - x, 0.0) + abs(y - wp[1, 1]) + leg[1] + leg[2])
-        return float(np.hypot(x - self.goal[0], y - self.goal[1]))  # lane B, straight to the exit
+        gx, gy = float(self.goal[0]), float(self.goal[1])
+        tx, ty = float(self.divider_tip[0]), float(self.divider_tip[1])
+        if (y < ty) != (gy < ty):  # the straight line changes lanes: does it cross the wall?
+            x_cross = x + (gx - x) * (ty - y) / (gy - y)
+            if x_cross < tx:
+                return float(np.hypot(x - tx, y - ty) + np.hypot(gx - tx, gy - ty))
+        return float(np.hypot(x - gx, y - gy))
 
     def in_goal(self, xy: np.ndarray) -> bool:
         return bool(xy[0] < self.exit_x and xy[1] > self.wall / 2)
