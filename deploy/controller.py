@@ -1,0 +1,468 @@
+"""The 1 kHz control process (``passive-rl control``).
+
+A :class:`maze.env.PassiveMazeEnv` (config ``eb6-ef5`` by default: ``E_up`` 6 J,
+``Edot_low`` -0.5 W) stands in for the robot and advances in real time: one
+``env._run_ticks(gains, 1)`` per 1 ms deadline (``time.sleep`` to the deadline, never a busy
+wait). ``--layer on`` runs the tank as the passivity layer (``filter``), ``--layer off`` only
+monitors it (``monitor``): the same impedance law, tank rules and constraint checks as
+training.
+
+Per policy period (``--policy-rate``, default 10 Hz = 100 ticks) the controller publishes the
+observation; it never waits on the network: every tick it drains the action subscriber's
+bounded ring (``RingChannel(8)``, ``try_recv``) and keeps the newest valid action. Capacity 8
+rather than 1 so that a malformed payload arriving right after a valid one cannot overwrite
+it, and every dropped payload is seen and counted.
+
+Action semantics (those of ``PassiveMazeEnv.step``): when a fresh action arrives, the setpoint
+becomes the *measured* tool tip plus ``(dp_x, dp_y, 0)`` (z on the maze plane, orientation
+held), the motion frame follows the displacement, and the commanded stiffness is ``(k1, k2)``
+(in filter mode the tank may hold the previous one). The action stays commanded until the next
+one.
+
+Hold: while the newest applied action is older than ``--max-action-age-ms`` (age measured on
+the controller's clock from the observation it answers), or before any action came, the
+controller holds: the setpoint is not moved, the commanded stiffness becomes the currently
+applied one (so it cannot rise), and the tank rules run unchanged. A fresh action ends the hold.
+
+Live counters: a queryable on ``PREFIX/control/info`` answers the summary below as JSON (in
+the slack before a deadline only). ``--listen ENDPOINT`` gives the process an endpoint of its
+own, so that a monitor can query it without going through the server.
+
+Summary counters (printed as one JSON line at the end, ``--summary PATH`` also writes them):
+``ticks``, ``ticks_per_s``, ``missed_deadlines`` (ticks that finished after their 1 ms
+deadline), ``late_over_1ms``, ``slips`` (more than 20 ms behind: clock re-anchored),
+``tick_work_us``, ``observations_published``, ``payloads_received``, ``actions_applied``,
+``action_age_ms``, ``policy_versions``, ``hold_ticks``, ``holds_entered``,
+``hold_ticks_trailing`` (the current hold streak), ``dropped`` (by reason), ``episodes``,
+``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
+``filter_interventions``.
+
+Episodes end as in the env: on reaching the goal (checked at the policy rate), on an enforced
+violation (``eb6-ef5`` enforces force, budget and flow; with the layer on only force can fire),
+or at the time limit (``--max-episode-s``); then the env is reset and the deadline clock
+re-anchored (a reset is not a missed deadline), and actions for the old episode are dropped.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import sys
+import threading
+import time
+from collections import Counter, OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy import protocol
+
+TICK_NS = 1_000_000
+#: Behind the schedule by more than this, the deadline clock is re-anchored (a "slip").
+MAX_LAG_NS = 20 * TICK_NS
+#: The recorder may use the slack before a deadline only when this much is left.
+PUMP_SLACK_NS = 400_000
+ACTION_RING = 8
+
+
+@dataclass
+class ControlSettings:
+    layer: bool = True
+    policy_rate: float = 10.0
+    duration: float | None = None
+    episodes: int | None = None
+    max_action_age_ms: float | None = None  # None: 2.5 policy periods (250 ms at 10 Hz)
+    max_episode_s: float = 20.0
+    config: str = "eb6-ef5"
+    seed: int = 0
+    endpoint: str = protocol.DEFAULT_ENDPOINT
+    prefix: str = protocol.DEFAULT_PREFIX
+    listen: str | None = None  # optional endpoint of its own, e.g. for info queries
+    rerun: str | None = None
+    summary: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
+            raise ValueError(f"--policy-rate={self.policy_rate} Hz must be in [0.1, 1000]")
+        if self.duration is not None and not (np.isfinite(self.duration) and self.duration > 0):
+            raise ValueError(f"--duration={self.duration} s must be > 0")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError(f"--episodes={self.episodes} must be >= 1")
+        if self.max_action_age_ms is None:
+            self.max_action_age_ms = 2500.0 / self.policy_rate
+        if not (np.isfinite(self.max_action_age_ms) and self.max_action_age_ms > 0):
+            raise ValueError(f"--max-action-age-ms={self.max_action_age_ms} must be > 0")
+        if not (np.isfinite(self.max_episode_s) and self.max_episode_s > 0):
+            raise ValueError(f"--max-episode-s={self.max_episode_s} must be > 0")
+
+    @property
+    def ticks_per_policy(self) -> int:
+        return max(1, round(1000.0 / self.policy_rate))
+
+
+def _tight_timer_slack(slack_ns: int = 10_000) -> bool:
+    """Linux: shrink this thread's timer slack (default 50 us) so that ``time.sleep`` wakes
+    closer to the deadline (measured here: overshoot p50 about 130 us -> 25 us). Best effort."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None).prctl(29, slack_ns, 0, 0, 0) == 0  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        return False
+
+
+class ActionGate:
+    """Decides whether an action payload may be applied; counts every drop by reason.
+
+    Beyond the protocol checks, an action must answer an observation this controller published
+    (same ``seq`` and ``t_obs_ns``; the last ``memory`` are remembered), of the current episode,
+    newer than the last accepted one, and not older than ``max_age_ns`` on arrival.
+    """
+
+    def __init__(self, max_age_ns: int, memory: int = 64) -> None:
+        self.max_age_ns = int(max_age_ns)
+        self.memory = memory
+        self.published: OrderedDict[int, int] = OrderedDict()
+        self.episode = 0
+        self.last_seq = -1
+        self.dropped: Counter[str] = Counter()
+
+    def publish(self, seq: int, t_obs_ns: int) -> None:
+        self.published[seq] = t_obs_ns
+        while len(self.published) > self.memory:
+            self.published.popitem(last=False)
+
+    def new_episode(self, episode: int) -> None:
+        self.episode = episode
+
+    def offer(self, payload: bytes, now_ns: int) -> protocol.Action | None:
+        try:
+            act = protocol.decode_action(payload)
+        except protocol.ProtocolError as e:
+            self.dropped[e.reason] += 1
+            return None
+        if self.published.get(act.seq) != act.t_obs_ns:
+            self.dropped["unknown_seq"] += 1
+            return None
+        if act.episode != self.episode:
+            self.dropped["wrong_episode"] += 1
+            return None
+        if act.seq <= self.last_seq:
+            self.dropped["out_of_order"] += 1
+            return None
+        if now_ns - act.t_obs_ns > self.max_age_ns:
+            self.dropped["stale"] += 1
+            return None
+        self.last_seq = act.seq
+        return act
+
+
+class ControlCore:
+    """The simulated robot and its impedance/tank loop, one tick at a time (no clock, no I/O)."""
+
+    def __init__(self, config: str = "eb6-ef5", layer: bool = True, seed: int = 0,
+                 ticks_per_policy: int = 100) -> None:
+        from maze.env import PassiveMazeEnv
+        from passivity import TankMode
+
+        mode = TankMode.FILTER if layer else TankMode.MONITOR
+        self.env = PassiveMazeEnv(config, tank_mode=mode, ticks_per_step=ticks_per_policy)
+        self.seed = seed
+        self.episode = 0
+        self.reset()
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self.env.reset(seed=self.seed + self.episode)
+        self.commanded = self.env._gains
+        self.episode_ticks = 0
+        return obs
+
+    def apply(self, action: np.ndarray) -> None:
+        """A fresh normalised action, with ``PassiveMazeEnv.step``'s setpoint semantics."""
+        from maze.wrappers import to_physical
+        from passivity import impedance_gains, motion_frame
+
+        env = self.env
+        a = env._validate_action(to_physical(action))
+        x_meas = env.data.site_xpos[env.scene.tip_site]
+        env._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], env.layout.tip_z])
+        env._frame = motion_frame(a[:2], env._frame)
+        self.commanded = impedance_gains(float(a[2]), float(a[3]), env._frame)
+
+    def hold(self) -> None:
+        """No new displacement; the commanded stiffness becomes the applied one."""
+        self.commanded = self.env._gains
+
+    def tick(self):
+        stats, _ = self.env._run_ticks(self.commanded, 1)
+        self.episode_ticks += 1
+        return stats
+
+    def observation(self) -> np.ndarray:
+        return self.env._observation()
+
+    def tip_xy(self) -> np.ndarray:
+        return self.env.data.site_xpos[self.env.scene.tip_site][:2]
+
+    def in_goal(self) -> bool:
+        lay = self.env.layout
+        return bool(lay.in_goal(lay.to_maze(self.env.data.site_xpos[self.env.scene.tip_site])))
+
+
+class Controller:
+    """Real-time loop around :class:`ControlCore`, Zenoh I/O and the optional recorder."""
+
+    def __init__(self, settings: ControlSettings, stop: threading.Event | None = None) -> None:
+        from deploy.recording import parse_sink
+
+        self.s = settings
+        self.keys = protocol.keys(settings.prefix)
+        self.rerun_path = parse_sink(settings.rerun)
+        self.stop = stop or threading.Event()
+        self.c: Counter[str] = Counter()
+        self.violations: Counter[str] = Counter()
+        self.episode_end: Counter[str] = Counter()
+        self.versions: set[int] = set()
+        self.age_sum_ms = 0.0
+        self.age_max_ms = 0.0
+        self.max_lag_ms = 0.0
+        self.last_applied_tick = -1
+        self.hold_trailing = 0
+        self.exit_reason = "stopped"
+        self.loop_s = 0.0
+        self.work_ns_sum = 0
+        self.work_ns_max = 0
+        self.wall_s: float | None = None
+        self.t_start_ns = 0
+
+    def run(self) -> dict[str, Any]:
+        """Run until ``--duration``, ``--episodes``, ``stop`` or SIGINT/SIGTERM; the summary."""
+        from deploy.transport import stop_on_signals
+
+        with stop_on_signals(self.stop):
+            return self._run()
+
+    def _run(self) -> dict[str, Any]:
+        import zenoh
+
+        from deploy.recording import EnergyRecorder
+        from deploy.transport import session_config
+
+        s = self.s
+        tpp = s.ticks_per_policy
+        core = ControlCore(s.config, s.layer, s.seed, tpp)
+        env = core.env
+        cfg = env.config
+        self.core = core
+        max_ep_ticks = max(1, round(s.max_episode_s * 1000))
+        enforced = cfg.enforce
+        gate = self.gate = ActionGate(int(s.max_action_age_ms * 1e6))
+        recorder = None
+        if self.rerun_path is not None:
+            recorder = EnergyRecorder(self.rerun_path, flow_limit=cfg.tank.edot_low,
+                                      force_limit=cfg.force_limit)
+        tank = env.tank
+        c = self.c
+        seq = 0
+        tick = 0
+        current: protocol.Action | None = None
+        holding = True
+        t_wall0 = time.monotonic()
+        listen = [s.listen] if s.listen else []
+        with zenoh.open(session_config(connect=[s.endpoint], listen=listen)) as session:
+            pub = session.declare_publisher(self.keys["obs"])
+            sub = session.declare_subscriber(self.keys["action"],
+                                             zenoh.handlers.RingChannel(ACTION_RING))
+            info_q = session.declare_queryable(self.keys["control_info"],
+                                               zenoh.handlers.RingChannel(4))
+            if recorder is not None:
+                recorder.marker(0, "episode 0 start", episode=0)
+            _tight_timer_slack()
+            gc.collect()
+            gc.freeze()
+            t_start = self.t_start_ns = time.monotonic_ns()
+            t_end = None if s.duration is None else t_start + int(s.duration * 1e9)
+            release = t_start  # when the current tick may start; it must end by + TICK_NS
+            while not self.stop.is_set():
+                now = time.monotonic_ns()
+                if t_end is not None and now >= t_end:
+                    self.exit_reason = "duration"
+                    break
+                # 1. Newest valid action, without waiting.
+                newest = None
+                for _ in range(ACTION_RING):
+                    sample = sub.try_recv()
+                    if sample is None:
+                        break
+                    c["payloads_received"] += 1
+                    act = gate.offer(sample.payload.to_bytes(), now)
+                    if act is not None:
+                        newest = act
+                if newest is not None:
+                    core.apply(newest.action)
+                    current = newest
+                    holding = False
+                    c["actions_applied"] += 1
+                    c["recoveries"] += newest.recovery
+                    self.versions.add(newest.policy_version)
+                    age = (now - newest.t_obs_ns) / 1e6
+                    self.age_sum_ms += age
+                    self.age_max_ms = max(self.age_max_ms, age)
+                    self.last_applied_tick = tick
+                # 2. Hold on a stale or missing action.
+                if current is None or now - current.t_obs_ns > gate.max_age_ns:
+                    if not holding:
+                        core.hold()
+                        holding = True
+                        c["holds_entered"] += 1
+                    c["hold_ticks"] += 1
+                    self.hold_trailing += 1
+                else:
+                    self.hold_trailing = 0
+                # 3. Observation at the policy rate (and the goal check).
+                end = None
+                if core.episode_ticks % tpp == 0:
+                    if core.episode_ticks and core.in_goal():
+                        end = "success"
+                    else:
+                        seq += 1
+                        t_obs = time.monotonic_ns()
+                        gate.publish(seq, t_obs)
+                        pub.put(protocol.encode_observation(seq, t_obs, core.episode,
+                                                            core.observation()))
+                        c["observations_published"] += 1
+                # 4. One control tick.
+                if end is None:
+                    stats = core.tick()
+                    tick += 1
+                    c["ticks"] += 1
+                    c["filter_interventions"] += stats.interventions
+                    for k in ("force", "tank", "flow"):
+                        if getattr(stats, k):
+                            self.violations[k] += 1
+                            if k in enforced:
+                                end = "violation"
+                    if end is None and core.episode_ticks >= max_ep_ticks:
+                        end = "time_limit"
+                    if recorder is not None:
+                        # One-tick stats: flow_min, alpha_min are this tick's flow and alpha
+                        # (valid for the native kernel too, which does not fill tank.last).
+                        g = env._gains.k_action
+                        recorder.record(tick, tank.energy, stats.flow_min, stats.alpha_min,
+                                        g[0], g[1], stats.force_max, core.tip_xy())
+                # 5. Episode end: reset, forget the action, re-anchor the clock.
+                if end is not None:
+                    c["episodes"] += 1
+                    c["successes"] += end == "success"
+                    self.episode_end[end] += 1
+                    if recorder is not None:
+                        recorder.marker(tick, f"episode {core.episode} end: {end}")
+                    if s.episodes is not None and c["episodes"] >= s.episodes:
+                        self.exit_reason = "episodes"
+                        break
+                    core.episode += 1
+                    core.reset()
+                    gate.new_episode(core.episode)
+                    current, holding = None, True
+                    if recorder is not None:
+                        recorder.marker(tick, f"episode {core.episode} start",
+                                        episode=core.episode)
+                    release = time.monotonic_ns()
+                    continue
+                # 6. Deadline bookkeeping and sleep.
+                done = time.monotonic_ns()
+                work = done - now
+                self.work_ns_sum += work
+                if work > self.work_ns_max:
+                    self.work_ns_max = work
+                release += TICK_NS  # this tick's deadline = the next tick's release
+                lag = done - release
+                if lag > 0:
+                    c["missed_deadlines"] += 1
+                    self.max_lag_ms = max(self.max_lag_ms, lag / 1e6)
+                    if lag > TICK_NS:
+                        c["late_over_1ms"] += 1
+                    if lag > MAX_LAG_NS:
+                        c["slips"] += 1
+                        release = done
+                if release - done > PUMP_SLACK_NS:
+                    query = info_q.try_recv()
+                    if query is not None:  # live counters, answered in the slack only
+                        with query:
+                            query.reply(self.keys["control_info"],
+                                        json.dumps(self.summary(), default=float))
+                    elif recorder is not None:
+                        recorder.pump()
+                remaining = release - time.monotonic_ns()
+                if remaining > 0:
+                    time.sleep(remaining / 1e9)
+            self.loop_s = (time.monotonic_ns() - t_start) / 1e9
+            gc.unfreeze()
+        self.wall_s = time.monotonic() - t_wall0
+        if recorder is not None:
+            recorder.close()
+        return self.summary(recorder)
+
+    def summary(self, recorder=None) -> dict[str, Any]:
+        """The counters (live while running: ``running`` true, times so far)."""
+        c = self.c
+        running = self.wall_s is None
+        if running:
+            self.loop_s = (time.monotonic_ns() - self.t_start_ns) / 1e9
+        ticks = c["ticks"]
+        applied = c["actions_applied"]
+        out = {
+            "settings": asdict(self.s),
+            "tank_mode": self.core.env.tank_mode.value,
+            "config": self.core.env.config.to_dict(),
+            "running": running,
+            "exit": None if running else self.exit_reason,
+            "wall_s": self.wall_s,
+            "loop_s": self.loop_s,
+            "ticks": ticks,
+            "ticks_per_s": ticks / self.loop_s if self.loop_s > 0 else None,
+            "missed_deadlines": c["missed_deadlines"],
+            "missed_share": c["missed_deadlines"] / ticks if ticks else None,
+            "late_over_1ms": c["late_over_1ms"],
+            "max_lag_ms": self.max_lag_ms,
+            "tick_work_us": {"mean": self.work_ns_sum / 1e3 / ticks if ticks else None,
+                             "max": self.work_ns_max / 1e3 if ticks else None},
+            "slips": c["slips"],
+            "observations_published": c["observations_published"],
+            "payloads_received": c["payloads_received"],
+            "actions_applied": applied,
+            "recoveries": c["recoveries"],
+            "action_age_ms": {"mean": self.age_sum_ms / applied if applied else None,
+                              "max": self.age_max_ms if applied else None},
+            "policy_versions": sorted(self.versions),
+            "hold_ticks": c["hold_ticks"],
+            "holds_entered": c["holds_entered"],
+            "hold_ticks_trailing": self.hold_trailing,
+            "last_applied_tick": self.last_applied_tick,
+            "dropped": dict(self.gate.dropped),
+            "episodes": c["episodes"],
+            "successes": c["successes"],
+            "episode_end": dict(self.episode_end),
+            "violation_ticks": dict(self.violations),
+            "filter_interventions": c["filter_interventions"],
+        }
+        if recorder is not None:
+            out["rerun"] = {"path": str(recorder.path), "sends": recorder.sent,
+                            "dropped_jobs": recorder.dropped}
+        return out
+
+
+def control(settings: ControlSettings, stop: threading.Event | None = None) -> dict[str, Any]:
+    """Run the control process; prints the summary as one JSON line and writes ``--summary``."""
+    summary = Controller(settings, stop).run()
+    text = json.dumps(summary, default=float)
+    if settings.summary:
+        path = Path(settings.summary)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    print(text, flush=True)
+    return summary
