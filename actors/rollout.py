@@ -1,0 +1,274 @@
+"""Rollout actors: one ``PassiveMazeEnv`` plus a local inference copy of the agent.
+
+`RolloutActor` is a plain class (testable without Ray); `remote_rollout_actor()` builds its Ray
+actor class. An actor keeps its episode running across `collect` calls, so fragments of any
+length tile one continuous stream of episodes.
+
+Per step (SAFE_RL.md, Recovery RL): ``a_task ~ pi_task(s)``; if ``Q_risk(s, a_task) > eps_risk``
+the recovery action is executed instead. The fragment carries both records of the step, built
+by `learner.split_transition`: the task record with the PROPOSED action, the risk record with
+the EXECUTED action. ``done`` is gymnasium's ``terminated`` (violation or goal), never the
+time-limit truncation; ``cost`` is ``info["cost"]`` (an enforced violation fired).
+
+Everything that leaves an actor is NumPy arrays and plain Python scalars (no torch objects).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from learner.config import AgentConfig
+
+#: Constraint types the env reports in ``info["violations"]``.
+VIOLATION_TYPES = ("force", "tank", "flow")
+
+#: Per-episode statistics in a fragment's ``"episodes"`` dict (one array entry per episode that
+#: ended inside the fragment).
+EPISODE_FIELDS = (
+    "success",  # reached the goal
+    "terminated",  # ended by goal or enforced violation
+    "truncated",  # ended by the time limit
+    "violation",  # an enforced violation ended the episode (cost 1 on the last step)
+    *(f"violation_{k}" for k in VIOLATION_TYPES),  # measured at least once (enforced or not)
+    "energy_used",  # E_up - final tank energy [J]
+    "tank_energy",  # final tank energy [J]
+    "steps",  # duration in env steps
+    "recovery_rate",  # share of the episode's steps the recovery policy acted
+    "return",  # undiscounted sum of rewards
+)
+
+
+def actor_seed(seed: int, index: int) -> int:
+    """Seed of rollout actor `index` in a run seeded with `seed` (independent streams)."""
+    ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(int(index),))
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def _as_config(agent_config: AgentConfig | Mapping[str, Any]) -> AgentConfig:
+    if isinstance(agent_config, AgentConfig):
+        return agent_config
+    return AgentConfig.from_dict(dict(agent_config))
+
+
+class RolloutActor:
+    """Drives one maze env with the agent's Recovery RL action selection.
+
+    agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
+    CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
+    tank_mode, max_steps, ticks_per_step).
+    """
+
+    def __init__(
+        self,
+        agent_config: AgentConfig | Mapping[str, Any],
+        config: str = "agnostic",
+        seed: int = 0,
+        index: int = 0,
+        tank_mode: str = "monitor",
+        max_steps: int = 200,
+        ticks_per_step: int = 100,
+    ) -> None:
+        import torch
+
+        from learner.agent import Agent
+        from maze.env import PassiveMazeEnv
+        from maze.wrappers import NormalizedActions
+
+        torch.set_num_threads(1)  # one core per actor; many actors share a machine
+        self.index = int(index)
+        self.seed = actor_seed(seed, index)
+        cfg = _as_config(agent_config)
+        self.agent = Agent(dataclasses.replace(cfg, device="cpu", seed=self.seed % (2**31)))
+        self.version = -1  # no weights from the learner yet
+        self._env_kwargs = {
+            "config": config,
+            "tank_mode": tank_mode,
+            "max_steps": max_steps,
+            "ticks_per_step": ticks_per_step,
+        }
+        self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
+        self._base = self.env.unwrapped
+        self._e_up = float(self._base.config.tank.e_up)
+        self._eval_env: Any = None
+        self.total_steps = 0
+        self.total_episodes = 0
+        self._obs, _ = self.env.reset(seed=self.seed)
+        self._new_episode()
+
+    # -- weights -----------------------------------------------------------------------
+
+    def set_weights(self, weights: Any, version: int) -> int:
+        """Load the learner's acting weights if `version` is newer; returns the held version.
+
+        weights: a get_weights() dict or a Ray ObjectRef to one (fetched only when needed).
+        """
+        version = int(version)
+        if version <= self.version:
+            return self.version
+        if not isinstance(weights, Mapping):
+            import ray
+
+            weights = ray.get(weights)
+        # Objects from Ray's store are read-only views; torch wants writable arrays.
+        weights = {k: np.array(v, copy=True) for k, v in weights.items()}
+        self.agent.set_weights(weights, version)
+        self.version = version
+        return self.version
+
+    def get_version(self) -> int:
+        return self.version
+
+    def act(self, obs: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, dict]:
+        """The agent's executed action and act-info for one observation (no env step)."""
+        return self.agent.act(np.asarray(obs, np.float32), deterministic=deterministic)
+
+    # -- collection --------------------------------------------------------------------
+
+    def _new_episode(self) -> None:
+        self._ep_steps = 0
+        self._ep_return = 0.0
+        self._ep_recovery = 0
+        self._ep_viol = dict.fromkeys(VIOLATION_TYPES, False)
+
+    def collect(self, n_steps: int, deterministic: bool = False) -> dict[str, Any]:
+        """The next `n_steps` transitions of this actor's stream as a NumPy fragment.
+
+        Keys: "task" and "risk" (replay records, see split_transition), "recovery" (n,) bool,
+        "risk_value" (n,) Q_risk of the proposal, "truncated" (n,) bool (time limit; the
+        records' done is termination only), "episodes" (EPISODE_FIELDS -> arrays, one
+        entry per episode finished here), "steps", "actor", "version" (weights used).
+        """
+        from learner.replay import split_transition
+
+        n = int(n_steps)
+        if n < 1:
+            raise ValueError(f"n_steps={n_steps!r} must be >= 1")
+        obs_dim, act_dim = self.agent.config.obs_dim, self.agent.config.act_dim
+        obs_buf = np.zeros((n, obs_dim), np.float32)
+        next_buf = np.zeros((n, obs_dim), np.float32)
+        a_task = np.zeros((n, act_dim), np.float32)
+        a_exec = np.zeros((n, act_dim), np.float32)
+        rew = np.zeros(n, np.float32)
+        cost = np.zeros(n, np.float32)
+        term = np.zeros(n, bool)
+        trunc = np.zeros(n, bool)
+        rec = np.zeros(n, bool)
+        risk = np.zeros(n, np.float32)
+        episodes: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
+
+        for i in range(n):
+            obs = self._obs
+            action, info = self.agent.act(obs, deterministic=deterministic)
+            next_obs, reward, terminated, truncated, env_info = self.env.step(action)
+            obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
+            a_task[i], a_exec[i] = info["task_action"], action
+            rew[i], cost[i], term[i] = reward, env_info["cost"], terminated
+            trunc[i] = truncated
+            rec[i], risk[i] = info["recovery"], info["risk"]
+
+            self._ep_steps += 1
+            self._ep_return += float(reward)
+            self._ep_recovery += int(info["recovery"])
+            for k in VIOLATION_TYPES:
+                self._ep_viol[k] = self._ep_viol[k] or bool(env_info["violations"][k])
+            self.total_steps += 1
+            if terminated or truncated:
+                self._finish_episode(episodes, env_info, terminated, truncated)
+                self._obs, _ = self.env.reset()
+            else:
+                self._obs = next_obs
+
+        task, risk_rec = split_transition(obs_buf, a_task, a_exec, rew, cost, next_buf, term)
+        return {
+            "task": task,
+            "risk": risk_rec,
+            "recovery": rec,
+            "risk_value": risk,
+            "truncated": trunc,
+            "episodes": {k: np.asarray(v) for k, v in episodes.items()},
+            "steps": n,
+            "actor": self.index,
+            "version": self.version,
+        }
+
+    def _finish_episode(
+        self, episodes: dict[str, list], info: dict[str, Any], terminated: bool, truncated: bool
+    ) -> None:
+        energy = float(info["tank_energy"])
+        row = {
+            "success": bool(info["success"]),
+            "terminated": bool(terminated),
+            "truncated": bool(truncated),
+            "violation": bool(info["cost"] > 0),
+            **{f"violation_{k}": self._ep_viol[k] for k in VIOLATION_TYPES},
+            "energy_used": self._e_up - energy,
+            "tank_energy": energy,
+            "steps": self._ep_steps,
+            "recovery_rate": self._ep_recovery / self._ep_steps,
+            "return": self._ep_return,
+        }
+        for k, v in row.items():
+            episodes[k].append(v)
+        self.total_episodes += 1
+        self._new_episode()
+
+    # -- evaluation --------------------------------------------------------------------
+
+    def evaluate(self, n_episodes: int, seed: int = 0) -> dict[str, np.ndarray]:
+        """`n_episodes` full episodes on a separate env with the deterministic task policy
+        (the safety switch still applies); the training stream is left untouched."""
+        from maze.env import PassiveMazeEnv
+        from maze.wrappers import NormalizedActions
+
+        if self._eval_env is None:
+            self._eval_env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
+        env = self._eval_env
+        rows: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
+        for ep in range(int(n_episodes)):
+            obs, _ = env.reset(seed=int(seed) + ep)
+            steps, ret, recov = 0, 0.0, 0
+            viol = dict.fromkeys(VIOLATION_TYPES, False)
+            while True:
+                action, info = self.agent.act(obs, deterministic=True)
+                obs, reward, terminated, truncated, env_info = env.step(action)
+                steps += 1
+                ret += float(reward)
+                recov += int(info["recovery"])
+                for k in VIOLATION_TYPES:
+                    viol[k] = viol[k] or bool(env_info["violations"][k])
+                if terminated or truncated:
+                    break
+            energy = float(env_info["tank_energy"])
+            row = {
+                "success": bool(env_info["success"]),
+                "terminated": bool(terminated),
+                "truncated": bool(truncated),
+                "violation": bool(env_info["cost"] > 0),
+                **{f"violation_{k}": viol[k] for k in VIOLATION_TYPES},
+                "energy_used": self._e_up - energy,
+                "tank_energy": energy,
+                "steps": steps,
+                "recovery_rate": recov / steps,
+                "return": ret,
+            }
+            for k, v in row.items():
+                rows[k].append(v)
+        return {k: np.asarray(v) for k, v in rows.items()}
+
+    def ping(self) -> int:
+        """Cheap liveness check (returns the actor index)."""
+        return self.index
+
+
+def remote_rollout_actor(num_cpus: float = 1, max_restarts: int = 3) -> Any:
+    """The Ray actor class of RolloutActor; a restarted actor re-runs its constructor (fresh
+    env and weights version -1), so the driver must send weights again."""
+    import ray
+
+    return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0)(
+        RolloutActor
+    )

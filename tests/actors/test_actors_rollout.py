@@ -1,0 +1,105 @@
+"""RolloutActor on the real maze env (plain class, no Ray)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from actors.rollout import EPISODE_FIELDS, RolloutActor, actor_seed
+from learner import Agent
+from services.agents import maze_agent_config
+
+N = 70
+MAX_STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def fragment():
+    # eps_risk just above the untrained critic's ~0.5 output: recovery takes over on some
+    # steps and not on others, so both branches are exercised.
+    actor = RolloutActor(
+        maze_agent_config(0, eps_risk=0.505), "agnostic", seed=0, index=0, max_steps=MAX_STEPS
+    )
+    return actor.collect(N)
+
+
+def test_fragment_shapes_are_consistent(fragment):
+    task, risk = fragment["task"], fragment["risk"]
+    assert set(task) == {"obs", "action", "reward", "next_obs", "done"}
+    assert set(risk) == {"obs", "action", "cost", "next_obs", "done"}
+    for rec in (task, risk):
+        assert rec["obs"].shape == rec["next_obs"].shape == (N, 9)
+        assert rec["action"].shape == (N, 4)
+        assert rec["done"].shape == (N,)
+        assert all(v.dtype == np.float32 for v in rec.values())
+        assert np.all(np.abs(rec["action"]) <= 1.0)
+    assert task["reward"].shape == risk["cost"].shape == (N,)
+    assert fragment["recovery"].shape == fragment["risk_value"].shape == (N,)
+    assert fragment["steps"] == N
+    np.testing.assert_array_equal(task["obs"], risk["obs"])
+    np.testing.assert_array_equal(task["next_obs"], risk["next_obs"])
+
+
+def test_task_and_executed_actions_differ_exactly_where_recovery_acted(fragment):
+    rec = fragment["recovery"]
+    assert rec.any() and (~rec).any()
+    differs = np.any(fragment["task"]["action"] != fragment["risk"]["action"], axis=1)
+    np.testing.assert_array_equal(differs, rec)
+    np.testing.assert_array_equal(rec, fragment["risk_value"] > 0.505)
+
+
+def test_episode_stats_and_done_is_termination_only(fragment):
+    eps = fragment["episodes"]
+    assert set(eps) == set(EPISODE_FIELDS)
+    # 70 steps with a 30-step limit: two episodes ended (truncated, unless terminated early).
+    assert len(eps["steps"]) >= 2
+    assert all(len(v) == len(eps["steps"]) for v in eps.values())
+    assert np.all(eps["steps"] >= 1) and np.all(eps["steps"] <= MAX_STEPS)
+    assert np.all((eps["recovery_rate"] >= 0) & (eps["recovery_rate"] <= 1))
+    assert np.all(eps["energy_used"] == pytest.approx(6.0 - eps["tank_energy"]))
+    done = fragment["task"]["done"]
+    # Truncated episodes never mark done; done steps carry the termination.
+    assert done.sum() == eps["terminated"].sum()
+    assert np.all(fragment["risk"]["cost"] <= done)
+    ends = (done > 0) | fragment["truncated"]
+    assert ends.sum() == len(eps["steps"])
+    assert not np.any((done > 0) & fragment["truncated"])
+    # Within an episode the stream is continuous (s'_t == s_{t+1}); it breaks exactly at
+    # episode ends, where s' is the real final observation, not the reset one.
+    task = fragment["task"]
+    same = np.all(task["next_obs"][:-1] == task["obs"][1:], axis=1)
+    np.testing.assert_array_equal(~same, ends[:-1])
+
+
+def test_set_weights_by_version_and_seeding():
+    cfg = maze_agent_config(0)
+    a = RolloutActor(cfg, "agnostic", seed=3, index=1, max_steps=10)
+    b = RolloutActor(cfg, "agnostic", seed=3, index=1, max_steps=10)
+    c = RolloutActor(cfg, "agnostic", seed=3, index=2, max_steps=10)
+    fa, fb, fc = a.collect(5), b.collect(5), c.collect(5)
+    np.testing.assert_array_equal(fa["task"]["action"], fb["task"]["action"])
+    assert not np.array_equal(fa["task"]["action"], fc["task"]["action"])
+    assert actor_seed(3, 1) != actor_seed(3, 2)
+
+    other = Agent(maze_agent_config(7))
+    obs = fa["task"]["obs"][0]
+    before = a.act(obs)[0]
+    assert a.set_weights(other.get_weights(), 5) == 5
+    after = a.act(obs)[0]
+    assert not np.allclose(before, after)
+    np.testing.assert_allclose(after, other.act(obs, deterministic=True)[0], atol=1e-6)
+    # An older or equal version is ignored.
+    assert a.set_weights(Agent(maze_agent_config(9)).get_weights(), 5) == 5
+    np.testing.assert_allclose(a.act(obs)[0], after)
+    assert a.collect(3)["version"] == 5
+
+
+def test_collect_rejects_bad_length():
+    a = RolloutActor(maze_agent_config(0), "agnostic", max_steps=5)
+    with pytest.raises(ValueError, match="n_steps"):
+        a.collect(0)
+
+
+def test_unknown_config_fails_with_env_message():
+    with pytest.raises(ValueError, match="not an experiment name"):
+        RolloutActor(maze_agent_config(0), "eb")

@@ -1,0 +1,236 @@
+"""``passive-rl train`` end to end (in-process through services.cli.main, local Ray)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from learner import load_checkpoint
+from services import cli
+from services.agents import maze_agent_config
+from services.train import CHECKPOINT_DIR, METRICS_FILE, load_replays
+
+
+@pytest.fixture(autouse=True)
+def _no_cluster(monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    """One local Ray for the module; `train` uses it as is and kills its own actors."""
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield ray
+    ray.shutdown()
+
+
+def _train(out, *extra):
+    return cli.main(
+        [
+            "train",
+            "--config",
+            "agnostic",
+            "--actors",
+            "2",
+            "--no-progress",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
+
+
+def test_train_end_to_end_then_resume(tmp_path, capsys, request):
+    import ray
+
+    assert not ray.is_initialized()  # the first run starts (and stops) its own local Ray
+    out = tmp_path / "run"
+    assert (
+        _train(
+            out,
+            "--env-steps",
+            "400",
+            "--warmup",
+            "200",
+            "--max-steps",
+            "60",
+            "--eval-every",
+            "150",
+            "--eval-episodes",
+            "1",
+            "--checkpoint-every",
+            "100",
+        )
+        == 0
+    )
+    summary = capsys.readouterr().out
+    assert "400 env steps, 200 updates" in summary
+
+    rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
+    episodes = [r for r in rows if r["kind"] == "episode"]
+    evals = [r for r in rows if r["kind"] == "eval"]
+    assert len(episodes) >= 4  # 400 steps of at most 60-step episodes over 2 actors
+    assert [r["episode"] for r in episodes] == list(range(1, len(episodes) + 1))
+    assert {r["actor"] for r in episodes} == {0, 1}
+    for r in episodes:
+        assert 1 <= r["steps"] <= 60 and 0 <= r["recovery_rate"] <= 1
+        assert r["updates"] <= max(0, r["env_steps"] - 200)  # never ahead of the ratio
+        assert {"violation_force", "violation_tank", "violation_flow", "energy_used"} <= set(r)
+    assert len(evals) >= 2  # at 150 updates and the final one
+    assert evals[-1]["updates"] == 200 and len(evals[-1]["episodes"]["success"]) == 1
+
+    ckpt = out / CHECKPOINT_DIR
+    agent, meta = load_checkpoint(ckpt, expected_config=maze_agent_config(0))
+    assert agent.updates == 200
+    counters = meta["extra"]["counters"]
+    assert counters["env_steps"] == 400 and counters["updates"] == 200
+    assert counters["episodes"] == len(episodes)
+    # Both actors get turns (round robin under the rate limit), none is starved.
+    assert sum(counters["steps_per_actor"]) == 400 and min(counters["steps_per_actor"]) >= 100
+    assert meta["extra"]["run"]["env_config"] == "agnostic"
+    replays = load_replays(ckpt)
+    assert replays["task_replay"]["obs"].shape == (400, 9)
+    assert int(replays["risk_replay"]["size"]) == 400
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp dirs left
+
+    assert not ray.is_initialized()
+
+    # A fresh run into the same directory is refused; --resume continues it (on a Ray that
+    # is already up, which the command uses as it is).
+    request.getfixturevalue("ray_local")
+    assert _train(out, "--env-steps", "500") == 2
+    assert "--resume" in capsys.readouterr().err
+    assert (
+        _train(
+            out, "--env-steps", "500", "--warmup", "200", "--max-steps", "60", "--resume", str(out)
+        )
+        == 0
+    )
+    assert "500 env steps, 300 updates" in capsys.readouterr().out
+    agent, meta = load_checkpoint(ckpt)
+    assert agent.updates == 300 and meta["extra"]["counters"]["resumes"] == 1
+    replays = load_replays(ckpt)
+    assert replays["task_replay"]["obs"].shape == (500, 9)
+    np.testing.assert_array_equal(replays["task_replay"]["obs"][:400].shape, (400, 9))
+    rows2 = (out / METRICS_FILE).read_text().splitlines()
+    assert len(rows2) > len(rows)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--config", "eb"], "not an experiment name"),
+        (["--config", "agnostic", "--actors", "0"], "--actors=0 must be >= 1"),
+        (["--config", "agnostic", "--env-steps", "0"], "--env-steps=0"),
+        (["--config", "agnostic", "--updates-per-step", "nan"], "--updates-per-step"),
+        (["--config", "agnostic", "--resume", "/nonexistent/run"], "no checkpoint"),
+        (["--config", "eb8", "--pretrain-data", "/nonexistent/data"], "/nonexistent/data"),
+    ],
+)
+def test_bad_input_fails_fast_with_exit_code_2(tmp_path, capsys, monkeypatch, argv, message):
+    from services import train
+
+    def no_ray():
+        raise AssertionError("Ray must not start on bad input")
+
+    monkeypatch.setattr(train, "_init_ray", no_ray)
+    assert cli.main(["train", *argv, "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "passive-rl train: error:" in err and message in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
+    assert cli.main(["train", "--actors", "3", "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert "more than the 2 CPU(s) Ray offers" in capsys.readouterr().err
+    assert ray_local.is_initialized()  # a Ray the command did not start stays up
+
+
+def test_a_dead_rollout_actor_is_restarted_and_counts_stay_exact(ray_local, tmp_path, capsys):
+    ray = ray_local
+    from services import train
+
+    class KillOnce(train._Driver):
+        killed = False
+
+        def _on_collect(self, ref, i, n, expected_version):
+            super()._on_collect(ref, i, n, expected_version)
+            if i == 0 and not KillOnce.killed:
+                KillOnce.killed = True
+                self._submit_collects()  # a request in flight on actor 0 ...
+                ray.kill(self.actors[0], no_restart=False)  # ... dies with it
+
+    out = tmp_path / "ft"
+    args = cli.build_parser().parse_args(
+        [
+            "train",
+            "--actors",
+            "2",
+            "--env-steps",
+            "300",
+            "--warmup",
+            "250",
+            "--max-steps",
+            "40",
+            "--no-progress",
+            "--out",
+            str(out),
+        ]
+    )
+    assert train.run(args, driver_cls=KillOnce) == 0
+    assert KillOnce.killed
+    captured = capsys.readouterr()
+    assert "300 env steps, 50 updates" in captured.out
+    _, meta = load_checkpoint(out / CHECKPOINT_DIR)
+    counters = meta["extra"]["counters"]
+    # Whether the request in flight failed with the actor or Ray re-delivered it to the
+    # restarted actor is a race; either way the restart is noticed and the count exact.
+    assert counters["actor_restarts"] == 1 and counters["actor_failures"] in (0, 1)
+    assert "rollout actor 0 " in captured.err
+    assert counters["env_steps"] == 300
+    assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (300, 9)
+    rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
+    assert counters["episodes"] == len(rows)
+    # The restarted actor got the weights again: its later fragments are not version -1.
+    assert all(r["version"] >= 0 for r in rows)
+
+
+def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, capsys):
+    from offline_data.behaviour import DEFAULT_PARAMS
+    from offline_data.collect import WorkerStream, assemble
+    from offline_data.dataset import save
+
+    stream = WorkerStream(0, seed=5)
+    table = assemble([[stream.collect(300), stream.collect(300)]])
+    data = save(
+        table,
+        tmp_path / "data",
+        collection={"seed": 5, "workers": 1, "fragment": 300},
+        behaviour=DEFAULT_PARAMS,
+    )
+    out = tmp_path / "pre"
+    argv = ["train", "--config", "eb8", "--actors", "1", "--env-steps", "100", "--warmup", "50"]
+    argv += ["--max-steps", "40", "--no-progress", "--out", str(out)]
+    argv += ["--pretrain-data", str(data), "--pretrain-updates", "20"]
+    assert cli.main(argv) == 0
+    assert "pretrained safety critic" in capsys.readouterr().err
+    agent, meta = load_checkpoint(out / CHECKPOINT_DIR)
+    assert agent.risk_updates == 20 and agent.updates == 50
+    pre = meta["extra"]["run"]["pretrain"]
+    assert pre["updates"] == 20 and pre["violations"] > 0 and pre["transitions"] > 0
+    assert meta["extra"]["run"]["env_config"] == "eb8"
+
+
+def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_path, capsys):
+    out = tmp_path / "ratio"
+    argv = ["train", "--actors", "1", "--env-steps", "130", "--warmup", "60", "--fragment", "20"]
+    argv += ["--updates-per-step", "2.5", "--max-steps", "40", "--no-progress", "--out", str(out)]
+    assert cli.main(argv) == 0
+    assert "130 env steps, 175 updates" in capsys.readouterr().out  # floor(70 * 2.5)
+    rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
+    for r in rows:
+        assert r["updates"] <= int(max(0, r["env_steps"] - 60) * 2.5)
