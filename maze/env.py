@@ -334,6 +334,11 @@ class PassiveMazeEnv(gym.Env):
         if self._kernel.run_ticks(m._address, d._address, ctypes.byref(k), n_ticks) != 0:
             raise MemoryError("native tick loop could not allocate its Jacobian")
         self.tank.energy = k.energy
+        if k.ticks:
+            last = self.tank.last
+            last.alpha, last.alpha_flow, last.flow = k.last_alpha, k.last_alpha_flow, k.last_flow
+            last.hold, last.intervened = bool(k.last_hold), bool(k.last_intervened)
+            last.budget_violation, last.flow_violation = bool(k.last_budget), bool(k.last_flowv)
         if filt:
             self._gains = commanded if (held is commanded or k.switched) else held
         else:

@@ -25,6 +25,9 @@ typedef struct {
   /* outputs */
   double force_max2, flow_min, alpha_min, work;
   int interventions, ticks, viol_f, viol_t, viol_q, switched;
+  /* the last tick's tank decision (EnergyTank.last) */
+  double last_alpha, last_alpha_flow, last_flow;
+  int last_hold, last_budget, last_flowv, last_intervened;
   /* per-tick trace (NULL: none) */
   double *tr_qvel, *tr_tau, *tr_energy, *tr_power, *tr_alpha;
 } Kernel;
@@ -157,6 +160,13 @@ int run_ticks(const mjModel* m, mjData* d, Kernel* k, int n) {
       f2 += f[a] * f[a];
     }
     k->ticks = i + 1;
+    k->last_alpha = alpha;
+    k->last_alpha_flow = alpha_flow;
+    k->last_flow = flow_app;
+    k->last_hold = hold;
+    k->last_budget = budget;
+    k->last_flowv = flowv;
+    k->last_intervened = intervened;
     if (f2 > k->force_max2) k->force_max2 = f2;
     if (flow_app < k->flow_min) k->flow_min = flow_app;
     if (alpha < k->alpha_min) k->alpha_min = alpha;

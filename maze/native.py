@@ -45,6 +45,8 @@ class Kernel(ctypes.Structure):
         ("force_max2", _D), ("flow_min", _D), ("alpha_min", _D), ("work", _D),
         ("interventions", _I), ("ticks", _I), ("viol_f", _I), ("viol_t", _I), ("viol_q", _I),
         ("switched", _I),
+        ("last_alpha", _D), ("last_alpha_flow", _D), ("last_flow", _D),
+        ("last_hold", _I), ("last_budget", _I), ("last_flowv", _I), ("last_intervened", _I),
         ("tr_qvel", _P), ("tr_tau", _P), ("tr_energy", _P), ("tr_power", _P), ("tr_alpha", _P),
     ]
 

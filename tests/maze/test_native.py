@@ -40,6 +40,11 @@ def test_native_equals_python(config, mode):
         for key in i0["trace"]:
             np.testing.assert_allclose(i0["trace"][key], i1["trace"][key], atol=1e-6, rtol=1e-6)
         assert i0["tank_energy"] == pytest.approx(i1["tank_energy"], abs=1e-9)
+        t0, t1 = envs[0].tank.last, envs[1].tank.last
+        assert (t0.hold, t0.budget_violation, t0.flow_violation, t0.intervened) == (
+            t1.hold, t1.budget_violation, t1.flow_violation, t1.intervened)
+        assert t0.alpha == pytest.approx(t1.alpha, abs=1e-6)
+        assert t0.flow == pytest.approx(t1.flow, abs=1e-6)
         if te0:
             break
 
