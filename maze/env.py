@@ -23,6 +23,10 @@ raise ``ValueError`` before anything reaches the physics.
 Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the geodesic distance to the goal, around the centre
 wall (see :meth:`MazeLayout.path_distance`), ``-250`` on a force violation, ``+1000`` on
 reaching the exit.
+With ``reward="progress"`` the distance term becomes ``400 * (d_prev - d)``, the potential-based
+form of the same shaping: the paper's per-step penalty, together with termination on a
+violation, makes ending the episode on a wall the best a policy can do early in training (an
+episode that ends pays no more distance penalties), which plain SAC finds at once.
 Constraints are checked at every tick; an enforced violation stops the step at that tick and
 terminates the episode; the time limit truncates.
 """
@@ -52,6 +56,12 @@ from passivity import (
 _BODY = mujoco.mjtObj.mjOBJ_BODY
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _minimum, _maximum = np.minimum, np.maximum
+
+#: Reward multipliers of the paper: per metre to the goal, high-force collision, goal.
+R_POS, R_COL, R_GOAL = -400.0, -250.0, 1000.0
+#: Reward forms: "distance" is the paper's ``r_pos * d`` per step; "progress" pays ``-r_pos``
+#: per metre gained instead (the potential-based shaping of the same term).
+REWARDS = ("distance", "progress")
 
 DP_MAX = 0.03
 K_MIN, K_MAX = 300.0, 1000.0
@@ -89,6 +99,7 @@ class PassiveMazeEnv(gym.Env):
         tank_mode: str | TankMode = TankMode.MONITOR,
         ticks_per_step: int = 100,
         max_steps: int = 200,
+        reward: str = "distance",
         trace: bool = False,
         layout: MazeLayout | None = None,
         render_mode: str | None = None,
@@ -104,6 +115,9 @@ class PassiveMazeEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r} must be None or 'rgb_array'")
         self.ticks_per_step = int(ticks_per_step)
         self.max_steps = int(max_steps)
+        if reward not in REWARDS:
+            raise ValueError(f"reward={reward!r} is not one of {REWARDS}")
+        self.reward_kind = reward
         self.trace = bool(trace)
         self.render_mode = render_mode
         self.scene: SceneModel = build_scene(layout)
@@ -200,6 +214,7 @@ class PassiveMazeEnv(gym.Env):
         self.tank.reset()
         self._steps = 0
         self._energy_used = 0.0
+        self._last_distance = self._distance()
         obs = self._observation()
         info = {"tool_pos": obs[6:].copy(), "wrench": obs[:6].copy(),
                 "tank_energy": self.tank.energy, "distance": self._distance()}
@@ -271,7 +286,12 @@ class PassiveMazeEnv(gym.Env):
         success = self.layout.in_goal(xy)
         enforced = self.config.enforce
         fired = {k for k in ("force", "tank", "flow") if getattr(stats, k) and k in enforced}
-        reward = -400.0 * dist + (-250.0 if stats.force else 0.0) + (1000.0 if success else 0.0)
+        if self.reward_kind == "distance":
+            reward = R_POS * dist
+        else:  # progress: the same multiplier on the distance gained this step
+            reward = -R_POS * (self._last_distance - dist)
+        self._last_distance = dist
+        reward += (R_COL if stats.force else 0.0) + (R_GOAL if success else 0.0)
         terminated = bool(success or fired)
         truncated = bool(not terminated and self._steps >= self.max_steps)
         self._energy_used += max(e_start - self.tank.energy, 0.0)

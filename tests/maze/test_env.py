@@ -146,3 +146,14 @@ def test_experiment_names():
     assert eb.enforce == {"force", "tank"} and eb.tank.e_up == 4.0
     ef = ExperimentConfig.parse("eb8-ef3")
     assert ef.enforce == {"force", "tank", "flow"} and ef.tank.edot_low == pytest.approx(-0.3)
+
+
+def test_progress_reward_pays_distance_gained():
+    env = PassiveMazeEnv("agnostic", reward="progress")
+    _, info = env.reset(seed=0)
+    d0 = info["distance"]
+    _, reward, *_, info = env.step(np.array([0.03, 0.0, 800, 300]))
+    assert info["distance"] < d0  # moved towards the exit
+    assert reward == pytest.approx(400 * (d0 - info["distance"]))
+    with pytest.raises(ValueError, match="reward='speed'"):
+        PassiveMazeEnv(reward="speed")
