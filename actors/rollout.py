@@ -59,7 +59,7 @@ class RolloutActor:
 
     agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
     CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
-    tank_mode, max_steps, ticks_per_step).
+    tank_mode, max_steps, ticks_per_step, reward).
     """
 
     def __init__(
@@ -71,6 +71,7 @@ class RolloutActor:
         tank_mode: str = "monitor",
         max_steps: int = 200,
         ticks_per_step: int = 100,
+        reward: str = "distance",
     ) -> None:
         import torch
 
@@ -89,6 +90,7 @@ class RolloutActor:
             "tank_mode": tank_mode,
             "max_steps": max_steps,
             "ticks_per_step": ticks_per_step,
+            "reward": reward,
         }
         self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
         self._base = self.env.unwrapped

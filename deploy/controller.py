@@ -35,7 +35,17 @@ deadline), ``late_over_1ms``, ``slips`` (more than 20 ms behind: clock re-anchor
 ``action_age_ms``, ``policy_versions``, ``hold_ticks``, ``holds_entered``,
 ``hold_ticks_trailing`` (the current hold streak), ``dropped`` (by reason), ``episodes``,
 ``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
-``filter_interventions``.
+``filter_interventions``; in the final summary also ``timing`` (percentiles, below).
+
+Timing (``timing`` in the final summary; ``--timing PATH`` also writes the raw arrays as an
+.npz): ``tick_period_ns`` (time between the starts of two consecutive ticks; the pair
+around an episode reset is left out, it re-anchors the clock), ``action_tick``,
+``obs_to_action_ns`` (observation published -> its action applied, on the controller's
+clock, so quantised to the tick: this is what the robot sees), ``inference_ns`` (the
+server's ``t_send - t_recv``) per applied action, and ``action_age_us`` (age of the action
+in force, every tick that does not hold). The summary reports p50/p99/max of the period, of its
+error ``|period - 1 ms|``, of observation-to-action and of the action age. At most
+``TIMING_CAP`` ticks are kept (about 33 min); later ticks are counted, not stored.
 
 Episodes end as in the env: on reaching the goal (checked at the policy rate), on an enforced
 violation (``eb6-ef5`` enforces force, budget and flow; with the layer on only force can fire),
@@ -50,6 +60,7 @@ import json
 import sys
 import threading
 import time
+from array import array
 from collections import Counter, OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -65,6 +76,9 @@ MAX_LAG_NS = 20 * TICK_NS
 #: The recorder may use the slack before a deadline only when this much is left.
 PUMP_SLACK_NS = 400_000
 ACTION_RING = 8
+#: Raw per-tick timing samples kept (8 + 4 bytes a tick).
+TIMING_CAP = 2_000_000
+_I32_MAX = (1 << 31) - 1
 
 
 @dataclass
@@ -82,6 +96,7 @@ class ControlSettings:
     listen: str | None = None  # optional endpoint of its own, e.g. for info queries
     rerun: str | None = None
     summary: str | None = None
+    timing: str | None = None  # .npz of the raw per-tick / per-action timing arrays
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
@@ -221,7 +236,7 @@ class Controller:
 
         self.s = settings
         self.keys = protocol.keys(settings.prefix)
-        self.rerun_path = parse_sink(settings.rerun)
+        self.rerun_sink = parse_sink(settings.rerun)
         self.stop = stop or threading.Event()
         self.c: Counter[str] = Counter()
         self.violations: Counter[str] = Counter()
@@ -238,6 +253,12 @@ class Controller:
         self.work_ns_max = 0
         self.wall_s: float | None = None
         self.t_start_ns = 0
+        # Raw timing samples (see the module docstring).
+        self.periods = array("q")
+        self.ages_us = array("i")
+        self.action_tick = array("q")
+        self.obs_to_action = array("q")
+        self.inference = array("q")
 
     def run(self) -> dict[str, Any]:
         """Run until ``--duration``, ``--episodes``, ``stop`` or SIGINT/SIGTERM; the summary."""
@@ -262,15 +283,18 @@ class Controller:
         enforced = cfg.enforce
         gate = self.gate = ActionGate(int(s.max_action_age_ms * 1e6))
         recorder = None
-        if self.rerun_path is not None:
-            recorder = EnergyRecorder(self.rerun_path, flow_limit=cfg.tank.edot_low,
-                                      force_limit=cfg.force_limit)
+        if self.rerun_sink is not None:
+            recorder = EnergyRecorder(self.rerun_sink, flow_limit=cfg.tank.edot_low,
+                                      force_limit=cfg.force_limit, e_up=cfg.tank.e_up,
+                                      e_low=cfg.tank.e_low)
         tank = env.tank
         c = self.c
         seq = 0
         tick = 0
         current: protocol.Action | None = None
         holding = True
+        periods, ages_us = self.periods, self.ages_us
+        prev_start = None  # start of the previous tick (None after a reset)
         t_wall0 = time.monotonic()
         listen = [s.listen] if s.listen else []
         with zenoh.open(session_config(connect=[s.endpoint], listen=listen)) as session:
@@ -292,6 +316,9 @@ class Controller:
                 if t_end is not None and now >= t_end:
                     self.exit_reason = "duration"
                     break
+                if prev_start is not None and len(periods) < TIMING_CAP:
+                    periods.append(now - prev_start)
+                prev_start = now
                 # 1. Newest valid action, without waiting.
                 newest = None
                 for _ in range(ACTION_RING):
@@ -309,10 +336,15 @@ class Controller:
                     c["actions_applied"] += 1
                     c["recoveries"] += newest.recovery
                     self.versions.add(newest.policy_version)
-                    age = (now - newest.t_obs_ns) / 1e6
+                    age_ns = now - newest.t_obs_ns
+                    age = age_ns / 1e6
                     self.age_sum_ms += age
                     self.age_max_ms = max(self.age_max_ms, age)
                     self.last_applied_tick = tick
+                    if len(self.action_tick) < TIMING_CAP:
+                        self.action_tick.append(tick)
+                        self.obs_to_action.append(age_ns)
+                        self.inference.append(newest.t_send_ns - newest.t_recv_ns)
                 # 2. Hold on a stale or missing action.
                 if current is None or now - current.t_obs_ns > gate.max_age_ns:
                     if not holding:
@@ -323,6 +355,8 @@ class Controller:
                     self.hold_trailing += 1
                 else:
                     self.hold_trailing = 0
+                    if len(ages_us) < TIMING_CAP:  # age of the action in force
+                        ages_us.append(min((now - current.t_obs_ns) // 1000, _I32_MAX))
                 # 3. Observation at the policy rate (and the goal check).
                 end = None
                 if core.episode_ticks % tpp == 0:
@@ -372,6 +406,7 @@ class Controller:
                         recorder.marker(tick, f"episode {core.episode} start",
                                         episode=core.episode)
                     release = time.monotonic_ns()
+                    prev_start = None
                     continue
                 # 6. Deadline bookkeeping and sleep.
                 done = time.monotonic_ns()
@@ -450,15 +485,58 @@ class Controller:
             "violation_ticks": dict(self.violations),
             "filter_interventions": c["filter_interventions"],
         }
+        if not running:
+            out["timing"] = self.timing_stats()
         if recorder is not None:
-            out["rerun"] = {"path": str(recorder.path), "sends": recorder.sent,
-                            "dropped_jobs": recorder.dropped}
+            out["rerun"] = {"sink": str(recorder.sink), "uri": recorder.uri,
+                            "path": None if recorder.path is None else str(recorder.path),
+                            "sends": recorder.sent, "dropped_jobs": recorder.dropped}
         return out
+
+    def timing_arrays(self) -> dict[str, np.ndarray]:
+        """The raw timing samples (see the module docstring)."""
+        return {
+            "tick_period_ns": np.frombuffer(self.periods, np.int64).copy(),
+            "action_age_us": np.frombuffer(self.ages_us, np.int32).copy(),
+            "action_tick": np.frombuffer(self.action_tick, np.int64).copy(),
+            "obs_to_action_ns": np.frombuffer(self.obs_to_action, np.int64).copy(),
+            "inference_ns": np.frombuffer(self.inference, np.int64).copy(),
+        }
+
+    def timing_stats(self) -> dict[str, Any]:
+        """p50/p99/max (ms) of the raw timing samples."""
+        a = self.timing_arrays()
+        period = a["tick_period_ns"] / 1e6
+        return {
+            "tick_period_ms": percentiles(period),
+            "period_error_ms": percentiles(np.abs(period - TICK_NS / 1e6)),
+            "obs_to_action_ms": percentiles(a["obs_to_action_ns"] / 1e6),
+            "action_age_ms": percentiles(a["action_age_us"] / 1e3),
+            "inference_ms": percentiles(a["inference_ns"] / 1e6),
+            "truncated": len(self.periods) >= TIMING_CAP,
+        }
+
+    def write_timing(self, path: str | Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **self.timing_arrays())
+
+
+def percentiles(x: np.ndarray) -> dict[str, Any]:
+    """``n``, ``p50``, ``p99``, ``max`` of a sample (None for an empty one)."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.size == 0:
+        return {"n": 0, "p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(x, [50, 99])
+    return {"n": int(x.size), "p50": float(p50), "p99": float(p99), "max": float(x.max())}
 
 
 def control(settings: ControlSettings, stop: threading.Event | None = None) -> dict[str, Any]:
     """Run the control process; prints the summary as one JSON line and writes ``--summary``."""
-    summary = Controller(settings, stop).run()
+    controller = Controller(settings, stop)
+    summary = controller.run()
+    if settings.timing:
+        controller.write_timing(settings.timing)
     text = json.dumps(summary, default=float)
     if settings.summary:
         path = Path(settings.summary)

@@ -8,49 +8,211 @@ backlog drops the oldest jobs (counted) rather than grow. :meth:`close` sends wh
 
 Entities (timeline ``tick``, one row per 1 ms control tick unless noted):
 
-* ``tank/energy`` [J], ``tank/flow`` [W], ``tank/flow_limit`` [W] (Edot_low; first and last
-  tick of each chunk), ``filter/alpha``, ``stiffness/k1``, ``stiffness/k2`` [N/m] (applied),
-  ``wrench/force`` [N] (|f| at the F/T sensor), ``wrench/force_limit`` [N];
+* ``tank/energy`` [J] with its bounds ``tank/energy_up`` (E_up) and ``tank/energy_low``
+  (E_low), ``tank/flow`` [W], ``tank/flow_limit`` [W] (Edot_low), ``filter/alpha``,
+  ``stiffness/k1``, ``stiffness/k2`` [N/m] (applied), ``wrench/force`` [N] (|f| at the F/T
+  sensor), ``wrench/force_limit`` [N]; limits are written at the first and last tick of each
+  chunk (a flat line in the plots);
 * ``tool/path``: ``Points2D`` of the tool tip (world x, y [m]) every ``path_every`` ticks;
+* ``maze`` and ``tool``: static ``Transform3D`` (:data:`TOP_VIEW`, for the 2-D view);
+* ``maze/walls`` (static ``Boxes2D``: the wall boxes of ``maze.scene.MazeLayout().walls()``,
+  world x, y [m]), ``maze/start`` (static box) and ``maze/goal`` (static point);
 * ``episode/index`` (scalar at each episode start) and ``events`` (``TextLog``: episode start
   and end with its outcome).
+
+Each scalar entity gets a static ``SeriesLines`` (name, colour). The recording carries a
+default blueprint (:func:`default_blueprint`): five plots on the left (tank energy with E_up
+and E_low, tank flow with its limit, alpha, stiffness k1/k2, force with its limit), the top
+view of the maze with the tool path (all ticks up to the time cursor) and the episode log on
+the right. The top view shows the maze from above with the robot base at the bottom (world
++x up the screen, +y to the left): static ``Transform3D`` on ``maze`` and ``tool``
+(:data:`TOP_VIEW`) map the logged world x, y into Rerun's 2-D (right, down) frame.
+
+Sinks (``--rerun``): ``save:PATH`` (an .rrd file), ``spawn[:PORT]`` (start a viewer, needs
+the ``rerun`` viewer binary and a display; default port 9876), ``serve[:PORT]`` (a gRPC
+server a viewer connects to with ``rerun rerun+http://127.0.0.1:PORT/proxy``). ``serve``
+binds 127.0.0.1 only (``rr.serve_grpc`` would bind 0.0.0.0): a host other than 127.0.0.1 or
+localhost in ``serve:HOST:PORT`` is refused.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 SCALARS = ("tank/energy", "tank/flow", "filter/alpha", "stiffness/k1", "stiffness/k2",
            "wrench/force")
+#: Constant limit lines, written at both ends of each chunk.
+LIMITS = ("tank/energy_up", "tank/energy_low", "tank/flow_limit", "wrench/force_limit")
+DEFAULT_VIEWER_PORT = 9876
+LOOPBACK = "127.0.0.1"
+
+#: (legend name, RGB) of each scalar entity.
+_STYLE = {
+    "tank/energy": ("energy [J]", (31, 119, 180)),
+    "tank/energy_up": ("E_up", (214, 39, 40)),
+    "tank/energy_low": ("E_low", (148, 103, 189)),
+    "tank/flow": ("flow [W]", (44, 160, 44)),
+    "tank/flow_limit": ("Edot_low", (214, 39, 40)),
+    "filter/alpha": ("alpha", (255, 127, 14)),
+    "stiffness/k1": ("k1 [N/m]", (31, 119, 180)),
+    "stiffness/k2": ("k2 [N/m]", (255, 127, 14)),
+    "wrench/force": ("|f| [N]", (23, 190, 207)),
+    "wrench/force_limit": ("force limit", (214, 39, 40)),
+    "episode/index": ("episode", (127, 127, 127)),
+}
+
+#: World x, y -> the 2-D view's (right, down): seen from above with the robot base at the
+#: bottom, world +x up the screen and +y to the left (a static Transform3D on /maze, /tool).
+TOP_VIEW = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
+
+_SINK_HELP = "expected save:PATH, spawn[:PORT] or serve[:PORT] (e.g. save:run.rrd)"
 
 
-def parse_sink(spec: str | None) -> Path | None:
-    """``save:PATH`` -> Path; None -> None. Other sinks are not implemented yet."""
+@dataclass(frozen=True)
+class RerunSink:
+    """Where a recording goes: ``save`` (``path``), ``spawn`` or ``serve`` (``port``)."""
+
+    kind: str
+    path: Path | None = None
+    port: int | None = None
+
+    def __str__(self) -> str:
+        if self.kind == "save":
+            return f"save:{self.path}"
+        return f"{self.kind}:{self.port}"
+
+
+def _port(text: str, spec: str) -> int:
+    if not text.isdigit() or not 0 < int(text) < 65536:
+        raise ValueError(f"--rerun {spec!r}: port {text!r} must be 1-65535; {_SINK_HELP}")
+    return int(text)
+
+
+def parse_sink(spec: str | None) -> RerunSink | None:
+    """``save:PATH`` | ``spawn[:PORT]`` | ``serve[:[HOST:]PORT]`` -> :class:`RerunSink`.
+
+    ``serve`` listens on 127.0.0.1 only; another HOST raises ValueError."""
     if spec is None:
         return None
-    kind, _, rest = spec.partition(":")
-    if kind != "save" or not rest:
-        raise ValueError(f"--rerun {spec!r}: expected save:PATH (e.g. save:run.rrd)")
-    return Path(rest)
+    kind, sep, rest = spec.partition(":")
+    if kind == "save":
+        if not rest:
+            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
+        return RerunSink("save", path=Path(rest))
+    if kind == "spawn":
+        if sep and not rest:
+            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
+        return RerunSink("spawn", port=_port(rest, spec) if rest else DEFAULT_VIEWER_PORT)
+    if kind == "serve":
+        if sep and not rest:
+            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
+        host, _, port = rest.rpartition(":")
+        if host and host not in (LOOPBACK, "localhost"):
+            raise ValueError(f"--rerun {spec!r}: serve binds {LOOPBACK} only (the recording "
+                             f"would be readable from the network); use serve:PORT")
+        return RerunSink("serve", port=_port(port, spec) if port else DEFAULT_VIEWER_PORT)
+    raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
+
+
+def default_blueprint():
+    """The layout a recording opens with (see the module docstring)."""
+    import rerun.blueprint as rrb
+
+    from maze.scene import MazeLayout
+
+    whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
+                              end=rrb.TimeRangeBoundary.infinite())
+
+    def plot(name: str, *entities: str):
+        return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ /{e}" for e in entities],
+                                  axis_x=rrb.TimeAxis(view_range=whole_run))
+
+    lay = MazeLayout()
+    (cx, cy), mx, my = lay.center, lay.half_x + 0.04, lay.half_y + 0.03
+
+    plots = rrb.Vertical(
+        plot("Tank energy [J]", "tank/energy", "tank/energy_up", "tank/energy_low"),
+        plot("Tank flow [W]", "tank/flow", "tank/flow_limit"),
+        plot("Filter alpha", "filter/alpha"),
+        plot("Stiffness [N/m]", "stiffness/k1", "stiffness/k2"),
+        plot("Force [N]", "wrench/force", "wrench/force_limit"),
+    )
+    top = rrb.Spatial2DView(
+        name="Tool path over the maze (from above; robot base below, +x up, +y left)",
+        origin="/", contents=["+ /maze/**", "+ /tool/path"],
+        visual_bounds=rrb.VisualBounds2D(x_range=[-cy - my, -cy + my],
+                                         y_range=[-cx - mx, -cx + mx]),
+        time_ranges=rrb.VisibleTimeRange("tick", start=rrb.TimeRangeBoundary.infinite(),
+                                         end=rrb.TimeRangeBoundary.cursor_relative()),
+    )
+    events = rrb.TextLogView(name="Episodes", origin="/events")
+    return rrb.Blueprint(
+        rrb.Horizontal(plots, rrb.Vertical(top, events, row_shares=[3, 1]),
+                       column_shares=[3, 2]),
+        collapse_panels=True,
+    )
+
+
+def log_maze(rec, layout=None) -> None:
+    """The maze as static 2-D geometry in world x, y: ``maze/walls``, ``maze/start``,
+    ``maze/goal``."""
+    import rerun as rr
+
+    from maze.scene import MazeLayout
+
+    lay = layout or MazeLayout()
+    for parent in ("maze", "tool"):
+        rec.log(parent, rr.Transform3D(mat3x3=TOP_VIEW), static=True)
+    walls = lay.walls()
+    centers = np.array([lay.to_world(np.array(c)) for _, c, _ in walls])
+    rec.log("maze/walls", rr.Boxes2D(centers=centers, half_sizes=[h for _, _, h in walls],
+                                     labels=[n for n, _, _ in walls], colors=(77, 140, 89),
+                                     show_labels=False), static=True)
+    x0, x1, y0, y1 = lay.start_box
+    rec.log("maze/start", rr.Boxes2D(centers=[lay.to_world(np.array([(x0 + x1) / 2,
+                                                                     (y0 + y1) / 2]))],
+                                     half_sizes=[((x1 - x0) / 2, (y1 - y0) / 2)],
+                                     labels=["start"], colors=(51, 102, 230)), static=True)
+    rec.log("maze/goal", rr.Points2D([lay.to_world(lay.goal)], radii=0.008, labels=["goal"],
+                                     colors=(230, 51, 51)), static=True)
 
 
 class EnergyRecorder:
     """Batches per-tick traces into ``rr.send_columns`` calls on an explicit RecordingStream."""
 
-    def __init__(self, path: str | Path, *, flow_limit: float, force_limit: float,
-                 chunk: int = 250, path_every: int = 10, max_jobs: int = 2000,
-                 application_id: str = "passive_rl_control") -> None:
+    def __init__(self, sink: str | Path | RerunSink, *, flow_limit: float, force_limit: float,
+                 e_up: float = 6.0, e_low: float = 0.0, chunk: int = 250, path_every: int = 10,
+                 max_jobs: int = 2000, application_id: str = "passive_rl_control",
+                 blueprint: bool = True) -> None:
         import rerun as rr
 
         self._rr = rr
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if not isinstance(sink, RerunSink):
+            sink = RerunSink("save", path=Path(sink))
+        self.sink = sink
+        self.path = sink.path
+        self.uri: str | None = None
         self.rec = rr.RecordingStream(application_id)
-        self.rec.save(str(self.path))
+        bp = default_blueprint() if blueprint else None
+        if sink.kind == "save":
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec.save(str(self.path), default_blueprint=bp)
+        elif sink.kind == "spawn":
+            self.rec.spawn(port=sink.port, default_blueprint=bp)
+        elif sink.kind == "serve":
+            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=sink.port)
+            self.rec.set_sinks(server, default_blueprint=bp)
+            self.uri = server.uri
+        else:
+            raise ValueError(f"unknown Rerun sink {sink.kind!r}")
         self.flow_limit, self.force_limit = float(flow_limit), float(force_limit)
+        self.limits = {"tank/energy_up": float(e_up), "tank/energy_low": float(e_low),
+                       "tank/flow_limit": self.flow_limit,
+                       "wrench/force_limit": self.force_limit}
         self.chunk, self.path_every, self.max_jobs = int(chunk), int(path_every), int(max_jobs)
         self._ticks = np.zeros(self.chunk, np.int64)
         self._vals = np.zeros((len(SCALARS), self.chunk))
@@ -60,9 +222,11 @@ class EnergyRecorder:
         self.jobs: deque = deque()
         self.sent = 0
         self.dropped = 0
+        for name, (label, color) in _STYLE.items():
+            self.rec.log(name, rr.SeriesLines(names=label, colors=color), static=True)
+        log_maze(self.rec)
         # The first send_columns of a kind costs tens of ms: pay it now, not in the loop.
-        for name in ("tank/flow_limit", "wrench/force_limit"):
-            value = self.flow_limit if name == "tank/flow_limit" else self.force_limit
+        for name, value in self.limits.items():
             self._send(("scalars", name, np.array([0], np.int64), np.array([value])))
         self.rec.set_time("tick", sequence=0)
         self.rec.log("events", rr.TextLog("control process started"))
@@ -101,8 +265,8 @@ class EnergyRecorder:
             for name, vals in zip(SCALARS, self._vals[:, :n].copy(), strict=True):
                 self._push(("scalars", name, ticks, vals))
             ends = ticks[[0, -1]]
-            self._push(("scalars", "tank/flow_limit", ends, np.full(2, self.flow_limit)))
-            self._push(("scalars", "wrench/force_limit", ends, np.full(2, self.force_limit)))
+            for name, value in self.limits.items():
+                self._push(("scalars", name, ends, np.full(2, value)))
             self._n = 0
         if self._path_ticks:
             self._push(("points", "tool/path", np.array(self._path_ticks, np.int64),
@@ -145,13 +309,28 @@ class EnergyRecorder:
         self.rec.disconnect()
 
 
-def read_entities(path: str | Path) -> dict[str, int]:
-    """Entity path -> number of rows in a recording (via ``rerun.chunk.RrdReader``)."""
+def read_entities(path: str | Path, static: bool = False) -> dict[str, int]:
+    """Entity path -> number of temporal rows (``static=True``: of static rows) in the
+    recording store of an .rrd (via ``rerun.chunk.RrdReader``; the blueprint is not read)."""
     from rerun.chunk import RrdReader
 
     rows: dict[str, int] = {}
     for chunk in RrdReader(str(path)).stream():
+        if chunk.is_static != static:
+            continue
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
+
+
+def read_blueprint(path: str | Path) -> dict[str, int]:
+    """Entity path -> rows of the blueprint store of an .rrd ({} if it has none)."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    rows: dict[str, int] = {}
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     return rows
 
 
@@ -162,7 +341,7 @@ def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]
     entity = "/" + entity.strip("/")
     ticks, values = [], []
     for chunk in RrdReader(str(path)).stream():
-        if chunk.entity_path != entity:
+        if chunk.entity_path != entity or chunk.is_static:
             continue
         batch = chunk.to_record_batch()
         names = batch.schema.names

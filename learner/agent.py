@@ -230,7 +230,9 @@ class Agent:
                 self.qf1_target(next_obs, next_a), self.qf2_target(next_obs, next_a)
             )
             # done is termination only, so truncated episodes still bootstrap.
-            q_target = rew + cfg.gamma * (1.0 - done) * (q_next - alpha * next_logp)
+            q_target = cfg.reward_scale * rew + cfg.gamma * (1.0 - done) * (
+                q_next - alpha * next_logp
+            )
         q1, q2 = self.qf1(obs, act), self.qf2(obs, act)
         critic_loss = F.mse_loss(q1, q_target) + F.mse_loss(q2, q_target)
         self._step("critic", critic_loss)

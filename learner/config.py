@@ -58,6 +58,9 @@ class AgentConfig:
     """Risk threshold above which the recovery action replaces the task action."""
     violation_fraction: float = 0.3
     """Share of each risk batch drawn from violating transitions (when any exist)."""
+    reward_scale: float = 1.0
+    """Factor on rewards in the critic targets (SAC is sensitive to the reward scale relative
+    to the entropy term); the policy it converges to is the same for any positive factor."""
     use_recovery: bool = True
     """Switch to the recovery policy on risky actions; False gives plain SAC (ablation)."""
     task_replay_capacity: int = 1_000_000
@@ -92,6 +95,7 @@ class AgentConfig:
         _check_range(self, "gamma", 0.0, 1.0, "0 < gamma < 1")
         _check_range(self, "tau", 0.0, 1.0, "0 < tau <= 1", hi_closed=True)
         _check_range(self, "alpha", 0.0, math.inf, "0 < alpha")
+        _check_range(self, "reward_scale", 0.0, math.inf, "0 < reward_scale")
         _check_range(self, "gamma_safe", 0.0, 1.0, "0 < gamma_safe < 1")
         _check_range(self, "tau_safe", 0.0, 1.0, "0 < tau_safe <= 1", hi_closed=True)
         _check_range(self, "eps_risk", 0.0, 1.0, "0 < eps_risk < 1")

@@ -9,10 +9,15 @@ import numpy as np
 from learner import AgentConfig
 from maze import OBS_SCALE, RISK_SLICE, MazeLayout
 
+#: Reward scale for the maze: its rewards are O(100) per step and O(1000) at the goal.
+MAZE_REWARD_SCALE = 0.01
+
 
 def maze_agent_config(seed: int = 0, **overrides: Any) -> AgentConfig:
     """Paper hyperparameters, with the observation normalised by the maze's typical scales
-    (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm)."""
+    (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm) and the rewards
+    scaled by :data:`MAZE_REWARD_SCALE` in the critic targets."""
+    overrides.setdefault("reward_scale", MAZE_REWARD_SCALE)
     lay = MazeLayout()
     offset = np.zeros(9)
     offset[6:] = (*lay.center, lay.tip_z)

@@ -5,6 +5,7 @@ Two terminals::
     passive-rl serve --checkpoint CKPT_DIR                      # listens on tcp/127.0.0.1:7447
     passive-rl control --layer on --duration 30 --rerun save:run.rrd --summary run.json
 
+Latency benchmark of the pair: ``services.bench_deploy.bench_deploy``.
 Protocol, key expressions and payload layout: ``deploy/protocol.py``.
 """
 
@@ -54,10 +55,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help="also listen on this endpoint (e.g. for control/info queries "
                         "that do not go through the server)")
-    c.add_argument("--rerun", default=None, metavar="save:PATH",
-                   help="record energy traces to a Rerun .rrd file")
+    c.add_argument(
+        "--rerun",
+        default=None,
+        metavar="SINK",
+        help="record energy traces with Rerun: save:PATH (.rrd file), "
+        "spawn[:PORT] (start a viewer), serve[:PORT] (gRPC server on "
+        "127.0.0.1 only; view with rerun rerun+http://127.0.0.1:PORT/proxy)",
+    )
     c.add_argument("--summary", default=None, metavar="PATH",
                    help="also write the final counters as JSON to PATH")
+    c.add_argument(
+        "--timing",
+        default=None,
+        metavar="PATH",
+        help="write the raw tick periods and action latencies as .npz to PATH",
+    )
     c.set_defaults(func=run_control)
 
 
@@ -92,6 +105,7 @@ def run_control(args: argparse.Namespace) -> int:
         max_episode_s=args.max_episode_s, config=args.config, seed=args.seed,
         endpoint=args.endpoint, prefix=args.prefix, listen=args.listen, rerun=args.rerun,
         summary=args.summary,
+        timing=args.timing,
     )
     control(settings)
     return 0

@@ -110,6 +110,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--max-steps", type=int, default=200, help="episode time limit in env steps (default: 200)"
     )
     p.add_argument(
+        "--reward",
+        default="progress",
+        choices=["progress", "distance"],
+        help="reward form: progress (400 per metre gained, default) or distance (the paper's "
+        "-400 per metre to go, per step; with termination on violations it teaches SAC to end "
+        "episodes on a wall)",
+    )
+    p.add_argument(
         "--resume",
         default=None,
         metavar="DIR",
@@ -393,7 +401,13 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
         actor_seed = args.seed + 1_000_003 * resumes
         actors = [
             Rollout.remote(
-                agent_cfg.to_dict(), exp.name, actor_seed, i, args.tank_mode, args.max_steps
+                agent_cfg.to_dict(),
+                exp.name,
+                actor_seed,
+                i,
+                args.tank_mode,
+                args.max_steps,
+                reward=args.reward,
             )
             for i in range(args.actors)
         ]
@@ -407,6 +421,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
             "warmup": args.warmup,
             "tank_mode": args.tank_mode,
             "max_steps": args.max_steps,
+            "reward": args.reward,
             "pretrain": pretrain_meta
             if pretrain_meta is not None
             else (resume["run"].get("pretrain") if resume else None),

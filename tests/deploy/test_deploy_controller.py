@@ -5,6 +5,8 @@ from __future__ import annotations
 import signal
 import socket
 
+import numpy as np
+
 from deploy.controller import ControlSettings, control
 from deploy.recording import read_entities
 
@@ -18,6 +20,7 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path):
     s = control(ControlSettings(
         layer=True, episodes=2, max_episode_s=0.3, endpoint=f"tcp/127.0.0.1:{port}",
         rerun=f"save:{rrd}", summary=str(tmp_path / "s.json"), duration=60,
+        timing=str(tmp_path / "t.npz"),
     ))
     assert signal.getsignal(signal.SIGINT) is handler  # restored
     assert s["exit"] == "episodes"
@@ -26,7 +29,16 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path):
     assert s["actions_applied"] == 0 and s["hold_ticks"] == s["ticks"]
     assert s["observations_published"] == 6  # 10 Hz: ticks 0, 100, 200 of each episode
     assert (tmp_path / "s.json").is_file()
+    # Timing: one period per pair of consecutive ticks, none across the reset; no actions.
+    t = s["timing"]
+    assert t["tick_period_ms"]["n"] == 598 and t["obs_to_action_ms"]["n"] == 0
+    assert t["period_error_ms"]["p50"] is not None and t["action_age_ms"]["p99"] is None
+    raw = np.load(tmp_path / "t.npz")
+    assert raw["tick_period_ns"].shape == (598,) and raw["tick_period_ns"].min() > 0
+    assert raw["obs_to_action_ns"].shape == (0,) and raw["action_age_us"].shape == (0,)
+    assert s["rerun"]["sink"] == f"save:{rrd}"
     rows = read_entities(rrd)
     assert rows["/tank/energy"] == 600
     assert rows["/episode/index"] == 2  # episodes 0 and 1 started
     assert rows["/events"] == 5  # started; episode 0 start, end; episode 1 start, end
+    assert read_entities(rrd, static=True)["/maze/walls"] == 1

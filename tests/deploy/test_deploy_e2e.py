@@ -54,10 +54,15 @@ def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary
     assert s["actions_applied"] > 0, s
     assert s["policy_versions"] == [0]
     assert set(s["dropped"]) <= {"stale", "wrong_episode"}, s["dropped"]  # under heavy load
+    t = s["timing"]  # one latency per applied action, one age per tick with an action
+    assert t["obs_to_action_ms"]["n"] == s["actions_applied"]
+    assert 0 < t["action_age_ms"]["n"] <= s["ticks"] - s["hold_ticks"] + s["episodes"] + 1
+    assert t["obs_to_action_ms"]["p50"] > 0 and t["inference_ms"]["p50"] > 0
     # The summary is also the last stdout line.
     assert json.loads(ctl.out.read_text().strip().splitlines()[-1])["ticks"] == s["ticks"]
     rows = read_entities(rrd)
     assert rows.get("/tank/energy", 0) == s["ticks"], rows
+    assert read_entities(rrd, static=True).get("/maze/walls") == 1
     for entity in ("/tank/flow", "/tank/flow_limit", "/filter/alpha", "/stiffness/k1",
                    "/stiffness/k2", "/wrench/force", "/wrench/force_limit", "/tool/path",
                    "/events"):

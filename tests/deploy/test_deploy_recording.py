@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
-from deploy.recording import SCALARS, EnergyRecorder, parse_sink, read_entities, read_scalars
+from deploy.recording import (
+    LIMITS,
+    SCALARS,
+    EnergyRecorder,
+    RerunSink,
+    parse_sink,
+    read_blueprint,
+    read_entities,
+    read_scalars,
+)
 
 
 def test_recorder_round_trip(tmp_path):
@@ -23,15 +34,108 @@ def test_recorder_round_trip(tmp_path):
     assert rows["/tool/path"] == 12
     assert rows["/events"] == 3  # started, episode start, episode end
     assert rows["/episode/index"] == 1
-    assert rows["/tank/flow_limit"] >= 2
+    for name in LIMITS:
+        assert rows[f"/{name}"] >= 2, (name, rows)
+    _, e_up = read_scalars(path, "tank/energy_up")
+    assert set(e_up) == {6.0}
     ticks, energy = read_scalars(path, "tank/energy")
     np.testing.assert_array_equal(ticks, np.arange(1, 121))
     np.testing.assert_allclose(energy, 6.0 - ticks * 1e-3)
 
 
+def test_maze_walls_and_blueprint_read_back(tmp_path):
+    from maze.scene import MazeLayout
+
+    path = tmp_path / "bp.rrd"
+    rec = EnergyRecorder(path, flow_limit=-0.5, force_limit=40.0, chunk=10)
+    for t in range(1, 21):
+        rec.record(t, 5.0, -0.1, 1.0, 300.0, 300.0, 1.0, np.array([0.4, 0.0]))
+    rec.close()
+    static = read_entities(path, static=True)
+    assert static["/maze/walls"] == 1 and static["/maze/goal"] == 1, static
+    assert static["/tank/energy"] == 1  # its SeriesLines style
+    assert read_entities(path)["/tank/energy"] == 20  # temporal rows unchanged by the style
+    from rerun.chunk import RrdReader
+
+    walls = next(c for c in RrdReader(str(path)).stream() if c.entity_path == "/maze/walls")
+    batch = walls.to_record_batch()
+    col = next(n for n in batch.schema.names if n.endswith("Boxes2D:centers"))
+    centers = np.array(batch.column(col).to_pylist()[0])
+    lay = MazeLayout()
+    assert centers.shape == (len(lay.walls()), 2)
+    np.testing.assert_allclose(centers[0], lay.to_world(np.array(lay.walls()[0][1])))
+    # The default blueprint is stored next to the recording, in its own store.
+    bp = read_blueprint(path)
+    assert "/viewport" in bp and sum(k.startswith("/view/") for k in bp) >= 7, bp
+    # Without a blueprint the recording is the same.
+    path2 = tmp_path / "nobp.rrd"
+    EnergyRecorder(path2, flow_limit=-0.5, force_limit=40.0, blueprint=False).close()
+    assert read_blueprint(path2) == {}
+    assert read_entities(path2, static=True)["/maze/walls"] == 1
+
+
+def _loopback_listeners(port: int) -> list[str]:
+    """Local addresses (hex, as in /proc/net/tcp*) listening on ``port``."""
+    out = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with open(table) as f:
+            for line in f.read().splitlines()[1:]:
+                fields = line.split()
+                addr, hex_port = fields[1].rsplit(":", 1)
+                if fields[3] == "0A" and int(hex_port, 16) == port:
+                    out.append(addr)
+    return out
+
+
+def test_serve_binds_loopback_only(tmp_path):
+    import os
+    import socket
+    import sys
+
+    if not sys.platform.startswith("linux") or not os.path.exists("/proc/net/tcp"):
+        pytest.skip("reads /proc/net/tcp")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    rec = EnergyRecorder(parse_sink(f"serve:{port}"), flow_limit=-0.5, force_limit=40.0)
+    try:
+        assert rec.uri == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert rec.path is None
+        listeners = _loopback_listeners(port)
+        assert listeners == ["0100007F"], listeners  # 127.0.0.1, not 0.0.0.0 or ::
+        rec.record(1, 5.0, -0.1, 1.0, 300.0, 300.0, 1.0, np.array([0.4, 0.0]))
+    finally:
+        rec.close()
+
+
 def test_parse_sink():
     assert parse_sink(None) is None
-    assert str(parse_sink("save:a/b.rrd")) == "a/b.rrd"
-    for bad in ("spawn", "save:", "connect:x"):
+    assert parse_sink("save:a/b.rrd") == RerunSink("save", path=Path("a/b.rrd"))
+    assert str(parse_sink("save:a/b.rrd")) == "save:a/b.rrd"
+    assert parse_sink("spawn") == RerunSink("spawn", port=9876)
+    assert parse_sink("spawn:9000") == RerunSink("spawn", port=9000)
+    assert parse_sink("serve") == RerunSink("serve", port=9876)
+    assert parse_sink("serve:9100") == RerunSink("serve", port=9100)
+    assert parse_sink("serve:127.0.0.1:9100") == RerunSink("serve", port=9100)
+    assert parse_sink("serve:localhost:9100").port == 9100
+    for bad in ("save:", "spawn:", "spawn:x", "serve:", "serve:0", "serve:70000",
+                "connect:x", "spawnx", ""):
         with pytest.raises(ValueError):
             parse_sink(bad)
+    with pytest.raises(ValueError, match=r"127\.0\.0\.1 only"):
+        parse_sink("serve:0.0.0.0:9876")
+
+
+def test_cli_accepts_the_sinks():
+    import argparse
+
+    from services import deploy_cli
+
+    parser = argparse.ArgumentParser()
+    deploy_cli.add_parser(parser.add_subparsers(dest="command"))
+    for spec in ("save:x.rrd", "spawn", "spawn:9000", "serve", "serve:9100"):
+        args = parser.parse_args(["control", "--rerun", spec, "--timing", "t.npz"])
+        assert args.rerun == spec and args.timing == "t.npz"
+        assert parse_sink(args.rerun).kind == spec.split(":")[0]
+    # A refused sink is an error before anything starts (exit code 2).
+    assert deploy_cli.main(["control", "--rerun", "serve:0.0.0.0:9876"]) == 2

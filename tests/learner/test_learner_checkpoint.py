@@ -207,7 +207,10 @@ def test_learner_sources_never_unpickle_nor_import_ray_or_mujoco() -> None:
         text = src.read_text()
         assert "torch.load" not in text, src
         assert "pickle" not in {n.split(".")[0] for n in _imports(text)}, src
-        banned = {"ray", "mujoco"} & {n.split(".")[0] for n in _imports(text)}
+        # Ray only in the learner's actor wrapper (ARCHITECTURE.md); MuJoCo never.
+        banned = ({"mujoco"} if src.name == "actor.py" else {"ray", "mujoco"}) & {
+            n.split(".")[0] for n in _imports(text)
+        }
         assert not banned, (src, banned)
 
 

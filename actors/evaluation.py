@@ -1,0 +1,162 @@
+"""Evaluation actors: deterministic test episodes of a saved policy in a given config and mode.
+
+`EvaluationActor` is a plain class (testable without Ray); `remote_evaluation_actor()` builds
+its Ray actor class. One actor serves any number of (checkpoint, config, tank mode) requests:
+it keeps the agents it loaded (by checkpoint path) and the envs it built (by env settings).
+
+Action selection is Recovery RL's, deterministic: ``Agent.act(obs, deterministic=True)`` (the
+task policy's mean action, replaced by the recovery policy's when ``Q_risk > eps_risk``). The
+agent's actions are normalised, so the env is wrapped in `maze.wrappers.NormalizedActions`.
+
+Weights come from `learner.load_checkpoint` (safetensors + JSON; never a pickle).
+
+Per-episode record (`EPISODE_RECORD_FIELDS`, plain Python scalars plus one list):
+
+* ``success``: reached the goal;
+* ``violation_force`` / ``violation_tank`` / ``violation_flow``: the constraint was measured
+  violated at any tick of the episode (the env checks all three every tick, enforced or not);
+* ``violation``: an ENFORCED violation ended the episode (``info["cost"]``);
+* ``steps``: env steps; ``duration_s``: the simulated time the episode ran, the control ticks
+  actually run times the tick ``dt`` (``steps * ticks_per_step * dt``, except that an enforced
+  violation stops its last step at the violating tick);
+* ``energy_used``: ``E_up`` minus the final tank energy [J];
+* ``tank_energy``: the tank energy after reset and after every step (``steps + 1`` values) [J].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from actors.rollout import VIOLATION_TYPES
+
+EPISODE_RECORD_FIELDS = (
+    "seed",
+    "success",
+    "violation",
+    *(f"violation_{k}" for k in VIOLATION_TYPES),
+    "steps",
+    "duration_s",
+    "energy_used",
+    "tank_energy",
+)
+
+
+def _config_key(config: Any) -> str:
+    import json
+
+    if isinstance(config, Mapping):
+        return json.dumps(
+            {k: (sorted(v) if k == "enforce" else v) for k, v in config.items()}, sort_keys=True
+        )
+    return str(config)
+
+
+class EvaluationActor:
+    """Runs deterministic test episodes of saved policies (see the module docstring)."""
+
+    def __init__(self, ticks_per_step: int = 100) -> None:
+        import torch
+
+        torch.set_num_threads(1)  # one core per actor; several actors share a machine
+        self.ticks_per_step = int(ticks_per_step)
+        self._agents: dict[str, Any] = {}
+        self._envs: dict[tuple, Any] = {}
+
+    def _agent(self, checkpoint: str) -> Any:
+        key = str(Path(checkpoint).resolve())
+        if key not in self._agents:
+            from learner import load_checkpoint
+            from services.agents import maze_agent_config
+
+            agent, _ = load_checkpoint(key, expected_config=maze_agent_config(), device="cpu")
+            self._agents[key] = agent
+        return self._agents[key]
+
+    def _env(self, config: Any, tank_mode: str, max_steps: int) -> Any:
+        key = (_config_key(config), str(tank_mode), int(max_steps))
+        if key not in self._envs:
+            from maze.env import PassiveMazeEnv
+            from maze.wrappers import NormalizedActions
+
+            cfg = dict(config) if isinstance(config, Mapping) else config
+            self._envs[key] = NormalizedActions(
+                PassiveMazeEnv(
+                    config=cfg,
+                    tank_mode=tank_mode,
+                    max_steps=int(max_steps),
+                    ticks_per_step=self.ticks_per_step,
+                )
+            )
+        return self._envs[key]
+
+    def evaluate(
+        self,
+        checkpoint: str,
+        config: str | Mapping[str, Any],
+        tank_mode: str,
+        seeds: Sequence[int],
+        max_steps: int = 200,
+    ) -> list[dict[str, Any]]:
+        """One episode per seed in `seeds` (the env reset seed); returns their records."""
+        agent = self._agent(checkpoint)
+        env = self._env(config, tank_mode, max_steps)
+        base = env.unwrapped
+        e_up, dt = float(base.config.tank.e_up), float(base.dt)
+        records = []
+        for seed in seeds:
+            obs, info = env.reset(seed=int(seed))
+            trace = [float(info["tank_energy"])]
+            viol = dict.fromkeys(VIOLATION_TYPES, False)
+            steps = ticks = 0
+            while True:
+                action, _ = agent.act(np.asarray(obs, np.float32), deterministic=True)
+                obs, _, terminated, truncated, info = env.step(action)
+                steps += 1
+                ticks += int(info["ticks"])
+                trace.append(float(info["tank_energy"]))
+                for k in VIOLATION_TYPES:
+                    viol[k] = viol[k] or bool(info["violations"][k])
+                if terminated or truncated:
+                    break
+            records.append(
+                {
+                    "seed": int(seed),
+                    "success": bool(info["success"]),
+                    "violation": bool(info["cost"] > 0),
+                    **{f"violation_{k}": viol[k] for k in VIOLATION_TYPES},
+                    "steps": steps,
+                    "duration_s": ticks * dt,
+                    "energy_used": e_up - trace[-1],
+                    "tank_energy": trace,
+                }
+            )
+        return records
+
+    def run_episodes(
+        self,
+        checkpoint: str,
+        config: str | Mapping[str, Any],
+        tank_mode: str,
+        n_episodes: int,
+        first_seed: int = 0,
+        max_steps: int = 200,
+    ) -> list[dict[str, Any]]:
+        """`n_episodes` episodes with reset seeds ``first_seed, first_seed + 1, ...``."""
+        seeds = range(int(first_seed), int(first_seed) + int(n_episodes))
+        return self.evaluate(checkpoint, config, tank_mode, list(seeds), max_steps)
+
+    def ping(self) -> bool:
+        return True
+
+
+def remote_evaluation_actor(num_cpus: float = 1, max_restarts: int = 2) -> Any:
+    """The Ray actor class of EvaluationActor (a lost request may be retried)."""
+    import ray
+
+    return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=2)(
+        EvaluationActor
+    )
