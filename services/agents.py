@@ -13,18 +13,29 @@ from maze import OBS_SCALE, RISK_SLICE, MazeLayout
 MAZE_REWARD_SCALE = 0.01
 
 
-def maze_agent_config(seed: int = 0, **overrides: Any) -> AgentConfig:
+#: What the safety critic and the recovery policy may see: the paper's wrench, or the wrench and
+#: the tool position (an ablation: in free space the wrench is zero, so a wrench-only critic
+#: cannot tell a tool next to a wall from one in the middle of a lane).
+RISK_STATES: dict[str, tuple[int, ...]] = {
+    "wrench": tuple(range(RISK_SLICE.start, RISK_SLICE.stop)),
+    "wrench+position": tuple(range(9)),
+}
+
+
+def maze_agent_config(seed: int = 0, risk_state: str = "wrench", **overrides: Any) -> AgentConfig:
     """Paper hyperparameters, with the observation normalised by the maze's typical scales
     (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm) and the rewards
     scaled by :data:`MAZE_REWARD_SCALE` in the critic targets."""
     overrides.setdefault("reward_scale", MAZE_REWARD_SCALE)
+    if risk_state not in RISK_STATES:
+        raise ValueError(f"risk state {risk_state!r} is not one of {sorted(RISK_STATES)}")
     lay = MazeLayout()
     offset = np.zeros(9)
     offset[6:] = (*lay.center, lay.tip_z)
     return AgentConfig(
         obs_dim=9,
         act_dim=4,
-        risk_obs_idx=tuple(range(RISK_SLICE.start, RISK_SLICE.stop)),
+        risk_obs_idx=RISK_STATES[risk_state],
         obs_offset=tuple(float(v) for v in offset),
         obs_scale=tuple(float(v) for v in OBS_SCALE),
         seed=seed,

@@ -118,6 +118,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "episodes on a wall)",
     )
     p.add_argument(
+        "--risk-state",
+        default="wrench",
+        choices=["wrench", "wrench+position"],
+        help="what safety critic and recovery policy see (default: wrench, as in the paper)",
+    )
+    p.add_argument(
+        "--eps-risk", type=float, default=0.65,
+        help="risk above which the recovery policy acts (default: 0.65)",
+    )
+    p.add_argument(
+        "--no-recovery", action="store_true",
+        help="plain SAC: never hand over to the recovery policy (ablation)",
+    )
+    p.add_argument(
         "--resume",
         default=None,
         metavar="DIR",
@@ -355,7 +369,10 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                 "(one CPU per rollout actor)"
             )
         out.mkdir(parents=True, exist_ok=True)
-        agent_cfg = maze_agent_config(seed=args.seed)
+        agent_cfg = maze_agent_config(
+            seed=args.seed, risk_state=args.risk_state, eps_risk=args.eps_risk,
+            use_recovery=not args.no_recovery,
+        )
         spare = cpus - args.actors
         Learner = remote_learner_actor(num_cpus=min(1, spare), num_gpus=1 if gpus else 0)
         learner = Learner.remote(agent_cfg.to_dict(), None, max(1, min(spare, 4)))
