@@ -18,7 +18,10 @@ COMMAND_MODULES = (
     "services.offline",
     "services.pretrain",
     "services.train",
+    "services.sweep",
     "services.deploy_cli",
+    "services.evaluate",
+    "services.reproduce",
 )
 
 

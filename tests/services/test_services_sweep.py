@@ -1,0 +1,128 @@
+"""``passive-rl sweep`` end to end (in-process through services.cli.main, local Ray)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from services import cli, sweep
+from services.train import CHECKPOINT_DIR, METRICS_FILE
+
+
+@pytest.fixture(autouse=True)
+def _no_cluster(monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+
+
+def _sweep(out, *extra):
+    return cli.main(
+        [
+            "sweep",
+            "--configs",
+            "agnostic,eb8",
+            "--seeds",
+            "0",
+            "--env-steps",
+            "150",
+            "--warmup",
+            "100",
+            "--max-steps",
+            "60",
+            "--out",
+            str(out),
+            *extra,
+        ]
+    )
+
+
+def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
+    import ray
+
+    out = tmp_path / "sweep"
+    ray.init(num_cpus=2, include_dashboard=False)  # the sweep uses it as is
+    try:
+        assert _sweep(out) == 0
+    finally:
+        ray.shutdown()
+    captured = capsys.readouterr()
+    assert "2 to run" in captured.err
+
+    for config in ("agnostic", "eb8"):
+        d = out / config / "seed0"
+        assert (d / CHECKPOINT_DIR / "meta.json").is_file()
+        rows = [json.loads(line) for line in (d / METRICS_FILE).read_text().splitlines()]
+        assert rows and all(r["kind"] == "episode" for r in rows)
+        marker = json.loads((d / sweep.MARKER_FILE).read_text())
+        assert marker["config"] == config and marker["seed"] == 0
+        assert marker["env_steps_done"] == 150 and marker["updates"] == 50
+        assert marker["episodes"] == len(rows)
+
+    with open(out / "summary.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        table = list(reader)
+        assert reader.fieldnames == sweep.summary_columns()
+    assert [r["config"] for r in table] == ["agnostic", "eb8"]
+    for name in ("successes", "violations_force", "violations_tank", "violations_flow"):
+        assert f"{name}_mean" in reader.fieldnames and f"{name}_sd" in reader.fieldnames
+    assert "success_violation_ratio_mean" in reader.fieldnames
+    for r in table:
+        assert r["seeds"] == "1" and float(r["successes_sd"]) == 0.0
+        marker = json.loads((out / r["config"] / "seed0" / sweep.MARKER_FILE).read_text())
+        assert float(r["successes_mean"]) == marker["successes"]
+        assert float(r["violations_flow_mean"]) == marker["violations_flow"]
+
+    md = (out / "summary.md").read_text()
+    assert "| agnostic | 1 |" in md and "| eb8 | 1 |" in md
+    assert "success / violation ratio" in md
+    assert (out / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len((out / "trials.csv").read_text().splitlines()) == 1 + 2
+
+    # Second invocation: every trial is finished, nothing runs (no Ray needed).
+    before = {c: (out / c / "seed0" / METRICS_FILE).read_text() for c in ("agnostic", "eb8")}
+    (out / "summary.csv").unlink()
+    assert _sweep(out) == 0
+    assert not ray.is_initialized()
+    assert "2 finished (skipped), 0 to run" in capsys.readouterr().err
+    for c, text in before.items():
+        assert (out / c / "seed0" / METRICS_FILE).read_text() == text
+    assert (out / "summary.csv").is_file()
+
+    # A finished checkpoint without its marker counts as finished too.
+    (out / "eb8" / "seed0" / sweep.MARKER_FILE).unlink()
+    assert _sweep(out) == 0
+    assert "2 finished (skipped), 0 to run" in capsys.readouterr().err
+    assert (out / "eb8" / "seed0" / sweep.MARKER_FILE).is_file()
+
+    # Other trial parameters in the same directory: an error before any work.
+    assert _sweep(out, "--fragment", "25") == 2
+    assert "fragment" in capsys.readouterr().err
+    assert _sweep(out, "--env-steps", "100") == 2
+
+
+@pytest.mark.parametrize(
+    "seeds", ["3-1", "a", "0,,2", "-1", "0-2,2", "", "1-"], ids=lambda s: repr(s)
+)
+def test_bad_seeds_exit_2(tmp_path, capsys, seeds):
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "--seeds", seeds, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "passive-rl sweep: error: --seeds" in err
+    assert not out.exists()
+
+
+def test_bad_configs_exit_2(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", "--configs", "agnostic,nope", "--out", str(out)]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert cli.main(["sweep", "--configs", "eb8,eb8", "--out", str(out)]) == 2
+    assert cli.main(["sweep", "--actors-per-trial", "0", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_parse_seeds():
+    assert sweep.parse_seeds("0-9") == list(range(10))
+    assert sweep.parse_seeds("0,3,5") == [0, 3, 5]
+    assert sweep.parse_seeds(" 0-2, 7 ") == [0, 1, 2, 7]
+    assert sweep.parse_seeds("4") == [4]
