@@ -5,12 +5,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import numpy as np
-
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, learner, train)")
-    p.add_argument("what", choices=["sim", "learner", "train"], help="what to measure")
+    p = sub.add_parser("bench", help="benchmarks (sim, learner, train, deploy)")
+    p.add_argument("what", choices=["sim", "learner", "train", "deploy"], help="what to measure")
     p.add_argument("--seconds", type=float, default=5.0, help="time per measurement")
     p.add_argument(
         "--config",
@@ -22,6 +20,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=int,
         default=50,
         help="train: env steps per collect request (default: 50)",
+    )
+    p.add_argument(
+        "--duration", type=float, default=60.0,
+        help="deploy: seconds of real-time control (default: 60)",
     )
     p.set_defaults(func=run)
 
@@ -37,11 +39,11 @@ def run(args: argparse.Namespace) -> int:
         config = ExperimentConfig.parse(args.config).name
         bench_train(args.seconds, config=config, fragment=args.fragment)
     elif args.what == "sim":
-        from maze.native import load_kernel
+        bench_sim(args.seconds)
+    elif args.what == "deploy":
+        from services.bench_deploy import bench_deploy, print_bench_deploy
 
-        bench_sim(args.seconds, native=False)
-        if load_kernel() is not None:
-            bench_sim(args.seconds, native=True)
+        print_bench_deploy(bench_deploy(args.duration))
     else:
         bench_learner_cli(args.seconds)
     return 0
@@ -57,60 +59,79 @@ def _rate(fn, seconds: float, batch: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def bench_sim(seconds: float, native: bool | None = None) -> dict[str, float]:
+def _best_of(fns: dict[str, tuple], seconds: float, rounds: int = 5) -> dict[str, float]:
+    """Best rate of each function over interleaved rounds: on a shared machine the least
+    disturbed round is the closest to the true cost, and interleaving exposes every variant to
+    the same load."""
+    best = dict.fromkeys(fns, 0.0)
+    for _ in range(rounds):
+        for name, (fn, batch) in fns.items():
+            best[name] = max(best[name], _rate(fn, seconds / rounds, batch))
+    return best
+
+
+def bench_sim(seconds: float) -> dict[str, float]:
+    """Bare ``mj_step``, the Python tick loop and the native tick loop (if it builds) on the
+    same compiled model, plus env steps/s with the scripted policy."""
     import mujoco
 
     from maze.env import PassiveMazeEnv
+    from maze.native import load_kernel
     from maze.scripted import WallFollower
 
-    env = PassiveMazeEnv("eb6-ef5", tank_mode="filter", max_steps=10**9, native_loop=native)
-    m, d = env.model, env.data
-    policy = WallFollower(env.layout)
+    loops = {"python": False} | ({"native": True} if load_kernel() is not None else {})
+    # Nothing enforced, so no tick loop ends early; the layer still filters every tick.
+    cfg = {"name": "eb6-ef5 (not enforced)", "e_up": 6.0, "edot_low": -0.5, "enforce": []}
+
+    def make(native: bool) -> PassiveMazeEnv:
+        return PassiveMazeEnv(cfg, tank_mode="filter", max_steps=10**9, native_loop=native)
+
+    tick_envs = {k: make(v) for k, v in loops.items()}
+    step_envs = {k: make(v) for k, v in loops.items()}
+    ref = tick_envs["python"]
+    m = ref.model
     chunk = 100
-
-    def reset():
+    for env in tick_envs.values():
         env.reset(seed=0)
+        env._x_des = env.data.site_xpos[env.scene.tip_site].copy()  # hold still on the setpoint
+    bare_data = mujoco.MjData(m)
+    bare_data.qpos[:] = ref.data.qpos
+    mujoco.mj_forward(m, bare_data)
 
-    def bare():
-        mujoco.mj_step(m, d, nstep=chunk)
+    def loop(env):
+        gains = env._gains
+        return lambda: env._run_ticks(gains, chunk)
 
-    action = np.array([0.01, 0.0, 500.0, 500.0])
-    gains_cmd = None
+    def stepper(env):
+        policy = WallFollower(env.layout)
+        state = {"obs": None, "k": 0}
 
-    def full():
-        nonlocal gains_cmd
-        env._run_ticks(gains_cmd, chunk)
+        def step():
+            if state["obs"] is None or state["k"] >= 60:
+                state["obs"], _ = env.reset(seed=state["k"])
+                state["k"] = 0
+            state["obs"], *_ = env.step(policy(state["obs"]))
+            state["k"] += 1
 
-    state = {"obs": None, "k": 0}
+        return step
 
-    def env_step():
-        if state["obs"] is None or state["k"] >= 60:
-            state["obs"], _ = env.reset(seed=state["k"])
-            state["k"] = 0
-        state["obs"], *_ = env.step(policy(state["obs"]))
-        state["k"] += 1
-
-    reset()
-    bare_rate = _rate(bare, seconds, chunk)
-    reset()
-    env.step(action)
-    gains_cmd = env._gains
-    full_rate = _rate(full, seconds, chunk)
-    step_rate = _rate(env_step, seconds, 1)
-    out = {
-        "bare_mj_step_ticks_per_s": bare_rate,
-        "controller_filter_ticks_per_s": full_rate,
-        "ratio_full_to_bare": full_rate / bare_rate,
-        "env_steps_per_s": step_rate,
-        "ticks_per_step": env.ticks_per_step,
-    }
-    loop = "native kernel" if env._kernel is not None else "Python loop"
-    print(f"bench sim [{loop}] (same compiled model, one process, {seconds:.0f} s each)")
-    print(f"  bare mj_step                 {bare_rate:>10,.0f} ticks/s")
-    print(f"  controller + filter + step   {full_rate:>10,.0f} ticks/s")
-    print(f"  ratio full / bare            {full_rate / bare_rate:>10.2f}")
-    print(f"  env steps (scripted policy)  {step_rate:>10,.1f} steps/s  "
-          f"({env.ticks_per_step} ticks/step = {1 / (env.ticks_per_step * env.dt):.0f} Hz policy)")
+    fns = {"bare": (lambda: mujoco.mj_step(m, bare_data, nstep=chunk), chunk)}
+    for name in loops:
+        fns[f"{name}_ticks"] = (loop(tick_envs[name]), chunk)
+        fns[f"{name}_steps"] = (stepper(step_envs[name]), 1)
+    best = _best_of(fns, seconds)
+    print(f"bench sim (same compiled model, one process; best of 5 interleaved rounds, "
+          f"{seconds:.0f} s per variant; {ref.ticks_per_step} ticks/step = "
+          f"{1 / (ref.ticks_per_step * ref.dt):.0f} Hz policy)")
+    print(f"  bare mj_step                          {best['bare']:>10,.0f} ticks/s")
+    out = {"bare_mj_step_ticks_per_s": best["bare"]}
+    for name in loops:
+        ticks, steps = best[f"{name}_ticks"], best[f"{name}_steps"]
+        print(f"  {name:<6} loop: controller+filter+step  {ticks:>10,.0f} ticks/s   "
+              f"ratio to bare {ticks / best['bare']:.2f}   env {steps:,.0f} steps/s")
+        out[f"{name}_ticks_per_s"] = ticks
+        out[f"{name}_ratio_to_bare"] = ticks / best["bare"]
+        out[f"{name}_env_steps_per_s"] = steps
     return out
 
 
@@ -118,12 +139,18 @@ def bench_learner_cli(seconds: float) -> None:
     import torch
 
     from learner.bench import bench_learner
+    from offline_data.collect import WorkerStream
 
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:
         res = bench_learner(device=dev, seconds=seconds)
         print(f"bench learner [{dev}]: " + "  ".join(
             f"{k}={v:,.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in res.items()))
+    # Offline collection per actor: one collector's stream, in this process (what each Ray
+    # collector actor runs).
+    stream = WorkerStream(0, seed=0)
+    rate = _rate(lambda: stream.collect(50), seconds, 50)
+    print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
 
 
 def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) -> dict[str, float]:
