@@ -70,9 +70,13 @@ class EvaluationActor:
         key = str(Path(checkpoint).resolve())
         if key not in self._agents:
             from learner import load_checkpoint
-            from services.agents import maze_agent_config
 
-            agent, _ = load_checkpoint(key, expected_config=maze_agent_config(), device="cpu")
+            agent, _ = load_checkpoint(key, device="cpu")
+            if (agent.config.obs_dim, agent.config.act_dim) != (9, 4):
+                raise ValueError(
+                    f"checkpoint {key} is for obs_dim={agent.config.obs_dim}, "
+                    f"act_dim={agent.config.act_dim}; the maze needs 9 and 4"
+                )
             self._agents[key] = agent
         return self._agents[key]
 

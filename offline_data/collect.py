@@ -244,7 +244,7 @@ def collect(
 
     See :mod:`offline_data.dataset` for the format and :mod:`offline_data.labels` for the labels.
     """
-    out = Path(out)
+    out = Path(out).absolute()
     if out.exists() and not overwrite:
         # Fail before minutes of simulation rather than after.
         raise DatasetError(out, "already exists; choose another path or overwrite it")

@@ -555,7 +555,7 @@ def save(
     on any error the temporary directory is removed and nothing appears at ``out``. An existing
     ``out`` is an error unless ``overwrite``.
     """
-    out = Path(out)
+    out = Path(out).absolute()  # Minari joins relative paths twice
     check_table(arrays)
     if out.exists() and not overwrite:
         raise DatasetError(out, "already exists; choose another path or overwrite it")
