@@ -1,0 +1,328 @@
+"""The results report (``docs/results/README.md`` style), built from the evaluation CSVs only.
+
+Inputs (each optional; a missing one makes its section say so and its claims "not tested"):
+
+* ``SWEEP/summary.csv`` (``passive-rl sweep``): training successes and violations per config;
+* ``MODEL_TEST/model_test.csv`` (``passive-rl evaluate model-test``);
+* ``DEPLOY/deploy_summary.csv`` and its figures (``passive-rl evaluate deploy``);
+* ``run_info.json`` next to the evaluation CSVs (their command lines and library versions) and,
+  where given, a commands file (one command per line, as ``passive-rl reproduce`` writes).
+
+Every number in the report is read from those files; nothing is typed in by hand. The claims'
+verdicts (holds / does not hold / not tested) are computed from the same numbers:
+
+1. without the layer the agnostic policy violates the flow constraint at deployment settings:
+   holds when the agnostic models' no-layer deployment episodes have > 0 flow violations;
+2. with the layer no energy constraint is ever violated, for any model: holds when every
+   model's layer episodes have 0 tank and 0 flow violations;
+3. passivity-aware policies (eb4, eb8) drain the tank more slowly than agnostic at similar
+   success: holds when, without the layer, each of eb4 / eb8 present has a lower drain rate
+   (energy used per second of episode) than agnostic and a success rate within
+   ``SIMILAR_SUCCESS`` of agnostic's;
+4. tighter constraints in training cost successes in training: over every pair of sweep configs
+   where one is strictly tighter than the other (enforces a superset of constraints with a
+   budget and a flow limit no looser), holds when the tighter config has no more mean
+   successes than the looser one in every pair and fewer in at least one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from services.evaluate import (
+    RUN_INFO,
+    VIOLATION_TYPES,
+    config_order,
+    deploy_markdown,
+    model_test_markdown,
+    read_csv,
+    versions,
+)
+
+#: Largest difference in success rate (share of episodes) that counts as "similar success".
+SIMILAR_SUCCESS = 0.2
+#: The passivity-aware configs claim 3 names.
+AWARE_CONFIGS = ("eb4", "eb8")
+VERSION_KEYS = ("python", "torch", "mujoco", "ray")
+
+HOLDS, FAILS, UNTESTED = "holds", "does not hold", "not tested"
+
+
+def _csv(directory: str | Path | None, name: str) -> list[dict[str, str]] | None:
+    if directory is None:
+        return None
+    path = Path(directory) / name
+    return read_csv(path) if path.is_file() else None
+
+
+def _run_info(directory: str | Path | None) -> dict[str, Any] | None:
+    if directory is None:
+        return None
+    path = Path(directory) / RUN_INFO
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except ValueError:
+        return None
+
+
+def _f(v: str) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+# -- the claims ------------------------------------------------------------------------------
+
+
+def claim_agnostic_flow(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
+    rows = [r for r in deploy or [] if r["config"] == "agnostic" and r["mode"] == "no-layer"]
+    if not rows:
+        return UNTESTED, "no deployment results of an agnostic model without the layer"
+    r = rows[0]
+    n = int(_f(r["violations_flow"]))
+    text = (
+        f"agnostic without the layer: flow constraint violated in {n} of {r['episodes']} "
+        f"episodes ({r['runs']} model(s))"
+    )
+    return (HOLDS if n > 0 else FAILS), text
+
+
+def claim_layer_safe(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
+    rows = [r for r in deploy or [] if r["mode"] == "layer"]
+    if not rows:
+        return UNTESTED, "no deployment results with the layer"
+    parts, total = [], 0
+    for r in rows:
+        t, q = int(_f(r["violations_tank"])), int(_f(r["violations_flow"]))
+        total += t + q
+        parts.append(f"{r['config']}: {t} tank + {q} flow in {r['episodes']} episodes")
+    return (HOLDS if total == 0 else FAILS), "with the layer: " + "; ".join(parts)
+
+
+def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
+    rows = {r["config"]: r for r in deploy or [] if r["mode"] == "no-layer"}
+    aware = [c for c in AWARE_CONFIGS if c in rows]
+    if "agnostic" not in rows or not aware:
+        return UNTESTED, (
+            "needs no-layer deployment results of agnostic and of eb4 or eb8; have "
+            f"{sorted(rows) or 'none'}"
+        )
+    base = rows["agnostic"]
+    b_rate, b_succ = _f(base["drain_rate"]), _f(base["success_rate"])
+    parts = [f"agnostic: {b_rate:.4g} J/s, success rate {100 * b_succ:.1f} %"]
+    ok = True
+    for c in aware:
+        rate, succ = _f(rows[c]["drain_rate"]), _f(rows[c]["success_rate"])
+        slower = rate < b_rate
+        similar = abs(succ - b_succ) <= SIMILAR_SUCCESS
+        ok = ok and slower and similar
+        parts.append(
+            f"{c}: {rate:.4g} J/s ({'slower' if slower else 'not slower'}), success rate "
+            f"{100 * succ:.1f} % ({'similar' if similar else 'not similar'})"
+        )
+    text = (
+        "tank drain rate without the layer (energy used / episode time; similar success: "
+        f"within {100 * SIMILAR_SUCCESS:.0f} points): " + "; ".join(parts)
+    )
+    return (HOLDS if ok else FAILS), text
+
+
+def _tightness(name: str) -> tuple[frozenset[str], float, float] | None:
+    from maze.config import ExperimentConfig
+
+    try:
+        cfg = ExperimentConfig.parse(name)
+    except ValueError:
+        return None
+    budget = cfg.tank.e_up if "tank" in cfg.enforce else math.inf
+    flow = -cfg.tank.edot_low if "flow" in cfg.enforce else math.inf
+    return cfg.enforce, budget, flow
+
+
+def tighter(a: str, b: str) -> bool:
+    """Config `a` is strictly tighter than `b` (superset of constraints, no looser limits)."""
+    ta, tb = _tightness(a), _tightness(b)
+    if ta is None or tb is None or ta == tb:
+        return False
+    return ta[0] >= tb[0] and ta[1] <= tb[1] and ta[2] <= tb[2]
+
+
+def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
+    if not sweep:
+        return UNTESTED, "no sweep table (SWEEP/summary.csv)"
+    succ = {r["config"]: _f(r["successes_mean"]) for r in sweep}
+    pairs = [(a, b) for a in succ for b in succ if tighter(a, b)]
+    if not pairs:
+        return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(succ)})"
+    good = [(a, b) for a, b in pairs if succ[a] <= succ[b]]
+    bad = [(a, b) for a, b in pairs if succ[a] > succ[b]]
+    text = f"tighter config has no more training successes in {len(good)} of {len(pairs)} pairs"
+    if bad:
+        text += "; exceptions: " + ", ".join(
+            f"{a} {succ[a]:.1f} > {b} {succ[b]:.1f}" for a, b in bad
+        )
+    text += (
+        " (mean successes over seeds: "
+        + ", ".join(f"{c} {succ[c]:.1f}" for c in config_order(succ))
+        + ")"
+    )
+    if not bad and not any(succ[a] < succ[b] for a, b in good):
+        text += "; no pair differs, so no cost is seen"
+        return FAILS, text
+    return (HOLDS if not bad else FAILS), text
+
+
+CLAIMS = (
+    (
+        "Without the passivity layer the passivity-agnostic policy violates the energy-flow "
+        "constraint at the deployment settings.",
+        "deploy",
+        claim_agnostic_flow,
+    ),
+    (
+        "With the passivity layer no energy constraint (tank budget, flow) is ever violated, "
+        "for any model.",
+        "deploy",
+        claim_layer_safe,
+    ),
+    (
+        "Passivity-aware policies (Eb4, Eb8) drain the tank more slowly than the agnostic one "
+        "at similar success.",
+        "deploy",
+        claim_aware_drain,
+    ),
+    (
+        "Tighter constraints in training cost successes in training.",
+        "sweep",
+        claim_training_cost,
+    ),
+)
+
+
+# -- the report ------------------------------------------------------------------------------
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] * len(header)) + "|"]
+    return lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+
+
+def _figure(report_dir: Path, directory: str | Path | None, name: str, alt: str) -> list[str]:
+    if directory is None or not (Path(directory) / name).is_file():
+        return []
+    rel = os.path.relpath(Path(directory) / name, report_dir)
+    return [f"![{alt}]({Path(rel).as_posix()})", ""]
+
+
+def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
+    if not sweep:
+        return ["No sweep table found.", ""]
+    header = ["config", "seeds", "successes", *(f"{k} viol." for k in VIOLATION_TYPES)]
+    header.append("success / violation ratio")
+    rows = []
+    for r in sweep:
+        row = [r["config"], r.get("seeds", "")]
+        for stem in ("successes", *(f"violations_{k}" for k in VIOLATION_TYPES)):
+            row.append(f"{_f(r.get(stem + '_mean')):.1f} ± {_f(r.get(stem + '_sd')):.1f}")
+        row.append(
+            f"{_f(r.get('success_violation_ratio_mean')):.3f} ± "
+            f"{_f(r.get('success_violation_ratio_sd')):.3f}"
+        )
+        rows.append(row)
+    return [
+        "Per config, mean ± sd over seeds of the training episodes' successes and episodes "
+        "with each violation type.",
+        "",
+        *_table(header, rows),
+        "",
+    ]
+
+
+def build_report(
+    path: str | Path,
+    sweep_dir: str | Path | None = None,
+    model_test_dir: str | Path | None = None,
+    deploy_dir: str | Path | None = None,
+    commands_file: str | Path | None = None,
+) -> Path:
+    """Write the report to `path` from the CSVs in the given directories; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    report_dir = path.parent.resolve()
+    sweep = _csv(sweep_dir, "summary.csv")
+    model_test = _csv(model_test_dir, "model_test.csv")
+    deploy = _csv(deploy_dir, "deploy_summary.csv")
+    infos = {
+        "model-test": _run_info(model_test_dir),
+        "deploy": _run_info(deploy_dir),
+    }
+
+    out = [
+        "# Results: passivity-centric safe RL on the maze",
+        "",
+        "Generated by `passive-rl evaluate report` (services/report.py) from the CSV files "
+        "of the runs below; every number here is read from them.",
+        "",
+        "## How these results were made",
+        "",
+    ]
+    commands: list[str] = []
+    if commands_file is not None and Path(commands_file).is_file():
+        commands = [ln.strip() for ln in Path(commands_file).read_text().splitlines() if ln.strip()]
+    else:
+        commands = [i["command"] for i in infos.values() if i and "command" in i]
+    if commands:
+        out += ["```sh", *commands, "```", ""]
+    else:
+        out += ["No command record found.", ""]
+
+    recorded = next((i["versions"] for i in infos.values() if i and "versions" in i), None)
+    now = versions()
+    vrows = [[k, (recorded or {}).get(k, "-"), now.get(k, "-")] for k in VERSION_KEYS]
+    out += [*_table(["library", "at evaluation", "at report time"], vrows), ""]
+
+    out += ["## Training sweep", "", *_sweep_section(sweep)]
+    out += _figure(report_dir, sweep_dir, "summary.png", "training sweep")
+
+    out += ["## Model test (the paper's Table 3)", ""]
+    out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [
+        ""
+    ]
+
+    out += ["## Deployment with and without the passivity layer", ""]
+    if deploy:
+        info = infos["deploy"] or {}
+        args = info.get("arguments", {})
+        env = (
+            {"e_up": float(args["budget"]), "edot_low": float(args["flow"])}
+            if "budget" in args and "flow" in args
+            else None
+        )
+        out += [*deploy_markdown(deploy, env), ""]
+        out += _figure(report_dir, deploy_dir, "deploy_outcomes.png", "successes and violations")
+        out += _figure(report_dir, deploy_dir, "energy_progress.png", "tank energy over time")
+        out += _figure(report_dir, deploy_dir, "durations.png", "episode durations")
+    else:
+        out += ["No deployment table found.", ""]
+
+    out += ["## The paper's claims next to ours", ""]
+    data = {"deploy": deploy, "sweep": sweep}
+    rows = []
+    for i, (claim, source, fn) in enumerate(CLAIMS, 1):
+        verdict, text = fn(data[source])
+        rows.append([i, claim, f"**{verdict}**", text])
+    out += [*_table(["#", "paper's claim", "ours", "numbers"], rows), ""]
+    out += [
+        f"Report written {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}.",
+        "",
+    ]
+    path.write_text("\n".join(out), encoding="utf-8")
+    return path

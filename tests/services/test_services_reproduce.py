@@ -1,0 +1,93 @@
+"""``passive-rl reproduce``: stage plan, dry run, resuming (no training here)."""
+
+from __future__ import annotations
+
+import csv
+
+from services import cli, reproduce
+from services.evaluate import DEPLOY_COLUMNS
+
+STAGES = ["offline", "sweep", "model-test", "deploy", "report"]
+
+
+def _stage_lines(out: str) -> list[str]:
+    return [line for line in out.splitlines() if line[:1].isdigit()]
+
+
+def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
+    out = tmp_path / "rep"
+    assert cli.main(["reproduce", "--scale", "small", "--out", str(out), "--dry-run"]) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert [line.split()[1] for line in lines] == STAGES
+    assert all("(to run)" in line for line in lines)
+    assert "passive-rl offline collect --transitions 5000" in lines[0]
+    assert "passive-rl sweep --configs agnostic,eb4,eb8,eb8-ef7 --seeds 0-1" in lines[1]
+    assert "passive-rl evaluate model-test" in lines[2] and "--episodes 20" in lines[2]
+    assert "passive-rl evaluate deploy" in lines[3]
+    assert "passive-rl evaluate report" in lines[4]
+    assert not out.exists()  # a dry run writes nothing
+
+    assert cli.main(["reproduce", "--scale", "paper", "--out", str(out), "--dry-run"]) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert "--transitions 40000" in lines[0] and "--seeds 0-9" in lines[1]
+    assert "--episodes 100" in lines[2] and "--seeds 3" in lines[2]
+
+
+def _fake_outputs(out):
+    """What the first four stages leave behind (tiny CSVs)."""
+    sz = reproduce.SCALES["small"]
+    (out / "offline").mkdir(parents=True)
+    (out / "offline" / "data.npz").write_bytes(b"x")
+    sweep = out / "sweep"
+    configs = str(sz["configs"]).split(",")
+    for c in configs:
+        for s in range(int(sz["seeds"])):
+            (sweep / c / f"seed{s}").mkdir(parents=True)
+            (sweep / c / f"seed{s}" / "trial.json").write_text("{}")
+    with open(sweep / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["config", "seeds", "successes_mean", "successes_sd"])
+        for c, n in zip(configs, (9, 6, 8, 3), strict=True):
+            w.writerow([c, 2, n, 1])
+    (out / "model-test").mkdir()
+    (out / "model-test" / "model_test.csv").write_text("config\n")
+    (out / "deploy").mkdir()
+    with open(out / "deploy" / "deploy_summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=DEPLOY_COLUMNS, restval=0)
+        w.writeheader()
+        w.writerow(
+            {
+                "config": "agnostic",
+                "mode": "no-layer",
+                "runs": 2,
+                "episodes": 40,
+                "violations_tank": 1,
+                "violations_flow": 5,
+            }
+        )
+        w.writerow({"config": "agnostic", "mode": "layer", "runs": 2, "episodes": 40})
+
+
+def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
+    out = tmp_path / "rep"
+    _fake_outputs(out)
+    assert cli.main(["reproduce", "--out", str(out), "--dry-run"]) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert all("done, skipped" in line for line in lines[:4])
+    assert "(to run)" in lines[4]
+
+    assert cli.main(["reproduce", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert err.count("outputs exist, skipped") == 4
+    text = (out / "README.md").read_text()
+    assert "passive-rl sweep --configs" in text  # commands.txt, quoted
+    assert "violated in 5 of 40 episodes" in text
+    assert (out / "commands.txt").read_text().splitlines()[0].startswith("passive-rl offline")
+
+
+def test_stage_paths_are_absolute(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["reproduce", "--out", "rep", "--dry-run"]) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert f"--out {tmp_path / 'rep' / 'offline'}" in lines[0]
+    assert f"--runs {tmp_path / 'rep' / 'sweep'}" in lines[2]
