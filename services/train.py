@@ -369,10 +369,20 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                 "(one CPU per rollout actor)"
             )
         out.mkdir(parents=True, exist_ok=True)
-        agent_cfg = maze_agent_config(
-            seed=args.seed, risk_state=args.risk_state, eps_risk=args.eps_risk,
-            use_recovery=not args.no_recovery,
-        )
+        if resume:
+            # A resumed run keeps its own settings: the agent's config from the checkpoint and
+            # the env settings from the run metadata (flags given again are not applied).
+            from learner import AgentConfig
+
+            agent_cfg = AgentConfig.from_dict(resume["meta"]["config"])
+            for key in ("reward", "tank_mode", "max_steps"):
+                if key in resume["run"]:
+                    setattr(args, key, resume["run"][key])
+        else:
+            agent_cfg = maze_agent_config(
+                seed=args.seed, risk_state=args.risk_state, eps_risk=args.eps_risk,
+                use_recovery=not args.no_recovery,
+            )
         spare = cpus - args.actors
         Learner = remote_learner_actor(num_cpus=min(1, spare), num_gpus=1 if gpus else 0)
         learner = Learner.remote(agent_cfg.to_dict(), None, max(1, min(spare, 4)))

@@ -106,13 +106,15 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     assert "--resume" in capsys.readouterr().err
     assert (
         _train(
-            out, "--env-steps", "500", "--warmup", "200", "--max-steps", "60", "--resume", str(out)
+            # --max-steps and --eps-risk are not repeated / differ: the run's own settings win.
+            out, "--env-steps", "500", "--warmup", "200", "--eps-risk", "0.9", "--resume", str(out)
         )
         == 0
     )
     assert "500 env steps, 300 updates" in capsys.readouterr().out
     agent, meta = load_checkpoint(ckpt)
     assert agent.updates == 300 and meta["extra"]["counters"]["resumes"] == 1
+    assert meta["extra"]["run"]["max_steps"] == 60 and agent.config.eps_risk == 0.65
     replays = load_replays(ckpt)
     assert replays["task_replay"]["obs"].shape == (500, 9)
     np.testing.assert_array_equal(replays["task_replay"]["obs"][:400].shape, (400, 9))
