@@ -72,6 +72,7 @@ class RolloutActor:
         max_steps: int = 200,
         ticks_per_step: int = 100,
         reward: str = "distance",
+        random_steps: int = 0,
     ) -> None:
         import torch
 
@@ -98,6 +99,10 @@ class RolloutActor:
         self._eval_env: Any = None
         self.total_steps = 0
         self.total_episodes = 0
+        # The first random_steps of this actor explore with uniform random actions (SAC's
+        # usual start, before the policy has learned anything worth following).
+        self.random_steps = int(random_steps)
+        self._rng = np.random.default_rng(self.seed)
         self._obs, _ = self.env.reset(seed=self.seed)
         self._new_episode()
 
@@ -164,7 +169,11 @@ class RolloutActor:
 
         for i in range(n):
             obs = self._obs
-            action, info = self.agent.act(obs, deterministic=deterministic)
+            if self.total_steps < self.random_steps and not deterministic:
+                action = self._rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+                info = {"task_action": action, "recovery": False, "risk": 0.0}
+            else:
+                action, info = self.agent.act(obs, deterministic=deterministic)
             next_obs, reward, terminated, truncated, env_info = self.env.step(action)
             obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
             a_task[i], a_exec[i] = info["task_action"], action

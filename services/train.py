@@ -118,6 +118,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "episodes on a wall)",
     )
     p.add_argument(
+        "--random-warmup", type=int, default=1000,
+        help="first env steps (over all actors) taken with uniform random actions (default: "
+        "1000)",
+    )
+    p.add_argument(
         "--risk-state",
         default="wrench",
         choices=["wrench", "wrench+position"],
@@ -178,6 +183,8 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
             f"--updates-per-step={args.updates_per_step} must be a finite number > 0",
         ),
         (args.seed >= 0, f"--seed={args.seed} must be >= 0"),
+        (args.random_warmup >= 0, f"--random-warmup={args.random_warmup} must be >= 0"),
+        (0 < args.eps_risk < 1, f"--eps-risk={args.eps_risk} must be in (0, 1)"),
     ]
     for ok, msg in checks:
         if not ok:
@@ -435,6 +442,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                 args.tank_mode,
                 args.max_steps,
                 reward=args.reward,
+                random_steps=0 if resume else -(-args.random_warmup // args.actors),
             )
             for i in range(args.actors)
         ]

@@ -103,3 +103,14 @@ def test_collect_rejects_bad_length():
 def test_unknown_config_fails_with_env_message():
     with pytest.raises(ValueError, match="not an experiment name"):
         RolloutActor(maze_agent_config(0), "eb")
+
+
+def test_random_warmup_steps_then_the_policy():
+    actor = RolloutActor(maze_agent_config(0, eps_risk=0.505), "agnostic", seed=3, index=0,
+                         max_steps=MAX_STEPS, random_steps=6)
+    frag = actor.collect(12)
+    # Uniform random actions first: no recovery, no risk query, proposed == executed.
+    assert not frag["recovery"][:6].any() and np.all(frag["risk_value"][:6] == 0)
+    np.testing.assert_array_equal(frag["task"]["action"][:6], frag["risk"]["action"][:6])
+    # Then the agent acts: its critic is queried on every step.
+    assert np.all(frag["risk_value"][6:] > 0)
