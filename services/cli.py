@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "services.bench",
     "services.offline",
     "services.pretrain",
+    "services.curves",
     "services.train",
     "services.sweep",
     "services.deploy_cli",
