@@ -37,8 +37,10 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -495,13 +497,30 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
             save_run_checkpoint(out, state, extra)
 
         driver.checkpoint = checkpoint
-        with open(out / METRICS_FILE, "a", encoding="utf-8") as metrics_file:
-            driver.metrics_file = metrics_file
-            driver.bar = bar
-            driver.loop()
-            bar.close()
-            wall = time.perf_counter() - t0
-            checkpoint()
+        interrupted = False
+        # SIGTERM (docker stop, a cluster's preemption) stops the run like Ctrl-C does: the
+        # driver checkpoints what it has, and --resume continues from there.
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+        try:
+            with open(out / METRICS_FILE, "a", encoding="utf-8") as metrics_file:
+                driver.metrics_file = metrics_file
+                driver.bar = bar
+                try:
+                    driver.loop()
+                except KeyboardInterrupt:
+                    interrupted = True
+                bar.close()
+                wall = time.perf_counter() - t0
+                checkpoint()
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGTERM, previous)
+        if interrupted:
+            print(f"train {exp.name} seed {args.seed}: interrupted at {driver.env_steps} env "
+                  f"steps, {driver.updates} updates; checkpoint {out / CHECKPOINT_DIR} "
+                  f"(continue with --resume {out})", file=sys.stderr)
+            return 130
         new_steps = driver.env_steps - start_steps
         new_updates = driver.updates - driver.start_updates
         print(
@@ -519,6 +538,10 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
             for handle in [*actors, learner]:
                 if handle is not None:
                     ray.kill(handle)
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 class _Driver:

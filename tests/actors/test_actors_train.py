@@ -236,3 +236,37 @@ def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_p
     rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
     for r in rows:
         assert r["updates"] <= int(max(0, r["env_steps"] - 60) * 2.5)
+
+
+def test_sigterm_checkpoints_and_resume_continues(tmp_path):
+    """A run stopped by SIGTERM (Ctrl-C alike) leaves a checkpoint that --resume continues."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "services.cli", "train", "--env-steps", "100000", "--warmup",
+           "100", "--max-steps", "40", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        metrics = out / METRICS_FILE
+        while time.monotonic() < deadline and proc.poll() is None:
+            if metrics.is_file() and metrics.read_text().count("\n") >= 2:
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted at" in err
+    _, meta = load_checkpoint(out / CHECKPOINT_DIR)
+    done = meta["extra"]["counters"]["env_steps"]
+    assert 0 < done < 100000
+    assert _train(out, "--env-steps", str(done + 60), "--resume", str(out)) == 0
+    _, meta = load_checkpoint(out / CHECKPOINT_DIR)
+    assert meta["extra"]["counters"]["env_steps"] == done + 60
