@@ -73,7 +73,7 @@ def plot_curves(run_dirs: list[str], out: str, labels: list[str] | None = None) 
                           "final_rolling_success": float(succ[-1])}
     ax_s.set_ylabel(f"success, last {WINDOW} episodes [%]")
     ax_s.set_ylim(-3, 103)
-    ax_s.legend(loc="upper left")
+    ax_s.legend(loc="center right", fontsize=8)
     ax_s.set_title("Training: success (line) and deterministic evaluations (dots)")
     ax_v.set_ylabel("ended by a violation [%]")
     ax_v.set_xlabel("env steps")

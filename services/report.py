@@ -16,7 +16,8 @@ verdicts (holds / does not hold / not tested) are computed from the same numbers
 2. with the layer no energy constraint is ever violated, for any model: holds when every
    model's layer episodes have 0 tank and 0 flow violations;
 3. passivity-aware policies (eb4, eb8) drain the tank more slowly than agnostic at similar
-   success: holds when, without the layer, each of eb4 / eb8 present has a lower drain rate
+   success: holds when, with the layer (the paper's passivity-ensured deployment, where every
+   episode runs until it ends by itself), each of eb4 / eb8 present has a lower drain rate
    (energy used per second of episode) than agnostic and a success rate within
    ``SIMILAR_SUCCESS`` of agnostic's;
 4. tighter constraints in training cost successes in training: over every pair of sweep configs
@@ -108,11 +109,11 @@ def claim_layer_safe(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
 
 
 def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = {r["config"]: r for r in deploy or [] if r["mode"] == "no-layer"}
+    rows = {r["config"]: r for r in deploy or [] if r["mode"] == "layer"}
     aware = [c for c in AWARE_CONFIGS if c in rows]
     if "agnostic" not in rows or not aware:
         return UNTESTED, (
-            "needs no-layer deployment results of agnostic and of eb4 or eb8; have "
+            "needs deployment results with the layer of agnostic and of eb4 or eb8; have "
             f"{sorted(rows) or 'none'}"
         )
     base = rows["agnostic"]
@@ -129,7 +130,7 @@ def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
             f"{100 * succ:.1f} % ({'similar' if similar else 'not similar'})"
         )
     text = (
-        "tank drain rate without the layer (energy used / episode time; similar success: "
+        "tank drain rate with the layer (energy used / episode time; similar success: "
         f"within {100 * SIMILAR_SUCCESS:.0f} points): " + "; ".join(parts)
     )
     return (HOLDS if ok else FAILS), text
