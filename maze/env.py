@@ -338,13 +338,8 @@ class PassiveMazeEnv(gym.Env):
         k.nd[:] = self.controller.null_damping(self._jac[:, :7]).ravel()
         k.x_des[:] = self._x_des
         k.rd[:] = self._rot_des.ravel()
-        trace = None
-        if self.trace:
-            trace = {
-                "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
-                "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
-                "alpha": np.zeros(n_ticks),
-            }
+        trace = _new_trace(n_ticks) if self.trace else None
+        if trace is not None:
             ptr = {key: v.ctypes.data_as(_DOUBLE_P) for key, v in trace.items()}
             k.tr_qvel, k.tr_tau = ptr["qvel"], ptr["tau"]
             k.tr_energy, k.tr_power, k.tr_alpha = (
@@ -399,13 +394,7 @@ class PassiveMazeEnv(gym.Env):
         enforce_q = "flow" in cfg.enforce
         filt = self.tank_mode is TankMode.FILTER
         held = self._gains
-        trace = None
-        if self.trace:
-            trace = {
-                "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
-                "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
-                "alpha": np.zeros(n_ticks),
-            }
+        trace = _new_trace(n_ticks) if self.trace else None
         k6c, d6c = _block(commanded)
         k6h, d6h = _block(held)
         same = held is commanded or not filt
@@ -495,6 +484,15 @@ class PassiveMazeEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+def _new_trace(n_ticks: int) -> dict[str, np.ndarray]:
+    """Per-tick trace arrays of one step (see ``trace=True``)."""
+    return {
+        "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
+        "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
+        "alpha": np.zeros(n_ticks),
+    }
 
 
 def _block(g) -> tuple[np.ndarray, np.ndarray]:
