@@ -149,7 +149,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="DIR",
         help="offline dataset: pre-train safety critic and recovery policy on its labels for "
-        "--config before online training (see passive-rl offline / pretrain)",
+        "--config before online training (see passive-rl offline / pretrain); 'auto' collects "
+        "one into OUT/offline first",
+    )
+    p.add_argument(
+        "--pretrain-transitions", type=int, default=40_000,
+        help="transitions to collect for --pretrain-data auto (default: 40000, the paper's)",
     )
     p.add_argument(
         "--pretrain-updates",
@@ -194,14 +199,13 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.pretrain_updates < 1:
         raise ValueError(f"--pretrain-updates={args.pretrain_updates} must be >= 1")
-    pretrain = None
-    if args.pretrain_data is not None:
-        if args.resume is not None:
-            raise ValueError(
-                "--pretrain-data cannot be combined with --resume (the resumed "
-                "agent was already trained)"
-            )
-        pretrain = _read_pretrain(args.pretrain_data, exp)
+    if args.pretrain_data is not None and args.resume is not None:
+        raise ValueError(
+            "--pretrain-data cannot be combined with --resume (the resumed "
+            "agent was already trained)"
+        )
+    if args.pretrain_transitions < 1:
+        raise ValueError(f"--pretrain-transitions={args.pretrain_transitions} must be >= 1")
 
     resume = None
     if args.resume is not None:
@@ -220,6 +224,21 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
                 f"{out} already holds a run ({out / CHECKPOINT_DIR}); "
                 "use --resume to continue it or another --out"
             )
+    pretrain = None
+    if args.pretrain_data == "auto":
+        # The paper's pipeline: collect the offline violation data first (reused if the run
+        # directory already has it), then pre-train on it.
+        data = out / "offline"
+        if not data.exists():
+            from offline_data.collect import collect
+
+            print(f"collecting {args.pretrain_transitions} offline transitions into {data}",
+                  file=sys.stderr)
+            collect(args.pretrain_transitions, data, workers=max(1, min(2, os.cpu_count() or 1)),
+                    seed=args.seed, progress=not args.no_progress)
+        pretrain = _read_pretrain(str(data), exp)
+    elif args.pretrain_data is not None:
+        pretrain = _read_pretrain(args.pretrain_data, exp)
     return {"experiment": exp, "out": out, "resume": resume, "pretrain": pretrain}
 
 

@@ -227,6 +227,22 @@ def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, ca
     assert meta["extra"]["run"]["env_config"] == "eb8"
 
 
+def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, capsys):
+    out = tmp_path / "auto"
+    argv = ["train", "--config", "agnostic", "--actors", "1", "--env-steps", "60", "--warmup",
+            "30", "--max-steps", "40", "--no-progress", "--out", str(out), "--pretrain-data",
+            "auto", "--pretrain-transitions", "400", "--pretrain-updates", "10"]
+    assert cli.main(argv) == 0
+    err = capsys.readouterr().err
+    assert "collecting 400 offline transitions" in err and "pretrained safety critic" in err
+    from offline_data.dataset import load
+
+    assert len(load(out / "offline")) == 400
+    agent, meta = load_checkpoint(out / CHECKPOINT_DIR)
+    assert agent.risk_updates == 10
+    assert meta["extra"]["run"]["pretrain"]["data"] == str(out / "offline")
+
+
 def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_path, capsys):
     out = tmp_path / "ratio"
     argv = ["train", "--actors", "1", "--env-steps", "130", "--warmup", "60", "--fragment", "20"]
