@@ -37,11 +37,8 @@ class PolicyServer:
                  endpoint: str = protocol.DEFAULT_ENDPOINT) -> None:
         import torch
 
-        from services.agents import maze_agent_config
-
         torch.set_num_threads(1)  # share the cores with the 1 kHz process
         self.checkpoint = str(Path(checkpoint).resolve())
-        self._expected = maze_agent_config()
         self.agent, self.meta = self._load()
         self._pending: tuple[Any, dict[str, Any]] | None = None
         self.reloads = 0
@@ -58,10 +55,16 @@ class PolicyServer:
     def _load(self):
         import numpy as np
 
-        from learner import load_checkpoint
+        from learner import CheckpointError, load_checkpoint
 
-        agent, meta = load_checkpoint(self.checkpoint, expected_config=self._expected,
-                                      device="cpu")
+        agent, meta = load_checkpoint(self.checkpoint, device="cpu")
+        # Any maze agent serves, whatever its critic sees; the wire carries 9 obs, 4 actions.
+        dims = (agent.config.obs_dim, agent.config.act_dim)
+        if dims != (protocol.OBS_DIM, protocol.ACT_DIM):
+            raise CheckpointError(
+                f"{self.checkpoint}: agent for obs_dim, act_dim = {dims}; the maze protocol "
+                f"carries {protocol.OBS_DIM} observations and {protocol.ACT_DIM} actions"
+            )
         # Warm up torch so the first real observation is not slow.
         agent.act(np.zeros(protocol.OBS_DIM, np.float32), deterministic=True)
         return agent, meta

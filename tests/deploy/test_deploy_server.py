@@ -55,3 +55,20 @@ def test_handle_drops_and_hot_switch(tmp_path, checkpoint):
     finally:
         stop.set()
         watcher.join(timeout=5)
+
+
+def test_serves_any_maze_agent_and_refuses_other_shapes(tmp_path):
+    import pytest
+
+    from learner import Agent, AgentConfig, CheckpointError, save_checkpoint
+    from services.agents import maze_agent_config
+
+    # A critic that sees wrench and position (the ablation) serves like the paper's.
+    save_checkpoint(tmp_path / "pos", Agent(maze_agent_config(risk_state="wrench+position")))
+    server = PolicyServer(tmp_path / "pos")
+    act = P.decode_action(server.handle(P.encode_observation(1, 1, 0, np.zeros(9, np.float32))))
+    assert act.seq == 1
+    # An agent of another observation size does not fit the wire format.
+    save_checkpoint(tmp_path / "other", Agent(AgentConfig(obs_dim=10, hidden=16)))
+    with pytest.raises(CheckpointError, match="obs_dim"):
+        PolicyServer(tmp_path / "other")
