@@ -91,9 +91,13 @@ class LearnerActor:
             raise ValueError("cannot train: the replay is empty (add fragments first)")
         bs = self.config.batch_size if batch_size is None else int(batch_size)
         sums: dict[str, float] = {}
+        # Plain SAC (use_recovery off) never consults the safety critic, so it is not trained:
+        # that is a third less work per update.
+        safe = self.config.use_recovery
         for _ in range(n):
             m = self.agent.update(
-                self.task_replay.sample(bs, self.rng), self.risk_replay.sample(bs, self.rng)
+                self.task_replay.sample(bs, self.rng),
+                self.risk_replay.sample(bs, self.rng) if safe else None,
             )
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + v

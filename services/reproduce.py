@@ -11,7 +11,7 @@ Stages, in order, each a ``passive-rl`` command run in this process (``services.
 1. ``offline``: ``offline collect`` -> ``OUT/offline`` (skipped when it exists);
 2. ``sweep``: ``sweep`` -> ``OUT/sweep`` (skipped when ``summary.csv`` and every trial's
    ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
-   Where the sweep command takes ``--pretrain-data``, the offline data set is passed to it;
+   With Recovery RL (scale ``paper``) every trial pre-trains on the offline data set;
 3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (skipped when
    ``model_test.csv`` exists);
 4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (skipped when ``deploy_summary.csv``
@@ -26,8 +26,11 @@ the run with its exit status; running the command again continues from there.
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import shlex
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,10 +40,13 @@ SCALES: dict[str, dict[str, object]] = {
         "transitions": 5_000,
         "configs": "agnostic,eb4,eb8,eb8-ef7",
         "seeds": 2,
-        "env_steps": 10_000,
+        "env_steps": 30_000,
         "episodes": 20,
         "test_seeds": 2,
         "pretrain_updates": 1_000,
+        # Plain SAC under the tank constraints: Recovery RL did not learn the maze within a
+        # budget this small (README, "Recovery RL"), and claims 1-4 concern the tank only.
+        "train_args": ["--no-recovery"],
     },
     "paper": {
         "transitions": 40_000,
@@ -50,10 +56,13 @@ SCALES: dict[str, dict[str, object]] = {
         "episodes": 100,
         "test_seeds": 3,
         "pretrain_updates": 10_000,
+        "train_args": [],  # the paper's Recovery RL, pre-trained on the offline data
     },
 }
 COMMANDS_FILE = "commands.txt"
 REPORT_FILE = "README.md"
+#: Wall time of every stage run, which the report sums up.
+TIMES_FILE = "stage_times.json"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -74,18 +83,6 @@ class Stage:
     @property
     def command(self) -> str:
         return "passive-rl " + " ".join(shlex.quote(a) for a in self.argv)
-
-
-def _sweep_options() -> set[str]:
-    """Option strings the installed ``sweep`` command takes (empty when it is absent)."""
-    from services.cli import build_parser
-
-    parser = build_parser()
-    for action in parser._subparsers._group_actions:  # the sub-command table
-        choices = getattr(action, "choices", None) or {}
-        if "sweep" in choices:
-            return {s for a in choices["sweep"]._actions for s in a.option_strings}
-    return set()
 
 
 def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
@@ -113,9 +110,11 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
         "--out",
         str(sweep),
     ]
-    if "--pretrain-data" in _sweep_options():
-        sweep_argv += ["--pretrain-data", str(offline)]
-        sweep_argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
+    train_args = list(sz["train_args"])  # type: ignore[call-overload]
+    if "--no-recovery" not in train_args:  # pre-training only matters to Recovery RL
+        train_args += ["--pretrain-data", str(offline)]
+        train_args += ["--pretrain-updates", str(sz["pretrain_updates"])]
+    sweep_argv += train_args
     eval_common = ["--runs", str(sweep), "--episodes", str(sz["episodes"])]
     eval_common += ["--seeds", str(sz["test_seeds"])]
     return [
@@ -164,6 +163,16 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
     ]
 
 
+def _record_time(out: Path, stage: str, start: float, end: float, rc: int) -> None:
+    """Append one stage run to OUT/stage_times.json (a resumed stage gets several entries)."""
+    path = out / TIMES_FILE
+    times = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else []
+    times.append({"stage": stage, "start": start, "end": end, "seconds": end - start, "rc": rc})
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(times, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
 def run(args: argparse.Namespace) -> int:
     from services import cli
 
@@ -177,8 +186,6 @@ def run(args: argparse.Namespace) -> int:
             state = "done, skipped" if st.done else "to run"
             print(f"{i}. {st.name} ({state}): {st.command}")
         return 0
-    if not plan[1].done and not _sweep_options():
-        raise ValueError("the sweep command is not part of this build (services/sweep.py)")
     out.mkdir(parents=True, exist_ok=True)
     (out / COMMANDS_FILE).write_text("\n".join(st.command for st in plan) + "\n", encoding="utf-8")
     for i, st in enumerate(plan, 1):
@@ -186,7 +193,10 @@ def run(args: argparse.Namespace) -> int:
             print(f"reproduce: stage {i} {st.name}: outputs exist, skipped", file=sys.stderr)
             continue
         print(f"reproduce: stage {i} {st.name}: {st.command}", file=sys.stderr)
+        t0 = time.time()
         rc = cli.main(st.argv)
+        if st.name != "report":
+            _record_time(out, st.name, t0, time.time(), rc)
         if rc:
             print(
                 f"reproduce: stage {st.name} failed (exit {rc}); rerun to resume", file=sys.stderr

@@ -64,6 +64,11 @@ TRIAL_PARAMS = (
     "max_steps",
     "tank_mode",
     "reward",
+    "random_warmup",
+    "risk_state",
+    "eps_risk",
+    "no_recovery",
+    "pretrain_updates",
 )
 #: Per-trial quantities summarised over seeds (column stem -> label).
 METRICS = {
@@ -100,32 +105,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=0,
         help="at most this many trials at once (default 0: as many as the CPUs allow)",
     )
-    p.add_argument("--warmup", type=int, default=500, help="train --warmup (default: 500)")
-    p.add_argument(
-        "--updates-per-step",
-        type=float,
-        default=1.0,
-        help="train --updates-per-step (default: 1.0)",
-    )
-    p.add_argument("--fragment", type=int, default=50, help="train --fragment (default: 50)")
-    p.add_argument("--max-steps", type=int, default=200, help="train --max-steps (default: 200)")
-    p.add_argument(
-        "--tank-mode",
-        default="monitor",
-        choices=["off", "monitor", "filter"],
-        help="train --tank-mode (default: monitor)",
-    )
-    p.add_argument(
-        "--reward",
-        default="progress",
-        choices=["progress", "distance"],
-        help="train --reward (default: progress)",
-    )
-    p.add_argument(
-        "--checkpoint-every",
-        type=int,
-        default=0,
-        help="train --checkpoint-every: lets an interrupted trial resume mid-run (default: 0)",
+    from services import train
+
+    train.add_training_options(
+        p.add_argument_group("training", "passed to every trial's passive-rl train")
     )
     p.set_defaults(func=run)
 
@@ -200,6 +183,15 @@ def _train_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _training_actions() -> list[argparse.Action]:
+    """The actions of train's `add_training_options`, the options a sweep passes through."""
+    from services import train
+
+    p = argparse.ArgumentParser(add_help=False)
+    train.add_training_options(p)
+    return list(p._actions)
+
+
 def _train_argv(args: argparse.Namespace, config: str, seed: int, out: Path, resume: bool):
     argv = [
         "train",
@@ -207,16 +199,16 @@ def _train_argv(args: argparse.Namespace, config: str, seed: int, out: Path, res
         "--seed", str(seed),
         "--actors", str(args.actors_per_trial),
         "--env-steps", str(args.env_steps),
-        "--warmup", str(args.warmup),
-        "--updates-per-step", repr(float(args.updates_per_step)),
-        "--fragment", str(args.fragment),
-        "--max-steps", str(args.max_steps),
-        "--tank-mode", args.tank_mode,
-        "--reward", args.reward,
-        "--checkpoint-every", str(args.checkpoint_every),
         "--no-progress",
         "--out", str(out),
     ]  # fmt: skip
+    for action in _training_actions():
+        value = getattr(args, action.dest)
+        flag = action.option_strings[-1]
+        if isinstance(action, argparse._StoreTrueAction):
+            argv += [flag] if value else []
+        elif value is not None:
+            argv += [flag, repr(value) if isinstance(value, float) else str(value)]
     if resume:
         argv += ["--resume", str(out)]
     return argv

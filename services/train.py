@@ -76,6 +76,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run directory (default: runs/<config>-s<seed>, or --resume's DIR)",
     )
     p.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue the run in DIR (its checkpoint, buffers and counters)",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_training_options(p)
+    p.set_defaults(func=run)
+
+
+def add_training_options(p: argparse.ArgumentParser) -> None:
+    """The options that shape one training run (everything but which run it is: config, seed,
+    actors, env steps, out, resume); `passive-rl sweep` takes the same ones for its trials."""
+    p.add_argument(
         "--updates-per-step",
         type=float,
         default=1.0,
@@ -139,12 +153,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="plain SAC: never hand over to the recovery policy (ablation)",
     )
     p.add_argument(
-        "--resume",
-        default=None,
-        metavar="DIR",
-        help="continue the run in DIR (its checkpoint, buffers and counters)",
-    )
-    p.add_argument(
         "--pretrain-data",
         default=None,
         metavar="DIR",
@@ -162,8 +170,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=10_000,
         help="risk-only updates of the pre-training (default: 10000, the reference)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=run)
 
 
 # -- validation ------------------------------------------------------------------------------

@@ -126,3 +126,23 @@ def test_parse_seeds():
     assert sweep.parse_seeds("0,3,5") == [0, 3, 5]
     assert sweep.parse_seeds(" 0-2, 7 ") == [0, 1, 2, 7]
     assert sweep.parse_seeds("4") == [4]
+
+
+def test_every_train_option_reaches_the_trials(tmp_path):
+    """The sweep takes train's own training options and hands each trial exactly those."""
+    from services.cli import build_parser
+
+    given = ["--no-recovery", "--eps-risk", "0.5", "--risk-state", "wrench+position"]
+    given += ["--updates-per-step", "0.5", "--random-warmup", "7", "--reward", "distance"]
+    args = build_parser().parse_args(["sweep", "--out", str(tmp_path), *given])
+    argv = sweep._train_argv(args, "eb8", 3, tmp_path / "eb8" / "seed3", resume=False)
+    ns = sweep._train_parser().parse_args(argv)
+    assert (ns.config, ns.seed, ns.no_recovery, ns.eps_risk) == ("eb8", 3, True, 0.5)
+    assert (ns.risk_state, ns.updates_per_step, ns.random_warmup) == ("wrench+position", 0.5, 7)
+    assert ns.reward == "distance" and ns.resume is None
+    # Every training option of train round-trips, defaults included.
+    default = build_parser().parse_args(["sweep", "--out", str(tmp_path)])
+    argv = sweep._train_argv(default, "agnostic", 0, tmp_path, resume=False)
+    ns = sweep._train_parser().parse_args(argv)
+    for action in sweep._training_actions():
+        assert getattr(ns, action.dest) == getattr(default, action.dest), action.dest
