@@ -94,3 +94,53 @@ def run(args: argparse.Namespace) -> int:
               f"last {WINDOW} episodes {100 * s['final_rolling_success']:.0f} %")
     print(f"wrote {args.out}")
     return 0
+
+
+def plot_sweep_curves(sweep_dir: str | Path, out: str | Path, points: int = 200) -> dict:
+    """Success over training per config of a sweep: the mean over seeds of each trial's rolling
+    success (window WINDOW), on a common env-step grid, with the seeds' range as a band.
+
+    Reads ``SWEEP/<config>/seed<k>/metrics.jsonl``; returns, per config, the seeds and the
+    final mean rolling success."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep_dir = Path(sweep_dir)
+    runs: dict[str, list[Path]] = {}
+    for metrics in sorted(sweep_dir.glob("*/seed*/metrics.jsonl")):
+        runs.setdefault(metrics.parent.parent.name, []).append(metrics.parent)
+    if not runs:
+        raise ValueError(f"{sweep_dir}: no <config>/seed<k>/metrics.jsonl (is it a sweep dir?)")
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    summary = {}
+    from services.evaluate import config_order
+
+    for config in config_order(runs):
+        curves, last = [], 0
+        for d in runs[config]:
+            episodes, _ = read_metrics(d)
+            if episodes:
+                steps = np.array([e["env_steps"] for e in episodes], dtype=float)
+                curves.append((steps, rolling([e["success"] for e in episodes])))
+                last = max(last, int(steps[-1]))
+        if not curves:
+            continue
+        grid = np.linspace(0.0, last, points)
+        ys = np.array([np.interp(grid, s, 100 * y, left=0.0) for s, y in curves])
+        (line,) = ax.plot(grid, ys.mean(0), label=f"{config} ({len(curves)} seeds)")
+        ax.fill_between(grid, ys.min(0), ys.max(0), color=line.get_color(), alpha=0.15)
+        summary[config] = {"seeds": len(curves), "final_success": float(ys[:, -1].mean()) / 100}
+    ax.set_xlabel("env steps")
+    ax.set_ylabel(f"success, last {WINDOW} episodes [%]")
+    ax.set_ylim(-3, 103)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.set_title("Training success over env steps: mean over seeds (line), range (band)")
+    fig.tight_layout()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return summary
+

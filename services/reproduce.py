@@ -29,6 +29,7 @@ import argparse
 import json
 import os
 import shlex
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -61,6 +62,11 @@ SCALES: dict[str, dict[str, object]] = {
 }
 COMMANDS_FILE = "commands.txt"
 REPORT_FILE = "README.md"
+#: Training success over env steps per config, drawn from the sweep's metrics.
+CURVES_FILE = "training_curves.png"
+#: What `publish` copies next to a report outside OUT.
+LIGHT = {".csv", ".md", ".png", ".json"}
+MARKER_FILE = "trial.json"
 #: Wall time of every stage run, which the report sums up.
 TIMES_FILE = "stage_times.json"
 
@@ -84,6 +90,12 @@ class Stage:
     def command(self) -> str:
         return "passive-rl " + " ".join(shlex.quote(a) for a in self.argv)
 
+    def shown(self, cwd: Path) -> str:
+        """The command with paths under `cwd` relative to it (what commands.txt records)."""
+        root = str(cwd.resolve()) + os.sep
+        rel = [a[len(root) :] if a.startswith(root) else a for a in self.argv]
+        return "passive-rl " + " ".join(shlex.quote(a) for a in rel)
+
 
 def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
     if not (sweep / "summary.csv").is_file():
@@ -94,7 +106,10 @@ def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
 
 
 def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
+    """The five stages; with `report` outside OUT, the report reads the copies `publish` puts
+    next to it."""
     sz = SCALES[scale]
+    src = out if report is None or report.parent == out else report.parent
     configs = str(sz["configs"]).split(",")
     seeds = int(sz["seeds"])  # type: ignore[arg-type]
     offline, sweep = out / "offline", out / "sweep"
@@ -148,19 +163,42 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
                 "evaluate",
                 "report",
                 "--sweep",
-                str(sweep),
+                str(src / "sweep"),
                 "--model-test",
-                str(model_test),
+                str(src / "model-test"),
                 "--deploy",
-                str(deploy),
+                str(src / "deploy"),
                 "--commands",
-                str(out / COMMANDS_FILE),
+                str(src / COMMANDS_FILE),
                 "--out",
                 str(report or out / REPORT_FILE),
             ],
             False,
         ),
     ]
+
+
+def publish(out: Path, dest: Path) -> None:
+    """Draw the sweep's training curves, then, where DEST is not OUT, copy what the report reads
+    (tables, figures, run info, trial markers, commands, stage times; no checkpoints, replay
+    buffers or data sets) from OUT to DEST, in the same layout."""
+    from services.curves import plot_sweep_curves
+
+    sweep = out / "sweep"
+    if any(sweep.glob("*/seed*/metrics.jsonl")):
+        plot_sweep_curves(sweep, sweep / CURVES_FILE)
+    if dest.resolve() == out.resolve():
+        return
+    files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
+    for sub in ("sweep", "model-test", "deploy"):
+        shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
+        if (out / sub).is_dir():
+            files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]
+    for f in files:
+        if f.is_file():
+            target = dest / f.relative_to(out)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, target)
 
 
 def _record_time(out: Path, stage: str, start: float, end: float, rc: int) -> None:
@@ -187,11 +225,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"{i}. {st.name} ({state}): {st.command}")
         return 0
     out.mkdir(parents=True, exist_ok=True)
-    (out / COMMANDS_FILE).write_text("\n".join(st.command for st in plan) + "\n", encoding="utf-8")
+    commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"
+    (out / COMMANDS_FILE).write_text(commands, encoding="utf-8")
     for i, st in enumerate(plan, 1):
         if st.done:
             print(f"reproduce: stage {i} {st.name}: outputs exist, skipped", file=sys.stderr)
             continue
+        if st.name == "report":
+            publish(out, report.parent)
         print(f"reproduce: stage {i} {st.name}: {st.command}", file=sys.stderr)
         t0 = time.time()
         rc = cli.main(st.argv)
