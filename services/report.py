@@ -247,6 +247,83 @@ def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
     ]
 
 
+def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
+    """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``)."""
+    if sweep_dir is None:
+        return []
+    params = []
+    for marker in sorted(Path(sweep_dir).glob("*/seed*/trial.json")):
+        try:
+            rec = json.loads(marker.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("params"), dict):
+            params.append(rec["params"])
+    return params
+
+
+def _settings_section(params: list[dict[str, Any]]) -> list[str]:
+    """How the sweep's agents were trained, from the trial markers."""
+    if not params:
+        return []
+    first = params[0]
+    same = all(p == first for p in params)
+    if first.get("no_recovery"):
+        agent = "plain SAC (`--no-recovery`: the recovery policy never acts)"
+    else:
+        agent = (
+            f"Recovery RL: SAC + safety critic + recovery policy, risk state "
+            f"`{first.get('risk_state', 'wrench')}`, eps_risk {first.get('eps_risk', 0.65)}"
+        )
+    rows = [["agent", agent]]
+    labels = {
+        "env_steps": "env steps per trial",
+        "updates_per_step": "updates per env step",
+        "warmup": "env steps before the first update",
+        "random_warmup": "uniform random env steps first",
+        "max_steps": "episode time limit (env steps of 0.1 s)",
+        "tank_mode": "tank mode in training",
+        "reward": "reward form",
+        "pretrain_updates": "offline pre-training updates (Recovery RL only)",
+    }
+    rows += [[label, f"{first[k]}"] for k, label in labels.items() if k in first]
+    note = "" if same else " (the trials differ: these are the first trial's)"
+    return [
+        f"{len(params)} trials, all with these settings{note}:",
+        "",
+        *_table(["setting", "value"], rows),
+        "",
+    ]
+
+
+def _times(commands_file: str | Path | None) -> list[dict[str, Any]]:
+    if commands_file is None:
+        return []
+    path = Path(commands_file).with_name("stage_times.json")
+    try:
+        times = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    return [t for t in times if isinstance(t, dict) and "stage" in t and "seconds" in t]
+
+
+def _times_section(times: list[dict[str, Any]]) -> list[str]:
+    """Wall time per stage (summed over resumed runs of a stage) and in all."""
+    if not times:
+        return []
+    per: dict[str, float] = {}
+    for t in times:
+        per[t["stage"]] = per.get(t["stage"], 0.0) + float(t["seconds"])
+    rows = [[stage, f"{sec / 60:.1f}"] for stage, sec in per.items()]
+    rows.append(["**all stages**", f"**{sum(per.values()) / 60:.1f}**"])
+    return [
+        "Wall time of each stage (`stage_times.json`, written by `passive-rl reproduce`):",
+        "",
+        *_table(["stage", "minutes"], rows),
+        "",
+    ]
+
+
 def build_report(
     path: str | Path,
     sweep_dir: str | Path | None = None,
@@ -289,9 +366,12 @@ def build_report(
     now = versions()
     vrows = [[k, (recorded or {}).get(k, "-"), now.get(k, "-")] for k in VERSION_KEYS]
     out += [*_table(["library", "at evaluation", "at report time"], vrows), ""]
+    out += _times_section(_times(commands_file))
 
-    out += ["## Training sweep", "", *_sweep_section(sweep)]
+    out += ["## Training sweep", "", *_settings_section(_trial_params(sweep_dir))]
+    out += _sweep_section(sweep)
     out += _figure(report_dir, sweep_dir, "summary.png", "training sweep")
+    out += _figure(report_dir, sweep_dir, "training_curves.png", "training success over steps")
 
     out += ["## Model test (the paper's Table 3)", ""]
     out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [

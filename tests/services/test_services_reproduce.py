@@ -91,3 +91,33 @@ def test_stage_paths_are_absolute(tmp_path, monkeypatch, capsys):
     lines = _stage_lines(capsys.readouterr().out)
     assert f"--out {tmp_path / 'rep' / 'offline'}" in lines[0]
     assert f"--runs {tmp_path / 'rep' / 'sweep'}" in lines[2]
+
+
+def test_report_outside_out_reads_published_copies(tmp_path, capsys):
+    """--report elsewhere: the light artefacts are copied next to it (no checkpoints), the
+    report cites those copies, the trial settings and the stage wall times."""
+    import json
+
+    out, docs = tmp_path / "rep", tmp_path / "docs" / "results"
+    _fake_outputs(out)
+    marker = out / "sweep" / "eb8" / "seed1" / "trial.json"
+    marker.write_text(json.dumps({"params": {"env_steps": 30000, "no_recovery": True}}))
+    (marker.parent / "checkpoint").mkdir()
+    (marker.parent / "checkpoint" / "weights.safetensors").write_bytes(b"w" * 100)
+    times = [{"stage": "sweep", "start": 0, "end": 600, "seconds": 600.0, "rc": 0}]
+    (out / "stage_times.json").write_text(json.dumps(times))
+    (docs / "deploy").mkdir(parents=True)
+    (docs / "deploy" / "stale.csv").write_text("old")
+
+    report = docs / "README.md"
+    assert cli.main(["reproduce", "--out", str(out), "--report", str(report)]) == 0
+    assert (docs / "sweep" / "summary.csv").is_file()
+    assert (docs / "sweep" / "eb8" / "seed1" / "trial.json").is_file()
+    assert (docs / "deploy" / "deploy_summary.csv").is_file()
+    assert not (docs / "deploy" / "stale.csv").exists()
+    assert not any(docs.rglob("*.safetensors")) and not (docs / "offline").exists()
+    text = report.read_text()
+    assert "plain SAC" in text and "| env steps per trial | 30000 |" in text
+    assert "| sweep | 10.0 |" in text
+    cmds = (docs / "commands.txt").read_text().splitlines()
+    assert f"--sweep {docs / 'sweep'}" in cmds[-1]
