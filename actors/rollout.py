@@ -11,11 +11,18 @@ the EXECUTED action. ``done`` is gymnasium's ``terminated`` (violation or goal),
 time-limit truncation; ``cost`` is ``info["cost"]`` (an enforced violation fired).
 
 Everything that leaves an actor is NumPy arrays and plain Python scalars (no torch objects).
+
+Exact continuation: episode k of an actor resets with a seed derived from (actor seed, k), so
+`get_state` only needs the counters, the RNG streams and the actions executed so far in the
+running episode; `set_state` on a fresh actor replays those actions from the episode's reset
+(MuJoCo is deterministic) and checks that it lands on the same observation. A resumed run
+then continues every actor's stream as if it had never stopped.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Mapping
 from typing import Any
 
@@ -46,6 +53,16 @@ def actor_seed(seed: int, index: int) -> int:
     """Seed of rollout actor `index` in a run seeded with `seed` (independent streams)."""
     ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(int(index),))
     return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def episode_seed(actor_seed_: int, episode: int) -> int:
+    """Reset seed of an actor's episode `episode` (0-based)."""
+    ss = np.random.SeedSequence(entropy=int(actor_seed_), spawn_key=(1, int(episode)))
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+#: Arrays of `RolloutActor.get_state` (all NumPy, so a checkpoint stores them without pickle).
+STATE_KEYS = ("counters", "ep_return", "ep_violations", "ep_actions", "obs", "act_rng", "warm_rng")
 
 
 def _as_config(agent_config: AgentConfig | Mapping[str, Any]) -> AgentConfig:
@@ -103,7 +120,7 @@ class RolloutActor:
         # usual start, before the policy has learned anything worth following).
         self.random_steps = int(random_steps)
         self._rng = np.random.default_rng(self.seed)
-        self._obs, _ = self.env.reset(seed=self.seed)
+        self._obs, _ = self.env.reset(seed=episode_seed(self.seed, 0))
         self._new_episode()
 
     # -- weights -----------------------------------------------------------------------
@@ -140,6 +157,64 @@ class RolloutActor:
         self._ep_return = 0.0
         self._ep_recovery = 0
         self._ep_viol = dict.fromkeys(VIOLATION_TYPES, False)
+        self._ep_actions: list[np.ndarray] = []  # executed (normalised), to replay on resume
+
+    # -- state (exact resume) ----------------------------------------------------------
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """This actor's stream position as NumPy arrays (STATE_KEYS); see the module doc."""
+        act_dim = self.agent.config.act_dim
+        actions = np.asarray(self._ep_actions, np.float32).reshape(-1, act_dim)
+        counters = [self.total_steps, self.total_episodes, self._ep_steps, self._ep_recovery]
+        warm = json.dumps(self._rng.bit_generator.state).encode()
+        return {
+            "counters": np.asarray(counters, np.int64),
+            "ep_return": np.asarray(self._ep_return, np.float64),
+            "ep_violations": np.asarray([self._ep_viol[k] for k in VIOLATION_TYPES]),
+            "ep_actions": actions,
+            "obs": np.asarray(self._obs, np.float32),
+            "act_rng": self.agent._act_gen.get_state().numpy().copy(),
+            "warm_rng": np.frombuffer(warm, np.uint8).copy(),
+        }
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> int:
+        """Continue the stream `get_state` described (on an actor built with the same seed,
+        index and env settings). Returns the steps replayed; raises ValueError on a state of
+        the wrong form or one the replay does not reproduce."""
+        import torch
+
+        missing = [k for k in STATE_KEYS if k not in state]
+        if missing:
+            raise ValueError(f"rollout actor state: missing {missing}")
+        counters = np.asarray(state["counters"], np.int64)
+        actions = np.asarray(state["ep_actions"], np.float32)
+        act_dim = self.agent.config.act_dim
+        if counters.shape != (4,) or actions.ndim != 2 or actions.shape[1] != act_dim:
+            raise ValueError(
+                f"rollout actor state: counters {counters.shape} (want (4,)), actions "
+                f"{actions.shape} (want (steps, {act_dim}))"
+            )
+        total_steps, total_episodes, ep_steps, ep_recovery = (int(c) for c in counters)
+        if len(actions) != ep_steps:
+            raise ValueError(f"rollout actor state: {len(actions)} actions for {ep_steps} steps")
+        obs, _ = self.env.reset(seed=episode_seed(self.seed, total_episodes))
+        for a in actions:
+            obs, _, terminated, truncated, _ = self.env.step(a)
+            if terminated or truncated:
+                raise ValueError("rollout actor state: the replayed episode ended early")
+        if not np.array_equal(np.asarray(obs, np.float32), np.asarray(state["obs"], np.float32)):
+            raise ValueError("rollout actor state: the replay does not reach the saved state")
+        self._obs = obs
+        self.total_steps, self.total_episodes = total_steps, total_episodes
+        self._new_episode()
+        self._ep_steps, self._ep_recovery = ep_steps, ep_recovery
+        self._ep_return = float(state["ep_return"])
+        viol = np.asarray(state["ep_violations"], bool)
+        self._ep_viol = {k: bool(v) for k, v in zip(VIOLATION_TYPES, viol, strict=True)}
+        self._ep_actions = list(actions)
+        self.agent._act_gen.set_state(torch.from_numpy(np.array(state["act_rng"], np.uint8)))
+        self._rng.bit_generator.state = json.loads(np.asarray(state["warm_rng"]).tobytes())
+        return ep_steps
 
     def collect(self, n_steps: int, deterministic: bool = False) -> dict[str, Any]:
         """The next `n_steps` transitions of this actor's stream as a NumPy fragment.
@@ -184,12 +259,13 @@ class RolloutActor:
             self._ep_steps += 1
             self._ep_return += float(reward)
             self._ep_recovery += int(info["recovery"])
+            self._ep_actions.append(np.array(action, np.float32))
             for k in VIOLATION_TYPES:
                 self._ep_viol[k] = self._ep_viol[k] or bool(env_info["violations"][k])
             self.total_steps += 1
             if terminated or truncated:
                 self._finish_episode(episodes, env_info, terminated, truncated)
-                self._obs, _ = self.env.reset()
+                self._obs, _ = self.env.reset(seed=episode_seed(self.seed, self.total_episodes))
             else:
                 self._obs = next_obs
 

@@ -17,7 +17,11 @@ Driver loop (one process, talks to Ray):
 * Metrics: ``OUT/metrics.jsonl``, one JSON line per finished episode (``kind: episode``) and per
   evaluation (``kind: eval``). Checkpoint: ``OUT/checkpoint`` (learner.save_checkpoint format
   plus ``task_replay.npz`` / ``risk_replay.npz``), replaced atomically, at the end and every
-  ``--checkpoint-every`` updates. ``--resume OUT`` continues counters, buffers and weights.
+  ``--checkpoint-every`` updates. Before a checkpoint the driver waits for the fragments in
+  flight, so the checkpoint also holds every rollout actor's stream position
+  (``actors.npz``: counters, RNG streams, the running episode's actions). ``--resume OUT``
+  continues counters, buffers, weights and, with the same ``--actors``, each actor's stream
+  exactly where it stopped, the running episodes included.
 
 * ``--pretrain-data DIR``: before online training the learner pre-trains the safety critic and
   the recovery policy on an offline dataset's labels for ``--config`` (SAFE_RL.md).
@@ -51,6 +55,8 @@ import numpy as np
 CHECKPOINT_DIR = "checkpoint"
 METRICS_FILE = "metrics.jsonl"
 REPLAY_FILES = {"task_replay": "task_replay.npz", "risk_replay": "risk_replay.npz"}
+#: Rollout actors' stream positions (`RolloutActor.get_state`), keys "<actor>.<key>".
+ACTORS_FILE = "actors.npz"
 #: Largest number of updates in one learner call (about 0.5 s on a CPU core).
 TRAIN_CHUNK = 25
 
@@ -290,8 +296,14 @@ def _read_resume(run_dir: Path, config_name: str) -> dict[str, Any]:
 # -- checkpoint ------------------------------------------------------------------------------
 
 
-def save_run_checkpoint(out: Path, state: dict[str, Any], extra: dict[str, Any]) -> Path:
-    """Agent checkpoint + replay .npz files in OUT/checkpoint, replaced atomically."""
+def save_run_checkpoint(
+    out: Path,
+    state: dict[str, Any],
+    extra: dict[str, Any],
+    actor_states: list[dict[str, np.ndarray] | None] | None = None,
+) -> Path:
+    """Agent checkpoint + replay .npz files (+ the actors' states, where every actor gave one)
+    in OUT/checkpoint, replaced atomically."""
     from learner import Agent, AgentConfig, save_checkpoint
 
     cfg = AgentConfig.from_dict({**state["config"], "device": "cpu"})
@@ -304,9 +316,14 @@ def save_run_checkpoint(out: Path, state: dict[str, Any], extra: dict[str, Any])
     staging = Path(tempfile.mkdtemp(prefix=f".{CHECKPOINT_DIR}.tmp-", dir=out))
     try:
         ckpt = save_checkpoint(staging / "ckpt", agent, extra_meta=extra)
-        for key, name in REPLAY_FILES.items():
+        arrays = {name: state[key] for key, name in REPLAY_FILES.items()}
+        if actor_states and all(a is not None for a in actor_states):
+            arrays[ACTORS_FILE] = {
+                f"{i}.{k}": v for i, a in enumerate(actor_states) for k, v in a.items()
+            }
+        for name, data in arrays.items():
             with open(ckpt / name, "wb") as f:
-                np.savez(f, **state[key])
+                np.savez(f, **data)
                 f.flush()
                 os.fsync(f.fileno())
         if final.exists():
@@ -319,6 +336,22 @@ def save_run_checkpoint(out: Path, state: dict[str, Any], extra: dict[str, Any])
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return final
+
+
+def load_actor_states(ckpt: Path, n_actors: int) -> list[dict[str, np.ndarray]] | None:
+    """The rollout actors' states of a run checkpoint, when it holds `n_actors` of them."""
+    path = ckpt / ACTORS_FILE
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        flat = {k: z[k] for k in z.files}
+    states: dict[int, dict[str, np.ndarray]] = {}
+    for key, v in flat.items():
+        i, _, name = key.partition(".")
+        states.setdefault(int(i), {})[name] = v
+    if sorted(states) != list(range(n_actors)):
+        return None
+    return [states[i] for i in range(n_actors)]
 
 
 def load_replays(ckpt: Path) -> dict[str, dict[str, Any]]:
@@ -458,21 +491,52 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
             del pretrain
 
         Rollout = remote_rollout_actor(num_cpus=1)
-        # A resumed run draws fresh actor streams (seed shifted by the resume count).
-        actor_seed = args.seed + 1_000_003 * resumes
-        actors = [
-            Rollout.remote(
-                agent_cfg.to_dict(),
-                exp.name,
-                actor_seed,
-                i,
-                args.tank_mode,
-                args.max_steps,
-                reward=args.reward,
-                random_steps=0 if resume else -(-args.random_warmup // args.actors),
+
+        def make_actors(seed: int, random_steps: int) -> list[Any]:
+            return [
+                Rollout.remote(
+                    agent_cfg.to_dict(),
+                    exp.name,
+                    seed,
+                    i,
+                    args.tank_mode,
+                    args.max_steps,
+                    reward=args.reward,
+                    random_steps=random_steps,
+                )
+                for i in range(args.actors)
+            ]
+
+        warm_steps = -(-args.random_warmup // args.actors)
+        actor_states = load_actor_states(resume["dir"], args.actors) if resume else None
+        if actor_states is not None:
+            # Same seeds, then each actor replays to where it stopped: the streams continue.
+            actors = make_actors(args.seed, warm_steps)
+            try:
+                replayed = ray.get(
+                    [a.set_state.remote(st) for a, st in zip(actors, actor_states, strict=True)]
+                )
+                print(
+                    f"resume: {args.actors} rollout actor stream(s) continue exactly "
+                    f"({sum(replayed)} steps of running episodes replayed)",
+                    file=sys.stderr,
+                )
+            except ray.exceptions.RayTaskError as e:
+                print(f"resume: actor states not usable ({e.cause})", file=sys.stderr)
+                for a in actors:
+                    ray.kill(a)
+                actor_states = None
+        if actor_states is None:
+            if resume:
+                print(
+                    "resume: the actors start fresh streams (no usable actor states for "
+                    f"--actors={args.actors}); their running episodes are not continued",
+                    file=sys.stderr,
+                )
+            # A resumed run without states draws fresh streams (seed shifted by resumes).
+            actors = make_actors(
+                args.seed + 1_000_003 * resumes, 0 if resume else warm_steps
             )
-            for i in range(args.actors)
-        ]
         run_meta = {
             "env_config": exp.name,
             "experiment": exp.to_dict(),
@@ -503,6 +567,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
         )
 
         def checkpoint() -> None:
+            actor_states = driver.quiesce()  # every fragment in flight arrives first
             state = ray.get(learner.state.remote())
             extra = {
                 "run": run_meta,
@@ -519,7 +584,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                 "env": env_spaces_meta(),
                 "replay_files": REPLAY_FILES,
             }
-            save_run_checkpoint(out, state, extra)
+            save_run_checkpoint(out, state, extra, actor_states)
 
         driver.checkpoint = checkpoint
         interrupted = False
@@ -702,6 +767,25 @@ class _Driver:
             )
         if self.bar is not None:
             self.bar.update(frag["steps"])
+
+    def quiesce(self) -> list[dict[str, np.ndarray] | None]:
+        """Wait for every collect in flight, count it, then each actor's stream position (None
+        for an actor that failed to give it). The learner gets those fragments before any
+        later call of ours, so a checkpoint taken next holds them too."""
+        ray = self.ray
+        for ref, (kind, *rest) in list(self.pending.items()):
+            if kind == "collect":
+                ray.wait([ref], num_returns=1)
+                del self.pending[ref]
+                self._on_collect(ref, *rest)
+        states: list[dict[str, np.ndarray] | None] = []
+        for i, actor in enumerate(self.actors):
+            try:
+                states.append(ray.get(actor.get_state.remote()) if actor is not None else None)
+            except (ray.exceptions.RayActorError, ray.exceptions.ActorUnavailableError) as e:
+                self._on_actor_failure(i, e)
+                states.append(None)
+        return states
 
     def _on_actor_failure(self, i: int, err: Exception) -> None:
         """Ray restarts the actor (max_restarts); it comes back without weights."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from actors.rollout import EPISODE_FIELDS, RolloutActor, actor_seed
+from actors.rollout import EPISODE_FIELDS, STATE_KEYS, RolloutActor, actor_seed
 from learner import Agent
 from services.agents import maze_agent_config
 
@@ -114,3 +114,41 @@ def test_random_warmup_steps_then_the_policy():
     np.testing.assert_array_equal(frag["task"]["action"][:6], frag["risk"]["action"][:6])
     # Then the agent acts: its critic is queried on every step.
     assert np.all(frag["risk_value"][6:] > 0)
+
+
+def test_state_round_trip_continues_the_stream_exactly():
+    """get_state mid-episode (and inside the random warmup) then set_state on a fresh actor:
+    both produce the same next fragments, bit for bit, episode stats included."""
+    cfg = maze_agent_config(0, eps_risk=0.505)
+    kw = {"seed": 4, "index": 1, "max_steps": 25, "random_steps": 40}
+    a = RolloutActor(cfg, "eb8", **kw)
+    done = a.collect(33)["episodes"]["steps"]  # still inside the random warmup
+    state = a.get_state()
+    in_episode = 33 - int(done.sum())
+    assert len(done) >= 1 and in_episode > 0  # mid-episode
+    assert set(state) == set(STATE_KEYS) and state["ep_actions"].shape == (in_episode, 4)
+    b = RolloutActor(cfg, "eb8", **kw)
+    assert b.set_state(state) == in_episode
+    for _ in range(2):  # past the warmup, then the policy with its act RNG
+        fa, fb = a.collect(30), b.collect(30)
+        for part in ("task", "risk"):
+            for k in fa[part]:
+                np.testing.assert_array_equal(fa[part][k], fb[part][k], err_msg=k)
+        for k in fa["episodes"]:
+            np.testing.assert_array_equal(fa["episodes"][k], fb["episodes"][k], err_msg=k)
+        assert len(fa["episodes"]["steps"]) >= 1
+
+
+def test_set_state_refuses_a_state_that_does_not_replay():
+    cfg = maze_agent_config(0)
+    a = RolloutActor(cfg, "agnostic", seed=1, max_steps=20)
+    a.collect(5)
+    state = a.get_state()
+    other = RolloutActor(cfg, "agnostic", seed=2, max_steps=20)  # another stream
+    with pytest.raises(ValueError, match="does not reach the saved state"):
+        other.set_state(state)
+    with pytest.raises(ValueError, match="missing"):
+        other.set_state({k: v for k, v in state.items() if k != "obs"})
+    bad = {**state, "ep_actions": state["ep_actions"][:3]}
+    with pytest.raises(ValueError, match="3 actions for 5 steps"):
+        RolloutActor(cfg, "agnostic", seed=1, max_steps=20).set_state(bad)

@@ -10,7 +10,7 @@ import pytest
 from learner import load_checkpoint
 from services import cli
 from services.agents import maze_agent_config
-from services.train import CHECKPOINT_DIR, METRICS_FILE, load_replays
+from services.train import ACTORS_FILE, CHECKPOINT_DIR, METRICS_FILE, load_replays
 
 
 @pytest.fixture(autouse=True)
@@ -120,6 +120,25 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     np.testing.assert_array_equal(replays["task_replay"]["obs"][:400].shape, (400, 9))
     rows2 = (out / METRICS_FILE).read_text().splitlines()
     assert len(rows2) > len(rows)
+    _assert_streams_continue(out, 500)
+
+
+def _assert_streams_continue(out, env_steps):
+    """Every actor's stream is continuous over the resumes: its finished episodes plus the one
+    running at the end add up to every step it collected (none lost at a resume)."""
+    with np.load(out / CHECKPOINT_DIR / ACTORS_FILE) as z:
+        states = {k: z[k] for k in z.files}
+    episodes = [
+        json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()
+        if json.loads(line)["kind"] == "episode"
+    ]
+    totals = 0
+    for i in sorted({int(k.split(".")[0]) for k in states}):
+        total, n_eps, running, _ = states[f"{i}.counters"].tolist()
+        mine = [e["steps"] for e in episodes if e["actor"] == i]
+        assert len(mine) == n_eps and sum(mine) + running == total, i
+        totals += total
+    assert totals == env_steps
 
 
 @pytest.mark.parametrize(
@@ -283,6 +302,8 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path):
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
     done = meta["extra"]["counters"]["env_steps"]
     assert 0 < done < 100000
-    assert _train(out, "--env-steps", str(done + 60), "--resume", str(out)) == 0
+    argv = ["--env-steps", str(done + 60), "--actors", "1", "--resume", str(out)]
+    assert _train(out, *argv) == 0
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
     assert meta["extra"]["counters"]["env_steps"] == done + 60
+    _assert_streams_continue(out, done + 60)
