@@ -39,9 +39,11 @@ from pathlib import Path
 SCALES: dict[str, dict[str, object]] = {
     "small": {
         "transitions": 5_000,
-        "configs": "agnostic,eb4,eb8,eb8-ef7",
+        # The three configs of the paper's training comparison that 2 cores train in time:
+        # none, a budget, a budget and a flow limit (claims 3 and 4 need nothing more).
+        "configs": "agnostic,eb8,eb8-ef7",
         "seeds": 2,
-        "env_steps": 30_000,
+        "env_steps": 45_000,
         "episodes": 20,
         "test_seeds": 2,
         "pretrain_updates": 1_000,

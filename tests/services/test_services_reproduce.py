@@ -21,7 +21,7 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert [line.split()[1] for line in lines] == STAGES
     assert all("(to run)" in line for line in lines)
     assert "passive-rl offline collect --transitions 5000" in lines[0]
-    assert "passive-rl sweep --configs agnostic,eb4,eb8,eb8-ef7 --seeds 0-1" in lines[1]
+    assert "passive-rl sweep --configs agnostic,eb8,eb8-ef7 --seeds 0-1" in lines[1]
     assert "passive-rl evaluate model-test" in lines[2] and "--episodes 20" in lines[2]
     assert "passive-rl evaluate deploy" in lines[3]
     assert "passive-rl evaluate report" in lines[4]
@@ -47,7 +47,7 @@ def _fake_outputs(out):
     with open(sweep / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["config", "seeds", "successes_mean", "successes_sd"])
-        for c, n in zip(configs, (9, 6, 8, 3), strict=True):
+        for c, n in zip(configs, (9, 8, 3), strict=True):
             w.writerow([c, 2, n, 1])
     (out / "model-test").mkdir()
     (out / "model-test" / "model_test.csv").write_text("config\n")
