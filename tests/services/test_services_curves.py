@@ -37,3 +37,24 @@ def test_curves_bad_input(tmp_path, capsys):
 
 def test_rolling():
     np.testing.assert_allclose(rolling([1, 0, 1, 1], window=2), [1, 0.5, 0.5, 1])
+
+
+def test_sweep_curves_mean_over_seeds(tmp_path):
+    import pytest
+
+    from services.curves import plot_sweep_curves
+
+    sweep = tmp_path / "sweep"
+    for config, seeds in {"eb8": ([True] * 50, [False] * 50), "agnostic": ([True] * 50,)}.items():
+        (sweep / config).mkdir(parents=True)
+        for k, successes in enumerate(seeds):
+            _run(sweep / config, f"seed{k}", successes)
+    (sweep / "summary.csv").write_text("config\n")  # other files are ignored
+    out = tmp_path / "curves.png"
+    summary = plot_sweep_curves(sweep, out)
+    assert list(summary) == ["agnostic", "eb8"]  # the paper's order
+    assert summary["agnostic"] == {"seeds": 1, "final_success": 1.0}
+    assert summary["eb8"] == {"seeds": 2, "final_success": 0.5}
+    assert out.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="is it a sweep dir"):
+        plot_sweep_curves(tmp_path / "empty", out)
