@@ -27,8 +27,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from services.subprocesses import PythonProcess, free_port
+
 ECHO_PREFIX = "passive_rl/bench"
 
 GOALS = {
@@ -49,59 +48,10 @@ GOALS = {
 }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _percentiles(x) -> dict[str, Any]:
     from deploy.controller import percentiles
 
     return percentiles(np.asarray(x, dtype=np.float64))
-
-
-class _Proc:
-    """A python subprocess (own process group), stdout/stderr to files; killed on close."""
-
-    def __init__(self, args: list[str], out_dir: Path, name: str) -> None:
-        self.out, self.err = out_dir / f"{name}.out", out_dir / f"{name}.err"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-        with open(self.out, "wb") as o, open(self.err, "wb") as e:
-            self.p = subprocess.Popen(
-                [sys.executable, *args],
-                cwd=REPO,
-                stdout=o,
-                stderr=e,
-                env=env,
-                start_new_session=True,
-            )
-
-    def text(self) -> str:
-        return self.out.read_text()[-4000:] + "\n--- stderr ---\n" + self.err.read_text()[-4000:]
-
-    def wait_for(self, needle: str, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if needle in self.out.read_text():
-                return
-            if self.p.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise RuntimeError(f"{needle!r} not seen (rc={self.p.poll()}):\n{self.text()}")
-
-    def stop(self, timeout: float = 20.0) -> None:
-        """SIGINT (a clean stop), then SIGKILL of the group if it does not end."""
-        if self.p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                self.p.send_signal(signal.SIGINT)
-            try:
-                self.p.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(self.p.pid, signal.SIGKILL)
-                self.p.wait(timeout=10)
 
 
 def echo(endpoint: str, prefix: str = ECHO_PREFIX, duration: float | None = None) -> None:
@@ -241,17 +191,17 @@ def bench_deploy(
             out = Path(out_dir)
             out.mkdir(parents=True, exist_ok=True)
         ckpt = Path(checkpoint) if checkpoint is not None else _make_checkpoint(out / "ckpt")
-        procs: list[_Proc] = []
+        procs: list[PythonProcess] = []
 
         def stop_all() -> None:
             for p in reversed(procs):
                 p.stop()
 
         stack.callback(stop_all)
-        ep_server = f"tcp/127.0.0.1:{_free_port()}"
-        ep_echo = f"tcp/127.0.0.1:{_free_port()}"
+        ep_server = f"tcp/127.0.0.1:{free_port()}"
+        ep_echo = f"tcp/127.0.0.1:{free_port()}"
         cli = ["-m", "services.deploy_cli"]
-        server = _Proc(
+        server = PythonProcess(
             [*cli, "serve", "--checkpoint", str(ckpt), "--endpoint", ep_server, "--reload-s", "0"],
             out,
             "serve",
@@ -259,13 +209,13 @@ def bench_deploy(
         procs.append(server)
         server.wait_for('"event": "ready"', start_timeout)
         # The bare round trip while the server idles (its start-up would load the CPUs).
-        echo_p = _Proc(["-m", "services.bench_deploy", "--echo", ep_echo], out, "echo")
+        echo_p = PythonProcess(["-m", "services.bench_deploy", "--echo", ep_echo], out, "echo")
         procs.append(echo_p)
         echo_p.wait_for('"event": "ready"', start_timeout)
         zenoh_rt = zenoh_round_trip(ep_echo, ping_count)
         echo_p.stop()
         summary_path, timing_path = out / "control.json", out / "timing.npz"
-        ctl = _Proc(
+        ctl = PythonProcess(
             [
                 *cli,
                 "control",

@@ -2,25 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from services.subprocesses import PythonProcess, free_port
 
 
 def cli_module() -> str:
@@ -30,39 +17,17 @@ def cli_module() -> str:
     return "services.cli" if "services.deploy_cli" in cli.COMMAND_MODULES else "services.deploy_cli"
 
 
-class Proc:
-    """A subprocess with stdout/stderr in files; killed (with its group) on close."""
+class Proc(PythonProcess):
+    """``python -m services.cli ARGS`` (see services.subprocesses); waits raise AssertionError."""
 
     def __init__(self, args: list[str], out_dir: Path, name: str) -> None:
-        self.out = out_dir / f"{name}.out"
-        self.err = out_dir / f"{name}.err"
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-        with open(self.out, "wb") as o, open(self.err, "wb") as e:
-            self.p = subprocess.Popen([sys.executable, "-m", cli_module(), *args], cwd=REPO,
-                                      stdout=o, stderr=e, start_new_session=True)
-
-    def text(self) -> str:
-        return self.out.read_text() + "\n--- stderr ---\n" + self.err.read_text()[-4000:]
+        super().__init__(["-m", cli_module(), *args], out_dir, name)
 
     def wait_for(self, needle: str, timeout: float) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if needle in self.out.read_text():
-                return
-            if self.p.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"{needle!r} not seen (rc={self.p.poll()}):\n{self.text()}")
-
-    def wait(self, timeout: float) -> int:
-        return self.p.wait(timeout=timeout)
-
-    def kill(self) -> None:
-        if self.p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.p.pid, signal.SIGKILL)
-            self.p.wait(timeout=10)
+        try:
+            super().wait_for(needle, timeout)
+        except RuntimeError as e:
+            raise AssertionError(str(e)) from None
 
 
 @pytest.fixture
