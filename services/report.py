@@ -296,6 +296,21 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
     ]
 
 
+def _commit() -> str | None:
+    """The checkout's commit (with ``+`` when it has local changes), if it is a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root,
+                              capture_output=True, text=True, timeout=10, check=True)  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=root, capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+" if dirty.stdout.strip() else "")
+
+
 def _times(commands_file: str | Path | None) -> list[dict[str, Any]]:
     if commands_file is None:
         return []
@@ -366,6 +381,9 @@ def build_report(
     now = versions()
     vrows = [[k, (recorded or {}).get(k, "-"), now.get(k, "-")] for k in VERSION_KEYS]
     out += [*_table(["library", "at evaluation", "at report time"], vrows), ""]
+    commit = _commit()
+    if commit:
+        out += [f"Source at report time: commit `{commit}`.", ""]
     out += _times_section(_times(commands_file))
 
     out += ["## Training sweep", "", *_settings_section(_trial_params(sweep_dir))]
