@@ -61,6 +61,9 @@ def episode_seed(actor_seed_: int, episode: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
+#: Tick-level arrays of a traced episode (``info["trace"]`` of every step, concatenated).
+TRACE_KEYS = ("tank_energy", "spring_power")
+
 #: Arrays of `RolloutActor.get_state` (all NumPy, so a checkpoint stores them without pickle).
 STATE_KEYS = ("counters", "ep_return", "ep_violations", "ep_actions", "obs", "act_rng", "warm_rng")
 
@@ -90,6 +93,7 @@ class RolloutActor:
         ticks_per_step: int = 100,
         reward: str = "distance",
         random_steps: int = 0,
+        trace_every: int = 0,
     ) -> None:
         import torch
 
@@ -120,6 +124,9 @@ class RolloutActor:
         # usual start, before the policy has learned anything worth following).
         self.random_steps = int(random_steps)
         self._rng = np.random.default_rng(self.seed)
+        # Every trace_every-th episode of this actor (0: none) also returns its tick-level
+        # tank energy and spring power (for the training recording's energy traces).
+        self.trace_every = int(trace_every)
         self._obs, _ = self.env.reset(seed=episode_seed(self.seed, 0))
         self._new_episode()
 
@@ -158,6 +165,14 @@ class RolloutActor:
         self._ep_recovery = 0
         self._ep_viol = dict.fromkeys(VIOLATION_TYPES, False)
         self._ep_actions: list[np.ndarray] = []  # executed (normalised), to replay on resume
+        every = getattr(self, "trace_every", 0)
+        self._base.trace = bool(every) and self.total_episodes % every == 0
+        self._ep_trace: list[dict[str, np.ndarray]] = []
+
+    def _keep_trace(self, info: Mapping[str, Any]) -> None:
+        if self._base.trace and "trace" in info:
+            t = info["trace"]
+            self._ep_trace.append({k: t[k].astype(np.float32) for k in TRACE_KEYS})
 
     # -- state (exact resume) ----------------------------------------------------------
 
@@ -198,15 +213,17 @@ class RolloutActor:
         if len(actions) != ep_steps:
             raise ValueError(f"rollout actor state: {len(actions)} actions for {ep_steps} steps")
         obs, _ = self.env.reset(seed=episode_seed(self.seed, total_episodes))
+        self.total_episodes = total_episodes
+        self._new_episode()  # (tracing as the original episode did)
         for a in actions:
-            obs, _, terminated, truncated, _ = self.env.step(a)
+            obs, _, terminated, truncated, info = self.env.step(a)
+            self._keep_trace(info)
             if terminated or truncated:
                 raise ValueError("rollout actor state: the replayed episode ended early")
         if not np.array_equal(np.asarray(obs, np.float32), np.asarray(state["obs"], np.float32)):
             raise ValueError("rollout actor state: the replay does not reach the saved state")
         self._obs = obs
-        self.total_steps, self.total_episodes = total_steps, total_episodes
-        self._new_episode()
+        self.total_steps = total_steps
         self._ep_steps, self._ep_recovery = ep_steps, ep_recovery
         self._ep_return = float(state["ep_return"])
         viol = np.asarray(state["ep_violations"], bool)
@@ -222,7 +239,9 @@ class RolloutActor:
         Keys: "task" and "risk" (replay records, see split_transition), "recovery" (n,) bool,
         "risk_value" (n,) Q_risk of the proposal, "truncated" (n,) bool (time limit; the
         records' done is termination only), "episodes" (EPISODE_FIELDS -> arrays, one
-        entry per episode finished here), "steps", "actor", "version" (weights used).
+        entry per episode finished here), "traces" (one dict per traced episode finished
+        here: "position" in "episodes", "episode" (this actor's 0-based count), TRACE_KEYS
+        arrays), "steps", "actor", "version" (weights used).
         """
         from learner.replay import split_transition
 
@@ -241,6 +260,7 @@ class RolloutActor:
         rec = np.zeros(n, bool)
         risk = np.zeros(n, np.float32)
         episodes: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
+        traces: list[dict[str, Any]] = []
 
         for i in range(n):
             obs = self._obs
@@ -250,6 +270,7 @@ class RolloutActor:
             else:
                 action, info = self.agent.act(obs, deterministic=deterministic)
             next_obs, reward, terminated, truncated, env_info = self.env.step(action)
+            self._keep_trace(env_info)
             obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
             a_task[i], a_exec[i] = info["task_action"], action
             rew[i], cost[i], term[i] = reward, env_info["cost"], terminated
@@ -264,6 +285,8 @@ class RolloutActor:
                 self._ep_viol[k] = self._ep_viol[k] or bool(env_info["violations"][k])
             self.total_steps += 1
             if terminated or truncated:
+                if self._base.trace:
+                    traces.append(self._trace_record(len(episodes["success"])))
                 self._finish_episode(episodes, env_info, terminated, truncated)
                 self._obs, _ = self.env.reset(seed=episode_seed(self.seed, self.total_episodes))
             else:
@@ -277,10 +300,20 @@ class RolloutActor:
             "risk_value": risk,
             "truncated": trunc,
             "episodes": {k: np.asarray(v) for k, v in episodes.items()},
+            "traces": traces,
             "steps": n,
             "actor": self.index,
             "version": self.version,
         }
+
+    def _trace_record(self, position: int) -> dict[str, Any]:
+        """The finished episode's trace; `position`: its index in the fragment's episodes."""
+        record: dict[str, Any] = {"position": position, "episode": self.total_episodes}
+        for k in TRACE_KEYS:
+            record[k] = np.concatenate([t[k] for t in self._ep_trace]) if self._ep_trace else (
+                np.zeros(0, np.float32)
+            )
+        return record
 
     def _finish_episode(
         self, episodes: dict[str, list], info: dict[str, Any], terminated: bool, truncated: bool

@@ -118,6 +118,27 @@ def parse_sink(spec: str | None) -> RerunSink | None:
     raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
 
 
+def open_stream(sink: RerunSink, application_id: str, blueprint=None):
+    """A new ``rr.RecordingStream`` connected to `sink` (with `blueprint` as its default
+    layout); returns (stream, URI of a ``serve`` sink or None). ``serve`` binds 127.0.0.1."""
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id)
+    uri = None
+    if sink.kind == "save":
+        sink.path.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(str(sink.path), default_blueprint=blueprint)
+    elif sink.kind == "spawn":
+        rec.spawn(port=sink.port, default_blueprint=blueprint)
+    elif sink.kind == "serve":
+        server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=sink.port)
+        rec.set_sinks(server, default_blueprint=blueprint)
+        uri = server.uri
+    else:
+        raise ValueError(f"unknown Rerun sink {sink.kind!r}")
+    return rec, uri
+
+
 def default_blueprint():
     """The layout a recording opens with (see the module docstring)."""
     import rerun.blueprint as rrb
@@ -196,19 +217,9 @@ class EnergyRecorder:
         self.sink = sink
         self.path = sink.path
         self.uri: str | None = None
-        self.rec = rr.RecordingStream(application_id)
-        bp = default_blueprint() if blueprint else None
-        if sink.kind == "save":
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.rec.save(str(self.path), default_blueprint=bp)
-        elif sink.kind == "spawn":
-            self.rec.spawn(port=sink.port, default_blueprint=bp)
-        elif sink.kind == "serve":
-            server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=sink.port)
-            self.rec.set_sinks(server, default_blueprint=bp)
-            self.uri = server.uri
-        else:
-            raise ValueError(f"unknown Rerun sink {sink.kind!r}")
+        self.rec, self.uri = open_stream(
+            sink, application_id, default_blueprint() if blueprint else None
+        )
         self.flow_limit, self.force_limit = float(flow_limit), float(force_limit)
         self.limits = {"tank/energy_up": float(e_up), "tank/energy_low": float(e_low),
                        "tank/flow_limit": self.flow_limit,

@@ -203,6 +203,8 @@ def _train_argv(args: argparse.Namespace, config: str, seed: int, out: Path, res
         "--out", str(out),
     ]  # fmt: skip
     for action in _training_actions():
+        if resume and action.dest == "pretrain_data":
+            continue  # a resumed trial was pre-trained when it started
         value = getattr(args, action.dest)
         flag = action.option_strings[-1]
         if isinstance(action, argparse._StoreTrueAction):
@@ -327,6 +329,11 @@ def run(args: argparse.Namespace) -> int:
     checks = [
         (args.actors_per_trial >= 1, f"--actors-per-trial={args.actors_per_trial} must be >= 1"),
         (args.max_parallel >= 0, f"--max-parallel={args.max_parallel} must be >= 0"),
+        (
+            args.rerun in (None, "none"),
+            f"--rerun={args.rerun!r}: each trial records to OUT/<config>/seed<k>/training.rrd; "
+            "a sweep takes --rerun none (no recordings) only",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -334,7 +341,15 @@ def run(args: argparse.Namespace) -> int:
     seeds = parse_seeds(args.seeds)
     configs = parse_configs(args.configs)
     out = Path(args.out).resolve()
+    shared = args.pretrain_data in (None, "auto") and not args.no_recovery
+    if shared:
+        args.pretrain_data = "none"  # (checks first, without the data)
     trials = _plan(args, configs, seeds, out)  # all checks before Ray starts
+    if shared and any(t.record is None and "--resume" not in t.argv for t in trials):
+        # Recovery RL pre-trains on offline data: one data set for every trial, collected
+        # once into OUT/offline (reused when there), each trial reading its own labels.
+        args.pretrain_data = str(_offline_data(out, args))
+        trials = _plan(args, configs, seeds, out)
     todo = [t for t in trials if t.record is None]
     print(
         f"sweep {len(configs)} configs x {len(seeds)} seeds = {len(trials)} trials in {out}: "
@@ -356,6 +371,18 @@ def run(args: argparse.Namespace) -> int:
     for t, err in failures:
         print(f"sweep: trial {t.config} seed {t.seed} failed: {err}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _offline_data(out: Path, args: argparse.Namespace) -> Path:
+    data = out / "offline"
+    if not data.exists():
+        from offline_data.collect import collect
+
+        print(f"sweep: collecting {args.pretrain_transitions} offline transitions into {data} "
+              "(shared by every trial's pre-training)", file=sys.stderr)  # fmt: skip
+        collect(args.pretrain_transitions, data, workers=max(1, min(2, os.cpu_count() or 1)),
+                seed=0, progress=True)  # fmt: skip
+    return data
 
 
 def _run_trials(args: argparse.Namespace, todo: list[Trial]) -> list[tuple[Trial, str]]:

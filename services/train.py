@@ -162,9 +162,25 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
         "--pretrain-data",
         default=None,
         metavar="DIR",
-        help="offline dataset: pre-train safety critic and recovery policy on its labels for "
-        "--config before online training (see passive-rl offline / pretrain); 'auto' collects "
-        "one into OUT/offline first",
+        help="offline dataset to pre-train safety critic and recovery policy on (its labels for "
+        "--config) before online training; 'auto' (the default with Recovery RL) collects one "
+        "into OUT/offline first (reused when there), 'none' skips pre-training (the default "
+        "with --no-recovery and --resume)",
+    )
+    p.add_argument(
+        "--rerun",
+        default=None,
+        metavar="SINK",
+        help="Rerun recording of the training curves and sampled energy traces: save:PATH, "
+        "spawn[:PORT], serve[:PORT] (127.0.0.1) or none (default: save:OUT/training.rrd; "
+        "a resumed run writes OUT/training.resume<K>.rrd)",
+    )
+    p.add_argument(
+        "--trace-every",
+        type=int,
+        default=50,
+        help="each rollout actor records the tick-level tank energy of every N-th episode for "
+        "the recording (0: none; default 50)",
     )
     p.add_argument(
         "--pretrain-transitions", type=int, default=40_000,
@@ -211,11 +227,21 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.pretrain_updates < 1:
         raise ValueError(f"--pretrain-updates={args.pretrain_updates} must be >= 1")
-    if args.pretrain_data is not None and args.resume is not None:
+    if args.trace_every < 0:
+        raise ValueError(f"--trace-every={args.trace_every} must be >= 0")
+    if args.pretrain_data not in (None, "none") and args.resume is not None:
         raise ValueError(
             "--pretrain-data cannot be combined with --resume (the resumed "
             "agent was already trained)"
         )
+    if args.pretrain_data not in (None, "none") and args.no_recovery:
+        raise ValueError(
+            "--pretrain-data with --no-recovery: plain SAC never uses the safety critic the "
+            "pre-training trains"
+        )
+    pretrain_data = args.pretrain_data
+    if pretrain_data is None:  # the paper's pipeline for Recovery RL, nothing otherwise
+        pretrain_data = "none" if args.no_recovery or args.resume is not None else "auto"
     if args.pretrain_transitions < 1:
         raise ValueError(f"--pretrain-transitions={args.pretrain_transitions} must be >= 1")
 
@@ -236,22 +262,33 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
                 f"{out} already holds a run ({out / CHECKPOINT_DIR}); "
                 "use --resume to continue it or another --out"
             )
-    pretrain = None
-    if args.pretrain_data == "auto":
-        # The paper's pipeline: collect the offline violation data first (reused if the run
-        # directory already has it), then pre-train on it.
-        data = out / "offline"
-        if not data.exists():
-            from offline_data.collect import collect
+    from deploy.recording import RerunSink, parse_sink
 
-            print(f"collecting {args.pretrain_transitions} offline transitions into {data}",
-                  file=sys.stderr)
-            collect(args.pretrain_transitions, data, workers=max(1, min(2, os.cpu_count() or 1)),
-                    seed=args.seed, progress=not args.no_progress)
-        pretrain = _read_pretrain(str(data), exp)
-    elif args.pretrain_data is not None:
-        pretrain = _read_pretrain(args.pretrain_data, exp)
-    return {"experiment": exp, "out": out, "resume": resume, "pretrain": pretrain}
+    if args.rerun == "none":
+        sink = None
+    elif args.rerun is None:
+        name = f"training.resume{resume['counters'].get('resumes', 0) + 1}.rrd" if resume else (
+            "training.rrd"
+        )
+        sink = RerunSink("save", path=out / name)
+    else:
+        sink = parse_sink(args.rerun)
+    pretrain = None
+    collect_into = None
+    if pretrain_data == "auto":
+        # The paper's pipeline: collect the offline violation data first (reused if the run
+        # directory already has it; collected by `run`, after the checks that need Ray).
+        data = out / "offline"
+        if data.exists():
+            pretrain = _read_pretrain(str(data), exp)
+        else:
+            collect_into = data
+    elif pretrain_data != "none":
+        pretrain = _read_pretrain(pretrain_data, exp)
+    return {
+        "experiment": exp, "out": out, "resume": resume, "pretrain": pretrain, "rerun": sink,
+        "collect_into": collect_into,
+    }
 
 
 def _read_pretrain(path: str, exp: Any) -> dict[str, Any]:
@@ -427,6 +464,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
     started = _init_ray()
     learner: Any = None
     actors: list[Any] = []
+    recorder: Any = None
     try:
         res = ray.cluster_resources()
         cpus, gpus = int(res.get("CPU", 0)), int(res.get("GPU", 0))
@@ -436,6 +474,18 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                 "(one CPU per rollout actor)"
             )
         out.mkdir(parents=True, exist_ok=True)
+        if v["collect_into"] is not None:
+            from offline_data.collect import collect
+
+            data = v["collect_into"]
+            print(
+                f"collecting {args.pretrain_transitions} offline transitions into {data} "
+                "(for the pre-training; --pretrain-data none skips it)",
+                file=sys.stderr,
+            )
+            collect(args.pretrain_transitions, data, workers=max(1, min(2, cpus)),
+                    seed=args.seed, progress=not args.no_progress)  # fmt: skip
+            pretrain = _read_pretrain(str(data), exp)
         if resume:
             # A resumed run keeps its own settings: the agent's config from the checkpoint and
             # the env settings from the run metadata (flags given again are not applied).
@@ -503,6 +553,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
                     args.max_steps,
                     reward=args.reward,
                     random_steps=random_steps,
+                    trace_every=args.trace_every if v["rerun"] is not None else 0,
                 )
                 for i in range(args.actors)
             ]
@@ -555,6 +606,13 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
         driver = (driver_cls or _Driver)(
             args, learner, actors, start_steps, stats, out, EPISODE_FIELDS
         )
+        if v["rerun"] is not None:
+            from services.train_recording import TrainingRecorder
+
+            recorder = TrainingRecorder(v["rerun"], e_up=exp.tank.e_up, e_low=exp.tank.e_low)
+            driver.recorder = recorder
+            if recorder.uri:
+                print(f"training recording: {recorder.uri}", file=sys.stderr)
         t0 = time.perf_counter()
         bar = tqdm(
             total=args.env_steps,
@@ -622,6 +680,8 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
         )
         return 0
     finally:
+        if recorder is not None:
+            recorder.close()
         if started:
             ray.shutdown()
         else:  # a Ray we did not start: free the CPUs our actors hold
@@ -657,6 +717,7 @@ class _Driver:
         self.checkpoint: Any = None
         self.metrics_file: Any = None
         self.bar: Any = None
+        self.recorder: Any = None  # a TrainingRecorder, or None
         self.pending: dict[Any, tuple] = {}
         self.inflight_steps = 0
         self._next_actor = 0
@@ -751,9 +812,13 @@ class _Driver:
         self.steps_per_actor[i] += frag["steps"]
         self.fragments += 1
         eps = frag["episodes"]
+        numbers = []  # the run's episode number of each episode in this fragment
         for j in range(len(eps["success"])):
             ep = {k: _jsonable(eps[k][j]) for k in self.fields}
             self.stats.add(ep)
+            numbers.append(self.stats.episodes)
+            if self.recorder is not None:
+                self.recorder.episode(self.env_steps, ep)
             self._write(
                 {
                     "kind": "episode",
@@ -765,6 +830,9 @@ class _Driver:
                     **ep,
                 }
             )
+        if self.recorder is not None:
+            for tr in frag.get("traces", []):
+                self.recorder.trace(numbers[tr["position"]], tr["tank_energy"], tr["spring_power"])
         if self.bar is not None:
             self.bar.update(frag["steps"])
 
@@ -808,6 +876,8 @@ class _Driver:
         metrics = self.ray.get(ref)
         self.train_inflight = 0
         self.updates = int(metrics["updates"])
+        if self.recorder is not None:
+            self.recorder.learner(self.env_steps, metrics)
         self.version, self.weights = self.ray.get(self.learner.publish.remote())
         for i in range(len(self.actors)):
             if not self._busy(i):
@@ -830,6 +900,8 @@ class _Driver:
             return
         row = {k: [_jsonable(x) for x in res[k]] for k in self.fields}
         means = {f"mean_{k}": float(sum(map(float, res[k])) / len(res[k])) for k in self.fields}
+        if self.recorder is not None:
+            self.recorder.evaluation(self.env_steps, means)
         self._write(
             {
                 "kind": "eval",

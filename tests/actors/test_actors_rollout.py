@@ -152,3 +152,18 @@ def test_set_state_refuses_a_state_that_does_not_replay():
     bad = {**state, "ep_actions": state["ep_actions"][:3]}
     with pytest.raises(ValueError, match="3 actions for 5 steps"):
         RolloutActor(cfg, "agnostic", seed=1, max_steps=20).set_state(bad)
+
+
+def test_every_nth_episode_comes_with_its_energy_trace():
+    actor = RolloutActor(maze_agent_config(0), "agnostic", seed=2, max_steps=6, trace_every=2)
+    frags = [actor.collect(10) for _ in range(4)]
+    n_eps = sum(len(f["episodes"]["steps"]) for f in frags)
+    traces = [(f, t) for f in frags for t in f["traces"]]
+    assert n_eps >= 5 and len(traces) == (n_eps + 1) // 2  # episodes 0, 2, 4, ...
+    assert [t["episode"] for _, t in traces] == list(range(0, n_eps, 2))
+    for f, t in traces:
+        steps = int(f["episodes"]["steps"][t["position"]])
+        ticks = t["tank_energy"].shape[0]
+        assert t["spring_power"].shape == (ticks,) and 100 * (steps - 1) < ticks <= 100 * steps
+        # The env's own per-step numbers: the final tank energy is the episode's last tick.
+        assert t["tank_energy"][-1] == pytest.approx(f["episodes"]["tank_energy"][t["position"]])

@@ -37,6 +37,8 @@ def _train(out, *extra):
             "--actors",
             "2",
             "--no-progress",
+            "--pretrain-data",
+            "none",
             "--out",
             str(out),
             *extra,
@@ -97,6 +99,22 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     assert int(replays["risk_replay"]["size"]) == 400
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp dirs left
 
+    # The Rerun recording, read back: one row per episode on the env_steps timeline, the
+    # learner's chunks, the evaluations, and the tick-level energy of each actor's first
+    # episode (--trace-every 50), with the run's own episode numbers.
+    from deploy.recording import read_entities
+
+    rows_of = read_entities(out / "training.rrd")
+    assert rows_of["/training/success_rate"] == len(episodes)
+    assert rows_of["/training/violation_rate/flow"] == len(episodes)
+    assert rows_of["/learner/critic_loss"] >= 200 // 25
+    assert rows_of["/eval/success_rate"] == len(evals)
+    first = {a: next(r for r in episodes if r["actor"] == a) for a in (0, 1)}
+    for r in first.values():  # every tick (an enforced violation ends its step early)
+        ticks = rows_of[f"/energy/ep{r['episode']:05d}/tank"]
+        assert 100 * (r["steps"] - 1) < ticks <= 100 * r["steps"]
+    assert sum(k.startswith("/energy/ep") and k.endswith("/tank") for k in rows_of) == 2
+
     assert not ray.is_initialized()
 
     # A fresh run into the same directory is refused; --resume continues it (on a Ray that
@@ -120,6 +138,7 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     np.testing.assert_array_equal(replays["task_replay"]["obs"][:400].shape, (400, 9))
     rows2 = (out / METRICS_FILE).read_text().splitlines()
     assert len(rows2) > len(rows)
+    assert (out / "training.resume1.rrd").is_file()  # the first recording is kept
     _assert_streams_continue(out, 500)
 
 
@@ -166,8 +185,10 @@ def test_bad_input_fails_fast_with_exit_code_2(tmp_path, capsys, monkeypatch, ar
 
 
 def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
+    # Before any work: the default pre-training would collect offline data first.
     assert cli.main(["train", "--actors", "3", "--out", str(tmp_path / "x"), "--no-progress"]) == 2
     assert "more than the 2 CPU(s) Ray offers" in capsys.readouterr().err
+    assert not (tmp_path / "x" / "offline").exists()
     assert ray_local.is_initialized()  # a Ray the command did not start stays up
 
 
@@ -197,6 +218,8 @@ def test_a_dead_rollout_actor_is_restarted_and_counts_stay_exact(ray_local, tmp_
             "250",
             "--max-steps",
             "40",
+            "--pretrain-data",
+            "none",
             "--no-progress",
             "--out",
             str(out),
@@ -247,10 +270,11 @@ def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, ca
 
 
 def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, capsys):
+    """Recovery RL's default: no --pretrain-data means auto (collect, then pre-train)."""
     out = tmp_path / "auto"
     argv = ["train", "--config", "agnostic", "--actors", "1", "--env-steps", "60", "--warmup",
-            "30", "--max-steps", "40", "--no-progress", "--out", str(out), "--pretrain-data",
-            "auto", "--pretrain-transitions", "400", "--pretrain-updates", "10"]
+            "30", "--max-steps", "40", "--no-progress", "--out", str(out),
+            "--pretrain-transitions", "400", "--pretrain-updates", "10"]
     assert cli.main(argv) == 0
     err = capsys.readouterr().err
     assert "collecting 400 offline transitions" in err and "pretrained safety critic" in err
@@ -265,6 +289,7 @@ def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, caps
 def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_path, capsys):
     out = tmp_path / "ratio"
     argv = ["train", "--actors", "1", "--env-steps", "130", "--warmup", "60", "--fragment", "20"]
+    argv += ["--pretrain-data", "none"]
     argv += ["--updates-per-step", "2.5", "--max-steps", "40", "--no-progress", "--out", str(out)]
     assert cli.main(argv) == 0
     assert "130 env steps, 175 updates" in capsys.readouterr().out  # floor(70 * 2.5)
@@ -281,7 +306,8 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path):
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "services.cli", "train", "--env-steps", "100000", "--warmup",
+    cmd = [sys.executable, "-m", "services.cli", "train", "--pretrain-data", "none",
+           "--env-steps", "100000", "--warmup",
            "100", "--max-steps", "40", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -30,6 +30,8 @@ def _sweep(out, *extra):
             "100",
             "--max-steps",
             "60",
+            "--pretrain-data",
+            "none",
             "--out",
             str(out),
             *extra,
@@ -146,3 +148,20 @@ def test_every_train_option_reaches_the_trials(tmp_path):
     ns = sweep._train_parser().parse_args(argv)
     for action in sweep._training_actions():
         assert getattr(ns, action.dest) == getattr(default, action.dest), action.dest
+
+
+def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):
+    """Without --pretrain-data, Recovery RL trials pre-train on one data set collected once
+    into OUT/offline."""
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--configs", "agnostic,eb8", "--seeds", "0", "--env-steps", "60"]
+    argv += ["--warmup", "30", "--max-steps", "30", "--pretrain-transitions", "300"]
+    argv += ["--pretrain-updates", "5", "--rerun", "none", "--out", str(out)]
+    assert cli.main(argv) == 0
+    assert capsys.readouterr().err.count("collecting 300 offline transitions") == 1
+    from learner import load_checkpoint
+
+    for config in ("agnostic", "eb8"):
+        _, meta = load_checkpoint(out / config / "seed0" / CHECKPOINT_DIR)
+        assert meta["extra"]["run"]["pretrain"]["data"] == str(out / "offline")
+        assert not (out / config / "seed0" / "training.rrd").exists()  # --rerun none
