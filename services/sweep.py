@@ -67,6 +67,7 @@ TRIAL_PARAMS = (
     "random_warmup",
     "risk_state",
     "eps_risk",
+    "violation_fraction",
     "no_recovery",
     "pretrain_updates",
 )

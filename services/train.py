@@ -155,6 +155,11 @@ def add_training_options(p: argparse.ArgumentParser) -> None:
         help="risk above which the recovery policy acts (default: 0.65)",
     )
     p.add_argument(
+        "--violation-fraction", type=float, default=0.3,
+        help="share of violations in each safety-critic batch (oversampling; default 0.3, the "
+        "reference; 0 samples the replay uniformly)",
+    )
+    p.add_argument(
         "--no-recovery", action="store_true",
         help="plain SAC: never hand over to the recovery policy (ablation)",
     )
@@ -220,6 +225,10 @@ def _validate(args: argparse.Namespace) -> dict[str, Any]:
         (args.seed >= 0, f"--seed={args.seed} must be >= 0"),
         (args.random_warmup >= 0, f"--random-warmup={args.random_warmup} must be >= 0"),
         (0 < args.eps_risk < 1, f"--eps-risk={args.eps_risk} must be in (0, 1)"),
+        (
+            0 <= args.violation_fraction < 1,
+            f"--violation-fraction={args.violation_fraction} must be in [0, 1)",
+        ),
     ]
     for ok, msg in checks:
         if not ok:
@@ -498,7 +507,7 @@ def run(args: argparse.Namespace, driver_cls: type | None = None) -> int:
         else:
             agent_cfg = maze_agent_config(
                 seed=args.seed, risk_state=args.risk_state, eps_risk=args.eps_risk,
-                use_recovery=not args.no_recovery,
+                violation_fraction=args.violation_fraction, use_recovery=not args.no_recovery,
             )
         spare = cpus - args.actors
         Learner = remote_learner_actor(num_cpus=min(1, spare), num_gpus=1 if gpus else 0)
