@@ -88,26 +88,62 @@ class MazeLayout:
     def to_maze(self, xy_world: np.ndarray) -> np.ndarray:
         return np.asarray(xy_world)[..., :2] - np.asarray(self.center)
 
+    clearance: float = 0.012
+    """Distance from the walls the reward's shortest path keeps: the tool radius plus 4 mm."""
+
     @cached_property
-    def divider_tip(self) -> np.ndarray:
-        """The point the shortest path wraps around: the free end of the centre wall, plus the
-        tool radius and a small clearance."""
-        return np.array([self.divider_end + self.wall / 2 + 0.02, 0.0])
+    def divider_corners(self) -> np.ndarray:
+        """The free end of the centre wall grown by `clearance`: its lane A and lane B corners
+        (maze frame xy), the two points the shortest path bends around."""
+        xe = self.divider_end + self.wall / 2 + self.clearance
+        ye = self.wall / 2 + self.clearance
+        return np.array([[xe, -ye], [xe, ye]])
 
     def path_distance(self, xy: np.ndarray) -> float:
-        """Geodesic distance to the goal (maze frame): the length of the shortest path inside
-        the maze, which is the straight line unless that crosses the centre wall, and otherwise
-        wraps around the wall's free end. Continuous and without local minima along the
-        corridor; the straight-line distance would pull the agent into the centre wall.
+        """Geodesic distance to the goal (maze frame): the length of the shortest path that
+        keeps `clearance` from the centre wall, i.e. around the wall grown by the clearance
+        (the band ``x < xe, |y| < ye``, joined to the west wall): straight where that is
+        free, else bent at the lane B corner, or at both corners from lane A. A point inside
+        the band (the tool close to the wall) adds the shortest way out of it.
+
+        Continuous (1-Lipschitz outside the band), without local minima in the free space: a
+        distance that lets the straight line graze the wall end pulls the tool into the end
+        face, where a policy stalls.
         """
-        x, y = float(xy[0]), float(xy[1])
-        gx, gy = float(self.goal[0]), float(self.goal[1])
-        tx, ty = float(self.divider_tip[0]), float(self.divider_tip[1])
-        if (y < ty) != (gy < ty):  # the straight line changes lanes: does it cross the wall?
-            x_cross = x + (gx - x) * (ty - y) / (gy - y)
-            if x_cross < tx:
-                return float(np.hypot(x - tx, y - ty) + np.hypot(gx - tx, gy - ty))
-        return float(np.hypot(x - gx, y - gy))
+        p = np.asarray(xy, dtype=float)[:2]
+        xe, ye = self.divider_corners[1]
+        if p[0] < xe and abs(p[1]) < ye:  # inside the band: best way out on its own side
+            side = ye if p[1] >= 0.0 else -ye
+            outs = [(np.array([p[0], side]), abs(side - p[1])), (np.array([xe, p[1]]), xe - p[0])]
+            return float(min(cost + self._free_distance(q) for q, cost in outs))
+        return self._free_distance(p)
+
+    def _free_distance(self, p: np.ndarray) -> float:
+        g = self.goal
+        lane_a, lane_b = self.divider_corners
+        if not self._blocked(p, g):
+            return float(np.linalg.norm(g - p))
+        tail = float(np.linalg.norm(g - lane_b))
+        if not self._blocked(p, lane_b):
+            return float(np.linalg.norm(lane_b - p)) + tail
+        return float(np.linalg.norm(lane_a - p) + np.linalg.norm(lane_b - lane_a)) + tail
+
+    def _blocked(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Does the segment a-b pass through the inside of the band x < xe, |y| < ye?
+        (Liang-Barsky clipping; running along its edge is not blocked.)"""
+        xe, ye = self.divider_corners[1]
+        eps = 1e-9
+        d = b - a
+        t0, t1 = 0.0, 1.0
+        for p, q in ((d[0], xe - eps - a[0]), (-d[1], a[1] + ye - eps), (d[1], ye - eps - a[1])):
+            if p == 0.0:
+                if q < 0.0:
+                    return False
+            elif p < 0.0:
+                t0 = max(t0, q / p)
+            else:
+                t1 = min(t1, q / p)
+        return t0 < t1
 
     def in_goal(self, xy: np.ndarray) -> bool:
         return bool(xy[0] < self.exit_x and xy[1] > self.wall / 2)
