@@ -21,8 +21,8 @@ Action ``Box(4)`` float32 in physical units: ``dp_x, dp_y`` in [-0.03, 0.03] m, 
 raise ``ValueError`` before anything reaches the physics.
 
 Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the geodesic distance to the goal, around the centre
-wall with a clearance (see :meth:`MazeLayout.path_distance`), ``-250`` on a force violation, ``+1000`` on
-reaching the exit.
+wall with a clearance (see :meth:`MazeLayout.path_distance`), ``-250`` on a force violation,
+``+1000`` on reaching the exit.
 With ``reward="progress"`` the distance term becomes ``400 * (d_prev - d)``, the potential-based
 form of the same shaping: the paper's per-step penalty, together with termination on a
 violation, makes ending the episode on a wall the best a policy can do early in training (an
