@@ -27,8 +27,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--holdout", type=float, default=0.1,
                    help="share of episodes held out for the AUC (default: 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    p.add_argument("--risk-state", default="wrench", choices=["wrench", "wrench+position"],
+                   help="what the safety critic sees (default: wrench, as in the paper)")
+    p.add_argument("--violation-fraction", type=float, default=0.3,
+                   help="share of violations per batch (default: 0.3)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+#: Force above which an observation counts as contact [N].
+CONTACT_N = 0.5
 
 
 def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -46,7 +54,8 @@ def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 def pretrain(
     data_path: str, config: str, out: str, updates: int = 10_000, batch_size: int = 256,
-    holdout: float = 0.1, seed: int = 0, progress: bool = True,
+    holdout: float = 0.1, seed: int = 0, progress: bool = True, risk_state: str = "wrench",
+    violation_fraction: float = 0.3,
 ) -> dict[str, Any]:
     """Pre-train on a dataset and write a checkpoint; returns the figures it printed."""
     import torch
@@ -63,6 +72,8 @@ def pretrain(
         raise ValueError(f"--batch-size={batch_size} must be >= 1")
     if not 0.0 <= holdout < 1.0:
         raise ValueError(f"--holdout={holdout} must be in [0, 1)")
+    if not 0.0 <= violation_fraction < 1.0:
+        raise ValueError(f"--violation-fraction={violation_fraction} must be in [0, 1)")
     exp = ExperimentConfig.parse(config)
     dataset = load(data_path)
     data = dataset.for_config(exp)
@@ -76,7 +87,8 @@ def pretrain(
         raise ValueError(f"dataset {data_path} has no violations under config {exp.name!r}")
 
     torch.manual_seed(seed)
-    agent = Agent(maze_agent_config(seed=seed))
+    agent = Agent(maze_agent_config(seed=seed, risk_state=risk_state,
+                                    violation_fraction=violation_fraction))
     replay = RiskReplay(9, 4, capacity=len(train["cost"]),
                         violation_fraction=agent.config.violation_fraction)
     replay.add_batch(train)
@@ -110,6 +122,15 @@ def pretrain(
             result["risk_task_action_on_violations"] = float(risk[risky].mean())
             result["risk_recovery_action_on_violations"] = float(
                 agent.risk(tst["obs"][risky], rec).mean())
+        # How often the recovery policy would take over from an untrained (uniform) task
+        # policy, in free space and in contact: a high share in free space locks the agent
+        # into recovery before it learns anything.
+        a = rng.uniform(-1.0, 1.0, tst["action"].shape).astype(np.float32)
+        flagged = agent.risk(tst["obs"], a) > agent.config.eps_risk
+        contact = np.linalg.norm(tst["obs"][:, :3], axis=1) > CONTACT_N
+        for name, where in (("free", ~contact), ("contact", contact)):
+            if where.any():
+                result[f"recovery_share_random_{name}"] = float(flagged[where].mean())
     meta = {"spaces": env_spaces_meta(), "experiment": exp.to_dict(),
             "pretrain": {**result, "data": str(data_path), "seed": seed}}
     save_checkpoint(out, agent, extra_meta=meta)
@@ -119,7 +140,8 @@ def pretrain(
 
 def run(args: argparse.Namespace) -> int:
     res = pretrain(args.data, args.config, args.out, args.updates, args.batch_size,
-                   args.holdout, args.seed, progress=not args.no_progress)
+                   args.holdout, args.seed, progress=not args.no_progress,
+                   risk_state=args.risk_state, violation_fraction=args.violation_fraction)
     print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in res.items()},
                      indent=2))
     return 0

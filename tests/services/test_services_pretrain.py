@@ -32,6 +32,19 @@ def test_pretrain_writes_a_loadable_checkpoint(dataset, tmp_path, capsys):
     assert agent.risk_updates == 150
     assert meta["extra"]["experiment"]["name"] == "eb8"
     assert meta["extra"]["pretrain"]["transitions"] == res["transitions"]
+    assert 0 <= res["recovery_share_random_free"] <= 1
+
+
+def test_pretrain_options_reach_the_critic(dataset, tmp_path, capsys):
+    out = tmp_path / "ckpt"
+    rc = main(["pretrain", "--data", str(dataset), "--out", str(out), "--updates", "20",
+               "--risk-state", "wrench+position", "--violation-fraction", "0", "--no-progress"])
+    assert rc == 0
+    agent, _ = load_checkpoint(out)
+    assert agent.config.violation_fraction == 0.0 and len(agent.config.risk_obs_idx) == 9
+    assert main(["pretrain", "--data", str(dataset), "--out", str(tmp_path / "z"),
+                 "--violation-fraction", "1"]) == 2
+    assert "--violation-fraction=1.0" in capsys.readouterr().err
 
 
 def test_pretrain_bad_input(dataset, tmp_path, capsys):
