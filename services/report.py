@@ -297,14 +297,16 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
 
 
 def _commit() -> str | None:
-    """The checkout's commit (with ``+`` when it has local changes), if it is a git checkout."""
+    """The checkout's commit (``+``: with local changes outside docs/, where reports go), if
+    this is a git checkout."""
     import subprocess
 
     root = Path(__file__).resolve().parents[1]
     try:
         head = subprocess.run(["git", "rev-parse", "--short=12", "HEAD"], cwd=root,
                               capture_output=True, text=True, timeout=10, check=True)  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--",
+                                ".", ":(exclude)docs"],
                                cwd=root, capture_output=True, text=True, timeout=10)  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return None
