@@ -165,7 +165,7 @@ class RolloutActor:
         self._ep_recovery = 0
         self._ep_viol = dict.fromkeys(VIOLATION_TYPES, False)
         self._ep_actions: list[np.ndarray] = []  # executed (normalised), to replay on resume
-        every = getattr(self, "trace_every", 0)
+        every = self.trace_every
         self._base.trace = bool(every) and self.total_episodes % every == 0
         self._ep_trace: list[dict[str, np.ndarray]] = []
 

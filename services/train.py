@@ -15,9 +15,11 @@ Driver loop (one process, talks to Ray):
 * After each chunk the learner publishes its weights (one ``ray.put`` per version); every actor
   gets the reference once per version and fetches the object itself.
 * Metrics: ``OUT/metrics.jsonl``, one JSON line per finished episode (``kind: episode``) and per
-  evaluation (``kind: eval``). Checkpoint: ``OUT/checkpoint`` (learner.save_checkpoint format
-  plus ``task_replay.npz`` / ``risk_replay.npz``), replaced atomically, at the end and every
-  ``--checkpoint-every`` updates. Before a checkpoint the driver waits for the fragments in
+  evaluation (``kind: eval``); the same curves, learner losses and sampled tick-level energy
+  traces go to a Rerun recording (`services.train_recording`, ``--rerun``).
+  Checkpoint: ``OUT/checkpoint`` (learner.save_checkpoint format plus ``task_replay.npz`` /
+  ``risk_replay.npz``), replaced atomically, at the end and every ``--checkpoint-every``
+  updates. Before a checkpoint the driver waits for the fragments in
   flight, so the checkpoint also holds every rollout actor's stream position
   (``actors.npz``: counters, RNG streams, the running episode's actions). ``--resume OUT``
   continues counters, buffers, weights and, with the same ``--actors``, each actor's stream
