@@ -10,7 +10,8 @@ agent's actions are normalised, so the env is wrapped in `maze.wrappers.Normaliz
 
 Weights come from `learner.load_checkpoint` (safetensors + JSON; never a pickle).
 
-Per-episode record (`EPISODE_RECORD_FIELDS`, plain Python scalars plus one list):
+Per-episode record (`EPISODE_RECORD_FIELDS`, built by `actors.episodes.evaluation_record`;
+plain Python scalars plus one list):
 
 * ``success``: reached the goal;
 * ``violation_force`` / ``violation_tank`` / ``violation_flow``: the constraint was measured
@@ -31,18 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from actors.rollout import VIOLATION_TYPES
+from actors.episodes import EPISODE_RECORD_FIELDS, EpisodeTally, evaluation_record
 
-EPISODE_RECORD_FIELDS = (
-    "seed",
-    "success",
-    "violation",
-    *(f"violation_{k}" for k in VIOLATION_TYPES),
-    "steps",
-    "duration_s",
-    "energy_used",
-    "tank_energy",
-)
+# The record's fields are defined with the record builder; they are part of this module's
+# interface too, as the fields of what `EvaluationActor.evaluate` returns.
+__all__ = ["EPISODE_RECORD_FIELDS", "EvaluationActor", "remote_evaluation_actor"]
 
 
 def _config_key(config: Any) -> str:
@@ -114,30 +108,17 @@ class EvaluationActor:
         for seed in seeds:
             obs, info = env.reset(seed=int(seed))
             trace = [float(info["tank_energy"])]
-            viol = dict.fromkeys(VIOLATION_TYPES, False)
-            steps = ticks = 0
+            tally = EpisodeTally()
+            ticks = 0
             while True:
-                action, _ = agent.act(np.asarray(obs, np.float32), deterministic=True)
-                obs, _, terminated, truncated, info = env.step(action)
-                steps += 1
+                action, act_info = agent.act(np.asarray(obs, np.float32), deterministic=True)
+                obs, reward, terminated, truncated, info = env.step(action)
+                tally.add(reward, info, recovery=bool(act_info["recovery"]))
                 ticks += int(info["ticks"])
                 trace.append(float(info["tank_energy"]))
-                for k in VIOLATION_TYPES:
-                    viol[k] = viol[k] or bool(info["violations"][k])
                 if terminated or truncated:
                     break
-            records.append(
-                {
-                    "seed": int(seed),
-                    "success": bool(info["success"]),
-                    "violation": bool(info["cost"] > 0),
-                    **{f"violation_{k}": viol[k] for k in VIOLATION_TYPES},
-                    "steps": steps,
-                    "duration_s": ticks * dt,
-                    "energy_used": e_up - trace[-1],
-                    "tank_energy": trace,
-                }
-            )
+            records.append(evaluation_record(seed, tally, info, e_up, ticks * dt, trace))
         return records
 
     def run_episodes(

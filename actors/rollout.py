@@ -4,9 +4,9 @@
 actor class. An actor keeps its episode running across `collect` calls, so fragments of any
 length tile one continuous stream of episodes.
 
-Per step (SAFE_RL.md, Recovery RL): ``a_task ~ pi_task(s)``; if ``Q_risk(s, a_task) > eps_risk``
-the recovery action is executed instead. The fragment carries both records of the step, built
-by `learner.split_transition`: the task record with the PROPOSED action, the risk record with
+Per step (docs/design/SAFE_RL.md, Recovery RL): ``a_task ~ pi_task(s)``; if ``Q_risk(s, a_task) >
+eps_risk`` the recovery action is executed instead. The fragment carries both records of the step,
+built by `learner.split_transition`: the task record with the PROPOSED action, the risk record with
 the EXECUTED action. ``done`` is gymnasium's ``terminated`` (violation or goal), never the
 time-limit truncation; ``cost`` is ``info["cost"]`` (an enforced violation fired).
 
@@ -28,25 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from actors.episodes import EPISODE_FIELDS, EpisodeTally, episode_record
 from learner.config import AgentConfig
-
-#: Constraint types the env reports in ``info["violations"]``.
-VIOLATION_TYPES = ("force", "tank", "flow")
-
-#: Per-episode statistics in a fragment's ``"episodes"`` dict (one array entry per episode that
-#: ended inside the fragment).
-EPISODE_FIELDS = (
-    "success",  # reached the goal
-    "terminated",  # ended by goal or enforced violation
-    "truncated",  # ended by the time limit
-    "violation",  # an enforced violation ended the episode (cost 1 on the last step)
-    *(f"violation_{k}" for k in VIOLATION_TYPES),  # measured at least once (enforced or not)
-    "energy_used",  # E_up - final tank energy [J]
-    "tank_energy",  # final tank energy [J]
-    "steps",  # duration in env steps
-    "recovery_rate",  # share of the episode's steps the recovery policy acted
-    "return",  # undiscounted sum of rewards
-)
+from maze.config import VIOLATION_TYPES
 
 
 def actor_seed(seed: int, index: int) -> int:
@@ -160,10 +144,7 @@ class RolloutActor:
     # -- collection --------------------------------------------------------------------
 
     def _new_episode(self) -> None:
-        self._ep_steps = 0
-        self._ep_return = 0.0
-        self._ep_recovery = 0
-        self._ep_viol = dict.fromkeys(VIOLATION_TYPES, False)
+        self._ep = EpisodeTally()
         self._ep_actions: list[np.ndarray] = []  # executed (normalised), to replay on resume
         every = self.trace_every
         self._base.trace = bool(every) and self.total_episodes % every == 0
@@ -180,12 +161,12 @@ class RolloutActor:
         """This actor's stream position as NumPy arrays (STATE_KEYS); see the module doc."""
         act_dim = self.agent.config.act_dim
         actions = np.asarray(self._ep_actions, np.float32).reshape(-1, act_dim)
-        counters = [self.total_steps, self.total_episodes, self._ep_steps, self._ep_recovery]
+        counters = [self.total_steps, self.total_episodes, self._ep.steps, self._ep.recovery]
         warm = json.dumps(self._rng.bit_generator.state).encode()
         return {
             "counters": np.asarray(counters, np.int64),
-            "ep_return": np.asarray(self._ep_return, np.float64),
-            "ep_violations": np.asarray([self._ep_viol[k] for k in VIOLATION_TYPES]),
+            "ep_return": np.asarray(self._ep.ret, np.float64),
+            "ep_violations": np.asarray([self._ep.violated[k] for k in VIOLATION_TYPES]),
             "ep_actions": actions,
             "obs": np.asarray(self._obs, np.float32),
             "act_rng": self.agent._act_gen.get_state().numpy().copy(),
@@ -224,10 +205,13 @@ class RolloutActor:
             raise ValueError("rollout actor state: the replay does not reach the saved state")
         self._obs = obs
         self.total_steps = total_steps
-        self._ep_steps, self._ep_recovery = ep_steps, ep_recovery
-        self._ep_return = float(state["ep_return"])
         viol = np.asarray(state["ep_violations"], bool)
-        self._ep_viol = {k: bool(v) for k, v in zip(VIOLATION_TYPES, viol, strict=True)}
+        self._ep = EpisodeTally(
+            steps=ep_steps,
+            ret=float(state["ep_return"]),
+            recovery=ep_recovery,
+            violated={k: bool(v) for k, v in zip(VIOLATION_TYPES, viol, strict=True)},
+        )
         self._ep_actions = list(actions)
         self.agent._act_gen.set_state(torch.from_numpy(np.array(state["act_rng"], np.uint8)))
         self._rng.bit_generator.state = json.loads(np.asarray(state["warm_rng"]).tobytes())
@@ -277,12 +261,8 @@ class RolloutActor:
             trunc[i] = truncated
             rec[i], risk[i] = info["recovery"], info["risk"]
 
-            self._ep_steps += 1
-            self._ep_return += float(reward)
-            self._ep_recovery += int(info["recovery"])
+            self._ep.add(reward, env_info, recovery=bool(info["recovery"]))
             self._ep_actions.append(np.array(action, np.float32))
-            for k in VIOLATION_TYPES:
-                self._ep_viol[k] = self._ep_viol[k] or bool(env_info["violations"][k])
             self.total_steps += 1
             if terminated or truncated:
                 if self._base.trace:
@@ -318,19 +298,7 @@ class RolloutActor:
     def _finish_episode(
         self, episodes: dict[str, list], info: dict[str, Any], terminated: bool, truncated: bool
     ) -> None:
-        energy = float(info["tank_energy"])
-        row = {
-            "success": bool(info["success"]),
-            "terminated": bool(terminated),
-            "truncated": bool(truncated),
-            "violation": bool(info["cost"] > 0),
-            **{f"violation_{k}": self._ep_viol[k] for k in VIOLATION_TYPES},
-            "energy_used": self._e_up - energy,
-            "tank_energy": energy,
-            "steps": self._ep_steps,
-            "recovery_rate": self._ep_recovery / self._ep_steps,
-            "return": self._ep_return,
-        }
+        row = episode_record(self._ep, info, self._e_up, terminated, truncated)
         for k, v in row.items():
             episodes[k].append(v)
         self.total_episodes += 1
@@ -350,31 +318,14 @@ class RolloutActor:
         rows: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
         for ep in range(int(n_episodes)):
             obs, _ = env.reset(seed=int(seed) + ep)
-            steps, ret, recov = 0, 0.0, 0
-            viol = dict.fromkeys(VIOLATION_TYPES, False)
+            tally = EpisodeTally()
             while True:
                 action, info = self.agent.act(obs, deterministic=True)
                 obs, reward, terminated, truncated, env_info = env.step(action)
-                steps += 1
-                ret += float(reward)
-                recov += int(info["recovery"])
-                for k in VIOLATION_TYPES:
-                    viol[k] = viol[k] or bool(env_info["violations"][k])
+                tally.add(reward, env_info, recovery=bool(info["recovery"]))
                 if terminated or truncated:
                     break
-            energy = float(env_info["tank_energy"])
-            row = {
-                "success": bool(env_info["success"]),
-                "terminated": bool(terminated),
-                "truncated": bool(truncated),
-                "violation": bool(env_info["cost"] > 0),
-                **{f"violation_{k}": viol[k] for k in VIOLATION_TYPES},
-                "energy_used": self._e_up - energy,
-                "tank_energy": energy,
-                "steps": steps,
-                "recovery_rate": recov / steps,
-                "return": ret,
-            }
+            row = episode_record(tally, env_info, self._e_up, terminated, truncated)
             for k, v in row.items():
                 rows[k].append(v)
         return {k: np.asarray(v) for k, v in rows.items()}

@@ -2,7 +2,7 @@
 
 A :class:`maze.env.PassiveMazeEnv` (config ``eb6-ef5`` by default: ``E_up`` 6 J,
 ``Edot_low`` -0.5 W) stands in for the robot and advances in real time: one
-``env._run_ticks(gains, 1)`` per 1 ms deadline (``time.sleep`` to the deadline, never a busy
+``env.run_ticks(1)`` per 1 ms deadline (``time.sleep`` to the deadline, never a busy
 wait). ``--layer on`` runs the tank as the passivity layer (``filter``), ``--layer off`` only
 monitors it (``monitor``): the same impedance law, tank rules and constraint checks as
 training.
@@ -64,11 +64,15 @@ from array import array
 from collections import Counter, OrderedDict
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from deploy import protocol
+
+if TYPE_CHECKING:  # the env is imported where it is built, to keep this module light
+    from maze.env import StepStats
+    from passivity import ImpedanceGains
 
 TICK_NS = 1_000_000
 #: Behind the schedule by more than this, the deadline clock is re-anchored (a "slip").
@@ -190,35 +194,36 @@ class ControlCore:
         self.episode = 0
         self.reset()
 
+    @property
+    def commanded(self) -> ImpedanceGains | None:
+        """The gains the next tick is asked to apply (``PassiveMazeEnv.commanded_gains``)."""
+        return self.env.commanded_gains
+
     def reset(self) -> np.ndarray:
+        """Reset the env for the current episode (seed ``seed + episode``); holds its gains."""
         obs, _ = self.env.reset(seed=self.seed + self.episode)
-        self.commanded = self.env._gains
         self.episode_ticks = 0
         return obs
 
     def apply(self, action: np.ndarray) -> None:
         """A fresh normalised action, with ``PassiveMazeEnv.step``'s setpoint semantics."""
         from maze.wrappers import to_physical
-        from passivity import impedance_gains, motion_frame
 
-        env = self.env
-        a = env._validate_action(to_physical(action))
-        x_meas = env.data.site_xpos[env.scene.tip_site]
-        env._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], env.layout.tip_z])
-        env._frame = motion_frame(a[:2], env._frame)
-        self.commanded = impedance_gains(float(a[2]), float(a[3]), env._frame)
+        self.env.command(to_physical(action))
 
     def hold(self) -> None:
         """No new displacement; the commanded stiffness becomes the applied one."""
-        self.commanded = self.env._gains
+        self.env.hold()
 
-    def tick(self):
-        stats, _ = self.env._run_ticks(self.commanded, 1)
+    def tick(self) -> StepStats:
+        """One 1 ms control tick; its stats."""
+        stats = self.env.run_ticks(1)
         self.episode_ticks += 1
         return stats
 
     def observation(self) -> np.ndarray:
-        return self.env._observation()
+        """The env's observation of the present state (float32, 9)."""
+        return self.env.observation()
 
     def tip_xy(self) -> np.ndarray:
         return self.env.data.site_xpos[self.env.scene.tip_site][:2]
@@ -272,6 +277,7 @@ class Controller:
 
         from deploy.recording import EnergyRecorder
         from deploy.transport import session_config
+        from maze.config import VIOLATION_TYPES
 
         s = self.s
         tpp = s.ticks_per_policy
@@ -375,7 +381,7 @@ class Controller:
                     tick += 1
                     c["ticks"] += 1
                     c["filter_interventions"] += stats.interventions
-                    for k in ("force", "tank", "flow"):
+                    for k in VIOLATION_TYPES:
                         if getattr(stats, k):
                             self.violations[k] += 1
                             if k in enforced:
@@ -385,7 +391,7 @@ class Controller:
                     if recorder is not None:
                         # One-tick stats: flow_min, alpha_min are this tick's flow and alpha
                         # (valid for the native kernel too, which does not fill tank.last).
-                        g = env._gains.k_action
+                        g = env.gains.k_action
                         recorder.record(tick, tank.energy, stats.flow_min, stats.alpha_min,
                                         g[0], g[1], stats.force_max, core.tip_xy())
                 # 5. Episode end: reset, forget the action, re-anchor the clock.

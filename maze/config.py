@@ -1,6 +1,6 @@
 """Experiment configurations: which constraints are enforced and the tank they use.
 
-Names (CONTROL.md): ``agnostic`` (force constraint only), ``eb<B>`` (force + budget,
+Names (docs/design/CONTROL.md): ``agnostic`` (force constraint only), ``eb<B>`` (force + budget,
 ``E_up = B`` J), ``eb<B>-ef<F>`` (force + budget + flow, ``Edot_low = -F/10`` W).
 A value a name does not set takes the deployment default (``E_up`` 6 J, ``Edot_low`` -0.5 W):
 the tank always runs, so violations are measured in every configuration, enforced or not.
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,6 +23,9 @@ DEPLOY_EDOT_LOW = -0.5
 FORCE_LIMIT = 40.0
 
 CONSTRAINTS = ("force", "tank", "flow")
+#: The constraint types whose violations the env measures (``info["violations"]``), in the order
+#: every record, table and figure lists them: the same names as CONSTRAINTS.
+VIOLATION_TYPES = CONSTRAINTS
 _NAME = re.compile(r"^eb(\d+(?:\.\d+)?)(?:-ef(\d+(?:\.\d+)?))?$")
 
 
@@ -103,3 +107,21 @@ class ExperimentConfig:
             "enforce": sorted(self.enforce),
             "force_limit": self.force_limit,
         }
+
+
+def config_order(names: Iterable[str]) -> list[str]:
+    """Distinct experiment names in the paper's order: agnostic first, then by budget, and for
+    one budget without a flow limit first, then from the loosest flow limit to the tightest.
+    Names that are not experiment names come last, sorted."""
+
+    def key(name: str) -> tuple[int, float, float, str]:
+        try:
+            cfg = ExperimentConfig.parse(name)
+        except ValueError:
+            return (2, 0.0, 0.0, name)
+        if name == "agnostic":
+            return (0, 0.0, 0.0, name)
+        flow = -cfg.tank.edot_low if "flow" in cfg.enforce else math.inf
+        return (1, cfg.tank.e_up, -flow, name)
+
+    return sorted(set(names), key=key)

@@ -20,15 +20,21 @@ Action ``Box(4)`` float32 in physical units: ``dp_x, dp_y`` in [-0.03, 0.03] m, 
 [300, 1000] N/m. Finite actions outside the bounds are clipped to them; NaN or infinite actions
 raise ``ValueError`` before anything reaches the physics.
 
-Reward (SAFE_RL.md): ``-400 * d`` with ``d`` the geodesic distance to the goal, around the centre
-wall with a clearance (see :meth:`MazeLayout.path_distance`), ``-250`` on a force violation,
-``+1000`` on reaching the exit.
-With ``reward="progress"`` the distance term becomes ``400 * (d_prev - d)``, the potential-based
-form of the same shaping: the paper's per-step penalty, together with termination on a
-violation, makes ending the episode on a wall the best a policy can do early in training (an
-episode that ends pays no more distance penalties), which plain SAC finds at once.
-Constraints are checked at every tick; an enforced violation stops the step at that tick and
-terminates the episode; the time limit truncates.
+Reward (docs/design/SAFE_RL.md): ``-400 * d`` with ``d`` the geodesic distance to the goal, around
+the centre wall with a clearance (see :meth:`MazeLayout.path_distance`), ``-250`` on a force
+violation, ``+1000`` on reaching the exit. With ``reward="progress"`` the distance term becomes
+``400 * (d_prev - d)``, the potential-based form of the same shaping: the paper's per-step penalty,
+together with termination on a violation, makes ending the episode on a wall the best a policy can
+do early in training (an episode that ends pays no more distance penalties), which plain SAC finds
+at once. Constraints are checked at every tick; an enforced violation stops the step at that tick
+and terminates the episode; the time limit truncates.
+
+Control interface: ``step`` is :meth:`PassiveMazeEnv.command` (new setpoint and gains from a
+physical action) followed by :meth:`PassiveMazeEnv.run_ticks` (``ticks_per_step`` ticks), then
+the reward and the episode bookkeeping. A real-time controller drives the same two calls tick by
+tick, with :meth:`PassiveMazeEnv.hold` on a stale action and
+:meth:`PassiveMazeEnv.observation` at the policy rate; ``gains``, ``commanded_gains`` and
+``setpoint`` read the controller's state.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ import mujoco
 import numpy as np
 
 from maze import native
-from maze.config import ExperimentConfig
+from maze.config import CONSTRAINTS, ExperimentConfig
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
 from passivity import (
     EnergyTank,
@@ -75,17 +81,29 @@ OBS_SCALE = np.array([40, 40, 40, 4, 4, 4, 0.15, 0.15, 0.15], dtype=np.float32)
 
 @dataclass
 class StepStats:
-    """Per-step accumulators of the tick loop."""
+    """Accumulators of one run of the tick loop (:meth:`PassiveMazeEnv.run_ticks`)."""
 
     force_max: float = 0.0
+    """Largest external force magnitude on the tool over the ticks [N]."""
     flow_min: float = np.inf
+    """Most negative tank flow (power drawn from the tank) over the ticks [W]."""
     alpha_min: float = 1.0
+    """Smallest spring scaling the passivity layer applied, in [0, 1]."""
     spring_work: float = 0.0
+    """Energy the spring drew from the tank over the ticks [J]."""
     interventions: int = 0
+    """Ticks on which the passivity layer changed the commanded action."""
     ticks: int = 0
+    """Ticks run: fewer than asked when an enforced violation stopped the loop."""
     force: bool = False
+    """A force-limit violation happened (enforced or not)."""
     tank: bool = False
+    """A tank-budget violation happened (enforced or not)."""
     flow: bool = False
+    """A tank-flow violation happened (enforced or not)."""
+    trace: dict[str, np.ndarray] | None = None
+    """Per-tick arrays (``qvel``, ``tau``, ``tank_energy``, ``spring_power``, ``alpha``), one
+    row per tick run, when the env was built with ``trace=True``; else None."""
 
 
 class PassiveMazeEnv(gym.Env):
@@ -156,7 +174,10 @@ class PassiveMazeEnv(gym.Env):
         self._kstruct.ft_site, self._kstruct.force_adr = s.ft_site, s.force_adr
         self._kstruct.tool_mass, self._kstruct.dt = s.tool_mass, self.dt
         self._steps = 0
-        self._gains = None
+        # Gains in force (what the passivity layer applies) and gains commanded (what the tick
+        # loop asks for); they differ while the layer in filter mode holds a stiffness change.
+        self._gains: ImpedanceGains | None = None
+        self._commanded: ImpedanceGains | None = None
         self._rot_des = np.eye(3)
         self._x_des = np.zeros(3)
 
@@ -211,11 +232,12 @@ class PassiveMazeEnv(gym.Env):
         self._rot_des = d.site_xmat[s.tip_site].reshape(3, 3).copy()
         self._frame = motion_frame(np.array([1.0, 0.0]))
         self._gains = impedance_gains(K_MIN, K_MIN, self._frame)
+        self._commanded = self._gains  # until the first command: hold the reset gains
         self.tank.reset()
         self._steps = 0
         self._energy_used = 0.0
         self._last_distance = self._distance()
-        obs = self._observation()
+        obs = self.observation()
         info = {"tool_pos": obs[6:].copy(), "wrench": obs[:6].copy(),
                 "tank_energy": self.tank.energy, "distance": self._distance()}
         return obs, info
@@ -244,7 +266,11 @@ class PassiveMazeEnv(gym.Env):
         w[3:] -= rot @ d.sensordata[s.torque_adr : s.torque_adr + 3]
         return w
 
-    def _observation(self) -> np.ndarray:
+    def observation(self) -> np.ndarray:
+        """The observation of the present state, as ``step`` and ``reset`` return it, without
+        advancing anything: float32 ``(9,)``, the external wrench ``[fx, fy, fz]`` [N],
+        ``[tx, ty, tz]`` [Nm] (world frame, about the sensor point) then the tool-tip position
+        ``[px, py, pz]`` [m] (world frame). A new array on every call."""
         obs = np.empty(9, dtype=np.float32)
         obs[:6] = self.external_wrench()
         obs[6:] = self.data.site_xpos[self.scene.tip_site]
@@ -256,9 +282,12 @@ class PassiveMazeEnv(gym.Env):
 
     # ------------------------------------------------------------------ step
     def _validate_action(self, action: Any) -> np.ndarray:
+        """The action as float64 ``(4,)`` clipped to the action space; ValueError if it has the
+        wrong size or a NaN / infinite entry."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (4,):
-            raise ValueError(f"action has shape {np.shape(action)}; expected (4,) = "
+            raise ValueError(f"action={np.asarray(action).tolist()!r} has shape "
+                             f"{np.shape(action)}; expected (4,) = "
                              "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])")
         if not np.all(np.isfinite(a)):
             raise ValueError(
@@ -268,24 +297,18 @@ class PassiveMazeEnv(gym.Env):
         return np.clip(a, ACTION_LOW, ACTION_HIGH)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._gains is None:
-            raise RuntimeError("call reset() before step()")
-        a = self._validate_action(action)
-        d, s = self.data, self.scene
-        x_meas = d.site_xpos[s.tip_site]
-        self._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], self.layout.tip_z])
-        self._frame = motion_frame(a[:2], self._frame)
-        commanded = impedance_gains(float(a[2]), float(a[3]), self._frame)
+        self._require_reset("step")
+        self.command(action)
         e_start = self.tank.energy
-        stats, trace = self._run_ticks(commanded, self.ticks_per_step)
+        stats = self.run_ticks(self.ticks_per_step)
         self._steps += 1
 
-        obs = self._observation()
+        obs = self.observation()
         xy = self.layout.to_maze(obs[6:])
         dist = self.layout.path_distance(xy)
         success = self.layout.in_goal(xy)
         enforced = self.config.enforce
-        fired = {k for k in ("force", "tank", "flow") if getattr(stats, k) and k in enforced}
+        fired = {k for k in CONSTRAINTS if getattr(stats, k) and k in enforced}
         if self.reward_kind == "distance":
             reward = R_POS * dist
         else:  # progress: the same multiplier on the distance gained this step
@@ -311,17 +334,100 @@ class PassiveMazeEnv(gym.Env):
             "distance": dist,
             "ticks": stats.ticks,
         }
-        if trace is not None:
-            info["trace"] = trace
+        if stats.trace is not None:
+            info["trace"] = stats.trace
         return obs, float(reward), terminated, truncated, info
 
-    def _run_ticks(self, commanded: ImpedanceGains, n_ticks: int):
-        """Run ``n_ticks`` control ticks with the commanded gains (native kernel if built)."""
-        if self._kernel is not None:
-            return self._run_ticks_native(commanded, n_ticks)
-        return self._run_ticks_python(commanded, n_ticks)
+    # ------------------------------------------------------------------ control interface
+    @property
+    def native(self) -> bool:
+        """True when the tick loop runs in the compiled kernel (``maze/kernel.c``), False when
+        it runs in Python; both follow the same law (their trajectories agree to about 1e-6)."""
+        return self._kernel is not None
 
-    def _run_ticks_native(self, commanded: ImpedanceGains, n_ticks: int):
+    @property
+    def setpoint(self) -> np.ndarray:
+        """Position setpoint of the impedance spring: world frame [m], float64 ``(3,)``,
+        read-only. Set by ``reset`` (the tip, z on the maze plane), :meth:`command` and
+        :meth:`set_setpoint`; the orientation setpoint stays the one of the reset."""
+        view = self._x_des.view()
+        view.flags.writeable = False
+        return view
+
+    @property
+    def gains(self) -> ImpedanceGains | None:
+        """The impedance gains in force (stiffness [N/m, Nm/rad], damping [Ns/m, Nms/rad],
+        ``k_action = (k1, k2, kz)`` in the motion frame). In filter mode the passivity layer
+        may keep the previous gains for a while after a command; in monitor mode they are the
+        commanded ones after the first tick. None before the first ``reset``."""
+        return self._gains
+
+    @property
+    def commanded_gains(self) -> ImpedanceGains | None:
+        """The gains the tick loop is asked to apply: those of the last :meth:`command`, or the
+        gains in force at the last :meth:`hold` or ``reset``. None before the first ``reset``."""
+        return self._commanded
+
+    def command(self, action: Any) -> ImpedanceGains:
+        """Apply a physical action ``(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])`` without
+        advancing the physics, exactly as ``step`` does before its ticks.
+
+        The setpoint becomes the *measured* tool tip plus ``(dp_x, dp_y, 0)`` with z on the
+        maze plane, the motion frame turns to the displacement (kept when it is near zero), and
+        the commanded stiffness becomes ``k1`` along it and ``k2`` across it. Finite values
+        outside the action space are clipped to it; a wrong size or a NaN / infinite entry
+        raises ValueError naming the action, and nothing changes. Returns the commanded gains.
+        """
+        self._require_reset("command")
+        a = self._validate_action(action)
+        x_meas = self.data.site_xpos[self.scene.tip_site]
+        self._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], self.layout.tip_z])
+        self._frame = motion_frame(a[:2], self._frame)
+        self._commanded = impedance_gains(float(a[2]), float(a[3]), self._frame)
+        return self._commanded
+
+    def hold(self) -> ImpedanceGains:
+        """Hold on what is in force: the setpoint is not moved and the commanded gains become
+        the gains in force, so the stiffness cannot rise (in filter mode a stiffness change the
+        layer was still holding back is dropped). The tank rules keep running on the next
+        ticks. Returns the commanded gains (the very object :attr:`gains` holds)."""
+        self._require_reset("hold")
+        self._commanded = self._gains
+        return self._commanded
+
+    def set_setpoint(self, position: Any) -> None:
+        """Place the position setpoint at ``position`` (world frame [m], shape ``(3,)``),
+        keeping the orientation setpoint, the motion frame and the gains; e.g. the measured tip
+        ``env.data.site_xpos[env.scene.tip_site]`` to hold the tool exactly where it is.
+        ``step`` and :meth:`command` place the setpoint themselves. A wrong shape or a NaN /
+        infinite entry raises ValueError naming the value."""
+        self._require_reset("set_setpoint")
+        x = np.array(position, dtype=np.float64)
+        if x.shape != (3,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"setpoint={x.tolist()!r} must be 3 finite coordinates [m]")
+        self._x_des = x
+
+    def run_ticks(self, n: int) -> StepStats:
+        """Advance the physics by ``n`` 1 ms control ticks with the commanded gains and the
+        setpoint (impedance law, tank / passivity layer, constraint checks, ``mj_step``), in
+        the native kernel when built, else in Python.
+
+        Stops early at the tick of an enforced violation (``StepStats.ticks`` says how many
+        ran). Updates the gains in force and the tank; no reward, no step count, no time limit:
+        that is ``step``'s bookkeeping. ``n`` must be an int >= 1.
+        """
+        self._require_reset("run_ticks")
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n={n!r} ticks must be an int >= 1")
+        if self._kernel is not None:
+            return self._run_ticks_native(self._commanded, int(n))
+        return self._run_ticks_python(self._commanded, int(n))
+
+    def _require_reset(self, what: str) -> None:
+        if self._gains is None:
+            raise RuntimeError(f"call reset() before {what}()")
+
+    def _run_ticks_native(self, commanded: ImpedanceGains, n_ticks: int) -> StepStats:
         """The loop of :meth:`_run_ticks_python`, in ``maze/kernel.c``."""
         m, d, s, k = self.model, self.data, self.scene, self._kstruct
         filt = self.tank_mode is TankMode.FILTER
@@ -365,9 +471,10 @@ class PassiveMazeEnv(gym.Env):
         )
         if trace is not None and k.ticks < n_ticks:
             trace = {key: v[: k.ticks] for key, v in trace.items()}
-        return stats, trace
+        stats.trace = trace
+        return stats
 
-    def _run_ticks_python(self, commanded: ImpedanceGains, n_ticks: int):
+    def _run_ticks_python(self, commanded: ImpedanceGains, n_ticks: int) -> StepStats:
         """The 1 kHz loop: impedance law, tank / passivity layer, constraint checks, mj_step.
 
         Per tick: Jacobian, twist, spring wrench for the commanded (and, while the layer holds
@@ -469,7 +576,8 @@ class PassiveMazeEnv(gym.Env):
         )
         if trace is not None and ticks < n_ticks:
             trace = {k: v[:ticks] for k, v in trace.items()}
-        return stats, trace
+        stats.trace = trace
+        return stats
 
     # ------------------------------------------------------------------ render
     def render(self) -> np.ndarray | None:

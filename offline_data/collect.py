@@ -14,10 +14,11 @@ are assembled by (actor, fragment index), never in completion order. The same ``
 episode of each actor is cut at its share; it is marked ``truncated`` (like a time limit, not a
 terminal) and ``cut``.
 
-Ray: an existing Ray (``ray.init`` already called, or ``RAY_ADDRESS`` naming a cluster) is used as
-it is; otherwise a local Ray on this machine's CPUs is started and shut down afterwards. Each
-actor takes one CPU. On a cluster, the nodes need this package installed (as in the project's
-image); only fragments of NumPy arrays travel back to the driver, which writes the dataset.
+Ray: the caller opens the session (``training.ray_session``: an initialised Ray, a cluster at
+``RAY_ADDRESS`` or a local one); ``in_process=True`` runs the workers' streams here instead, one
+after another, with the same result. Each actor takes one CPU. On a cluster, the nodes need this
+package installed (as in the project's image); only fragments of NumPy arrays travel back to the
+driver, which writes the dataset.
 """
 
 from __future__ import annotations
@@ -41,8 +42,18 @@ IN_FLIGHT = 2
 
 #: Per-step columns a worker returns besides the transition itself (documented in dataset.py).
 STEP_COLUMNS = (
-    "cost_force", "cost_tank", "cost_flow", "force_max", "flow_min", "tank_energy",
-    "tank_net", "tank_peak", "tank_trough", "tank_drawdown", "ticks", "success",
+    "cost_force",
+    "cost_tank",
+    "cost_flow",
+    "force_max",
+    "flow_min",
+    "tank_energy",
+    "tank_net",
+    "tank_peak",
+    "tank_trough",
+    "tank_drawdown",
+    "ticks",
+    "success",
     "behaviour_mode",
 )
 
@@ -76,9 +87,20 @@ class WorkerStream:
     def collect(self, n: int) -> dict[str, np.ndarray]:
         """The next ``n`` transitions of the stream as a dict of NumPy arrays."""
         env, dt = self.env, self.env.dt
-        rows: dict[str, list] = {k: [] for k in (
-            "obs", "action", "reward", "next_obs", "terminal", "truncated", "episode_local",
-            "episode_seed", *STEP_COLUMNS)}
+        rows: dict[str, list] = {
+            k: []
+            for k in (
+                "obs",
+                "action",
+                "reward",
+                "next_obs",
+                "terminal",
+                "truncated",
+                "episode_local",
+                "episode_seed",
+                *STEP_COLUMNS,
+            )
+        }
         for _ in range(n):
             if self.obs is None:
                 self._reset()
@@ -87,15 +109,27 @@ class WorkerStream:
             viol = info["violations"]
             net, peak, trough, drawdown = tank_summary(info["trace"]["spring_power"], dt)
             for key, value in (
-                ("obs", self.obs), ("action", action), ("reward", reward),
-                ("next_obs", next_obs), ("terminal", terminated), ("truncated", truncated),
-                ("episode_local", self.episode), ("episode_seed", self.episode_seed),
-                ("cost_force", viol["force"]), ("cost_tank", viol["tank"]),
-                ("cost_flow", viol["flow"]), ("force_max", info["force_max"]),
-                ("flow_min", info["tank_flow_min"]), ("tank_energy", info["tank_energy"]),
-                ("tank_net", net), ("tank_peak", peak), ("tank_trough", trough),
-                ("tank_drawdown", drawdown), ("ticks", info["ticks"]),
-                ("success", info["success"]), ("behaviour_mode", int(self.policy.mode)),
+                ("obs", self.obs),
+                ("action", action),
+                ("reward", reward),
+                ("next_obs", next_obs),
+                ("terminal", terminated),
+                ("truncated", truncated),
+                ("episode_local", self.episode),
+                ("episode_seed", self.episode_seed),
+                ("cost_force", viol["force"]),
+                ("cost_tank", viol["tank"]),
+                ("cost_flow", viol["flow"]),
+                ("force_max", info["force_max"]),
+                ("flow_min", info["tank_flow_min"]),
+                ("tank_energy", info["tank_energy"]),
+                ("tank_net", net),
+                ("tank_peak", peak),
+                ("tank_trough", trough),
+                ("tank_drawdown", drawdown),
+                ("ticks", info["ticks"]),
+                ("success", info["success"]),
+                ("behaviour_mode", int(self.policy.mode)),
             ):
                 rows[key].append(value)
             self.obs = None if (terminated or truncated) else next_obs
@@ -103,11 +137,22 @@ class WorkerStream:
 
 
 def _stack(rows: dict[str, list]) -> dict[str, np.ndarray]:
-    dtypes = {"obs": np.float32, "action": np.float32, "next_obs": np.float32,
-              "reward": np.float64, "terminal": bool, "truncated": bool,
-              "episode_local": np.int64, "episode_seed": np.int64, "cost_force": bool,
-              "cost_tank": bool, "cost_flow": bool, "ticks": np.int32, "success": bool,
-              "behaviour_mode": np.int8}
+    dtypes = {
+        "obs": np.float32,
+        "action": np.float32,
+        "next_obs": np.float32,
+        "reward": np.float64,
+        "terminal": bool,
+        "truncated": bool,
+        "episode_local": np.int64,
+        "episode_seed": np.int64,
+        "cost_force": bool,
+        "cost_tank": bool,
+        "cost_flow": bool,
+        "ticks": np.int32,
+        "success": bool,
+        "behaviour_mode": np.int8,
+    }
     out = {}
     for key, values in rows.items():
         dtype = dtypes.get(key, np.float64)
@@ -163,17 +208,6 @@ def assemble(fragments: list[list[dict[str, np.ndarray]]]) -> dict[str, np.ndarr
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def _init_ray() -> bool:
-    """Connect to ``RAY_ADDRESS`` or start a local Ray; True when this call started it."""
-    if ray.is_initialized():
-        return False
-    if os.environ.get("RAY_ADDRESS"):
-        ray.init(address=os.environ["RAY_ADDRESS"])
-    else:
-        ray.init(num_cpus=os.cpu_count() or 1, include_dashboard=False)
-    return True
-
-
 def collect_arrays(
     transitions: int,
     workers: int = 2,
@@ -181,15 +215,25 @@ def collect_arrays(
     progress: bool = True,
     behaviour: BehaviourParams = DEFAULT_PARAMS,
     fragment: int = FRAGMENT,
+    in_process: bool = False,
 ) -> dict[str, np.ndarray]:
-    """Collect ``transitions`` transitions on ``workers`` Ray actors; returns the table."""
+    """Collect ``transitions`` transitions on ``workers`` Ray actors of the Ray this process
+    is connected to (``training.ray_session``); returns the table. ``in_process`` runs the
+    workers' streams one after another in this process instead (same data, no Ray)."""
     if not isinstance(transitions, (int, np.integer)) or transitions < 1:
         raise ValueError(f"transitions={transitions!r} must be an int >= 1")
     if not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ValueError(f"workers={workers!r} must be an int >= 1")
     if not isinstance(fragment, (int, np.integer)) or fragment < 1:
         raise ValueError(f"fragment={fragment!r} must be an int >= 1")
-    started = _init_ray()
+    if in_process:
+        return _collect_in_process(
+            int(transitions), int(workers), seed, progress, behaviour, fragment
+        )
+    if not ray.is_initialized():
+        raise RuntimeError(
+            "collect_arrays needs a Ray session (training.ray_session) or in_process=True"
+        )
     actors = []
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
@@ -213,8 +257,9 @@ def collect_arrays(
             for _ in range(IN_FLIGHT):
                 if remaining[w] > 0:
                     submit(w)
-        with tqdm(total=int(transitions), unit="tr", desc="collect", disable=not progress,
-                  smoothing=0.05) as bar:
+        with tqdm(
+            total=int(transitions), unit="tr", desc="collect", disable=not progress, smoothing=0.05
+        ) as bar:
             while pending:
                 [ref], _ = ray.wait(list(pending), num_returns=1)
                 w, i = pending.pop(ref)
@@ -227,8 +272,25 @@ def collect_arrays(
     finally:
         for actor in actors:
             ray.kill(actor)
-        if started:
-            ray.shutdown()
+
+
+def _collect_in_process(
+    transitions: int,
+    workers: int,
+    seed: int,
+    progress: bool,
+    behaviour: BehaviourParams,
+    fragment: int,
+) -> dict[str, np.ndarray]:
+    fragments: list[list[dict[str, np.ndarray]]] = []
+    with tqdm(total=transitions, unit="tr", desc="collect", disable=not progress) as bar:
+        for w, share in enumerate(shares(transitions, workers)):
+            stream = WorkerStream(w, seed, behaviour.to_dict())
+            fragments.append([])
+            for start in range(0, share, fragment):
+                fragments[-1].append(stream.collect(min(fragment, share - start)))
+                bar.update(len(fragments[-1][-1]["reward"]))
+    return assemble(fragments)
 
 
 def collect(
@@ -239,6 +301,7 @@ def collect(
     progress: bool = True,
     behaviour: BehaviourParams = DEFAULT_PARAMS,
     overwrite: bool = False,
+    in_process: bool = False,
 ) -> Path:
     """Collect an offline dataset and write it atomically to ``out``; returns the path.
 
@@ -249,7 +312,11 @@ def collect(
         # Fail before minutes of simulation rather than after.
         raise DatasetError(out, "already exists; choose another path or overwrite it")
     t0 = time.perf_counter()
-    arrays = collect_arrays(transitions, workers, seed, progress, behaviour)
-    info = {"seed": int(seed), "workers": int(workers), "fragment": FRAGMENT,
-            "collect_seconds": round(time.perf_counter() - t0, 3)}
+    arrays = collect_arrays(transitions, workers, seed, progress, behaviour, in_process=in_process)
+    info = {
+        "seed": int(seed),
+        "workers": int(workers),
+        "fragment": FRAGMENT,
+        "collect_seconds": round(time.perf_counter() - t0, 3),
+    }
     return save(arrays, out, collection=info, behaviour=behaviour, overwrite=overwrite)

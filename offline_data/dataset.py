@@ -55,7 +55,7 @@ import gymnasium as gym
 import numpy as np
 
 import maze
-from maze.config import ExperimentConfig
+from maze.config import VIOLATION_TYPES, ExperimentConfig
 from offline_data.behaviour import BehaviourParams
 from offline_data.labels import (
     REPORTED_CONFIGS,
@@ -73,14 +73,17 @@ METADATA = "metadata.json"
 BLOCK = "passive_rl"
 
 #: Env settings the collection used (see offline_data.collect).
-ENV_KWARGS = {"config": "agnostic", "tank_mode": "monitor", "max_steps": 200,
-              "ticks_per_step": 100}
+ENV_KWARGS = {"config": "agnostic", "tank_mode": "monitor", "max_steps": 200, "ticks_per_step": 100}
 
 #: Per-transition columns: name -> (dtype, shape per row, unit, meaning). The first group is
 #: stored in Minari's own fields, the second in ``infos``, the third in episode metadata.
 CORE_COLUMNS: dict[str, tuple[str, tuple[int, ...], str, str]] = {
-    "obs": ("float32", (9,), "N, Nm, m",
-            "observation before the step: wrench fx fy fz tx ty tz, tool tip px py pz"),
+    "obs": (
+        "float32",
+        (9,),
+        "N, Nm, m",
+        "observation before the step: wrench fx fy fz tx ty tz, tool tip px py pz",
+    ),
     "action": ("float32", (4,), "m, m, N/m, N/m", "dp_x, dp_y, k1, k2 (physical units)"),
     "reward": ("float64", (), "1", "env reward"),
     "next_obs": ("float32", (9,), "N, Nm, m", "observation after the step"),
@@ -202,14 +205,15 @@ class OfflineDataset:
             return False
         return True
 
-    def violations_for(self, config: str | ExperimentConfig | dict[str, Any]
-                       ) -> dict[str, np.ndarray]:
+    def violations_for(
+        self, config: str | ExperimentConfig | dict[str, Any]
+    ) -> dict[str, np.ndarray]:
         """Per-transition ``{force, tank, flow}`` flags against ``config``'s thresholds."""
-        return violations_for(self.arrays, ExperimentConfig.parse(config),
-                              self.collection_config)
+        return violations_for(self.arrays, ExperimentConfig.parse(config), self.collection_config)
 
-    def labels_for(self, config: str | ExperimentConfig | dict[str, Any]
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def labels_for(
+        self, config: str | ExperimentConfig | dict[str, Any]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """``(cost, valid)``, both (N,) bool, for an experiment config (name, dict or instance).
 
         ``cost``: a constraint that ``config`` enforces is violated in the transition.
@@ -221,8 +225,7 @@ class OfflineDataset:
         viol = violations_for(self.arrays, cfg, self.collection_config)
         return cost_and_valid(self.arrays["episode"], viol, cfg.enforce)
 
-    def for_config(self, config: str | ExperimentConfig | dict[str, Any]
-                   ) -> dict[str, np.ndarray]:
+    def for_config(self, config: str | ExperimentConfig | dict[str, Any]) -> dict[str, np.ndarray]:
         """The transitions of ``config``'s data, with ``cost`` and with ``terminal`` set where the
         config's episodes terminate (its cost, or the env's own termination)."""
         cost, valid = self.labels_for(config)
@@ -232,16 +235,37 @@ class OfflineDataset:
         out["truncated"] = out["truncated"] & ~out["cost"]
         return out
 
+    def risk_records(
+        self, config: str | ExperimentConfig | dict[str, Any]
+    ) -> dict[str, np.ndarray]:
+        """``config``'s transitions as safety-critic training records: obs, action (normalised
+        to [-1, 1]), cost, next_obs, done (float32), the layout of ``learner.RiskReplay``."""
+        return risk_records(self.for_config(config))
+
     def summary(self, configs: tuple[str, ...] = REPORTED_CONFIGS) -> dict[str, Any]:
         """Counts: transitions, episodes, violations by type (collection thresholds) and per
         configuration."""
         return _summary(self.arrays, configs, self.collection_config)
 
 
-def _summary(arrays: dict[str, np.ndarray], configs: tuple[str, ...],
-             collection: ExperimentConfig) -> dict[str, Any]:
+def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`)."""
+    from maze.wrappers import to_normalised
+
+    return {
+        "obs": data["obs"].astype(np.float32),
+        "action": to_normalised(data["action"]).astype(np.float32),
+        "cost": data["cost"].astype(np.float32),
+        "next_obs": data["next_obs"].astype(np.float32),
+        "done": data["terminal"].astype(np.float32),
+    }
+
+
+def _summary(
+    arrays: dict[str, np.ndarray], configs: tuple[str, ...], collection: ExperimentConfig
+) -> dict[str, Any]:
     n = len(arrays["reward"])
-    viol = {k: int(arrays[f"cost_{k}"].sum()) for k in ("force", "tank", "flow")}
+    viol = {k: int(arrays[f"cost_{k}"].sum()) for k in VIOLATION_TYPES}
     last = np.ones(n, dtype=bool)
     last[:-1] = arrays["episode"][1:] != arrays["episode"][:-1]
     return {
@@ -253,11 +277,14 @@ def _summary(arrays: dict[str, np.ndarray], configs: tuple[str, ...],
         "success": int(arrays["success"].sum()),
         "violations": viol,
         "violation_share": {k: v / max(n, 1) for k, v in viol.items()},
-        "any_violation": int((arrays["cost_force"] | arrays["cost_tank"]
-                              | arrays["cost_flow"]).sum()),
+        "any_violation": int(
+            (arrays["cost_force"] | arrays["cost_tank"] | arrays["cost_flow"]).sum()
+        ),
         "episode_length_mean": n / max(int(last.sum()), 1),
-        "configs": {name: config_summary(arrays, ExperimentConfig.parse(name), collection)
-                    for name in configs},
+        "configs": {
+            name: config_summary(arrays, ExperimentConfig.parse(name), collection)
+            for name in configs
+        },
     }
 
 
@@ -322,8 +349,11 @@ def _metadata_digest(metadata: dict[str, Any]) -> str:
 
 def _data_files(root: Path) -> list[str]:
     """Every file below ``root`` except the top metadata, as sorted POSIX relative paths."""
-    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*")
-                  if p.is_file() and p.relative_to(root).as_posix() != METADATA)
+    return sorted(
+        p.relative_to(root).as_posix()
+        for p in root.rglob("*")
+        if p.is_file() and p.relative_to(root).as_posix() != METADATA
+    )
 
 
 def verify(path: str | os.PathLike) -> dict[str, Any]:
@@ -335,27 +365,39 @@ def verify(path: str | os.PathLike) -> dict[str, Any]:
     if not root.exists():
         raise DatasetError(root, "no such file or directory")
     if not root.is_dir():
-        raise DatasetError(root, "is a file, not a dataset directory (expected a directory "
-                                 "written by 'passive-rl offline collect')")
+        raise DatasetError(
+            root,
+            "is a file, not a dataset directory (expected a directory "
+            "written by 'passive-rl offline collect')",
+        )
     meta_path = root / METADATA
     if not meta_path.is_file():
         raise DatasetError(root, f"no {METADATA}: not an offline dataset (or an unfinished one)")
     try:
         metadata = json.loads(meta_path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(root, f"{METADATA} is not valid JSON (truncated or corrupted): "
-                                 f"{exc}") from None
+        raise DatasetError(
+            root, f"{METADATA} is not valid JSON (truncated or corrupted): {exc}"
+        ) from None
     block = metadata.get(BLOCK) if isinstance(metadata, dict) else None
     if not isinstance(block, dict) or block.get("format") != FORMAT:
-        raise DatasetError(root, f"not a {FORMAT} dataset: {METADATA} has no {BLOCK!r} block "
-                                 f"with format {FORMAT!r} (a foreign directory?)")
+        raise DatasetError(
+            root,
+            f"not a {FORMAT} dataset: {METADATA} has no {BLOCK!r} block "
+            f"with format {FORMAT!r} (a foreign directory?)",
+        )
     version = block.get("format_version")
     if not isinstance(version, int) or not 1 <= version <= FORMAT_VERSION:
-        raise DatasetError(root, f"format version {version!r} is not supported by this reader "
-                                 f"(versions 1..{FORMAT_VERSION})")
+        raise DatasetError(
+            root,
+            f"format version {version!r} is not supported by this reader "
+            f"(versions 1..{FORMAT_VERSION})",
+        )
     if block.get("metadata_sha256") != _metadata_digest(metadata):
-        raise DatasetError(root, f"{METADATA} was modified after the dataset was written "
-                                 "(metadata checksum mismatch)")
+        raise DatasetError(
+            root,
+            f"{METADATA} was modified after the dataset was written (metadata checksum mismatch)",
+        )
     files = block.get("files")
     if not isinstance(files, dict):
         raise DatasetError(root, f"{METADATA} lists no data files")
@@ -365,14 +407,18 @@ def verify(path: str | os.PathLike) -> dict[str, Any]:
             raise DatasetError(root, f"data file {rel} is missing")
         size = f.stat().st_size
         if size != expect["bytes"]:
-            raise DatasetError(root, f"data file {rel} is truncated or changed: {size} bytes, "
-                                     f"expected {expect['bytes']}")
+            raise DatasetError(
+                root,
+                f"data file {rel} is truncated or changed: {size} bytes, "
+                f"expected {expect['bytes']}",
+            )
         if _sha256(f) != expect["sha256"]:
             raise DatasetError(root, f"data file {rel} is corrupted (sha256 mismatch)")
     unexpected = sorted(set(_data_files(root)) - set(files))
     if unexpected:
-        raise DatasetError(root, f"unexpected files that the dataset was not written with: "
-                                 f"{unexpected[:5]}")
+        raise DatasetError(
+            root, f"unexpected files that the dataset was not written with: {unexpected[:5]}"
+        )
     return metadata
 
 
@@ -394,8 +440,14 @@ def _relabel_check(arrays: dict[str, np.ndarray], collection: ExperimentConfig) 
     from offline_data.labels import budget_violations
 
     viol, energy = budget_violations(
-        arrays["episode"], arrays["tank_net"], arrays["tank_peak"], arrays["tank_trough"],
-        arrays["tank_drawdown"], collection.tank.e_up, collection.tank.e_low)
+        arrays["episode"],
+        arrays["tank_net"],
+        arrays["tank_peak"],
+        arrays["tank_trough"],
+        arrays["tank_drawdown"],
+        collection.tank.e_up,
+        collection.tank.e_low,
+    )
     flow = arrays["flow_min"] < collection.tank.edot_low
     return {
         "budget_label_mismatches": int((viol != arrays["cost_tank"]).sum()),
@@ -404,8 +456,9 @@ def _relabel_check(arrays: dict[str, np.ndarray], collection: ExperimentConfig) 
     }
 
 
-def _block(arrays: dict[str, np.ndarray], collection: dict[str, Any],
-           behaviour: BehaviourParams) -> dict[str, Any]:
+def _block(
+    arrays: dict[str, np.ndarray], collection: dict[str, Any], behaviour: BehaviourParams
+) -> dict[str, Any]:
     import minari
     import mujoco
 
@@ -416,30 +469,49 @@ def _block(arrays: dict[str, np.ndarray], collection: dict[str, Any],
         "format_version": FORMAT_VERSION,
         "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "package_version": _package_version(),
-        "versions": {"mujoco": mujoco.__version__, "numpy": np.__version__,
-                     "gymnasium": gym.__version__, "minari": minari.__version__},
-        "env": {"id": maze.ENV_ID, "version": spec.version, "kwargs": dict(ENV_KWARGS),
-                "trace": True, "dt": 0.001},
+        "versions": {
+            "mujoco": mujoco.__version__,
+            "numpy": np.__version__,
+            "gymnasium": gym.__version__,
+            "minari": minari.__version__,
+        },
+        "env": {
+            "id": maze.ENV_ID,
+            "version": spec.version,
+            "kwargs": dict(ENV_KWARGS),
+            "trace": True,
+            "dt": 0.001,
+        },
         "collection_config": cfg.to_dict(),
-        "thresholds": {"force_limit": cfg.force_limit, "e_up": cfg.tank.e_up,
-                       "e_low": cfg.tank.e_low, "edot_low": cfg.tank.edot_low,
-                       "note": "cost_tank and cost_flow are measured against this tank"},
+        "thresholds": {
+            "force_limit": cfg.force_limit,
+            "e_up": cfg.tank.e_up,
+            "e_low": cfg.tank.e_low,
+            "edot_low": cfg.tank.edot_low,
+            "note": "cost_tank and cost_flow are measured against this tank",
+        },
         "served_configs": {
-            "rule": ("labels for any config that enforces force with force_limit <= "
-                     f"{cfg.force_limit} N, any E_up > E_low >= 0 and Edot_low <= 0: "
-                     "agnostic, eb<B>, eb<B>-ef<F>; training with the tank off or in monitor "
-                     "mode (not filter)"),
+            "rule": (
+                "labels for any config that enforces force with force_limit <= "
+                f"{cfg.force_limit} N, any E_up > E_low >= 0 and Edot_low <= 0: "
+                "agnostic, eb<B>, eb<B>-ef<F>; training with the tank off or in monitor "
+                "mode (not filter)"
+            ),
             "tank_modes": ["off", "monitor"],
             "max_force_limit": cfg.force_limit,
             "reported": list(REPORTED_CONFIGS),
         },
         "collection": dict(collection),
-        "behaviour": {"policy": "offline_data.behaviour.BehaviourPolicy",
-                      "params": behaviour.to_dict()},
+        "behaviour": {
+            "policy": "offline_data.behaviour.BehaviourPolicy",
+            "params": behaviour.to_dict(),
+        },
         "counts": _summary(arrays, REPORTED_CONFIGS, cfg),
         "relabel_check": _relabel_check(arrays, cfg),
-        "columns": {name: {"dtype": d, "shape": list(s), "unit": u, "doc": doc}
-                    for name, (d, s, u, doc) in COLUMNS.items()},
+        "columns": {
+            name: {"dtype": d, "shape": list(s), "unit": u, "doc": doc}
+            for name, (d, s, u, doc) in COLUMNS.items()
+        },
     }
 
 
@@ -456,22 +528,25 @@ def _episode_buffers(arrays: dict[str, np.ndarray]) -> tuple[list[Any], list[dic
         for name, (dtype, _, _, _) in INFO_COLUMNS.items():
             # Lists, not 1-D arrays: Minari 0.5.4 cannot decode 1-D arrays in infos.
             infos[name] = [_RESET_ROW[dtype], *arrays[name][a:b].tolist()]
-        buffers.append(EpisodeBuffer(
-            id=e,
-            seed=int(arrays["episode_seed"][a]),
-            observations=np.concatenate((arrays["obs"][a:b], arrays["next_obs"][b - 1 : b])),
-            actions=arrays["action"][a:b],
-            rewards=arrays["reward"][a:b],
-            terminations=arrays["terminal"][a:b],
-            truncations=arrays["truncated"][a:b],
-            infos=infos,
-        ))
+        buffers.append(
+            EpisodeBuffer(
+                id=e,
+                seed=int(arrays["episode_seed"][a]),
+                observations=np.concatenate((arrays["obs"][a:b], arrays["next_obs"][b - 1 : b])),
+                actions=arrays["action"][a:b],
+                rewards=arrays["reward"][a:b],
+                terminations=arrays["terminal"][a:b],
+                truncations=arrays["truncated"][a:b],
+                infos=infos,
+            )
+        )
         episode_meta.append({"worker": int(arrays["worker"][a])})
     return buffers, episode_meta
 
 
-def _write(arrays: dict[str, np.ndarray], root: Path, block: dict[str, Any],
-           dataset_id: str) -> None:
+def _write(
+    arrays: dict[str, np.ndarray], root: Path, block: dict[str, Any], dataset_id: str
+) -> None:
     """Write the complete dataset into the (empty, temporary) directory ``root``."""
     import minari
     from minari.dataset.minari_storage import MinariStorage
@@ -480,18 +555,27 @@ def _write(arrays: dict[str, np.ndarray], root: Path, block: dict[str, Any],
     env = gym.make(spec)
     obs_space, act_space = env.observation_space, env.action_space
     env.close()
-    storage = MinariStorage.new(root, observation_space=obs_space, action_space=act_space,
-                                env_spec=spec, data_format=MINARI_DATA_FORMAT,
-                                jpeg_encoding=False)
-    storage.update_metadata({
-        "dataset_id": dataset_id,
-        "minari_version": minari.__version__,
-        "algorithm_name": "behaviour mixture (random moves, wall pushes, stiffness jumps)",
-        "description": ("Offline tuples of PassiveMaze-v0 with force, energy-budget and "
-                        "energy-flow constraint labels for every experiment configuration; "
-                        "see the passive_rl block."),
-        "requirements": [f"passive-rl=={_package_version()}"],
-    })
+    storage = MinariStorage.new(
+        root,
+        observation_space=obs_space,
+        action_space=act_space,
+        env_spec=spec,
+        data_format=MINARI_DATA_FORMAT,
+        jpeg_encoding=False,
+    )
+    storage.update_metadata(
+        {
+            "dataset_id": dataset_id,
+            "minari_version": minari.__version__,
+            "algorithm_name": "behaviour mixture (random moves, wall pushes, stiffness jumps)",
+            "description": (
+                "Offline tuples of PassiveMaze-v0 with force, energy-budget and "
+                "energy-flow constraint labels for every experiment configuration; "
+                "see the passive_rl block."
+            ),
+            "requirements": [f"passive-rl=={_package_version()}"],
+        }
+    )
     # Minari recomputes dataset_size by walking the directory after every episode (quadratic);
     # an instance override skips that, and the size is computed once below.
     storage.get_size = lambda: 0.0  # type: ignore[method-assign]
@@ -501,12 +585,16 @@ def _write(arrays: dict[str, np.ndarray], root: Path, block: dict[str, Any],
     storage.update_metadata({"dataset_size": storage.get_size()})
     n = len(arrays["reward"])
     if storage.total_steps != n or storage.total_episodes != len(buffers):
-        raise RuntimeError(f"Minari wrote {storage.total_steps} steps in "
-                           f"{storage.total_episodes} episodes, expected {n} in {len(buffers)}")
+        raise RuntimeError(
+            f"Minari wrote {storage.total_steps} steps in "
+            f"{storage.total_episodes} episodes, expected {n} in {len(buffers)}"
+        )
     # Seal: checksums of every data file, then of the metadata.
     block = dict(block)
-    block["files"] = {rel: {"bytes": (root / rel).stat().st_size, "sha256": _sha256(root / rel)}
-                      for rel in _data_files(root)}
+    block["files"] = {
+        rel: {"bytes": (root / rel).stat().st_size, "sha256": _sha256(root / rel)}
+        for rel in _data_files(root)
+    }
     storage.update_metadata({BLOCK: block})
     metadata = json.loads((root / METADATA).read_text(encoding="utf-8"))
     block["metadata_sha256"] = _metadata_digest(metadata)
@@ -599,10 +687,18 @@ def load(path: str | os.PathLike) -> OfflineDataset:
     cols: dict[str, list[np.ndarray]] = {name: [] for name in COLUMNS}
     for e, (ep, em) in enumerate(zip(episodes, episode_meta, strict=True)):
         n = len(ep.rewards)
-        if (ep.id != e or em.get("id") != e or len(ep.observations) != n + 1
-                or not isinstance(em.get("seed"), int) or not isinstance(em.get("worker"), int)):
-            raise DatasetError(root, f"episode {e} is malformed (id {ep.id}, {n} steps, "
-                                     f"{len(ep.observations)} observations, metadata {em})")
+        if (
+            ep.id != e
+            or em.get("id") != e
+            or len(ep.observations) != n + 1
+            or not isinstance(em.get("seed"), int)
+            or not isinstance(em.get("worker"), int)
+        ):
+            raise DatasetError(
+                root,
+                f"episode {e} is malformed (id {ep.id}, {n} steps, "
+                f"{len(ep.observations)} observations, metadata {em})",
+            )
         cols["obs"].append(ep.observations[:-1])
         cols["next_obs"].append(ep.observations[1:])
         cols["action"].append(ep.actions)
@@ -616,15 +712,20 @@ def load(path: str | os.PathLike) -> OfflineDataset:
             if name not in ep.infos:
                 raise DatasetError(root, f"episode {e} has no info column {name!r}")
             cols[name].append(np.asarray(ep.infos[name])[1:])  # row 0 belongs to reset()
-    arrays = {name: np.concatenate(parts).astype(COLUMNS[name][0], copy=False)
-              for name, parts in cols.items()}
+    arrays = {
+        name: np.concatenate(parts).astype(COLUMNS[name][0], copy=False)
+        for name, parts in cols.items()
+    }
     try:
         n = check_table(arrays)
     except ValueError as exc:
         raise DatasetError(root, f"inconsistent data: {exc}") from None
     counts = metadata[BLOCK].get("counts", {})
     if counts.get("transitions") != n or counts.get("episodes") != len(episodes):
-        raise DatasetError(root, f"holds {n} transitions in {len(episodes)} episodes, the "
-                                 f"metadata says {counts.get('transitions')} in "
-                                 f"{counts.get('episodes')}")
+        raise DatasetError(
+            root,
+            f"holds {n} transitions in {len(episodes)} episodes, the "
+            f"metadata says {counts.get('transitions')} in "
+            f"{counts.get('episodes')}",
+        )
     return OfflineDataset(path=root, arrays=arrays, metadata=metadata)

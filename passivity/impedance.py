@@ -1,4 +1,4 @@
-"""Cartesian variable impedance law of CONTROL.md (NumPy only).
+"""Cartesian variable impedance law of docs/design/CONTROL.md (NumPy only).
 
 The per-action part (motion frame, stiffness and damping matrices) is computed once per policy
 decision by :func:`impedance_gains`; the per-tick part (:class:`ImpedanceController`) then needs
@@ -28,7 +28,8 @@ def motion_frame(dp_xy: np.ndarray, previous: np.ndarray | None = None) -> np.nd
     """Orthonormal motion frame ``R_p = [d, z x d, z]`` (columns) for a planar displacement.
 
     ``d`` is the normalised commanded displacement. The paper builds ``R_p`` from the raw
-    displacement; CONTROL.md requires it orthonormal, so the displacement is normalised here.
+    displacement; docs/design/CONTROL.md requires it orthonormal, so the displacement is
+    normalised here.
     When the displacement is (near) zero the previous frame is kept (identity if none).
     """
     dx, dy = float(dp_xy[0]), float(dp_xy[1])

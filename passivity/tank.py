@@ -1,4 +1,4 @@
-"""Energy tank with a flow limit: the passivity layer of CONTROL.md.
+"""Energy tank with a flow limit: the passivity layer of docs/design/CONTROL.md.
 
 The tank stores the energy the virtual spring is allowed to give the robot. Per 1 ms tick the
 spring delivers ``P_K = w_K . eta`` [W]; the tank flow is ``Edot_T = -P_K`` and ``dE = Edot_T dt``.
@@ -73,7 +73,8 @@ class TankTick:
     alpha: float = 1.0
     """Scale applied to the spring wrench (flow scaling times the empty-tank scale)."""
     alpha_flow: float = 1.0
-    """Flow-scaling part of ``alpha`` alone; the damping term is scaled by it (CONTROL.md)."""
+    """Flow-scaling part of ``alpha`` alone; the damping term is scaled by it
+    (docs/design/CONTROL.md)."""
     flow: float = 0.0
     """Tank flow Edot_T of the applied spring [W] (after scaling in filter mode)."""
     budget_violation: bool = False
@@ -86,7 +87,7 @@ class TankTick:
 
 
 class EnergyTank:
-    """The energy tank of CONTROL.md in mode ``off``, ``monitor`` or ``filter``."""
+    """The energy tank of docs/design/CONTROL.md in mode ``off``, ``monitor`` or ``filter``."""
 
     def __init__(self, params: TankParams, mode: TankMode | str = TankMode.MONITOR) -> None:
         self.params = params

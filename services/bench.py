@@ -93,14 +93,14 @@ def bench_sim(seconds: float) -> dict[str, float]:
     chunk = 100
     for env in tick_envs.values():
         env.reset(seed=0)
-        env._x_des = env.data.site_xpos[env.scene.tip_site].copy()  # hold still on the setpoint
+        env.set_setpoint(env.data.site_xpos[env.scene.tip_site])  # hold still on the setpoint
     bare_data = mujoco.MjData(m)
     bare_data.qpos[:] = ref.data.qpos
     mujoco.mj_forward(m, bare_data)
 
     def loop(env):
-        gains = env._gains
-        return lambda: env._run_ticks(gains, chunk)
+        env.hold()  # the reset gains stay commanded on every chunk
+        return lambda: env.run_ticks(chunk)
 
     def stepper(env):
         policy = WallFollower(env.layout)
@@ -166,10 +166,11 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
     """
     import ray
 
+    from actors.agents import maze_agent_config
     from actors.rollout import RolloutActor, remote_rollout_actor
     from learner.actor import remote_learner_actor
-    from services.agents import maze_agent_config
-    from services.train import TRAIN_CHUNK, _init_ray
+    from training import ray_session
+    from training.driver import TRAIN_CHUNK
 
     cfg = maze_agent_config(seed=0)
     max_steps = 200
@@ -190,9 +191,8 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
     plain = _rate(plain_step, seconds, 1)
     torch.set_num_threads(threads)
 
-    started = _init_ray()
-    try:
-        cpus = int(ray.cluster_resources().get("CPU", 0))
+    with ray_session() as session:
+        cpus = session.cpus
         if cpus < 2:
             raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
         Rollout = remote_rollout_actor(num_cpus=1, max_restarts=0)
@@ -233,9 +233,6 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
 
         updates = _rate(train_chunk, seconds, TRAIN_CHUNK)
         ray.kill(learner)
-    finally:
-        if started:
-            ray.shutdown()
 
     out = {
         "plain_loop_steps_per_s": plain,

@@ -148,8 +148,8 @@ def zenoh_round_trip(
 
 
 def _make_checkpoint(path: Path) -> Path:
+    from actors.agents import env_spaces_meta, maze_agent_config
     from learner import Agent, save_checkpoint
-    from services.agents import env_spaces_meta, maze_agent_config
 
     save_checkpoint(path, Agent(maze_agent_config()), env_spaces_meta())
     return path

@@ -115,7 +115,7 @@ def plot_sweep_curves(sweep_dir: str | Path, out: str | Path, points: int = 200)
         raise ValueError(f"{sweep_dir}: no <config>/seed<k>/metrics.jsonl (is it a sweep dir?)")
     fig, ax = plt.subplots(figsize=(8, 4.5))
     summary = {}
-    from services.evaluate import config_order
+    from maze.config import config_order
 
     for config in config_order(runs):
         curves, last = [], 0

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from actors.agents import maze_agent_config
 from actors.rollout import EPISODE_FIELDS, STATE_KEYS, RolloutActor, actor_seed
 from learner import Agent
-from services.agents import maze_agent_config
 
 N = 70
 MAX_STEPS = 30

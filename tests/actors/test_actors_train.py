@@ -7,10 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from actors.agents import maze_agent_config
 from learner import load_checkpoint
 from services import cli
-from services.agents import maze_agent_config
-from services.train import ACTORS_FILE, CHECKPOINT_DIR, METRICS_FILE, load_replays
+from training import TrainConfig, train
+from training.driver import Driver
+from training.rundir import ACTORS_FILE, CHECKPOINT_DIR, METRICS_FILE, load_replays
 
 
 @pytest.fixture(autouse=True)
@@ -97,6 +99,7 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     replays = load_replays(ckpt)
     assert replays["task_replay"]["obs"].shape == (400, 9)
     assert int(replays["risk_replay"]["size"]) == 400
+    first_obs = replays["task_replay"]["obs"].copy()
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp dirs left
 
     # The Rerun recording, read back: one row per episode on the env_steps timeline, the
@@ -135,7 +138,9 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     assert meta["extra"]["run"]["max_steps"] == 60 and agent.config.eps_risk == 0.65
     replays = load_replays(ckpt)
     assert replays["task_replay"]["obs"].shape == (500, 9)
-    np.testing.assert_array_equal(replays["task_replay"]["obs"][:400].shape, (400, 9))
+    # The resumed run continues the same buffer: the first 400 transitions are kept as saved.
+    np.testing.assert_array_equal(replays["task_replay"]["obs"][:400], first_obs)
+    assert np.abs(replays["task_replay"]["obs"][400:]).sum() > 0
     rows2 = (out / METRICS_FILE).read_text().splitlines()
     assert len(rows2) > len(rows)
     assert (out / "training.resume1.rrd").is_file()  # the first recording is kept
@@ -172,12 +177,12 @@ def _assert_streams_continue(out, env_steps):
     ],
 )
 def test_bad_input_fails_fast_with_exit_code_2(tmp_path, capsys, monkeypatch, argv, message):
-    from services import train
+    from training import trainer
 
-    def no_ray():
+    def no_ray(*args, **kwargs):
         raise AssertionError("Ray must not start on bad input")
 
-    monkeypatch.setattr(train, "_init_ray", no_ray)
+    monkeypatch.setattr(trainer, "ray_session", no_ray)
     assert cli.main(["train", *argv, "--out", str(tmp_path / "x"), "--no-progress"]) == 2
     err = capsys.readouterr().err
     assert "passive-rl train: error:" in err and message in err
@@ -194,9 +199,8 @@ def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
 
 def test_a_dead_rollout_actor_is_restarted_and_counts_stay_exact(ray_local, tmp_path, capsys):
     ray = ray_local
-    from services import train
 
-    class KillOnce(train._Driver):
+    class KillOnce(Driver):
         killed = False
 
         def _on_collect(self, ref, i, n, expected_version):
@@ -207,28 +211,14 @@ def test_a_dead_rollout_actor_is_restarted_and_counts_stay_exact(ray_local, tmp_
                 ray.kill(self.actors[0], no_restart=False)  # ... dies with it
 
     out = tmp_path / "ft"
-    args = cli.build_parser().parse_args(
-        [
-            "train",
-            "--actors",
-            "2",
-            "--env-steps",
-            "300",
-            "--warmup",
-            "250",
-            "--max-steps",
-            "40",
-            "--pretrain-data",
-            "none",
-            "--no-progress",
-            "--out",
-            str(out),
-        ]
-    )
-    assert train.run(args, driver_cls=KillOnce) == 0
+    cfg = TrainConfig(
+        actors=2, env_steps=300, warmup=250, max_steps=40, pretrain_data="none",
+        progress=False, out=str(out),
+    )  # fmt: skip
+    result = train(cfg, driver_cls=KillOnce)
     assert KillOnce.killed
     captured = capsys.readouterr()
-    assert "300 env steps, 50 updates" in captured.out
+    assert (result.env_steps, result.updates) == (300, 50) and not result.interrupted
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
     counters = meta["extra"]["counters"]
     # Whether the request in flight failed with the actor or Ray re-delivered it to the

@@ -50,8 +50,8 @@ def procs():
 @pytest.fixture(scope="session")
 def checkpoint(tmp_path_factory) -> Path:
     """An untrained maze agent saved with save_checkpoint."""
+    from actors.agents import env_spaces_meta, maze_agent_config
     from learner import Agent, save_checkpoint
-    from services.agents import env_spaces_meta, maze_agent_config
 
     path = tmp_path_factory.mktemp("deploy_ckpt") / "ckpt"
     save_checkpoint(path, Agent(maze_agent_config()), env_spaces_meta())

@@ -93,8 +93,8 @@ def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary
 
 def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, summary_of):
     """The server switches checkpoints under load; killed, the controller holds and goes on."""
+    from actors.agents import maze_agent_config
     from learner import Agent, save_checkpoint
-    from services.agents import maze_agent_config
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(checkpoint, ckpt)

@@ -122,19 +122,19 @@ def test_gate_accepts_only_fresh_answers_to_published_observations():
 def test_hold_moves_nothing_and_never_raises_stiffness():
     core = ControlCore("eb6-ef5", layer=True, seed=0)
     env = core.env
-    k_reset = env._gains.k_action[:2]
+    k_reset = env.gains.k_action[:2]
     core.apply(np.array([1.0, 0.0, 1.0, 1.0]))  # +3 cm in x, maximal stiffness
-    x_des = env._x_des.copy()
+    x_des = env.setpoint.copy()
     tip = env.data.site_xpos[env.scene.tip_site]
     assert x_des[0] == pytest.approx(tip[0] + 0.03)
     flows = [core.tick().flow_min for _ in range(5)]
     assert min(flows) < 0 and env.tank.energy < 6.0  # the spring drew on the tank
     core.hold()
-    k_held = env._gains.k_action[:2]
-    assert core.commanded is env._gains
+    k_held = env.gains.k_action[:2]
+    assert core.commanded is env.gains
     for _ in range(50):
         core.tick()
-        assert env._gains.k_action[:2] == k_held
-    np.testing.assert_array_equal(env._x_des, x_des)  # no new displacement
+        assert env.gains.k_action[:2] == k_held
+    np.testing.assert_array_equal(env.setpoint, x_des)  # no new displacement
     assert 0.0 <= env.tank.energy <= 6.0
     assert k_reset == (300.0, 300.0)

@@ -13,8 +13,8 @@ from deploy.server import PolicyServer
 
 
 def test_handle_drops_and_hot_switch(tmp_path, checkpoint):
+    from actors.agents import maze_agent_config
     from learner import Agent, save_checkpoint
-    from services.agents import maze_agent_config
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(checkpoint, ckpt)
@@ -60,8 +60,8 @@ def test_handle_drops_and_hot_switch(tmp_path, checkpoint):
 def test_serves_any_maze_agent_and_refuses_other_shapes(tmp_path):
     import pytest
 
+    from actors.agents import maze_agent_config
     from learner import Agent, AgentConfig, CheckpointError, save_checkpoint
-    from services.agents import maze_agent_config
 
     # A critic that sees wrench and position (the ablation) serves like the paper's.
     save_checkpoint(tmp_path / "pos", Agent(maze_agent_config(risk_state="wrench+position")))

@@ -7,10 +7,10 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from actors.agents import maze_agent_config  # noqa: E402
 from actors.rollout import remote_rollout_actor  # noqa: E402
 from learner import load_checkpoint, save_checkpoint  # noqa: E402
 from learner.actor import LearnerActor, remote_learner_actor  # noqa: E402
-from services.agents import maze_agent_config  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -51,4 +51,5 @@ def test_native_equals_python(config, mode):
 
 def test_native_loop_true_builds():
     env = PassiveMazeEnv(native_loop=True)
-    assert env._kernel is not None
+    assert env.native
+    assert not PassiveMazeEnv(native_loop=False).native

@@ -1,4 +1,4 @@
-"""The guarantee of CONTROL.md, checked in the real scene from the per-tick trace.
+"""The guarantee of docs/design/CONTROL.md, checked in the real scene from the per-tick trace.
 
 Filter mode: tank within bounds at every tick, applied spring power within the flow limit, and
 net controller work ``sum(tau . qdot) dt`` (from the applied joint torques, independent of the

@@ -7,16 +7,17 @@ import json
 
 import pytest
 
-from services import cli, report
-from services.evaluate import find_runs, select_runs
+from services import cli
+from training import report
+from training.evaluation import find_runs, select_runs
 
 EPISODES = 2
 MAX_STEPS = 15
 
 
 def _write_runs(root):
+    from actors.agents import env_spaces_meta, maze_agent_config
     from learner import Agent, save_checkpoint
-    from services.agents import env_spaces_meta, maze_agent_config
 
     # As train writes them (extra.run), plus one with no run metadata (config from the path).
     for config, seed, with_meta in (
@@ -250,13 +251,17 @@ def test_report_numbers_come_from_the_csvs(results, tmp_path):
     )
     _set(dp / "deploy_summary.csv", {"config": "eb8", "mode": "layer"}, "violations_tank", "3")
     _set(mt / "model_test.csv", {"config": "eb8"}, "successes_mean", "42.5")
+    eb8 = next(r for r in _rows(mt / "model_test.csv") if r["config"] == "eb8")
     _set(sweep / "summary.csv", {"config": "eb4"}, "successes_mean", "12")
     text = build()
     row1, row2, row4 = _claim_row(text, 1), _claim_row(text, 2), _claim_row(text, 4)
     assert "**holds**" in row1 and "violated in 7 of 2 episodes" in row1
     assert "**does not hold**" in row2 and "eb8: 3 tank + 0 flow" in row2
     assert "**does not hold**" in row4 and "eb4 12.0 > agnostic 10.0" in row4
-    assert "| eb8 | 1 | 0 | 0 | - | 42.5 ± 0.0 |" in text or "42.5 ±" in text
+    # The model-test row is read from the edited CSV: eb8 enforces force and tank, not flow.
+    eb8_row = f"| eb8 | 1 | {eb8['force_violations']} | {eb8['tank_violations']} | - | 42.5 ± 0.0 |"
+    model_test = text[text.index("## Model test") : text.index("## Deployment")]
+    assert eb8_row in model_test.splitlines()
 
 
 def test_report_without_inputs_says_not_tested(tmp_path):

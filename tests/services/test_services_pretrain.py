@@ -5,12 +5,13 @@ import json
 import numpy as np
 import pytest
 
+from actors.agents import maze_agent_config
 from learner import load_checkpoint
 from offline_data.behaviour import DEFAULT_PARAMS
 from offline_data.collect import WorkerStream, assemble
 from offline_data.dataset import save
-from services.agents import maze_agent_config, roc_auc
 from services.cli import main
+from training.pretrain import roc_auc
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 
 from services import cli, reproduce
-from services.evaluate import DEPLOY_COLUMNS
+from training.evaluation import DEPLOY_COLUMNS
 
 STAGES = ["offline", "sweep", "model-test", "deploy", "report"]
 

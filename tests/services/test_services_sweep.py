@@ -7,8 +7,9 @@ import json
 
 import pytest
 
-from services import cli, sweep
-from services.train import CHECKPOINT_DIR, METRICS_FILE
+from services import cli
+from training import sweeps as sweep
+from training.rundir import CHECKPOINT_DIR, MARKER_FILE, METRICS_FILE
 
 
 @pytest.fixture(autouse=True)
@@ -56,7 +57,7 @@ def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
         assert (d / CHECKPOINT_DIR / "meta.json").is_file()
         rows = [json.loads(line) for line in (d / METRICS_FILE).read_text().splitlines()]
         assert rows and all(r["kind"] == "episode" for r in rows)
-        marker = json.loads((d / sweep.MARKER_FILE).read_text())
+        marker = json.loads((d / MARKER_FILE).read_text())
         assert marker["config"] == config and marker["seed"] == 0
         assert marker["env_steps_done"] == 150 and marker["updates"] == 50
         assert marker["episodes"] == len(rows)
@@ -71,7 +72,7 @@ def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
     assert "success_violation_ratio_mean" in reader.fieldnames
     for r in table:
         assert r["seeds"] == "1" and float(r["successes_sd"]) == 0.0
-        marker = json.loads((out / r["config"] / "seed0" / sweep.MARKER_FILE).read_text())
+        marker = json.loads((out / r["config"] / "seed0" / MARKER_FILE).read_text())
         assert float(r["successes_mean"]) == marker["successes"]
         assert float(r["violations_flow_mean"]) == marker["violations_flow"]
 
@@ -92,10 +93,10 @@ def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
     assert (out / "summary.csv").is_file()
 
     # A finished checkpoint without its marker counts as finished too.
-    (out / "eb8" / "seed0" / sweep.MARKER_FILE).unlink()
+    (out / "eb8" / "seed0" / MARKER_FILE).unlink()
     assert _sweep(out) == 0
     assert "2 finished (skipped), 0 to run" in capsys.readouterr().err
-    assert (out / "eb8" / "seed0" / sweep.MARKER_FILE).is_file()
+    assert (out / "eb8" / "seed0" / MARKER_FILE).is_file()
 
     # Other trial parameters in the same directory: an error before any work.
     assert _sweep(out, "--fragment", "25") == 2
@@ -133,21 +134,53 @@ def test_parse_seeds():
 def test_every_train_option_reaches_the_trials(tmp_path):
     """The sweep takes train's own training options and hands each trial exactly those."""
     from services.cli import build_parser
+    from training import TrainConfig
+    from training.options import from_namespace
+
+    def trial_of(argv):
+        args = build_parser().parse_args(["sweep", "--out", str(tmp_path), *argv])
+        sc = from_namespace(sweep.SweepConfig, args, trial=from_namespace(TrainConfig, args))
+        return sweep._trial_config(sc, "eb8", 3, tmp_path / "eb8" / "seed3", resume=False)
 
     given = ["--no-recovery", "--eps-risk", "0.5", "--risk-state", "wrench+position"]
     given += ["--updates-per-step", "0.5", "--random-warmup", "7", "--reward", "distance"]
-    args = build_parser().parse_args(["sweep", "--out", str(tmp_path), *given])
-    argv = sweep._train_argv(args, "eb8", 3, tmp_path / "eb8" / "seed3", resume=False)
-    ns = sweep._train_parser().parse_args(argv)
-    assert (ns.config, ns.seed, ns.no_recovery, ns.eps_risk) == ("eb8", 3, True, 0.5)
-    assert (ns.risk_state, ns.updates_per_step, ns.random_warmup) == ("wrench+position", 0.5, 7)
-    assert ns.reward == "distance" and ns.resume is None
-    # Every training option of train round-trips, defaults included.
-    default = build_parser().parse_args(["sweep", "--out", str(tmp_path)])
-    argv = sweep._train_argv(default, "agnostic", 0, tmp_path, resume=False)
-    ns = sweep._train_parser().parse_args(argv)
-    for action in sweep._training_actions():
-        assert getattr(ns, action.dest) == getattr(default, action.dest), action.dest
+    cfg = trial_of(given)
+    assert (cfg.config, cfg.seed, cfg.no_recovery, cfg.eps_risk) == ("eb8", 3, True, 0.5)
+    assert (cfg.risk_state, cfg.updates_per_step, cfg.random_warmup) == ("wrench+position", 0.5, 7)
+    assert cfg.reward == "distance" and cfg.resume is None and not cfg.progress
+    # Every training option of train is a sweep option with train's default.
+    default = trial_of([])
+    for f in TrainConfig.fields_with_role("train", "output"):
+        if f.name != "rerun":  # each trial records into its own directory or not at all
+            assert getattr(default, f.name) == f.default, f.name
+    train_flags = {a.dest for a in build_parser()._subparsers._group_actions[0].choices[
+        "train"]._actions}  # fmt: skip
+    sweep_flags = {a.dest for a in build_parser()._subparsers._group_actions[0].choices[
+        "sweep"]._actions}  # fmt: skip
+    assert {f.name for f in TrainConfig.fields_with_role("train", "output")} <= (
+        train_flags & sweep_flags
+    )
+
+
+def test_a_sweep_is_a_library_call(tmp_path):
+    """A Python script runs a sweep of `train` without the command line."""
+    import ray
+
+    from training import SweepConfig, TrainConfig, sweep
+
+    trial = TrainConfig(warmup=20, max_steps=20, pretrain_data="none", no_recovery=True)
+    sc = SweepConfig(configs="agnostic", seeds="0-1", env_steps=40, out=str(tmp_path / "s"),
+                     trial=trial)  # fmt: skip
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        result = sweep(sc)
+    finally:
+        ray.shutdown()
+    assert not result.failures and len(result.trials) == 2
+    assert [r["config"] for r in result.rows] == ["agnostic"] and result.rows[0]["seeds"] == 2
+    for t in result.trials:
+        assert t.record["env_steps_done"] == 40 and t.record["updates"] == 20
+        assert t.record["params"]["no_recovery"] is True
 
 
 def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):

@@ -30,8 +30,8 @@ from typing import Any
 import numpy as np
 
 from deploy.recording import RerunSink, open_stream
+from maze.config import VIOLATION_TYPES
 
-VIOLATION_TYPES = ("force", "tank", "flow")
 APPLICATION_ID = "passive_rl_training"
 
 
@@ -43,8 +43,11 @@ def training_blueprint():
 
     return rrb.Blueprint(
         rrb.Grid(
-            plot("Success rate (training, rolling; evaluations)", "training/success_rate",
-                 "eval/success_rate"),
+            plot(
+                "Success rate (training, rolling; evaluations)",
+                "training/success_rate",
+                "eval/success_rate",
+            ),
             plot("Violation rate by type (rolling)", "training/violation_rate/**"),
             plot("Return per episode", "training/return", "eval/return"),
             plot("Energy used per episode [J]", "training/energy_used"),
@@ -59,9 +62,14 @@ class TrainingRecorder:
     """Logs a training run's curves and traces to one Rerun recording stream."""
 
     def __init__(
-        self, sink: RerunSink, *, e_up: float, e_low: float, window: int = 20,
+        self,
+        sink: RerunSink,
+        *,
+        e_up: float,
+        e_low: float,
+        window: int = 20,
         blueprint: bool = True,
-    ) -> None:  # fmt: skip
+    ) -> None:
         import rerun as rr
 
         self._rr = rr
@@ -72,10 +80,10 @@ class TrainingRecorder:
         self.e_up, self.e_low = float(e_up), float(e_low)
         self._recent: deque[dict[str, Any]] = deque(maxlen=int(window))
         self.traces = 0
-        self.rec.log("energy/e_up", rr.SeriesLines(names="E_up", colors=(214, 39, 40)),
-                     static=True)  # fmt: skip
-        self.rec.log("energy/e_low", rr.SeriesLines(names="E_low", colors=(148, 103, 189)),
-                     static=True)  # fmt: skip
+        self.rec.log("energy/e_up", rr.SeriesLines(names="E_up", colors=(214, 39, 40)), static=True)
+        self.rec.log(
+            "energy/e_low", rr.SeriesLines(names="E_low", colors=(148, 103, 189)), static=True
+        )
 
     def _scalar(self, entity: str, value: float) -> None:
         self.rec.log(entity, self._rr.Scalars(float(value)))
@@ -114,19 +122,24 @@ class TrainingRecorder:
         ticks = np.arange(energy.size, dtype=np.int64)
         base = f"energy/ep{int(episode):05d}"
         self.rec.log(f"{base}/tank", rr.SeriesLines(names=f"episode {episode}"), static=True)
-        self.rec.send_columns(f"{base}/tank", indexes=[rr.TimeColumn("tick", sequence=ticks)],
-                              columns=rr.Scalars.columns(scalars=energy))  # fmt: skip
+        self.rec.send_columns(
+            f"{base}/tank",
+            indexes=[rr.TimeColumn("tick", sequence=ticks)],
+            columns=rr.Scalars.columns(scalars=energy),
+        )
         power = np.asarray(spring_power, np.float64)
         self.rec.send_columns(
-            f"{base}/spring_power", indexes=[rr.TimeColumn("tick", sequence=ticks[: power.size])],
+            f"{base}/spring_power",
+            indexes=[rr.TimeColumn("tick", sequence=ticks[: power.size])],
             columns=rr.Scalars.columns(scalars=power),
-        )  # fmt: skip
+        )
         ends = ticks[[0, -1]]
         for name, value in (("energy/e_up", self.e_up), ("energy/e_low", self.e_low)):
             self.rec.send_columns(
-                name, indexes=[rr.TimeColumn("tick", sequence=ends)],
+                name,
+                indexes=[rr.TimeColumn("tick", sequence=ends)],
                 columns=rr.Scalars.columns(scalars=np.full(2, value)),
-            )  # fmt: skip
+            )
         self.traces += 1
 
     def close(self) -> None:

@@ -1,0 +1,163 @@
+"""Import layering of the packages (docs/design/ARCHITECTURE.md, "Layers").
+
+The packages form a stack; a module may import its own package and the packages below it,
+never one above:
+
+    passivity < maze < learner < offline_data < actors < deploy < training < services
+
+Two further rules:
+
+* ``passivity`` is the per-tick control math: NumPy and the standard library only.
+* ``learner`` is the learning code: no MuJoCo and no Ray, except in ``learner/actor.py`` (the
+  Ray actor wrapper). Importing ``maze`` counts as importing MuJoCo (``maze`` imports it).
+
+Every ``import`` and ``from ... import`` in every module is checked, including those inside
+functions, methods and ``if TYPE_CHECKING:`` blocks; relative imports are resolved against
+the module's package. The test reads source files only (``ast``), it imports nothing, and all
+violations are reported together in one failure.
+"""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: The layers, lowest first. Imports point only down this list.
+LAYERS = (
+    "passivity",
+    "maze",
+    "learner",
+    "offline_data",
+    "actors",
+    "deploy",
+    "training",
+    "services",
+)
+RANK = {name: i for i, name in enumerate(LAYERS)}
+
+#: Third-party packages ``passivity`` may import besides the standard library.
+PASSIVITY_ALLOWED = frozenset({"numpy", "__future__"})
+#: What ``learner`` may not import (outside ``LEARNER_RAY_MODULE``), with the reason.
+LEARNER_FORBIDDEN = {
+    "mujoco": "MuJoCo in the learning code",
+    "maze": "maze imports MuJoCo",
+    "ray": "Ray outside learner/actor.py",
+}
+#: The one learner module that may import Ray (the Ray actor wrapper).
+LEARNER_RAY_MODULE = "learner/actor.py"
+
+_STDLIB = frozenset(sys.stdlib_module_names) | {"__future__"}
+
+
+def _module_files() -> list[Path]:
+    files = []
+    for package in LAYERS:
+        pkg = ROOT / package
+        if not pkg.is_dir():
+            continue
+        for path in sorted(pkg.rglob("*.py")):
+            if "__pycache__" in path.parts:
+                continue
+            files.append(path)
+    return files
+
+
+def _package_parts(path: Path) -> list[str]:
+    """Dotted package of the module at ``path`` (``a/b/c.py`` -> a.b; ``a/b/__init__.py`` ->
+    a.b), as a list of names."""
+    rel = path.relative_to(ROOT).with_suffix("")
+    return list(rel.parts[:-1])
+
+
+def _imports(path: Path) -> list[tuple[int, str]]:
+    """(line, absolute dotted name) of every import in the file."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    found: list[tuple[int, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found.extend((node.lineno, alias.name) for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                base = node.module or ""
+            else:
+                pkg = _package_parts(path)
+                up = node.level - 1
+                if up > len(pkg):
+                    found.append((node.lineno, "." * node.level + (node.module or "")))
+                    continue
+                parts = pkg[: len(pkg) - up] if up else pkg
+                base = ".".join([*parts, *([node.module] if node.module else [])])
+            if base:
+                found.append((node.lineno, base))
+            else:  # "from . import x" at the top of the tree: name the imported modules
+                found.extend((node.lineno, alias.name) for alias in node.names)
+    return sorted(found)
+
+
+def _violations(path: Path) -> list[str]:
+    rel = path.relative_to(ROOT).as_posix()
+    own = rel.split("/", 1)[0]
+    out = []
+    for line, name in _imports(path):
+        top = name.split(".", 1)[0]
+        where = f"{rel}:{line}"
+        if top == "" or name.startswith("."):
+            out.append(f"{where}: import {name} (relative import above the top level)")
+            continue
+        if top in RANK and RANK[top] > RANK[own]:
+            out.append(f"{where}: import {name} (upward: {own} is below {top})")
+        # (A project package in passivity is already an upward import.)
+        if (
+            own == "passivity"
+            and top not in RANK
+            and top not in _STDLIB
+            and top not in PASSIVITY_ALLOWED
+        ):
+            out.append(
+                f"{where}: import {name} (passivity imports only NumPy and the standard library)"
+            )
+        if own == "learner" and rel != LEARNER_RAY_MODULE and top in LEARNER_FORBIDDEN:
+            out.append(f"{where}: import {name} ({LEARNER_FORBIDDEN[top]})")
+    return out
+
+
+def _installed_packages() -> list[str] | None:
+    """``[tool.setuptools] packages`` of pyproject.toml (None where it cannot be read)."""
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        return None
+    with open(ROOT / "pyproject.toml", "rb") as f:
+        data = tomllib.load(f)
+    packages = data.get("tool", {}).get("setuptools", {}).get("packages")
+    return list(packages) if isinstance(packages, list) else None
+
+
+def test_every_package_has_a_layer() -> None:
+    """The packages the project installs are exactly the layers above, so that a new package
+    cannot escape the layering by not being listed."""
+    installed = _installed_packages()
+    if installed is None:
+        pytest.skip("pyproject.toml's package list is not readable here")
+    unlisted = sorted(set(installed) - set(LAYERS))
+    not_installed = sorted(set(LAYERS) - set(installed))
+    assert not unlisted and not not_installed, (
+        f"packages without a layer: {unlisted}; layers not installed: {not_installed}"
+    )
+
+
+def test_imports_follow_the_layers() -> None:
+    files = _module_files()
+    assert files, f"no modules found under {ROOT}"
+    problems = [v for path in files for v in _violations(path)]
+    if problems:
+        pytest.fail(
+            f"{len(problems)} import(s) break the layering ({' < '.join(LAYERS)}):\n  "
+            + "\n  ".join(problems),
+            pytrace=False,
+        )

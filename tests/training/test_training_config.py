@@ -1,0 +1,77 @@
+"""TrainConfig: checks with clear messages, and the command line generated from it."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+
+from training import TrainConfig
+from training.options import add_options, field_docs, from_namespace, option_flag, to_argv
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"config": "eb"}, "not an experiment name"),
+        ({"actors": 0}, "--actors=0 must be >= 1"),
+        ({"env_steps": 0}, "--env-steps=0 must be >= 1"),
+        ({"warmup": 2.5}, "--warmup=2.5 must be an integer"),
+        ({"updates_per_step": float("nan")}, "--updates-per-step=nan"),
+        ({"eps_risk": 1.0}, "--eps-risk=1.0 must be in (0, 1)"),
+        ({"violation_fraction": -0.1}, "--violation-fraction=-0.1"),
+        ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
+        ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
+        ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
+        ({"ray": False, "actors": 2}, "without Ray"),
+    ],
+)
+def test_bad_values_name_the_value_and_what_is_allowed(changes, message):
+    with pytest.raises(ValueError) as e:
+        TrainConfig(**changes).validate()
+    assert message in str(e.value)
+
+
+def test_defaults_are_valid_and_pretraining_defaults_follow_the_learner():
+    assert TrainConfig().validate().pretrain_source == "auto"
+    assert TrainConfig(no_recovery=True).pretrain_source == "none"
+    assert TrainConfig(resume="runs/x").pretrain_source == "none"
+    assert TrainConfig(pretrain_data="data").pretrain_source == "data"
+
+
+def test_every_field_has_a_one_line_docstring_and_a_role():
+    docs = field_docs(TrainConfig)
+    for f in dataclasses.fields(TrainConfig):
+        assert docs.get(f.name), f"{f.name} has no docstring"
+        assert f.metadata.get("role") in ("run", "train", "output"), f.name
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    add_options(p, TrainConfig, dataclasses.fields(TrainConfig))
+    return p
+
+
+def test_the_command_line_round_trips_every_field():
+    p = _parser()
+    assert from_namespace(TrainConfig, p.parse_args([])) == TrainConfig()
+    cfg = TrainConfig(
+        config="eb8-ef7", seed=3, actors=2, env_steps=123, out="o", progress=False, ray=False,
+        updates_per_step=0.5, tank_mode="filter", reward="distance", risk_state="wrench+position",
+        eps_risk=0.4, no_recovery=True, pretrain_data="none", rerun="none", trace_every=0,
+    )  # fmt: skip
+    argv = to_argv(cfg, dataclasses.fields(TrainConfig))
+    assert "--no-progress" in argv and "--no-ray" in argv and "--no-recovery" in argv
+    assert from_namespace(TrainConfig, p.parse_args(argv)) == cfg
+
+
+def test_flags_follow_the_field_names_and_help_comes_from_the_docstrings():
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    assert option_flag(fields["env_steps"]) == "--env-steps"
+    assert option_flag(fields["progress"]) == "--no-progress"  # True by default
+    assert option_flag(fields["no_recovery"]) == "--no-recovery"  # False by default
+    text = _parser().format_help()
+    assert "episode time limit in env steps (default: 200)" in " ".join(text.split())
+    with pytest.raises(SystemExit):
+        _parser().parse_args(["--reward", "bogus"])  # choices from the Literal type

@@ -1,0 +1,106 @@
+"""Where the rollout actors and the learner run: on Ray, or in this process.
+
+The driver only ever calls ``backend.call(handle, method, *args)`` (a request whose result
+comes later), ``wait``, ``get``, ``kill`` and two data-path calls: ``publish`` (the learner's
+weights for the actors) and ``feed`` (a fragment to the learner). On Ray the weights travel as
+one object reference per version and fragments go from the actor to the learner without
+passing through the driver; in process, the same calls run at once, in order, which makes a
+run easy to step through in a debugger.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class RayBackend:
+    """Actors and learner are Ray actors; requests are object references."""
+
+    def __init__(self) -> None:
+        import ray
+
+        self.ray = ray
+        self.actor_errors: tuple[type[BaseException], ...] = (
+            ray.exceptions.RayActorError,
+            ray.exceptions.ActorUnavailableError,
+        )
+        self.task_error: type[BaseException] = ray.exceptions.RayTaskError
+
+    def learner(
+        self, agent_config: dict[str, Any], num_cpus: float, num_gpus: float, threads: int
+    ) -> Any:
+        from learner.actor import remote_learner_actor
+
+        cls = remote_learner_actor(num_cpus=num_cpus, num_gpus=num_gpus)
+        return cls.remote(agent_config, None, threads)
+
+    def rollout_actor(self, *args: Any, **kwargs: Any) -> Any:
+        from actors.rollout import remote_rollout_actor
+
+        return remote_rollout_actor(num_cpus=1).remote(*args, **kwargs)
+
+    def call(self, handle: Any, method: str, *args: Any) -> Any:
+        return getattr(handle, method).remote(*args)
+
+    def get(self, ref: Any, timeout: float | None = None) -> Any:
+        return self.ray.get(ref, timeout=timeout)
+
+    def wait(self, refs: list[Any], timeout: float | None) -> list[Any]:
+        ready, _ = self.ray.wait(refs, num_returns=1, timeout=timeout)
+        return ready
+
+    def publish(self, learner: Any) -> tuple[int, Any]:
+        return self.ray.get(learner.publish.remote())
+
+    def feed(self, learner: Any, fragment_ref: Any) -> None:
+        learner.add_fragment.remote(fragment_ref)  # the learner pulls the data itself
+
+    def kill(self, handle: Any) -> None:
+        self.ray.kill(handle)
+
+
+class _Result:
+    """A request that already ran (a fresh object per call, so it can key a dict)."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: Any) -> None:
+        self.value = value
+
+
+class InProcessBackend:
+    """Actors and learner are plain objects in this process; each call runs at once."""
+
+    # Nothing is caught as an actor failure: an exception surfaces where it was raised.
+    actor_errors: tuple[type[BaseException], ...] = ()
+    task_error: type[BaseException] = Exception
+
+    def learner(
+        self, agent_config: dict[str, Any], num_cpus: float, num_gpus: float, threads: int
+    ) -> Any:
+        from learner.actor import LearnerActor
+
+        return LearnerActor(agent_config, None, None)
+
+    def rollout_actor(self, *args: Any, **kwargs: Any) -> Any:
+        from actors.rollout import RolloutActor
+
+        return RolloutActor(*args, **kwargs)
+
+    def call(self, handle: Any, method: str, *args: Any) -> _Result:
+        return _Result(getattr(handle, method)(*args))
+
+    def get(self, ref: Any, timeout: float | None = None) -> Any:
+        return ref.value if isinstance(ref, _Result) else ref
+
+    def wait(self, refs: list[Any], timeout: float | None) -> list[Any]:
+        return refs[:1]
+
+    def publish(self, learner: Any) -> tuple[int, Any]:
+        return learner.get_weights()
+
+    def feed(self, learner: Any, fragment_ref: Any) -> None:
+        learner.add_fragment(self.get(fragment_ref))
+
+    def kill(self, handle: Any) -> None:
+        pass

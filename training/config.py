@@ -1,0 +1,183 @@
+"""`TrainConfig`: every setting of one training run, in one frozen dataclass.
+
+Each field's docstring (the string literal below it) is its one-line documentation; the
+command line (`training.options`) turns it into the ``--help`` text, so a new training option
+is one field here and nothing else. ``metadata["role"]`` says what a field is:
+
+* ``"run"``: which run it is (config, seed, actors, env steps, directories); a sweep sets
+  these per trial;
+* ``"train"``: shapes what is learned; a sweep passes it to every trial and a finished
+  trial is only reused when these match;
+* ``"output"``: what is recorded or how often (evaluation, checkpoints, recordings); passed
+  through by a sweep, never compared.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+RUN = {"role": "run"}
+TRAIN = {"role": "train"}
+OUTPUT = {"role": "output"}
+
+TANK_MODES = ("off", "monitor", "filter")
+REWARDS = ("progress", "distance")
+RISK_STATES = ("wrench", "wrench+position")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One distributed Recovery RL training run on the maze (`training.train`)."""
+
+    config: str = field(default="agnostic", metadata=RUN)
+    """experiment: agnostic, eb<B> or eb<B>-ef<F>"""
+    seed: int = field(default=0, metadata=RUN)
+    """seed of agent and rollout actors"""
+    actors: int = field(default=1, metadata=RUN)
+    """rollout actors (one CPU each)"""
+    env_steps: int = field(default=10_000, metadata=RUN)
+    """total environment steps, over all actors"""
+    out: str | None = field(default=None, metadata=RUN)
+    """run directory (default: runs/<config>-s<seed>, or the resumed run's directory)"""
+    resume: str | None = field(default=None, metadata={**RUN, "metavar": "DIR"})
+    """continue the run in DIR (its checkpoint, buffers, counters and actor streams)"""
+    progress: bool = field(default=True, metadata=RUN)
+    """a progress bar on stderr"""
+    ray: bool = field(default=True, metadata=RUN)
+    """rollout actors and learner on Ray (without: all in this process, one call at a time)"""
+
+    updates_per_step: float = field(default=1.0, metadata=TRAIN)
+    """learner updates per env step after the warmup"""
+    warmup: int = field(default=500, metadata=TRAIN)
+    """env steps collected before the first update"""
+    fragment: int = field(default=50, metadata=TRAIN)
+    """env steps per collect request to a rollout actor"""
+    tank_mode: Literal["off", "monitor", "filter"] = field(default="monitor", metadata=TRAIN)
+    """tank mode of the training env"""
+    max_steps: int = field(default=200, metadata=TRAIN)
+    """episode time limit in env steps"""
+    reward: Literal["progress", "distance"] = field(default="progress", metadata=TRAIN)
+    """progress: 400 per metre gained; distance: the paper's -400 per metre still to go"""
+    random_warmup: int = field(default=1000, metadata=TRAIN)
+    """first env steps (over all actors) taken with uniform random actions"""
+    risk_state: Literal["wrench", "wrench+position"] = field(default="wrench", metadata=TRAIN)
+    """what safety critic and recovery policy see (wrench: the paper's)"""
+    eps_risk: float = field(default=0.65, metadata=TRAIN)
+    """risk above which the recovery policy acts"""
+    violation_fraction: float = field(default=0.3, metadata=TRAIN)
+    """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
+    no_recovery: bool = field(default=False, metadata=TRAIN)
+    """plain SAC: never hand over to the recovery policy (ablation)"""
+    pretrain_updates: int = field(default=10_000, metadata=TRAIN)
+    """risk-only updates of the offline pre-training"""
+    pretrain_transitions: int = field(default=40_000, metadata=TRAIN)
+    """offline transitions to collect for pretrain_data auto"""
+    pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
+    """offline data: DIR, auto (collect to OUT/offline), none; unset: auto unless plain SAC"""
+
+    eval_every: int = field(default=0, metadata=OUTPUT)
+    """evaluate every N updates (0: never)"""
+    eval_episodes: int = field(default=3, metadata=OUTPUT)
+    """episodes per evaluation"""
+    checkpoint_every: int = field(default=0, metadata=OUTPUT)
+    """also checkpoint every N updates (0: only at the end)"""
+    rerun: str | None = field(default=None, metadata={**OUTPUT, "metavar": "SINK"})
+    """Rerun sink: save:PATH, spawn[:PORT], serve[:PORT] or none (default: save:OUT/training.rrd)"""
+    trace_every: int = field(default=50, metadata=OUTPUT)
+    """record the tick-level tank energy of every N-th episode of each actor (0: none)"""
+
+    # -- checks ---------------------------------------------------------------------------
+
+    def validate(self) -> TrainConfig:
+        """Check every value (no files read); returns self. Raises ValueError naming the
+        value and what is allowed."""
+        from maze.config import ExperimentConfig
+
+        ExperimentConfig.parse(self.config)  # the env's own message for unknown names
+        choices = {"tank_mode": TANK_MODES, "reward": REWARDS, "risk_state": RISK_STATES}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"--{_flag(name)}={getattr(self, name)!r} is not one of {list(allowed)}"
+                )
+        at_least = {
+            "actors": 1,
+            "env_steps": 1,
+            "warmup": 0,
+            "fragment": 1,
+            "eval_every": 0,
+            "eval_episodes": 1,
+            "checkpoint_every": 0,
+            "max_steps": 1,
+            "seed": 0,
+            "random_warmup": 0,
+            "pretrain_updates": 1,
+            "trace_every": 0,
+            "pretrain_transitions": 1,
+        }
+        for name, low in at_least.items():
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"--{_flag(name)}={value!r} must be an integer >= {low}")
+            if value < low:
+                raise ValueError(f"--{_flag(name)}={value} must be >= {low}")
+        ups = self.updates_per_step
+        if not (isinstance(ups, (int, float)) and math.isfinite(ups) and ups > 0):
+            raise ValueError(f"--updates-per-step={ups} must be a finite number > 0")
+        if not 0 < self.eps_risk < 1:
+            raise ValueError(f"--eps-risk={self.eps_risk} must be in (0, 1)")
+        if not 0 <= self.violation_fraction < 1:
+            raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
+        if self.pretrain_data not in (None, "none"):
+            if self.resume is not None:
+                raise ValueError(
+                    "--pretrain-data cannot be combined with --resume (the resumed "
+                    "agent was already trained)"
+                )
+            if self.no_recovery:
+                raise ValueError(
+                    "--pretrain-data with --no-recovery: plain SAC never uses the safety "
+                    "critic the pre-training trains"
+                )
+        if not self.ray and self.actors != 1:
+            raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")
+        return self
+
+    @property
+    def pretrain_source(self) -> str:
+        """The offline data actually used: a directory, "auto" or "none" (defaults resolved:
+        Recovery RL pre-trains on collected data, plain SAC and a resumed run do not)."""
+        if self.pretrain_data is not None:
+            return self.pretrain_data
+        return "none" if self.no_recovery or self.resume is not None else "auto"
+
+    # -- views ----------------------------------------------------------------------------
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def fields_with_role(cls, *roles: str) -> list[dataclasses.Field]:
+        return [f for f in dataclasses.fields(cls) if f.metadata.get("role") in roles]
+
+    def trial_params(self) -> dict[str, Any]:
+        """What a finished sweep trial must match to be reused: env steps and every field
+        that shapes learning."""
+        return {
+            "env_steps": self.env_steps,
+            **{
+                f.name: getattr(self, f.name)
+                for f in self.fields_with_role("train")
+                if f.name != "pretrain_data"  # where the data lies, not how it learns
+            },
+        }
+
+
+def _flag(name: str) -> str:
+    return name.replace("_", "-")

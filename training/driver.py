@@ -1,0 +1,371 @@
+"""The collection / training loop of one run, and its samples-per-insert rule.
+
+* N rollout actors each have at most ONE outstanding ``collect(fragment)`` request, so the
+  object store never grows without bound.
+* A fragment that arrives is counted (only arrived fragments count: a collect lost to a dead
+  actor is simply re-issued) and goes to the learner; the driver reads only the episode
+  statistics.
+* Samples per insert (`SamplesPerInsert`): after ``warmup`` env steps the learner owes
+  ``floor((env_steps - warmup) * updates_per_step)`` updates. Updates run in chunks while the
+  actors collect; an actor gets its next request only while the learner is at most one round
+  of fragments behind, so the ratio holds whatever the number of actors, and the final count
+  is exact.
+* After each chunk the learner publishes its weights (once per version); every actor gets
+  them once per version.
+* Fault tolerance: a request lost with an actor is dropped and re-issued; a restarted actor
+  (noticed by its failed request or by a fragment acting with older weights than it was
+  sent) gets the weights again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from maze.config import VIOLATION_TYPES
+
+#: Largest number of updates in one learner call (well under a second on a CPU core).
+TRAIN_CHUNK = 25
+
+
+@dataclass(frozen=True)
+class SamplesPerInsert:
+    """How many updates the learner owes, and whether the actors may collect more."""
+
+    warmup: int
+    updates_per_step: float
+    fragment: int
+    actors: int
+    chunk: int = TRAIN_CHUNK
+
+    def due(self, env_steps: int) -> int:
+        """Updates owed after `env_steps` arrived env steps."""
+        return math.floor(max(0, env_steps - self.warmup) * self.updates_per_step)
+
+    @property
+    def slack(self) -> float:
+        """How far (in updates) the learner may lag: one round of fragments of all actors."""
+        return self.updates_per_step * self.fragment * self.actors
+
+    def may_collect(self, steps_after: int, updates_done: int) -> bool:
+        """Whether a request that brings the run to `steps_after` env steps (arrived plus in
+        flight plus this one) may go out while `updates_done` updates are done or running."""
+        return self.due(steps_after) - updates_done <= self.slack
+
+    def next_chunk(self, env_steps: int, updates: int) -> int:
+        """Updates to run now (0: none owed), at most one chunk."""
+        return max(0, min(self.due(env_steps) - updates, self.chunk))
+
+
+class EpisodeStats:
+    """Running episode counts of the run (restored on resume)."""
+
+    def __init__(self, counters: dict[str, Any] | None = None) -> None:
+        c = counters or {}
+        self.episodes = int(c.get("episodes", 0))
+        self.successes = int(c.get("successes", 0))
+        self.violations = {k: int(c.get("violations", {}).get(k, 0)) for k in VIOLATION_TYPES}
+        self.terminal_violations = int(c.get("terminal_violations", 0))
+
+    def add(self, ep: dict[str, Any]) -> None:
+        self.episodes += 1
+        self.successes += int(ep["success"])
+        self.terminal_violations += int(ep["violation"])
+        for k in self.violations:
+            self.violations[k] += int(ep[f"violation_{k}"])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "successes": self.successes,
+            "violations": dict(self.violations),
+            "terminal_violations": self.terminal_violations,
+        }
+
+
+def _jsonable(v: Any) -> Any:
+    return v.item() if hasattr(v, "item") else v
+
+
+class Driver:
+    """Runs the loop of the module docstring on a backend (`training.backend`)."""
+
+    def __init__(
+        self,
+        backend: Any,
+        rule: SamplesPerInsert,
+        learner: Any,
+        actors: list[Any],
+        *,
+        env_steps: int,
+        start_steps: int,
+        stats: EpisodeStats,
+        episode_fields: tuple[str, ...],
+        eval_every: int = 0,
+        eval_episodes: int = 1,
+        checkpoint_every: int = 0,
+        fragments: int = 0,
+    ) -> None:
+        self.backend = backend
+        self.rule = rule
+        self.learner = learner
+        self.actors: list[Any | None] = list(actors)
+        self.env_steps = start_steps  # steps that ARRIVED
+        self.target = env_steps
+        self.stats = stats
+        self.fields = episode_fields
+        self.eval_every, self.eval_episodes = eval_every, eval_episodes
+        self.checkpoint_every = checkpoint_every
+        c = backend.get(backend.call(learner, "counters"))
+        self.updates = self.start_updates = int(c["updates"])
+        self.fragments = int(fragments)  # over the whole run (restored on resume)
+        self.failures = 0  # collect/eval requests lost to a dead actor
+        self.restarts = 0  # actor restarts noticed (failed request or lost weights)
+        self.checkpoint: Any = None  # called with no argument to write a checkpoint
+        self.metrics_file: Any = None
+        self.bar: Any = None
+        self.recorder: Any = None  # a TrainingRecorder, or None
+        self.last_eval: dict[str, Any] | None = None
+        self.pending: dict[Any, tuple] = {}
+        self.inflight_steps = 0
+        self._next_actor = 0
+        self.steps_per_actor = [0] * len(actors)  # arrived, this session
+        self.train_inflight = 0
+        self.sent_version = [-1] * len(actors)
+        self.version, self.weights = backend.publish(learner)
+        ev = eval_every
+        self.next_eval = (self.updates // ev + 1) * ev if ev else None
+        ce = checkpoint_every
+        self.next_ckpt = (self.updates // ce + 1) * ce if ce else None
+        self.evals = 0
+        self.t0 = time.perf_counter()
+
+    # -- submissions -----------------------------------------------------------------------
+
+    def _send_weights(self, i: int) -> None:
+        actor = self.actors[i]
+        if actor is not None and self.sent_version[i] < self.version:
+            self.backend.call(actor, "set_weights", self.weights, self.version)
+            self.sent_version[i] = self.version
+
+    def _busy(self, i: int) -> bool:
+        return any(p[0] in ("collect", "eval") and p[1] == i for p in self.pending.values())
+
+    def _submit_collects(self) -> None:
+        n_act = len(self.actors)
+        # Round robin from the actor after the last one served: when the rate limit lets
+        # only some actors go, every actor still gets its turn.
+        for i in [(self._next_actor + j) % n_act for j in range(n_act)]:
+            actor = self.actors[i]
+            if actor is None or self._busy(i):
+                continue
+            remaining = self.target - self.env_steps - self.inflight_steps
+            if remaining <= 0:
+                return
+            n = min(self.rule.fragment, remaining)
+            after = self.env_steps + self.inflight_steps + n
+            if not self.rule.may_collect(after, self.updates + self.train_inflight):
+                return  # the learner is behind: hold the actors back
+            self._send_weights(i)
+            ref = self.backend.call(actor, "collect", n)
+            self.pending[ref] = ("collect", i, n, self.sent_version[i])
+            self.inflight_steps += n
+            self._next_actor = (i + 1) % n_act
+
+    def _submit_train(self) -> None:
+        if self.train_inflight:
+            return
+        k = self.rule.next_chunk(self.env_steps, self.updates)
+        if k > 0:
+            self.pending[self.backend.call(self.learner, "train", k)] = ("train", k)
+            self.train_inflight = k
+
+    def _maybe_eval(self) -> None:
+        if self.next_eval is None or self.updates < self.next_eval:
+            return
+        self.next_eval = (self.updates // self.eval_every + 1) * self.eval_every
+        live = [i for i, a in enumerate(self.actors) if a is not None]
+        if live:
+            i = live[0]
+            self._send_weights(i)
+            ref = self.backend.call(
+                self.actors[i], "evaluate", self.eval_episodes, 10_000 * (self.evals + 1)
+            )
+            self.pending[ref] = ("eval", i, self.updates, self.version)
+            self.evals += 1
+
+    # -- results ---------------------------------------------------------------------------
+
+    def _write(self, row: dict[str, Any]) -> None:
+        if self.metrics_file is not None:
+            self.metrics_file.write(json.dumps(row, allow_nan=False) + "\n")
+
+    def _on_collect(self, ref: Any, i: int, n: int, expected_version: int) -> None:
+        self.inflight_steps -= n
+        try:
+            frag = self.backend.get(ref)
+        except self.backend.actor_errors as e:
+            self._on_actor_failure(i, e)
+            return
+        if frag["version"] < expected_version:
+            # The actor was restarted in between (its constructor ran again): resend weights.
+            # Its fragment is still a valid transition stream (acting with initial weights).
+            self.sent_version[i] = -1
+            self.restarts += 1
+            print(f"rollout actor {i} was restarted; weights are sent again", file=sys.stderr)
+        self.backend.feed(self.learner, ref)
+        self.env_steps += frag["steps"]
+        self.steps_per_actor[i] += frag["steps"]
+        self.fragments += 1
+        eps = frag["episodes"]
+        numbers = []  # the run's episode number of each episode in this fragment
+        for j in range(len(eps["success"])):
+            ep = {k: _jsonable(eps[k][j]) for k in self.fields}
+            self.stats.add(ep)
+            numbers.append(self.stats.episodes)
+            if self.recorder is not None:
+                self.recorder.episode(self.env_steps, ep)
+            self._write(
+                {
+                    "kind": "episode",
+                    "episode": self.stats.episodes,
+                    "actor": i,
+                    "env_steps": self.env_steps,
+                    "updates": self.updates,
+                    "version": frag["version"],
+                    **ep,
+                }
+            )
+        if self.recorder is not None:
+            for tr in frag.get("traces", []):
+                self.recorder.trace(numbers[tr["position"]], tr["tank_energy"], tr["spring_power"])
+        if self.bar is not None:
+            self.bar.update(frag["steps"])
+
+    def quiesce(self) -> list[dict[str, np.ndarray] | None]:
+        """Wait for every collect in flight, count it, then each actor's stream position (None
+        for an actor that failed to give it). The learner gets those fragments before any
+        later call of ours, so a checkpoint taken next holds them too."""
+        for ref, (kind, *rest) in list(self.pending.items()):
+            if kind == "collect":
+                self.backend.wait([ref], timeout=None)
+                del self.pending[ref]
+                self._on_collect(ref, *rest)
+        states: list[dict[str, np.ndarray] | None] = []
+        for i, actor in enumerate(self.actors):
+            try:
+                st = self.backend.get(self.backend.call(actor, "get_state")) if actor else None
+            except self.backend.actor_errors as e:
+                self._on_actor_failure(i, e)
+                st = None
+            states.append(st)
+        return states
+
+    def _on_actor_failure(self, i: int, err: BaseException) -> None:
+        """Ray restarts the actor (max_restarts); it comes back without weights."""
+        self.failures += 1
+        self.restarts += 1
+        self.sent_version[i] = -1
+        print(
+            f"rollout actor {i} failed ({type(err).__name__}); its fragment is dropped",
+            file=sys.stderr,
+        )
+        try:
+            self.backend.get(self.backend.call(self.actors[i], "ping"), timeout=60)
+        except Exception:
+            print(f"rollout actor {i} is gone for good", file=sys.stderr)
+            self.actors[i] = None
+            if all(a is None for a in self.actors):
+                raise RuntimeError("all rollout actors died") from err
+
+    def _on_train(self, ref: Any) -> None:
+        metrics = self.backend.get(ref)
+        self.train_inflight = 0
+        self.updates = int(metrics["updates"])
+        if self.recorder is not None:
+            self.recorder.learner(self.env_steps, metrics)
+        self.version, self.weights = self.backend.publish(self.learner)
+        for i in range(len(self.actors)):
+            if self._busy(i):
+                self._send_weights(i)  # queued behind the current request
+        if self.bar is not None:
+            self._postfix()
+        if self.next_ckpt is not None and self.updates >= self.next_ckpt:
+            ce = self.checkpoint_every
+            self.next_ckpt = (self.updates // ce + 1) * ce
+            self.checkpoint()
+        self._maybe_eval()
+
+    def _on_eval(self, ref: Any, i: int, updates: int, version: int) -> None:
+        try:
+            res = self.backend.get(ref)
+        except self.backend.actor_errors as e:
+            self._on_actor_failure(i, e)
+            return
+        row = {k: [_jsonable(x) for x in res[k]] for k in self.fields}
+        means = {f"mean_{k}": float(sum(map(float, res[k])) / len(res[k])) for k in self.fields}
+        if self.recorder is not None:
+            self.recorder.evaluation(self.env_steps, means)
+        self.last_eval = {"updates": updates, "episodes": len(res["success"]), **means}
+        self._write(
+            {
+                "kind": "eval",
+                "eval": self.evals,
+                "env_steps": self.env_steps,
+                "updates": updates,
+                "version": version,
+                **means,
+                "episodes": row,
+            }
+        )
+
+    def _postfix(self) -> None:
+        elapsed = max(time.perf_counter() - self.t0, 1e-9)
+        s = self.stats
+        self.bar.set_postfix(
+            upd=self.updates,
+            upd_s=f"{(self.updates - self.start_updates) / elapsed:.0f}",
+            ep=s.episodes,
+            succ=s.successes,
+            viol=s.terminal_violations,
+            refresh=False,
+        )
+
+    def _dispatch(self, ref: Any) -> None:
+        kind, *rest = self.pending.pop(ref)
+        if kind == "collect":
+            self._on_collect(ref, *rest)
+        elif kind == "train":
+            self._on_train(ref)
+        else:
+            self._on_eval(ref, *rest)
+
+    def loop(self) -> None:
+        final_updates = self.rule.due(self.target)
+        while True:
+            self._submit_collects()
+            self._submit_train()
+            if not self.pending:
+                if self.env_steps >= self.target and self.updates >= final_updates:
+                    break
+                if all(a is None for a in self.actors):
+                    raise RuntimeError("no rollout actor left")
+                continue
+            ready = self.backend.wait(list(self.pending), timeout=1.0)
+            for ref in ready:
+                self._dispatch(ref)
+            if self.bar is not None and not ready:
+                self._postfix()
+                self.bar.refresh()
+        if self.eval_every:
+            self.next_eval = self.updates  # a final evaluation of the last weights
+            self._maybe_eval()
+            for ref in list(self.pending):
+                if self.pending[ref][0] == "eval":
+                    self._dispatch(ref)

@@ -1,0 +1,157 @@
+"""Offline pre-training of the safety critic and the recovery policy (`pretrain`).
+
+The offline transitions of one experiment configuration (its constraint labels, see
+`offline_data.dataset.OfflineDataset.for_config`) fill a risk replay; the safety critic and
+recovery policy then take ``updates`` steps on violation-enriched batches (the reference uses
+10,000 at batch 256). A share of the episodes is held out to report the critic's ROC AUC and
+how often the recovery policy would take over from uniform random proposals.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Force above which an observation counts as contact [N].
+CONTACT_N = 0.5
+
+
+def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the ROC curve (rank statistic; ties get half credit)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    labels = np.asarray(labels) > 0
+    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
+    if n_pos == 0 or n_neg == 0:
+        raise ValueError(f"AUC needs both classes; got {n_pos} positives, {n_neg} negatives")
+    order = np.argsort(scores, kind="mergesort")
+    sorted_scores = scores[order]
+    # Average ranks over ties: each run of equal scores gets the mean of its ranks.
+    starts = np.flatnonzero(np.r_[True, sorted_scores[1:] != sorted_scores[:-1]])
+    ends = np.r_[starts[1:], len(scores)]
+    ranks = np.empty(len(scores))
+    for lo, hi in zip(starts, ends, strict=True):
+        ranks[order[lo:hi]] = 0.5 * (lo + hi - 1) + 1
+    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def offline_risk_records(path: str | Path, config: Any) -> dict[str, Any]:
+    """The risk records of experiment `config` in the offline dataset at `path`, with counts.
+    ValueError for a damaged dataset or one without a violation under `config`."""
+    from offline_data.dataset import load
+
+    records = load(path).risk_records(config)  # DatasetError is a ValueError
+    n_viol = int(np.count_nonzero(records["cost"] > 0))
+    if n_viol == 0:
+        name = getattr(config, "name", config)
+        raise ValueError(f"--pretrain-data {path} has no violations under config {name!r}")
+    return {
+        "records": records,
+        "path": str(path),
+        "transitions": len(records["cost"]),
+        "violations": n_viol,
+    }
+
+
+def pretrain(
+    data_path: str,
+    config: str,
+    out: str,
+    updates: int = 10_000,
+    batch_size: int = 256,
+    holdout: float = 0.1,
+    seed: int = 0,
+    progress: bool = True,
+    risk_state: str = "wrench",
+    violation_fraction: float = 0.3,
+) -> dict[str, Any]:
+    """Pre-train on a dataset and write a checkpoint to `out`; returns the figures."""
+    import torch
+    from tqdm import tqdm
+
+    from actors.agents import env_spaces_meta, maze_agent_config
+    from learner import Agent, RiskReplay, save_checkpoint
+    from maze.config import ExperimentConfig
+    from offline_data.dataset import load
+
+    if updates < 1:
+        raise ValueError(f"--updates={updates} must be >= 1")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size={batch_size} must be >= 1")
+    if not 0.0 <= holdout < 1.0:
+        raise ValueError(f"--holdout={holdout} must be in [0, 1)")
+    if not 0.0 <= violation_fraction < 1.0:
+        raise ValueError(f"--violation-fraction={violation_fraction} must be in [0, 1)")
+    exp = ExperimentConfig.parse(config)
+    dataset = load(data_path)
+    data = dataset.for_config(exp)
+    rng = np.random.default_rng(seed)
+    episodes = np.unique(data["episode"])
+    held = rng.choice(episodes, size=round(holdout * len(episodes)), replace=False)
+    test = np.isin(data["episode"], held)
+    records = dataset.risk_records(exp)
+    train = {k: v[~test] for k, v in records.items()}
+    if not np.any(train["cost"] > 0):
+        raise ValueError(f"dataset {data_path} has no violations under config {exp.name!r}")
+
+    torch.manual_seed(seed)
+    agent = Agent(
+        maze_agent_config(seed=seed, risk_state=risk_state, violation_fraction=violation_fraction)
+    )
+    replay = RiskReplay(
+        9, 4, capacity=len(train["cost"]), violation_fraction=agent.config.violation_fraction
+    )
+    replay.add_batch(train)
+    bar = tqdm(total=updates, desc=f"pretrain {exp.name}", unit="upd", disable=not progress)
+
+    def tick(i: int, metrics: dict[str, float]) -> None:
+        bar.update(1)
+        if i % 200 == 0:
+            bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items()})
+
+    t0 = time.perf_counter()
+    agent.pretrain(replay, updates, batch_size=batch_size, rng=rng, progress=tick)
+    bar.close()
+    wall = time.perf_counter() - t0
+
+    result: dict[str, Any] = {
+        "config": exp.name,
+        "transitions": len(train["cost"]),
+        "violations": int((train["cost"] > 0).sum()),
+        "updates": updates,
+        "updates_per_s": updates / wall,
+        "wall_s": wall,
+    }
+    if test.any():
+        tst = {k: v[test] for k, v in records.items()}
+        risk = agent.risk(tst["obs"], tst["action"])
+        result["holdout_transitions"] = int(test.sum())
+        result["holdout_violations"] = int((tst["cost"] > 0).sum())
+        if 0 < result["holdout_violations"] < len(tst["cost"]):
+            result["holdout_auc"] = roc_auc(risk, tst["cost"])
+        risky = tst["cost"] > 0
+        if risky.any():
+            rec = agent.recovery_action(tst["obs"][risky])
+            result["risk_task_action_on_violations"] = float(risk[risky].mean())
+            result["risk_recovery_action_on_violations"] = float(
+                agent.risk(tst["obs"][risky], rec).mean()
+            )
+        # How often the recovery policy would take over from an untrained (uniform) task
+        # policy, in free space and in contact: a high share in free space locks the agent
+        # into recovery before it learns anything.
+        a = rng.uniform(-1.0, 1.0, tst["action"].shape).astype(np.float32)
+        flagged = agent.risk(tst["obs"], a) > agent.config.eps_risk
+        contact = np.linalg.norm(tst["obs"][:, :3], axis=1) > CONTACT_N
+        for name, where in (("free", ~contact), ("contact", contact)):
+            if where.any():
+                result[f"recovery_share_random_{name}"] = float(flagged[where].mean())
+    meta = {
+        "spaces": env_spaces_meta(),
+        "experiment": exp.to_dict(),
+        "pretrain": {**result, "data": str(data_path), "seed": seed},
+    }
+    save_checkpoint(out, agent, extra_meta=meta)
+    result["checkpoint"] = str(out)
+    return result

@@ -1,0 +1,195 @@
+"""The run directory of one training run, its only on-disk format.
+
+::
+
+    OUT/
+      metrics.jsonl          one JSON line per finished episode (kind "episode") and per
+                             evaluation (kind "eval")
+      training.rrd           the Rerun recording (training.resume<K>.rrd after a resume)
+      offline/               offline data collected for the pre-training (pretrain_data auto)
+      trial.json             a sweep's marker of a finished trial
+      checkpoint/            replaced atomically as a whole
+        weights.safetensors  agent (learner.save_checkpoint)
+        meta.json            config, spaces, counters, run settings ("extra")
+        task_replay.npz      replay buffers (NumPy, no pickle)
+        risk_replay.npz
+        actors.npz           every rollout actor's stream position, keys "<actor>.<key>"
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CHECKPOINT_DIR = "checkpoint"
+METRICS_FILE = "metrics.jsonl"
+MARKER_FILE = "trial.json"
+OFFLINE_DIR = "offline"
+REPLAY_FILES = {"task_replay": "task_replay.npz", "risk_replay": "risk_replay.npz"}
+ACTORS_FILE = "actors.npz"
+
+
+@dataclass(frozen=True)
+class ResumePoint:
+    """What a checkpoint says about the run it continues."""
+
+    dir: Path  # the checkpoint directory
+    meta: dict[str, Any]  # its meta.json
+    run: dict[str, Any]  # meta["extra"]["run"]: the run's own settings
+    counters: dict[str, Any]  # meta["extra"]["counters"]
+
+
+class RunDir:
+    """Paths and readers/writers of a run directory (nothing is created until written)."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+
+    @property
+    def checkpoint(self) -> Path:
+        return self.path / CHECKPOINT_DIR
+
+    @property
+    def metrics(self) -> Path:
+        return self.path / METRICS_FILE
+
+    @property
+    def offline(self) -> Path:
+        return self.path / OFFLINE_DIR
+
+    @property
+    def marker(self) -> Path:
+        return self.path / MARKER_FILE
+
+    def recording(self, resumes: int) -> Path:
+        """The Rerun recording of the run's `resumes`-th session (0: the first)."""
+        return self.path / (f"training.resume{resumes}.rrd" if resumes else "training.rrd")
+
+    def has_checkpoint(self) -> bool:
+        return (self.checkpoint / "meta.json").is_file()
+
+    # -- reading ---------------------------------------------------------------------------
+
+    def read_meta(self) -> dict[str, Any]:
+        """The checkpoint's meta.json; ValueError when missing or unreadable."""
+        path = self.checkpoint / "meta.json"
+        if not path.is_file():
+            raise ValueError(f"{self.path}: no checkpoint ({path} is missing)")
+        try:
+            meta = json.loads(path.read_text(encoding="utf-8"))
+            meta["extra"]["run"], meta["extra"]["counters"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"{self.path}: unreadable checkpoint metadata: {e}") from e
+        return meta
+
+    def resume_point(self, config_name: str) -> ResumePoint:
+        """The checkpoint to continue, checked against the config it must have been trained
+        with and for its replay files. ValueError otherwise."""
+        meta = self.read_meta()
+        run, counters = meta["extra"]["run"], meta["extra"]["counters"]
+        if run.get("env_config") != config_name:
+            raise ValueError(
+                f"--resume {self.path}: the run was trained with --config "
+                f"{run.get('env_config')!r}, not {config_name!r}"
+            )
+        for f in REPLAY_FILES.values():
+            if not (self.checkpoint / f).is_file():
+                raise ValueError(
+                    f"--resume {self.path}: replay file {self.checkpoint / f} is missing"
+                )
+        return ResumePoint(self.checkpoint, meta, run, counters)
+
+    def load_replays(self) -> dict[str, dict[str, np.ndarray]]:
+        """The replay state dicts saved next to the checkpoint (no pickle)."""
+        return load_replays(self.checkpoint)
+
+    def load_actor_states(self, n_actors: int) -> list[dict[str, np.ndarray]] | None:
+        """The rollout actors' stream positions, when the checkpoint holds `n_actors` of them."""
+        path = self.checkpoint / ACTORS_FILE
+        if not path.is_file():
+            return None
+        with np.load(path, allow_pickle=False) as z:
+            flat = {k: z[k] for k in z.files}
+        states: dict[int, dict[str, np.ndarray]] = {}
+        for key, v in flat.items():
+            i, _, name = key.partition(".")
+            states.setdefault(int(i), {})[name] = v
+        if sorted(states) != list(range(n_actors)):
+            return None
+        return [states[i] for i in range(n_actors)]
+
+    # -- writing ---------------------------------------------------------------------------
+
+    def save_checkpoint(
+        self,
+        state: dict[str, Any],
+        extra: dict[str, Any],
+        actor_states: list[dict[str, np.ndarray] | None] | None = None,
+    ) -> Path:
+        """The learner's state (`LearnerActor.state()`), replays and, where every actor gave
+        one, the actors' stream positions, as OUT/checkpoint, replaced atomically."""
+        from learner import Agent, AgentConfig, save_checkpoint
+
+        cfg = AgentConfig.from_dict({**state["config"], "device": "cpu"})
+        agent = Agent(cfg)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a CUDA learner's RNG state cannot move to CPU
+            agent.load_state_dict(state["agent"])
+        self.path.mkdir(parents=True, exist_ok=True)
+        final = self.checkpoint
+        staging = Path(tempfile.mkdtemp(prefix=f".{CHECKPOINT_DIR}.tmp-", dir=self.path))
+        try:
+            ckpt = save_checkpoint(staging / "ckpt", agent, extra_meta=extra)
+            arrays = {name: state[key] for key, name in REPLAY_FILES.items()}
+            if actor_states and all(a is not None for a in actor_states):
+                arrays[ACTORS_FILE] = {
+                    f"{i}.{k}": v for i, a in enumerate(actor_states) for k, v in a.items()
+                }
+            for name, data in arrays.items():
+                with open(ckpt / name, "wb") as f:
+                    np.savez(f, **data)
+                    f.flush()
+                    os.fsync(f.fileno())
+            if final.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{CHECKPOINT_DIR}.old-", dir=self.path))
+                os.replace(final, old / "ckpt")
+                os.replace(ckpt, final)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(ckpt, final)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+        return final
+
+    def write_marker(self, record: dict[str, Any]) -> None:
+        write_json_atomic(self.marker, record)
+
+
+def load_replays(ckpt: str | os.PathLike) -> dict[str, dict[str, np.ndarray]]:
+    """The replay state dicts saved in a run checkpoint directory (no pickle)."""
+    out = {}
+    for key, name in REPLAY_FILES.items():
+        with np.load(Path(ckpt) / name, allow_pickle=False) as z:
+            out[key] = {k: z[k] for k in z.files}
+    return out
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable ({e})") from e
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)

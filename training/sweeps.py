@@ -1,0 +1,498 @@
+"""`sweep(SweepConfig) -> SweepResult`: every (config, seed) trial of `train` on Ray, one table.
+
+* Trials: each (config, seed) is ONE Ray task that calls `training.train` (nothing of the
+  training loop is duplicated here). The task runs inside its own placement group of
+  ``actors + 1`` one-CPU bundles (on a cluster with GPUs: one bundle of ``actors + 1`` CPUs and
+  a GPU, for the GPU learner) that captures the trial's rollout actors and learner, so a trial
+  never competes with another for its CPUs. At most ``floor(CPUs / (actors + 1))`` trials run
+  at once (no more than GPUs where there are; ``max_parallel`` lowers it); the others queue.
+* Run directories: ``OUT/<config>/seed<k>/`` is the trial's run directory
+  (`training.rundir`), with ``trial.json`` once it finished (the marker: trial parameters and
+  the final counters from the checkpoint).
+* Resumable: a trial with a marker whose parameters match is skipped; a trial with a
+  checkpoint but no marker is resumed (or taken as finished when the checkpoint already has
+  all its env steps); a trial without either starts afresh (a stale partial
+  ``metrics.jsonl`` is removed). A marker or checkpoint written with other parameters is an
+  error (use another ``out``).
+* Recovery RL trials pre-train on one offline data set, collected once into ``OUT/offline``.
+* Table: ``OUT/summary.csv`` and ``OUT/summary.md`` (per config: mean and sample standard
+  deviation over seeds of episodes, successes, episodes with each violation type, their sum,
+  and the success / violation ratio), ``OUT/trials.csv`` (one row per trial) and
+  ``OUT/summary.png`` (bar charts with sd error bars). The ratio of a trial is
+  ``successes / max(1, force + tank + flow violations)``, a violation counted per episode and
+  type (an episode in which the constraint was measured violated at least once).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import os
+import re
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from maze.config import VIOLATION_TYPES
+from training.config import TrainConfig
+from training.rundir import RunDir, read_json
+from training.stats import markdown_table, mean_sd
+
+DEFAULT_CONFIGS = "agnostic,eb4,eb8,eb10,eb8-ef7"
+#: Per-trial quantities summarised over seeds (column stem -> label).
+METRICS = {
+    "episodes": "episodes",
+    "successes": "successes",
+    **{f"violations_{k}": f"{k} violations" for k in VIOLATION_TYPES},
+    "violations_total": "violations (all types)",
+    "success_violation_ratio": "success / violation ratio",
+}
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Every (config, seed) trial of one training setup (`sweep`)."""
+
+    configs: str = DEFAULT_CONFIGS
+    """comma-separated experiment configs"""
+    seeds: str = "0-9"
+    """seeds: a range 0-9, a list 0,3,5, or both"""
+    env_steps: int = 10_000
+    """env steps per trial"""
+    out: str = "runs/sweep"
+    """sweep directory"""
+    actors_per_trial: int = 1
+    """rollout actors per trial"""
+    max_parallel: int = 0
+    """at most this many trials at once (0: as many as the CPUs allow)"""
+    trial: TrainConfig = field(default_factory=TrainConfig)
+    """the training options every trial gets (its run fields are set per trial)"""
+
+    def validate(self) -> tuple[list[str], list[int]]:
+        """Check the values; returns the parsed configs and seeds. ValueError otherwise."""
+        if self.actors_per_trial < 1:
+            raise ValueError(f"--actors-per-trial={self.actors_per_trial} must be >= 1")
+        if self.max_parallel < 0:
+            raise ValueError(f"--max-parallel={self.max_parallel} must be >= 0")
+        if self.trial.rerun not in (None, "none"):
+            raise ValueError(
+                f"--rerun={self.trial.rerun!r}: each trial records to "
+                "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
+            )
+        return parse_configs(self.configs), parse_seeds(self.seeds)
+
+
+@dataclass
+class Trial:
+    config: str
+    seed: int
+    dir: Path
+    params: dict[str, Any]
+    cfg: TrainConfig | None = None  # what to run (None: finished)
+    record: dict[str, Any] | None = None  # set once finished (marker contents)
+
+
+@dataclass
+class SweepResult:
+    out: Path
+    trials: list[Trial]
+    rows: list[dict[str, Any]]  # summary.csv rows
+    failures: list[tuple[Trial, str]]
+
+
+# -- input -----------------------------------------------------------------------------------
+
+_SEED_ITEM = re.compile(r"^(\d+)(?:-(\d+))?$")
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``"0-9"`` -> 0..9, ``"0,3,5"`` -> [0, 3, 5], ``"0-2,7"`` -> [0, 1, 2, 7]. ValueError."""
+    items = [s.strip() for s in str(spec).split(",")]
+    if not spec or not str(spec).strip() or any(not s for s in items):
+        raise ValueError(f"--seeds {spec!r}: expected a range like 0-9 or a list like 0,3,5")
+    seeds: list[int] = []
+    for item in items:
+        m = _SEED_ITEM.match(item)
+        if not m:
+            raise ValueError(
+                f"--seeds {spec!r}: {item!r} is not a seed or a range A-B of seeds >= 0 "
+                "(expected e.g. 0-9 or 0,3,5)"
+            )
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"--seeds {spec!r}: range {item!r} is empty (end below start)")
+        seeds.extend(range(lo, hi + 1))
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ValueError(f"--seeds {spec!r}: seeds {dup} appear more than once")
+    return seeds
+
+
+def parse_configs(spec: str) -> list[str]:
+    """Canonical config names of a comma-separated list (the env's message for unknown ones)."""
+    from maze.config import ExperimentConfig
+
+    items = [s.strip() for s in str(spec).split(",")]
+    if not spec or not str(spec).strip() or any(not s for s in items):
+        raise ValueError(f"--configs {spec!r}: expected a comma-separated list like agnostic,eb8")
+    names = []
+    for item in items:
+        try:
+            names.append(ExperimentConfig.parse(item).name)
+        except ValueError as e:
+            raise ValueError(f"--configs: {e}") from e
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"--configs {spec!r}: configs {dup} appear more than once")
+    return names
+
+
+# -- trials ----------------------------------------------------------------------------------
+
+
+def trial_record(config: str, seed: int, params: dict[str, Any], counters: dict[str, Any]):
+    """The marker / table row of a finished trial from its checkpoint counters."""
+    viol = {k: int(counters["violations"][k]) for k in VIOLATION_TYPES}
+    total = sum(viol.values())
+    return {
+        "config": config,
+        "seed": seed,
+        "params": params,
+        "episodes": int(counters["episodes"]),
+        "successes": int(counters["successes"]),
+        **{f"violations_{k}": v for k, v in viol.items()},
+        "violations_total": total,
+        "terminal_violations": int(counters.get("terminal_violations", 0)),
+        "success_violation_ratio": int(counters["successes"]) / max(1, total),
+        "updates": int(counters.get("updates", 0)),
+        "env_steps_done": int(counters["env_steps"]),
+    }
+
+
+def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool) -> TrainConfig:
+    changes: dict[str, Any] = {
+        "config": config,
+        "seed": seed,
+        "actors": sc.actors_per_trial,
+        "env_steps": sc.env_steps,
+        "out": str(d),
+        "progress": False,
+        "rerun": "none",
+        "resume": str(d) if resume else None,
+    }
+    if resume:
+        changes["pretrain_data"] = None  # a resumed trial was pre-trained when it started
+    return sc.trial.replace(**changes)
+
+
+def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> list[Trial]:
+    """Every trial with its state; checks each trial's config and files (ValueError)."""
+    from training.trainer import prepare
+
+    params = sc.trial.replace(env_steps=sc.env_steps).trial_params()
+    trials = []
+    for config in configs:
+        for seed in seeds:
+            d = out / config / f"seed{seed}"
+            run_dir = RunDir(d)
+            t = Trial(config, seed, d, params)
+            if run_dir.marker.is_file():
+                rec = read_json(run_dir.marker)
+                _check_params(d, rec.get("params", {}), params)
+                t.record = rec
+            elif run_dir.has_checkpoint():
+                meta = run_dir.read_meta()
+                run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
+                _check_params(d, {**run_meta, "env_steps": None}, params)
+                done = int(counters["env_steps"])
+                if done == sc.env_steps:  # finished, but the marker was not written
+                    t.record = trial_record(config, seed, params, counters)
+                elif done > sc.env_steps:
+                    raise ValueError(
+                        f"{d} holds a run of {done} env steps, more than --env-steps="
+                        f"{sc.env_steps}; use another --out"
+                    )
+                else:
+                    t.cfg = _trial_config(sc, config, seed, d, resume=True)
+            else:
+                t.cfg = _trial_config(sc, config, seed, d, resume=False)
+            if t.cfg is not None:
+                prepare(t.cfg)  # the trial's own checks, before any work
+            trials.append(t)
+    return trials
+
+
+def _check_params(run_dir: Path, have: dict[str, Any], want: dict[str, Any]) -> None:
+    for k, b in want.items():
+        if have.get(k) is None:  # not recorded (env_steps of a checkpoint: checked apart)
+            continue
+        a = have[k]
+        same = math.isclose(float(a), float(b)) if isinstance(b, float) else a == b
+        if not same:
+            flag = k.replace("_", "-")
+            raise ValueError(
+                f"{run_dir} was trained with {flag}={a!r}, this sweep asks for {flag}={b!r}; "
+                "use another --out (or the same options)"
+            )
+
+
+def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) -> dict:
+    """One trial (runs as a Ray task): `train`, then the marker. Returns the trial's record."""
+    from training.trainer import train
+
+    run_dir = RunDir(cfg.out or "")
+    if cfg.resume is None:
+        run_dir.metrics.unlink(missing_ok=True)  # a partial run without checkpoint
+    result = train(cfg)
+    if result.interrupted:
+        raise RuntimeError(f"train {config} seed {seed} was interrupted")
+    meta = run_dir.read_meta()
+    record = trial_record(config, seed, params, meta["extra"]["counters"])
+    run_dir.write_marker(record)
+    return record
+
+
+# -- the sweep -------------------------------------------------------------------------------
+
+
+def sweep(sc: SweepConfig) -> SweepResult:
+    """Run every unfinished trial, then write the table and figure; see the module docstring.
+    A failed trial does not stop the others (`SweepResult.failures`)."""
+    configs, seeds = sc.validate()
+    out = Path(sc.out).resolve()
+    shared = sc.trial.pretrain_source == "auto"
+    if shared:
+        sc = dataclasses.replace(sc, trial=sc.trial.replace(pretrain_data="none"))
+    trials = plan(sc, configs, seeds, out)  # all checks before Ray starts
+    if shared and any(t.cfg is not None and t.cfg.resume is None for t in trials):
+        # Recovery RL pre-trains on offline data: one data set for every trial, collected
+        # once into OUT/offline (reused when there), each trial reading its own labels.
+        data = _offline_data(out, sc)
+        sc = dataclasses.replace(sc, trial=sc.trial.replace(pretrain_data=str(data)))
+        trials = plan(sc, configs, seeds, out)
+    todo = [t for t in trials if t.record is None]
+    print(
+        f"sweep {len(configs)} configs x {len(seeds)} seeds = {len(trials)} trials in {out}: "
+        f"{len(trials) - len(todo)} finished (skipped), {len(todo)} to run",
+        file=sys.stderr,
+    )
+    for t in trials:
+        if t.record is not None and not RunDir(t.dir).marker.is_file():
+            RunDir(t.dir).write_marker(t.record)
+    failures = _run_trials(sc, todo) if todo else []
+    done = [t for t in trials if t.record is not None]
+    rows = write_table(done, configs, out) if done else []
+    return SweepResult(out, trials, rows, failures)
+
+
+def _offline_data(out: Path, sc: SweepConfig) -> Path:
+    data = out / "offline"
+    if not data.exists():
+        from offline_data.collect import collect
+        from training.session import ray_session
+
+        n = sc.trial.pretrain_transitions
+        print(
+            f"sweep: collecting {n} offline transitions into {data} (shared by every "
+            "trial's pre-training)",
+            file=sys.stderr,
+        )
+        with ray_session():
+            collect(n, data, workers=max(1, min(2, os.cpu_count() or 1)), seed=0, progress=True)
+    return data
+
+
+def _run_trials(sc: SweepConfig, todo: list[Trial]) -> list[tuple[Trial, str]]:
+    import ray
+    from ray.util.placement_group import placement_group, remove_placement_group
+    from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+
+    from training.session import ray_session
+
+    failures: list[tuple[Trial, str]] = []
+    with ray_session() as session:
+        cpus, gpus = session.cpus, session.gpus
+        per_trial = sc.actors_per_trial + 1
+        if per_trial > cpus:
+            raise ValueError(
+                f"a trial needs {per_trial} CPUs ({sc.actors_per_trial} rollout actors + the "
+                f"learner), more than the {cpus} CPU(s) Ray offers"
+            )
+        parallel = cpus // per_trial
+        if gpus:
+            parallel = min(parallel, gpus)  # the learner takes a GPU where there is one
+        if sc.max_parallel:
+            parallel = min(parallel, sc.max_parallel)
+        if gpus:
+            # One bundle, so that no rollout actor can take the CPU next to the GPU (the trial
+            # then runs on one node).
+            bundles = [{"CPU": per_trial, "GPU": 1}]
+            fits = any(
+                n.get("Alive")
+                and n.get("Resources", {}).get("CPU", 0) >= per_trial
+                and n.get("Resources", {}).get("GPU", 0) >= 1
+                for n in ray.nodes()
+            )
+            if not fits:
+                raise ValueError(
+                    f"no Ray node has {per_trial} CPUs and a GPU for one trial "
+                    "(the learner takes a GPU where the cluster has one)"
+                )
+        else:
+            bundles = [{"CPU": 1}] * per_trial
+        task = ray.remote(num_cpus=0, max_retries=0)(run_trial)
+        print(
+            f"sweep: {cpus} CPUs, {gpus} GPUs, {per_trial} CPUs per trial, "
+            f"at most {parallel} trials at once",
+            file=sys.stderr,
+        )
+        queue = list(todo)
+        inflight: dict[Any, tuple[Trial, Any, float]] = {}
+        n_done = 0
+        while queue or inflight:
+            while queue and len(inflight) < parallel:
+                t = queue.pop(0)
+                pg = placement_group(bundles, strategy="PACK")
+                strategy = PlacementGroupSchedulingStrategy(
+                    pg, placement_group_capture_child_tasks=True
+                )
+                ref = task.options(scheduling_strategy=strategy).remote(
+                    t.cfg, t.config, t.seed, t.params
+                )
+                inflight[ref] = (t, pg, time.perf_counter())
+            ready, _ = ray.wait(list(inflight), num_returns=1)
+            for ref in ready:
+                t, pg, t0 = inflight.pop(ref)
+                n_done += 1
+                try:
+                    t.record = ray.get(ref)
+                    msg = (
+                        f"{t.record['successes']} successes, "
+                        f"{t.record['violations_total']} violations"
+                    )
+                except Exception as e:  # a failed trial does not stop the others
+                    failures.append((t, f"{type(e).__name__}: {e}"))
+                    msg = "FAILED"
+                finally:
+                    remove_placement_group(pg)
+                print(
+                    f"sweep [{n_done}/{len(todo)}] {t.config} seed {t.seed}: {msg} "
+                    f"({time.perf_counter() - t0:.0f} s)",
+                    file=sys.stderr,
+                )
+    return failures
+
+
+# -- table and figure ------------------------------------------------------------------------
+
+
+def summarize(trials: list[Trial], configs: list[str]) -> list[dict[str, Any]]:
+    """One row per config (in `configs` order, configs without a finished trial left out)."""
+    rows = []
+    for config in configs:
+        recs = [t.record for t in trials if t.config == config and t.record is not None]
+        if not recs:
+            continue
+        row: dict[str, Any] = {"config": config, "seeds": len(recs)}
+        for key in METRICS:
+            mean, sd = mean_sd([float(r[key]) for r in recs])
+            row[f"{key}_mean"] = mean
+            row[f"{key}_sd"] = sd
+        rows.append(row)
+    return rows
+
+
+def summary_columns() -> list[str]:
+    return ["config", "seeds", *(f"{k}_{s}" for k in METRICS for s in ("mean", "sd"))]
+
+
+def write_table(trials: list[Trial], configs: list[str], out: Path) -> list[dict[str, Any]]:
+    rows = summarize(trials, configs)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "summary.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=summary_columns())
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    trial_cols = ["config", "seed", "env_steps_done", "updates", "terminal_violations", *METRICS]
+    with open(out / "trials.csv", "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=trial_cols, extrasaction="ignore")
+        w.writeheader()
+        for t in sorted(trials, key=lambda t: (configs.index(t.config), t.seed)):
+            w.writerow(t.record)
+    seeds = sorted({t.seed for t in trials})
+    cells = []
+    for r in rows:
+        line = [r["config"], str(r["seeds"])]
+        for k in METRICS:
+            digits = 3 if k == "success_violation_ratio" else 1
+            line.append(f"{r[f'{k}_mean']:.{digits}f} ± {r[f'{k}_sd']:.{digits}f}")
+        cells.append(line)
+    lines = [
+        f"Sweep over seeds {seeds} ({trials[0].params['env_steps']} env steps per trial): "
+        "mean ± sd over seeds",
+        "",
+        *markdown_table(["config", "seeds", *METRICS.values()], cells),
+    ]
+    (out / "summary.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    plot(rows, out / "summary.png")
+    return rows
+
+
+def plot(rows: list[dict[str, Any]], path: Path) -> None:
+    """Three bar charts with sd error bars: successes, violations by type, ratio."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = [r["config"] for r in rows]
+    x = np.arange(len(names))
+    fig, axes = plt.subplots(1, 3, figsize=(4 + 2.2 * len(names), 4), constrained_layout=True)
+    kw = {"capsize": 3, "edgecolor": "black", "linewidth": 0.5}
+
+    ax = axes[0]
+    ax.bar(
+        x,
+        [r["successes_mean"] for r in rows],
+        yerr=[r["successes_sd"] for r in rows],
+        color="tab:green",
+        **kw,
+    )
+    ax.set_title("successes")
+
+    ax = axes[1]
+    width = 0.8 / len(VIOLATION_TYPES)
+    colors = {"force": "tab:red", "tank": "tab:orange", "flow": "tab:purple"}
+    for j, k in enumerate(VIOLATION_TYPES):
+        ax.bar(
+            x + (j - (len(VIOLATION_TYPES) - 1) / 2) * width,
+            [r[f"violations_{k}_mean"] for r in rows],
+            yerr=[r[f"violations_{k}_sd"] for r in rows],
+            width=width,
+            label=k,
+            color=colors[k],
+            **kw,
+        )
+    ax.set_title("violations by type")
+    ax.legend(fontsize=8)
+
+    ax = axes[2]
+    ratio_mean = [r["success_violation_ratio_mean"] for r in rows]
+    ratio_sd = [r["success_violation_ratio_sd"] for r in rows]
+    ax.bar(x, ratio_mean, yerr=ratio_sd, color="tab:blue", **kw)
+    ax.set_title("success / violation ratio")
+
+    n = max(r["seeds"] for r in rows)
+    for ax in axes:
+        ax.set_xticks(x, names, rotation=30, ha="right")
+        ax.set_ylim(bottom=0)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"training episodes per config (mean ± sd over up to {n} seeds)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

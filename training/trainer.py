@@ -1,0 +1,459 @@
+"""`train(cfg) -> TrainResult`: one distributed Recovery RL training run on the maze.
+
+Order of work: every value and file is checked first (`TrainConfig.validate`, `prepare`),
+before Ray, torch or MuJoCo start; then the Ray session (`ray_session`) or, with
+``cfg.ray`` off, everything in this process; offline data is collected when pre-training
+needs it (``pretrain_data`` auto); the learner pre-trains the safety critic and recovery
+policy; then the rollout actors and the learner run the `Driver` loop until ``env_steps``;
+a checkpoint (`RunDir.save_checkpoint`) ends the run, also when it is interrupted
+(Ctrl-C / SIGTERM), and ``resume`` continues it exactly.
+
+A resumed run keeps its own settings: the agent's config from the checkpoint and the env
+settings (reward, tank mode, time limit) from the run metadata; values given again are not
+applied.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from training.config import TrainConfig
+from training.driver import Driver, EpisodeStats, SamplesPerInsert
+from training.rundir import REPLAY_FILES, ResumePoint, RunDir
+from training.session import RaySession, ray_session
+
+
+@dataclass
+class TrainResult:
+    """What a training run did."""
+
+    config: str
+    seed: int
+    out: Path
+    checkpoint: Path
+    env_steps: int
+    updates: int
+    episodes: int
+    successes: int
+    violations: dict[str, int]
+    wall_s: float
+    new_env_steps: int  # this session's, for the rates
+    new_updates: int
+    actors: int
+    interrupted: bool = False
+    last_eval: dict[str, Any] | None = None
+    counters: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def env_steps_per_s(self) -> float:
+        return self.new_env_steps / max(self.wall_s, 1e-9)
+
+    @property
+    def updates_per_s(self) -> float:
+        return self.new_updates / max(self.wall_s, 1e-9)
+
+    def summary(self) -> str:
+        """The one-line summary ``passive-rl train`` prints."""
+        name = f"train {self.config} seed {self.seed}"
+        if self.interrupted:
+            return (
+                f"{name}: interrupted at {self.env_steps} env steps, {self.updates} updates; "
+                f"checkpoint {self.checkpoint} (continue with --resume {self.out})"
+            )
+        line = (
+            f"{name}: {self.env_steps} env steps, {self.updates} updates, {self.episodes} "
+            f"episodes, {self.successes} successes, violations {self.violations} in "
+            f"{self.wall_s:.1f} s ({self.env_steps_per_s:.1f} env steps/s, "
+            f"{self.updates_per_s:.1f} updates/s, {self.actors} actors)"
+        )
+        if self.last_eval is not None:
+            e = self.last_eval
+            line += (
+                f"; final evaluation {round(e['mean_success'] * e['episodes'])}/{e['episodes']}"
+                " successes"
+            )
+        return f"{line}; checkpoint {self.checkpoint}"
+
+
+@dataclass
+class Plan:
+    """What `prepare` found: the parsed experiment and every file the run reads or writes."""
+
+    cfg: TrainConfig
+    experiment: Any  # maze.config.ExperimentConfig
+    run_dir: RunDir
+    resume: ResumePoint | None
+    pretrain: dict[str, Any] | None  # risk records of existing offline data
+    collect_into: Path | None  # offline data to collect first
+    rerun: Any  # deploy.recording.RerunSink or None
+
+
+def prepare(cfg: TrainConfig) -> Plan:
+    """Check the config and the files it names, before any work. ValueError otherwise."""
+    from maze.config import ExperimentConfig
+    from training.pretrain import offline_risk_records
+
+    cfg.validate()
+    exp = ExperimentConfig.parse(cfg.config)
+    resume = None
+    if cfg.resume is not None:
+        resume = RunDir(cfg.resume).resume_point(exp.name)
+        run_dir = RunDir(cfg.out or cfg.resume)
+        done = int(resume.counters["env_steps"])
+        if cfg.env_steps <= done:
+            raise ValueError(
+                f"--env-steps={cfg.env_steps} is not more than the {done} env steps the run in "
+                f"{cfg.resume} already has (--env-steps is the total)"
+            )
+    else:
+        run_dir = RunDir(cfg.out or Path("runs") / f"{exp.name}-s{cfg.seed}")
+        if run_dir.checkpoint.exists():
+            raise ValueError(
+                f"{run_dir.path} already holds a run ({run_dir.checkpoint}); "
+                "use --resume to continue it or another --out"
+            )
+    from deploy.recording import RerunSink, parse_sink
+
+    if cfg.rerun == "none":
+        sink = None
+    elif cfg.rerun is None:
+        resumes = int(resume.counters.get("resumes", 0)) + 1 if resume else 0
+        sink = RerunSink("save", path=run_dir.recording(resumes))
+    else:
+        sink = parse_sink(cfg.rerun)
+    pretrain = None
+    collect_into = None
+    source = cfg.pretrain_source
+    if source == "auto":
+        # The paper's pipeline: collect the offline violation data first (reused when the run
+        # directory already has it; collected after the checks that need Ray).
+        if run_dir.offline.exists():
+            pretrain = offline_risk_records(run_dir.offline, exp)
+        else:
+            collect_into = run_dir.offline
+    elif source != "none":
+        pretrain = offline_risk_records(source, exp)
+    return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
+
+
+def train(cfg: TrainConfig, *, driver_cls: type[Driver] = Driver) -> TrainResult:
+    """Run (or continue) the training run `cfg` to its ``env_steps``; see the module
+    docstring. `driver_cls` replaces the loop class (tests inject faults with it)."""
+    plan = prepare(cfg)  # before Ray, torch or MuJoCo start
+    if cfg.ray:
+        session: Any = ray_session()
+    else:
+        session = contextlib.nullcontext(RaySession(started=False, cpus=1, gpus=0))
+    with session as ray_info:
+        return _Run(plan, ray_info, driver_cls).run()
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
+class _Run:
+    """One session of a run: builds the learner and actors, runs the driver, checkpoints."""
+
+    def __init__(self, plan: Plan, ray_info: RaySession, driver_cls: type[Driver]) -> None:
+        from training.backend import InProcessBackend, RayBackend
+
+        self.plan, self.cfg = plan, plan.cfg
+        self.ray_info = ray_info
+        self.driver_cls = driver_cls
+        self.backend: Any = RayBackend() if self.cfg.ray else InProcessBackend()
+        self.learner: Any = None
+        self.actors: list[Any] = []
+        self.recorder: Any = None
+
+    def log(self, msg: str) -> None:
+        print(msg, file=sys.stderr)
+
+    def run(self) -> TrainResult:
+        try:
+            return self._run()
+        finally:
+            if self.recorder is not None:
+                self.recorder.close()
+            if self.cfg.ray and not self.ray_info.started:
+                # A Ray we did not start: free the CPUs our actors hold.
+                for handle in [*self.actors, self.learner]:
+                    if handle is not None:
+                        self.backend.kill(handle)
+
+    def _run(self) -> TrainResult:
+        cfg, plan, exp = self.cfg, self.plan, self.plan.experiment
+        cpus, gpus = self.ray_info.cpus, self.ray_info.gpus
+        if cfg.ray and cfg.actors > cpus:
+            raise ValueError(
+                f"--actors={cfg.actors} is more than the {cpus} CPU(s) Ray offers "
+                "(one CPU per rollout actor)"
+            )
+        out = plan.run_dir
+        out.path.mkdir(parents=True, exist_ok=True)
+        pretrain = plan.pretrain
+        if plan.collect_into is not None:
+            pretrain = self._collect_offline(plan.collect_into, cpus)
+        agent_cfg = self._agent_config()
+        spare = cpus - cfg.actors
+        self.learner = self.backend.learner(
+            agent_cfg.to_dict(), min(1, spare), 1 if gpus else 0, max(1, min(spare, 4))
+        )
+        resume = plan.resume
+        counters = resume.counters if resume else {}
+        start_steps = int(counters.get("env_steps", 0))
+        stats = EpisodeStats(counters)
+        resumes = int(counters.get("resumes", -1)) + 1
+        if resume:
+            self._restore_learner(resume, agent_cfg, start_steps)
+        pretrain_meta = self._pretrain(pretrain) if pretrain else None
+        self.actors = self._make_actors(agent_cfg, resume, resumes)
+
+        run_meta = {
+            "env_config": exp.name,
+            "experiment": exp.to_dict(),
+            "seed": cfg.seed,
+            "actors": cfg.actors,
+            "fragment": cfg.fragment,
+            "updates_per_step": cfg.updates_per_step,
+            "warmup": cfg.warmup,
+            "tank_mode": self.env["tank_mode"],
+            "max_steps": self.env["max_steps"],
+            "reward": self.env["reward"],
+            "pretrain": pretrain_meta
+            if pretrain_meta is not None
+            else (resume.run.get("pretrain") if resume else None),
+        }
+        from actors.episodes import EPISODE_FIELDS
+
+        rule = SamplesPerInsert(cfg.warmup, cfg.updates_per_step, cfg.fragment, cfg.actors)
+        driver = self.driver_cls(
+            self.backend,
+            rule,
+            self.learner,
+            self.actors,
+            env_steps=cfg.env_steps,
+            start_steps=start_steps,
+            stats=stats,
+            episode_fields=EPISODE_FIELDS,
+            eval_every=cfg.eval_every,
+            eval_episodes=cfg.eval_episodes,
+            checkpoint_every=cfg.checkpoint_every,
+            fragments=int(counters.get("fragments", 0)),
+        )
+        if plan.rerun is not None:
+            from training.recording import TrainingRecorder
+
+            self.recorder = TrainingRecorder(plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low)
+            driver.recorder = self.recorder
+            if self.recorder.uri:
+                self.log(f"training recording: {self.recorder.uri}")
+
+        from actors.agents import env_spaces_meta
+
+        def checkpoint() -> None:
+            actor_states = driver.quiesce()  # every fragment in flight arrives first
+            state = self.backend.get(self.backend.call(self.learner, "state"))
+            extra = {
+                "run": run_meta,
+                "counters": {
+                    "env_steps": driver.env_steps,
+                    "updates": driver.updates,
+                    "fragments": driver.fragments,
+                    "resumes": resumes,
+                    "actor_failures": driver.failures,
+                    "actor_restarts": driver.restarts,
+                    "steps_per_actor": driver.steps_per_actor,
+                    **stats.to_dict(),
+                },
+                "env": env_spaces_meta(),
+                "replay_files": dict(REPLAY_FILES),
+            }
+            out.save_checkpoint(state, extra, actor_states)
+
+        driver.checkpoint = checkpoint
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=cfg.env_steps,
+            initial=start_steps,
+            unit="step",
+            file=sys.stderr,
+            disable=not cfg.progress,
+            dynamic_ncols=True,
+            desc=f"train {exp.name}",
+        )
+        interrupted = False
+        t0 = time.perf_counter()
+        # SIGTERM (docker stop, a cluster's preemption) stops the run like Ctrl-C does: the
+        # driver checkpoints what it has, and resume continues from there.
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+        try:
+            with open(out.metrics, "a", encoding="utf-8") as metrics_file:
+                driver.metrics_file = metrics_file
+                driver.bar = bar
+                try:
+                    driver.loop()
+                except KeyboardInterrupt:
+                    interrupted = True
+                bar.close()
+                wall = time.perf_counter() - t0
+                checkpoint()
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGTERM, previous)
+        return TrainResult(
+            config=exp.name,
+            seed=cfg.seed,
+            out=out.path,
+            checkpoint=out.checkpoint,
+            env_steps=driver.env_steps,
+            updates=driver.updates,
+            episodes=stats.episodes,
+            successes=stats.successes,
+            violations=dict(stats.violations),
+            wall_s=wall,
+            new_env_steps=driver.env_steps - start_steps,
+            new_updates=driver.updates - driver.start_updates,
+            actors=cfg.actors,
+            interrupted=interrupted,
+            last_eval=driver.last_eval,
+            counters={
+                "failures": driver.failures,
+                "restarts": driver.restarts,
+                "fragments": driver.fragments,
+                "resumes": resumes,
+            },
+        )
+
+    # -- pieces ----------------------------------------------------------------------------
+
+    def _collect_offline(self, data: Path, cpus: int) -> dict[str, Any]:
+        from offline_data.collect import collect
+        from training.pretrain import offline_risk_records
+
+        cfg = self.cfg
+        self.log(
+            f"collecting {cfg.pretrain_transitions} offline transitions into {data} "
+            "(for the pre-training; --pretrain-data none skips it)"
+        )
+        collect(
+            cfg.pretrain_transitions,
+            data,
+            workers=max(1, min(2, cpus)),
+            seed=cfg.seed,
+            progress=cfg.progress,
+            in_process=not cfg.ray,
+        )
+        return offline_risk_records(data, self.plan.experiment)
+
+    def _agent_config(self) -> Any:
+        cfg, resume = self.cfg, self.plan.resume
+        self.env = {"reward": cfg.reward, "tank_mode": cfg.tank_mode, "max_steps": cfg.max_steps}
+        if resume:
+            from learner import AgentConfig
+
+            for key in self.env:
+                if key in resume.run:
+                    self.env[key] = resume.run[key]
+            return AgentConfig.from_dict(resume.meta["config"])
+        from actors.agents import maze_agent_config
+
+        return maze_agent_config(
+            seed=cfg.seed,
+            risk_state=cfg.risk_state,
+            eps_risk=cfg.eps_risk,
+            violation_fraction=cfg.violation_fraction,
+            use_recovery=not cfg.no_recovery,
+        )
+
+    def _restore_learner(self, resume: ResumePoint, agent_cfg: Any, start_steps: int) -> None:
+        from learner import load_checkpoint
+
+        agent, _ = load_checkpoint(resume.dir, expected_config=agent_cfg, device="cpu")
+        replays = RunDir(resume.dir.parent).load_replays()
+        self.backend.get(
+            self.backend.call(
+                self.learner,
+                "load_state",
+                agent.state_dict(),
+                replays["task_replay"],
+                replays["risk_replay"],
+                start_steps,
+            )
+        )
+
+    def _pretrain(self, pretrain: dict[str, Any]) -> dict[str, Any]:
+        cfg = self.cfg
+        t = time.perf_counter()
+        m = self.backend.get(
+            self.backend.call(self.learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
+        )
+        meta = {
+            "data": pretrain["path"],
+            "transitions": pretrain["transitions"],
+            "violations": pretrain["violations"],
+            "updates": cfg.pretrain_updates,
+            "risk_loss": m["risk_loss"],
+            "seconds": round(time.perf_counter() - t, 2),
+        }
+        self.log(
+            f"pretrained safety critic + recovery on {pretrain['transitions']} offline "
+            f"transitions ({pretrain['violations']} violations): {cfg.pretrain_updates} "
+            f"updates, risk loss {m['risk_loss']:.4f}, {meta['seconds']} s"
+        )
+        return meta
+
+    def _make_actors(self, agent_cfg: Any, resume: ResumePoint | None, resumes: int) -> list:
+        cfg = self.cfg
+
+        def make(seed: int, random_steps: int) -> list[Any]:
+            return [
+                self.backend.rollout_actor(
+                    agent_cfg.to_dict(),
+                    self.plan.experiment.name,
+                    seed,
+                    i,
+                    self.env["tank_mode"],
+                    self.env["max_steps"],
+                    reward=self.env["reward"],
+                    random_steps=random_steps,
+                    trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
+                )
+                for i in range(cfg.actors)
+            ]
+
+        warm_steps = -(-cfg.random_warmup // cfg.actors)
+        states = RunDir(resume.dir.parent).load_actor_states(cfg.actors) if resume else None
+        if states is not None:
+            # Same seeds, then each actor replays to where it stopped: the streams continue.
+            actors = make(cfg.seed, warm_steps)
+            try:
+                replayed = [
+                    self.backend.get(self.backend.call(a, "set_state", st))
+                    for a, st in zip(actors, states, strict=True)
+                ]
+                self.log(
+                    f"resume: {cfg.actors} rollout actor stream(s) continue exactly "
+                    f"({sum(replayed)} steps of running episodes replayed)"
+                )
+                return actors
+            except (self.backend.task_error, ValueError) as e:
+                self.log(f"resume: actor states not usable ({getattr(e, 'cause', e)})")
+                for a in actors:
+                    self.backend.kill(a)
+        if resume:
+            self.log(
+                "resume: the actors start fresh streams (no usable actor states for "
+                f"--actors={cfg.actors}); their running episodes are not continued"
+            )
+        # A resumed run without states draws fresh streams (seed shifted by resumes).
+        return make(cfg.seed + 1_000_003 * resumes, 0 if resume else warm_steps)
