@@ -126,6 +126,8 @@ class Driver:
         self.updates = self.start_updates = int(c["updates"])
         self.fragments = int(fragments)  # over the whole run (restored on resume)
         self.failures = 0  # collect/eval requests lost to a dead actor
+        self.lost: list[int] = []  # actors given up for good (never restarted)
+        self.restart_timeout = 60.0  # seconds a failed actor gets to come back
         self.restarts = 0  # actor restarts noticed (failed request or lost weights)
         self.checkpoint: Any = None  # called with no argument to write a checkpoint
         self.metrics_file: Any = None
@@ -268,7 +270,9 @@ class Driver:
         return states
 
     def _on_actor_failure(self, i: int, err: BaseException) -> None:
-        """Ray restarts the actor (max_restarts); it comes back without weights."""
+        """Ray restarts the actor (max_restarts); it comes back without weights. Wait for it
+        (a ping fails while the restart is under way) and use it again; only an actor that
+        does not come back within `restart_timeout` seconds is given up."""
         self.failures += 1
         self.restarts += 1
         self.sent_version[i] = -1
@@ -276,13 +280,22 @@ class Driver:
             f"rollout actor {i} failed ({type(err).__name__}); its fragment is dropped",
             file=sys.stderr,
         )
-        try:
-            self.backend.get(self.backend.call(self.actors[i], "ping"), timeout=60)
-        except Exception:
-            print(f"rollout actor {i} is gone for good", file=sys.stderr)
-            self.actors[i] = None
-            if all(a is None for a in self.actors):
-                raise RuntimeError("all rollout actors died") from err
+        deadline = time.monotonic() + self.restart_timeout
+        while True:
+            try:
+                self.backend.get(self.backend.call(self.actors[i], "ping"), timeout=10)
+                print(f"rollout actor {i} is back and collects again", file=sys.stderr)
+                return
+            except Exception:
+                # While Ray restarts the actor its requests fail at once: ask again.
+                if time.monotonic() >= deadline:
+                    break
+                time.sleep(0.5)
+        print(f"rollout actor {i} is gone for good", file=sys.stderr)
+        self.actors[i] = None
+        self.lost.append(i)
+        if all(a is None for a in self.actors):
+            raise RuntimeError("all rollout actors died") from err
 
     def _on_train(self, ref: Any) -> None:
         metrics = self.backend.get(ref)

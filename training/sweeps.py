@@ -219,6 +219,8 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
                 else:
                     t.cfg = _trial_config(sc, config, seed, d, resume=True)
             else:
+                # A trial that stopped before its first checkpoint starts again from nothing.
+                run_dir.metrics.unlink(missing_ok=True)
                 t.cfg = _trial_config(sc, config, seed, d, resume=False)
             if t.cfg is not None:
                 prepare(t.cfg)  # the trial's own checks, before any work
@@ -245,8 +247,6 @@ def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) 
     from training.trainer import train
 
     run_dir = RunDir(cfg.out or "")
-    if cfg.resume is None:
-        run_dir.metrics.unlink(missing_ok=True)  # a partial run without checkpoint
     result = train(cfg)
     if result.interrupted:
         raise RuntimeError(f"train {config} seed {seed} was interrupted")

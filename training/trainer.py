@@ -16,6 +16,7 @@ applied.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -47,6 +48,7 @@ class TrainResult:
     new_env_steps: int  # this session's, for the rates
     new_updates: int
     actors: int
+    lost_actors: int = 0  # rollout actors given up during the run (never came back)
     interrupted: bool = False
     last_eval: dict[str, Any] | None = None
     counters: dict[str, Any] = field(default_factory=dict)
@@ -71,7 +73,9 @@ class TrainResult:
             f"{name}: {self.env_steps} env steps, {self.updates} updates, {self.episodes} "
             f"episodes, {self.successes} successes, violations {self.violations} in "
             f"{self.wall_s:.1f} s ({self.env_steps_per_s:.1f} env steps/s, "
-            f"{self.updates_per_s:.1f} updates/s, {self.actors} actors)"
+            f"{self.updates_per_s:.1f} updates/s, {self.actors} actors"
+            + (f", {self.lost_actors} lost" if self.lost_actors else "")
+            + ")"
         )
         if self.last_eval is not None:
             e = self.last_eval
@@ -119,6 +123,14 @@ def prepare(cfg: TrainConfig) -> Plan:
                 f"{run_dir.path} already holds a run ({run_dir.checkpoint}); "
                 "use --resume to continue it or another --out"
             )
+        if run_dir.metrics.exists():
+            # An earlier run that stopped before its first checkpoint: appending to its
+            # metrics would repeat episode numbers and step counts backwards.
+            raise ValueError(
+                f"{run_dir.path} holds {run_dir.metrics.name} of an earlier run that has no "
+                "checkpoint; remove it (or the directory) or choose another --out"
+            )
+    check_writable_dir(run_dir.path, "--out")
     from deploy.recording import RerunSink, parse_sink
 
     if cfg.rerun == "none":
@@ -141,6 +153,17 @@ def prepare(cfg: TrainConfig) -> Plan:
     elif source != "none":
         pretrain = offline_risk_records(source, exp)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
+
+
+def check_writable_dir(path: Path, what: str) -> None:
+    """ValueError unless `path` is a directory this process can write, or can be created."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{what} {path} is not a directory")
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path}: cannot create or write into {parent}")
 
 
 def train(cfg: TrainConfig, *, driver_cls: type[Driver] = Driver) -> TrainResult:
@@ -324,6 +347,7 @@ class _Run:
             new_env_steps=driver.env_steps - start_steps,
             new_updates=driver.updates - driver.start_updates,
             actors=cfg.actors,
+            lost_actors=len(driver.lost),
             interrupted=interrupted,
             last_eval=driver.last_eval,
             counters={

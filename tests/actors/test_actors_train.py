@@ -197,40 +197,69 @@ def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
     assert ray_local.is_initialized()  # a Ray the command did not start stays up
 
 
-def test_a_dead_rollout_actor_is_restarted_and_counts_stay_exact(ray_local, tmp_path, capsys):
+def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_path, capsys):
+    import os
+    import signal
+
     ray = ray_local
 
     class KillOnce(Driver):
-        killed = False
+        killed_at: int | None = None
 
         def _on_collect(self, ref, i, n, expected_version):
             super()._on_collect(ref, i, n, expected_version)
-            if i == 0 and not KillOnce.killed:
-                KillOnce.killed = True
+            if i == 0 and KillOnce.killed_at is None:
+                KillOnce.killed_at = self.env_steps
                 self._submit_collects()  # a request in flight on actor 0 ...
-                ray.kill(self.actors[0], no_restart=False)  # ... dies with it
+                pid = ray.get(self.actors[0].__ray_call__.remote(lambda actor: os.getpid()))
+                os.kill(pid, signal.SIGKILL)  # ... dies with its worker process
 
     out = tmp_path / "ft"
     cfg = TrainConfig(
-        actors=2, env_steps=300, warmup=250, max_steps=40, pretrain_data="none",
+        actors=2, env_steps=400, warmup=350, max_steps=40, pretrain_data="none",
         progress=False, out=str(out),
     )  # fmt: skip
     result = train(cfg, driver_cls=KillOnce)
-    assert KillOnce.killed
     captured = capsys.readouterr()
-    assert (result.env_steps, result.updates) == (300, 50) and not result.interrupted
+    assert KillOnce.killed_at is not None
+    assert (result.env_steps, result.updates) == (400, 50) and not result.interrupted
+    assert result.lost_actors == 0 and "lost" not in result.summary()
+    assert "rollout actor 0 " in captured.err and "gone for good" not in captured.err
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
     counters = meta["extra"]["counters"]
     # Whether the request in flight failed with the actor or Ray re-delivered it to the
     # restarted actor is a race; either way the restart is noticed and the count exact.
-    assert counters["actor_restarts"] == 1 and counters["actor_failures"] in (0, 1)
-    assert "rollout actor 0 " in captured.err
-    assert counters["env_steps"] == 300
-    assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (300, 9)
+    assert counters["actor_restarts"] >= 1 and counters["actor_failures"] in (0, 1)
+    assert counters["env_steps"] == 400 and sum(counters["steps_per_actor"]) == 400
+    assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (400, 9)
     rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
     assert counters["episodes"] == len(rows)
-    # The restarted actor got the weights again: its later fragments are not version -1.
+    # The restarted actor collected again after the kill, with the weights sent again ...
+    assert any(r["actor"] == 0 and r["env_steps"] > KillOnce.killed_at + 50 for r in rows)
     assert all(r["version"] >= 0 for r in rows)
+    # ... and the final checkpoint holds both actors' streams, so a resume can continue them.
+    assert (out / CHECKPOINT_DIR / ACTORS_FILE).is_file()
+
+
+def test_stale_run_directory_and_bad_out_paths_fail_before_ray(tmp_path, capsys, monkeypatch):
+    from training import trainer
+
+    def no_ray(*args, **kwargs):
+        raise AssertionError("Ray must not start on bad input")
+
+    monkeypatch.setattr(trainer, "ray_session", no_ray)
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / METRICS_FILE).write_text('{"kind": "episode", "episode": 1}\n')
+    assert cli.main(["train", "--out", str(stale), "--pretrain-data", "none"]) == 2
+    assert "earlier run that has no checkpoint" in capsys.readouterr().err
+    assert (stale / METRICS_FILE).read_text().count("\n") == 1  # untouched
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert cli.main(["train", "--out", str(a_file), "--pretrain-data", "none"]) == 2
+    assert "is not a directory" in capsys.readouterr().err
+    assert cli.main(["train", "--out", str(a_file / "sub"), "--pretrain-data", "none"]) == 2
+    assert "cannot create or write" in capsys.readouterr().err
 
 
 def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, capsys):

@@ -33,3 +33,5 @@ def test_a_run_without_ray_trains_checkpoints_and_resumes(tmp_path):
     resumed = train(cfg.replace(resume=str(out), env_steps=180, eval_every=0))
     assert (resumed.env_steps, resumed.updates) == (180, 120)
     assert resumed.counters["resumes"] == 1
+    # The fragment count goes on over the resume (60 more steps at 50 per fragment: 2 more).
+    assert resumed.counters["fragments"] == result.counters["fragments"] + 2
