@@ -6,6 +6,7 @@
 #   docker compose up training              # passive-rl train on the cluster (Ray Client)
 #     (a second run refuses the existing /app/runs/compose; continue it with
 #      docker compose run --rm training passive-rl train --resume /app/runs/compose ...)
+#   passive-rl deploy keygen --out runs/deploy.key          # once, on the host (mode 0600)
 #   docker compose up policy-server controller rerun-viewer
 #   docker compose --profile zenoh up -d zenoh-router      # optional Zenoh router
 #
@@ -14,6 +15,11 @@
 # each other by name (ray-head, policy-server, rerun-viewer). A sweep as a Ray job from the
 # host: ray job submit --address http://127.0.0.1:8265 -- passive-rl sweep --out /app/runs/sweep
 # (the image already holds the project, so no --working-dir is needed).
+#
+# policy-server and controller sign and check every observation and action with the deployment
+# key, a compose secret (mounted read-only at /run/secrets/deploy_key; the file on the host must
+# be mode 0600, or both refuse it). Its default place, runs/deploy.key, is kept out of git and of
+# the image's build context; DEPLOY_KEY_FILE=/path/to/key points elsewhere.
 
 name: passive-rl
 
@@ -92,6 +98,11 @@ services:
       - /app/runs/compose/checkpoint
       - --endpoint
       - tcp/0.0.0.0:7447  # inside the compose network only: not published
+      - --allow-remote  # the controller is another container
+      - --key
+      - /run/secrets/deploy_key
+    secrets:
+      - deploy_key
     expose:
       - "7447"
     # No depends_on training (up would re-run a finished training, which then refuses the
@@ -114,6 +125,11 @@ services:
       - save:/app/runs/compose/control.rrd
       - --summary
       - /app/runs/compose/control.json
+      - --allow-remote  # the server is another container
+      - --key
+      - /run/secrets/deploy_key
+    secrets:
+      - deploy_key
     depends_on:
       policy-server:
         condition: service_started
@@ -133,7 +149,10 @@ services:
       - "127.0.0.1:9090:9090"
       - "127.0.0.1:9876:9876"
 
-  zenoh-router:  # optional: docker compose --profile zenoh up zenoh-router
+  # Optional: docker compose --profile zenoh up zenoh-router. Neither serve nor controller uses
+  # it by default; a router forwards any peer's messages (the key still decides what is applied,
+  # but Zenoh's per-peer rate limits then see the router as one peer).
+  zenoh-router:
     image: eclipse/zenoh:1.10.2  # the eclipse-zenoh version the project uses
     profiles: ["zenoh"]
     command: ["--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting"]
@@ -142,3 +161,7 @@ services:
 
 volumes:
   runs:
+
+secrets:
+  deploy_key:
+    file: ${DEPLOY_KEY_FILE:-./runs/deploy.key}

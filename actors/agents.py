@@ -14,15 +14,18 @@ MAZE_REWARD_SCALE = 0.01
 
 
 #: What the safety critic and the recovery policy may see: the paper's wrench, or the wrench and
-#: the tool position (an ablation: in free space the wrench is zero, so a wrench-only critic
-#: cannot tell a tool next to a wall from one in the middle of a lane).
+#: the tool position (the default: in free space the wrench is zero, so a wrench-only critic
+#: cannot tell a tool next to a wall from one in the middle of a lane, and on this maze most
+#: force violations are impacts from free space; docs/results/recovery_rl).
 RISK_STATES: dict[str, tuple[int, ...]] = {
     "wrench": tuple(range(RISK_SLICE.start, RISK_SLICE.stop)),
     "wrench+position": tuple(range(9)),
 }
 
 
-def maze_agent_config(seed: int = 0, risk_state: str = "wrench", **overrides: Any) -> AgentConfig:
+def maze_agent_config(
+    seed: int = 0, risk_state: str = "wrench+position", **overrides: Any
+) -> AgentConfig:
     """Paper hyperparameters, with the observation normalised by the maze's typical scales
     (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm) and the rewards
     scaled by :data:`MAZE_REWARD_SCALE` in the critic targets."""

@@ -8,7 +8,9 @@ Action selection is Recovery RL's, deterministic: ``Agent.act(obs, deterministic
 task policy's mean action, replaced by the recovery policy's when ``Q_risk > eps_risk``). The
 agent's actions are normalised, so the env is wrapped in `maze.wrappers.NormalizedActions`.
 
-Weights come from `learner.load_checkpoint` (safetensors + JSON; never a pickle).
+Weights come from `learner.load_checkpoint` (safetensors + JSON; never a pickle). The env
+follows the setpoint semantics the policy was trained with (``setpoint`` and ``windup`` of the
+checkpoint's run metadata; a checkpoint without them was trained with the measured setpoint).
 
 Per-episode record (`EPISODE_RECORD_FIELDS`, built by `actors.episodes.evaluation_record`;
 plain Python scalars plus one list):
@@ -58,6 +60,7 @@ class EvaluationActor:
         torch.set_num_threads(1)  # one core per actor; several actors share a machine
         self.ticks_per_step = int(ticks_per_step)
         self._agents: dict[str, Any] = {}
+        self._setpoints: dict[str, dict[str, Any]] = {}
         self._envs: dict[tuple, Any] = {}
 
     def _agent(self, checkpoint: str) -> Any:
@@ -65,7 +68,8 @@ class EvaluationActor:
         if key not in self._agents:
             from learner import load_checkpoint
 
-            agent, _ = load_checkpoint(key, device="cpu")
+            agent, meta = load_checkpoint(key, device="cpu")
+            self._setpoints[key] = setpoint_settings(meta)
             if (agent.config.obs_dim, agent.config.act_dim) != (9, 4):
                 raise ValueError(
                     f"checkpoint {key} is for obs_dim={agent.config.obs_dim}, "
@@ -74,8 +78,16 @@ class EvaluationActor:
             self._agents[key] = agent
         return self._agents[key]
 
-    def _env(self, config: Any, tank_mode: str, max_steps: int) -> Any:
-        key = (_config_key(config), str(tank_mode), int(max_steps))
+    def _env(
+        self, config: Any, tank_mode: str, max_steps: int, setpoint: Mapping[str, Any]
+    ) -> Any:
+        key = (
+            _config_key(config),
+            str(tank_mode),
+            int(max_steps),
+            setpoint["setpoint"],
+            setpoint["windup"],
+        )
         if key not in self._envs:
             from maze.env import PassiveMazeEnv
             from maze.wrappers import NormalizedActions
@@ -87,6 +99,8 @@ class EvaluationActor:
                     tank_mode=tank_mode,
                     max_steps=int(max_steps),
                     ticks_per_step=self.ticks_per_step,
+                    setpoint=setpoint["setpoint"],
+                    windup=setpoint["windup"],
                 )
             )
         return self._envs[key]
@@ -101,7 +115,8 @@ class EvaluationActor:
     ) -> list[dict[str, Any]]:
         """One episode per seed in `seeds` (the env reset seed); returns their records."""
         agent = self._agent(checkpoint)
-        env = self._env(config, tank_mode, max_steps)
+        setpoint = self._setpoints[str(Path(checkpoint).resolve())]
+        env = self._env(config, tank_mode, max_steps, setpoint)
         base = env.unwrapped
         e_up, dt = float(base.config.tank.e_up), float(base.dt)
         records = []
@@ -136,6 +151,19 @@ class EvaluationActor:
 
     def ping(self) -> bool:
         return True
+
+
+def setpoint_settings(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The setpoint semantics a checkpoint's policy was trained with, from its metadata
+    (``load_checkpoint``'s meta): ``{"setpoint": ..., "windup": ...}``, the measured setpoint
+    for a checkpoint that does not say."""
+    from maze.env import WINDUP_MAX
+
+    run = (meta.get("extra") or {}).get("run") or {}
+    return {
+        "setpoint": str(run.get("setpoint", "measured")),
+        "windup": float(run.get("windup", WINDUP_MAX)),
+    }
 
 
 def remote_evaluation_actor(num_cpus: float = 1, max_restarts: int = 2) -> Any:

@@ -5,7 +5,10 @@ actor class. An actor keeps its episode running across `collect` calls, so fragm
 length tile one continuous stream of episodes.
 
 Per step (docs/design/SAFE_RL.md, Recovery RL): ``a_task ~ pi_task(s)``; if ``Q_risk(s, a_task) >
-eps_risk`` the recovery action is executed instead. The fragment carries both records of the step,
+eps_risk`` the recovery action is executed instead: its mode, or with ``recovery_sample`` a sample
+of the recovery policy (the reference's training behaviour). The first ``random_steps`` propose
+uniform random actions; ``warmup_switch`` puts them through the same switch (as the reference
+does), else they are executed as they are. The fragment carries both records of the step,
 built by `learner.split_transition`: the task record with the PROPOSED action, the risk record with
 the EXECUTED action. ``done`` is gymnasium's ``terminated`` (violation or goal), never the
 time-limit truncation; ``cost`` is ``info["cost"]`` (an enforced violation fired).
@@ -78,6 +81,10 @@ class RolloutActor:
         reward: str = "distance",
         random_steps: int = 0,
         trace_every: int = 0,
+        setpoint: str = "measured",
+        windup: float | None = None,
+        warmup_switch: bool = False,
+        recovery_sample: bool = False,
     ) -> None:
         import torch
 
@@ -97,7 +104,10 @@ class RolloutActor:
             "max_steps": max_steps,
             "ticks_per_step": ticks_per_step,
             "reward": reward,
+            "setpoint": setpoint,
         }
+        if windup is not None:
+            self._env_kwargs["windup"] = float(windup)
         self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
         self._base = self.env.unwrapped
         self._e_up = float(self._base.config.tank.e_up)
@@ -108,6 +118,10 @@ class RolloutActor:
         # usual start, before the policy has learned anything worth following).
         self.random_steps = int(random_steps)
         self._rng = np.random.default_rng(self.seed)
+        # The Recovery RL reference applies the safety switch to the random warm-up actions
+        # too, and samples the recovery policy (rather than taking its mode) while training.
+        self.warmup_switch = bool(warmup_switch)
+        self.recovery_sample = bool(recovery_sample)
         # Every trace_every-th episode of this actor (0: none) also returns its tick-level
         # tank energy and spring power (for the training recording's energy traces).
         self.trace_every = int(trace_every)
@@ -248,11 +262,7 @@ class RolloutActor:
 
         for i in range(n):
             obs = self._obs
-            if self.total_steps < self.random_steps and not deterministic:
-                action = self._rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
-                info = {"task_action": action, "recovery": False, "risk": 0.0}
-            else:
-                action, info = self.agent.act(obs, deterministic=deterministic)
+            action, info = self._training_action(obs, deterministic)
             next_obs, reward, terminated, truncated, env_info = self.env.step(action)
             self._keep_trace(env_info)
             obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
@@ -285,6 +295,39 @@ class RolloutActor:
             "actor": self.index,
             "version": self.version,
         }
+
+    def _training_action(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, dict]:
+        """The executed action and act-info of one training step: a uniform random proposal
+        during the warm-up, else the agent's; the switch as configured (module docstring)."""
+        cfg = self.agent.config
+        if self.total_steps < self.random_steps and not deterministic:
+            proposal = self._rng.uniform(-1.0, 1.0, cfg.act_dim).astype(np.float32)
+            info: dict[str, Any] = {"task_action": proposal, "recovery": False, "risk": 0.0}
+            if not (self.warmup_switch and cfg.use_recovery):
+                return proposal, info
+            info["risk"] = float(self.agent.risk(obs[None], proposal[None])[0])
+            info["recovery"] = info["risk"] > cfg.eps_risk
+            if not info["recovery"]:
+                return proposal, info
+            action = self.agent.recovery_action(np.asarray(obs, np.float32)[None])[0]
+        else:
+            action, info = self.agent.act(obs, deterministic=deterministic)
+            if not info["recovery"]:
+                return action, info
+        if self.recovery_sample and not deterministic:
+            action = self._sample_recovery(obs)
+        return action, info
+
+    def _sample_recovery(self, obs: np.ndarray) -> np.ndarray:
+        """A sample of the recovery policy for one observation (from the agent's act stream,
+        so that a resumed actor draws the same samples)."""
+        import torch
+
+        agent = self.agent
+        with torch.no_grad():
+            o = torch.as_tensor(np.asarray(obs, np.float32)[None], device=agent.device)
+            a, _ = agent.recovery.sample(o, agent._act_gen)
+        return a[0].cpu().numpy()
 
     def _trace_record(self, position: int) -> dict[str, Any]:
         """The finished episode's trace; `position`: its index in the fragment's episodes."""

@@ -8,10 +8,19 @@ monitors it (``monitor``): the same impedance law, tank rules and constraint che
 training.
 
 Per policy period (``--policy-rate``, default 10 Hz = 100 ticks) the controller publishes the
-observation; it never waits on the network: every tick it drains the action subscriber's
-bounded ring (``RingChannel(8)``, ``try_recv``) and keeps the newest valid action. Capacity 8
-rather than 1 so that a malformed payload arriving right after a valid one cannot overwrite
-it, and every dropped payload is seen and counted.
+observation, signed with the deployment key (``--key FILE``, see ``deploy.protocol``); it never
+waits on the network: every tick it takes at most ``DRAIN_PER_TICK`` payloads from the action
+subscriber's bounded ring (``RingChannel(ACTION_RING)``, ``try_recv``), checks each one's size
+before copying it, verifies its MAC and keeps the newest valid action. Whatever is left waits
+for the next tick, so a flood costs a tick at most ``DRAIN_PER_TICK`` checks. The ring is
+larger than what Zenoh's per-peer rate limit lets all peers together put into it between two
+ticks (``deploy.transport``), so junk cannot push an authenticated action out of it before the
+loop has seen it; and every dropped payload is seen and counted.
+
+Scheduling (``--realtime``, default ``auto``): where the process may (root, CAP_SYS_NICE or an
+RLIMIT_RTPRIO), the loop thread runs under SCHED_FIFO, so ordinary threads and processes --
+Zenoh's own receive threads working through a flood among them -- cannot delay its ticks; see
+:func:`realtime_scheduling` for the guards. The summary says what was obtained (``realtime``).
 
 Action semantics (those of ``PassiveMazeEnv.step``): when a fresh action arrives, the setpoint
 becomes the *measured* tool tip plus ``(dp_x, dp_y, 0)`` (z on the maze plane, orientation
@@ -25,15 +34,20 @@ controller holds: the setpoint is not moved, the commanded stiffness becomes the
 applied one (so it cannot rise), and the tank rules run unchanged. A fresh action ends the hold.
 
 Live counters: a queryable on ``PREFIX/control/info`` answers the summary below as JSON (in
-the slack before a deadline only). ``--listen ENDPOINT`` gives the process an endpoint of its
-own, so that a monitor can query it without going through the server.
+the slack before a deadline only; read-only and not authenticated: anyone who can reach the
+process can read its counters). ``--listen ENDPOINT`` gives the process an endpoint of its own,
+so that a monitor can query it without going through the server.
 
 Summary counters (printed as one JSON line at the end, ``--summary PATH`` also writes them):
 ``ticks``, ``ticks_per_s``, ``missed_deadlines`` (ticks that finished after their 1 ms
 deadline), ``late_over_1ms``, ``slips`` (more than 20 ms behind: clock re-anchored),
 ``tick_work_us``, ``observations_published``, ``payloads_received``, ``actions_applied``,
 ``action_age_ms``, ``policy_versions``, ``hold_ticks``, ``holds_entered``,
-``hold_ticks_trailing`` (the current hold streak), ``dropped`` (by reason), ``episodes``,
+``hold_ticks_trailing`` (the current hold streak), ``dropped`` (by reason: the protocol's,
+among them ``unauthenticated``, ``wrong_key``, ``bad_mac``, and the gate's, among them
+``replay``), ``dropped_total``, ``drain_limit_ticks`` (ticks that met ``DRAIN_PER_TICK``),
+``auth`` (``hmac-sha256`` with the key id, or ``none``), ``stream``, ``realtime``, ``error``,
+``episodes``,
 ``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
 ``filter_interventions``; in the final summary also ``timing`` (percentiles, below).
 
@@ -47,6 +61,9 @@ in force, every tick that does not hold). The summary reports p50/p99/max of the
 error ``|period - 1 ms|``, of observation-to-action and of the action age. At most
 ``TIMING_CAP`` ticks are kept (about 33 min); later ticks are counted, not stored.
 
+The summary is written even when the run fails (``exit`` is then ``error`` and ``error`` says
+why); ``--summary`` and ``--timing`` are checked to be writable before the run starts.
+
 Episodes end as in the env: on reaching the goal (checked at the policy rate), on an enforced
 violation (``eb6-ef5`` enforces force, budget and flow; with the layer on only force can fire),
 or at the time limit (``--max-episode-s``); then the env is reset and the deadline clock
@@ -55,13 +72,17 @@ re-anchored (a reset is not a missed deadline), and actions for the old episode 
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import json
+import os
+import secrets
 import sys
 import threading
 import time
 from array import array
 from collections import Counter, OrderedDict
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -79,7 +100,15 @@ TICK_NS = 1_000_000
 MAX_LAG_NS = 20 * TICK_NS
 #: The recorder may use the slack before a deadline only when this much is left.
 PUMP_SLACK_NS = 400_000
-ACTION_RING = 8
+#: Capacity of the action subscriber's ring; Zenoh keeps the newest when it is full.
+ACTION_RING = 64
+#: Payloads checked per tick at most: bounds the time a flood can take from one tick.
+DRAIN_PER_TICK = 24
+#: SCHED_FIFO priority of the loop thread (``--realtime``): above every ordinary thread, below
+#: the kernel's own real-time threads (50 and up).
+RT_PRIORITY = 10
+#: CPU seconds the real-time loop may run without sleeping before the kernel stops it.
+RT_CPU_LIMIT_S = 2.0
 #: Raw per-tick timing samples kept (8 + 4 bytes a tick).
 TIMING_CAP = 2_000_000
 _I32_MAX = (1 << 31) - 1
@@ -101,6 +130,10 @@ class ControlSettings:
     rerun: str | None = None
     summary: str | None = None
     timing: str | None = None  # .npz of the raw per-tick / per-action timing arrays
+    key: str | None = None  # the deployment key file (deploy.auth); required unless insecure
+    insecure_no_auth: bool = False  # unsigned observations, actions accepted from anyone
+    allow_remote: bool = False  # endpoints off the loopback interface
+    realtime: str = "auto"  # SCHED_FIFO for the loop: "auto" (if permitted), "on", "off"
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
@@ -115,10 +148,19 @@ class ControlSettings:
             raise ValueError(f"--max-action-age-ms={self.max_action_age_ms} must be > 0")
         if not (np.isfinite(self.max_episode_s) and self.max_episode_s > 0):
             raise ValueError(f"--max-episode-s={self.max_episode_s} must be > 0")
+        if self.realtime not in ("auto", "on", "off"):
+            raise ValueError(f"--realtime={self.realtime!r} must be auto, on or off")
 
     @property
     def ticks_per_policy(self) -> int:
         return max(1, round(1000.0 / self.policy_rate))
+
+    def message_auth(self) -> protocol.MessageAuth:
+        """The signer/verifier of this run: the key of ``key``, or none with
+        ``insecure_no_auth``; ValueError when neither (or both) is given."""
+        from deploy.auth import load_message_auth
+
+        return load_message_auth(self.key, self.insecure_no_auth, self.prefix)
 
 
 def _tight_timer_slack(slack_ns: int = 10_000) -> bool:
@@ -134,18 +176,70 @@ def _tight_timer_slack(slack_ns: int = 10_000) -> bool:
         return False
 
 
+@contextlib.contextmanager
+def realtime_scheduling(mode: str = "auto", priority: int = RT_PRIORITY) -> Iterator[str]:
+    """Run the calling thread under SCHED_FIFO at ``priority`` inside the block (Linux).
+
+    The 1 kHz loop then preempts every ordinary thread on its core, Zenoh's receive threads
+    included, so that a flood or a busy machine costs it much less. Guards: threads the loop
+    thread starts do not inherit the policy (``SCHED_RESET_ON_FORK``), and ``RLIMIT_RTTIME``
+    stops a loop that would run ``RT_CPU_LIMIT_S`` of CPU without once sleeping (SIGXCPU, then
+    SIGKILL), so a hung real-time thread cannot keep a core to itself. ``mode`` "auto" falls
+    back to ordinary scheduling when not permitted (no CAP_SYS_NICE / RLIMIT_RTPRIO), "on"
+    raises ValueError then, "off" does not try. Yields what was obtained, for the summary."""
+    if mode == "off":
+        yield "off"
+        return
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_RTTIME)
+    except (ImportError, AttributeError, OSError) as e:
+        if mode == "on":
+            raise ValueError(f"--realtime on: not available here ({e})") from None
+        yield f"unavailable ({e})"
+        return
+    limit = int(RT_CPU_LIMIT_S * 1e6)  # microseconds
+    new_hard = limit * 2 if hard == resource.RLIM_INFINITY else min(hard, limit * 2)
+    try:
+        # The guard first, then the policy it guards.
+        resource.setrlimit(resource.RLIMIT_RTTIME, (min(limit, new_hard), new_hard))
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(priority))
+    except (OSError, AttributeError, ValueError) as e:
+        with contextlib.suppress(OSError, ValueError):
+            resource.setrlimit(resource.RLIMIT_RTTIME, (soft, hard))
+        reason = getattr(e, "strerror", None) or str(e)
+        if mode == "on":
+            raise ValueError(f"--realtime on: SCHED_FIFO not available here ({reason})") from None
+        yield f"unavailable ({reason})"
+        return
+    try:
+        yield f"SCHED_FIFO {priority}"
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        with contextlib.suppress(OSError, ValueError):
+            resource.setrlimit(resource.RLIMIT_RTTIME, (soft, hard))
+
+
 class ActionGate:
     """Decides whether an action payload may be applied; counts every drop by reason.
 
-    Beyond the protocol checks, an action must answer an observation this controller published
-    (same ``seq`` and ``t_obs_ns``; the last ``memory`` are remembered), of the current episode,
-    newer than the last accepted one, and not older than ``max_age_ns`` on arrival.
+    Beyond the protocol checks (size, format, MAC under ``auth``), an action must answer an
+    observation this controller published (same ``stream``, ``seq`` and ``t_obs_ns``; the last
+    ``memory`` are remembered), of the current episode, for a ``seq`` above the last accepted
+    one (a second copy of an accepted action is a ``replay``, an older one ``out_of_order``),
+    and not be older than ``max_age_ns`` on arrival.
     """
 
-    def __init__(self, max_age_ns: int, memory: int = 64) -> None:
+    def __init__(self, max_age_ns: int, memory: int = 64, *,
+                 auth: protocol.MessageAuth = protocol.NO_AUTH, stream: int = 0) -> None:
         self.max_age_ns = int(max_age_ns)
         self.memory = memory
+        self.auth = auth
+        self.stream = stream
         self.published: OrderedDict[int, int] = OrderedDict()
+        self.accepted: OrderedDict[int, None] = OrderedDict()
         self.episode = 0
         self.last_seq = -1
         self.dropped: Counter[str] = Counter()
@@ -158,25 +252,37 @@ class ActionGate:
     def new_episode(self, episode: int) -> None:
         self.episode = episode
 
+    def oversized(self, n_bytes: int) -> bool:
+        """Count and refuse a payload by its size alone (before it is copied out of Zenoh)."""
+        if n_bytes > protocol.MAX_PAYLOAD:
+            self.dropped["oversized"] += 1
+            return True
+        return False
+
     def offer(self, payload: bytes, now_ns: int) -> protocol.Action | None:
+        if self.oversized(len(payload)):
+            return None
         try:
-            act = protocol.decode_action(payload)
+            act = protocol.decode_action(payload, self.auth)
         except protocol.ProtocolError as e:
             self.dropped[e.reason] += 1
             return None
-        if self.published.get(act.seq) != act.t_obs_ns:
+        if act.stream != self.stream or self.published.get(act.seq) != act.t_obs_ns:
             self.dropped["unknown_seq"] += 1
             return None
         if act.episode != self.episode:
             self.dropped["wrong_episode"] += 1
             return None
         if act.seq <= self.last_seq:
-            self.dropped["out_of_order"] += 1
+            self.dropped["replay" if act.seq in self.accepted else "out_of_order"] += 1
             return None
         if now_ns - act.t_obs_ns > self.max_age_ns:
             self.dropped["stale"] += 1
             return None
         self.last_seq = act.seq
+        self.accepted[act.seq] = None
+        while len(self.accepted) > self.memory:
+            self.accepted.popitem(last=False)
         return act
 
 
@@ -241,6 +347,10 @@ class Controller:
 
         self.s = settings
         self.keys = protocol.keys(settings.prefix)
+        self.auth = settings.message_auth()  # before anything starts: a bad key file fails here
+        # A fresh random id per run: actions must echo it, so none recorded from an earlier run
+        # (same seq numbers, same key) can be played back into this one.
+        self.stream = secrets.randbits(64) | 1
         self.rerun_sink = parse_sink(settings.rerun)
         self.stop = stop or threading.Event()
         self.c: Counter[str] = Counter()
@@ -258,6 +368,11 @@ class Controller:
         self.work_ns_max = 0
         self.wall_s: float | None = None
         self.t_start_ns = 0
+        self.error: str | None = None
+        self.realtime: str | None = None
+        self.core: ControlCore | None = None
+        self.gate = ActionGate(int(settings.max_action_age_ms * 1e6), auth=self.auth,
+                               stream=self.stream)
         # Raw timing samples (see the module docstring).
         self.periods = array("q")
         self.ages_us = array("i")
@@ -276,7 +391,7 @@ class Controller:
         import zenoh
 
         from deploy.recording import EnergyRecorder
-        from deploy.transport import session_config
+        from deploy.transport import check_port_free, session_config
         from maze.config import VIOLATION_TYPES
 
         s = self.s
@@ -287,7 +402,9 @@ class Controller:
         self.core = core
         max_ep_ticks = max(1, round(s.max_episode_s * 1000))
         enforced = cfg.enforce
-        gate = self.gate = ActionGate(int(s.max_action_age_ms * 1e6))
+        gate = self.gate
+        auth, stream = self.auth, self.stream
+        max_payload = protocol.MAX_PAYLOAD
         recorder = None
         if self.rerun_sink is not None:
             recorder = EnergyRecorder(self.rerun_sink, flow_limit=cfg.tank.edot_low,
@@ -303,7 +420,16 @@ class Controller:
         prev_start = None  # start of the previous tick (None after a reset)
         t_wall0 = time.monotonic()
         listen = [s.listen] if s.listen else []
-        with zenoh.open(session_config(connect=[s.endpoint], listen=listen)) as session:
+        for endpoint in listen:
+            check_port_free(endpoint)
+        conf = session_config(connect=[s.endpoint], listen=listen, prefix=s.prefix,
+                              allow_remote=s.allow_remote)
+        try:
+            session_cm = zenoh.open(conf)
+        except zenoh.ZError as e:
+            raise ValueError(f"cannot open the Zenoh session (connect {s.endpoint}, listen "
+                             f"{listen}): {str(e).splitlines()[0][:200]}") from None
+        with session_cm as session, contextlib.ExitStack() as loop_scope:
             pub = session.declare_publisher(self.keys["obs"])
             sub = session.declare_subscriber(self.keys["action"],
                                              zenoh.handlers.RingChannel(ACTION_RING))
@@ -312,6 +438,7 @@ class Controller:
             if recorder is not None:
                 recorder.marker(0, "episode 0 start", episode=0)
             _tight_timer_slack()
+            self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
             gc.collect()
             gc.freeze()
             t_start = self.t_start_ns = time.monotonic_ns()
@@ -325,16 +452,22 @@ class Controller:
                 if prev_start is not None and len(periods) < TIMING_CAP:
                     periods.append(now - prev_start)
                 prev_start = now
-                # 1. Newest valid action, without waiting.
+                # 1. Newest valid action, without waiting; at most DRAIN_PER_TICK checks.
                 newest = None
-                for _ in range(ACTION_RING):
+                for _ in range(DRAIN_PER_TICK):
                     sample = sub.try_recv()
                     if sample is None:
                         break
                     c["payloads_received"] += 1
-                    act = gate.offer(sample.payload.to_bytes(), now)
+                    zbytes = sample.payload
+                    if len(zbytes) > max_payload:  # by its size, before copying it
+                        gate.oversized(len(zbytes))
+                        continue
+                    act = gate.offer(zbytes.to_bytes(), now)
                     if act is not None:
                         newest = act
+                else:
+                    c["drain_limit_ticks"] += 1
                 if newest is not None:
                     core.apply(newest.action)
                     current = newest
@@ -373,7 +506,8 @@ class Controller:
                         t_obs = time.monotonic_ns()
                         gate.publish(seq, t_obs)
                         pub.put(protocol.encode_observation(seq, t_obs, core.episode,
-                                                            core.observation()))
+                                                            core.observation(), stream=stream,
+                                                            auth=auth))
                         c["observations_published"] += 1
                 # 4. One control tick.
                 if end is None:
@@ -452,16 +586,23 @@ class Controller:
         """The counters (live while running: ``running`` true, times so far)."""
         c = self.c
         running = self.wall_s is None
-        if running:
+        if running and self.t_start_ns:
             self.loop_s = (time.monotonic_ns() - self.t_start_ns) / 1e9
         ticks = c["ticks"]
         applied = c["actions_applied"]
+        env = None if self.core is None else self.core.env
+        dropped = dict(self.gate.dropped)
         out = {
             "settings": asdict(self.s),
-            "tank_mode": self.core.env.tank_mode.value,
-            "config": self.core.env.config.to_dict(),
+            "tank_mode": None if env is None else env.tank_mode.value,
+            "config": None if env is None else env.config.to_dict(),
+            "auth": {"mode": "hmac-sha256" if self.auth.enabled else "none",
+                     "key_id": self.auth.key_id.hex() if self.auth.enabled else None},
+            "stream": f"{self.stream:016x}",
+            "realtime": self.realtime,
             "running": running,
             "exit": None if running else self.exit_reason,
+            "error": self.error,
             "wall_s": self.wall_s,
             "loop_s": self.loop_s,
             "ticks": ticks,
@@ -484,7 +625,9 @@ class Controller:
             "holds_entered": c["holds_entered"],
             "hold_ticks_trailing": self.hold_trailing,
             "last_applied_tick": self.last_applied_tick,
-            "dropped": dict(self.gate.dropped),
+            "dropped": dropped,
+            "dropped_total": sum(dropped.values()),
+            "drain_limit_ticks": c["drain_limit_ticks"],
             "episodes": c["episodes"],
             "successes": c["successes"],
             "episode_end": dict(self.episode_end),
@@ -537,16 +680,57 @@ def percentiles(x: np.ndarray) -> dict[str, Any]:
     return {"n": int(x.size), "p50": float(p50), "p99": float(p99), "max": float(x.max())}
 
 
+def check_writable(path: str | os.PathLike[str] | None, option: str) -> None:
+    """ValueError unless ``path`` can be written (its folder is made if missing); a file that
+    is not there yet is created and removed again, one that is there is left as it is."""
+    if path is None:
+        return
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        if p.exists() or p.is_symlink():
+            with open(p, "ab"):
+                pass
+        else:
+            with open(p, "xb"):
+                pass
+            p.unlink()
+    except OSError as e:
+        raise ValueError(f"{option} {path} is not writable: {e.strerror or e}") from None
+
+
 def control(settings: ControlSettings, stop: threading.Event | None = None) -> dict[str, Any]:
-    """Run the control process; prints the summary as one JSON line and writes ``--summary``."""
+    """Run the control process; prints the summary as one JSON line and writes ``--summary``.
+
+    Bad settings (a missing or open key file, an unwritable ``--summary``) raise ValueError
+    before the loop starts. A run that fails still prints and writes its summary (``exit``
+    ``error``), then raises."""
+    check_writable(settings.summary, "--summary")
+    check_writable(settings.timing, "--timing")
+    from deploy.auth import warn_insecure
+
     controller = Controller(settings, stop)
-    summary = controller.run()
+    if not controller.auth.enabled:
+        warn_insecure("actions and observations", "have its actions applied to the robot")
+    failure: BaseException | None = None
+    try:
+        summary = controller.run()
+    except BaseException as e:  # re-raised below, once the counters are saved
+        failure = e
+        controller.exit_reason = "error"
+        controller.error = f"{type(e).__name__}: {e}"
+        if controller.t_start_ns:
+            controller.loop_s = (time.monotonic_ns() - controller.t_start_ns) / 1e9
+        controller.wall_s = controller.loop_s
+        summary = controller.summary()
+    text = json.dumps(summary, default=float)
+    print(text, flush=True)  # first: the counters survive a failing write below
     if settings.timing:
         controller.write_timing(settings.timing)
-    text = json.dumps(summary, default=float)
     if settings.summary:
         path = Path(settings.summary)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(text + "\n")
-    print(text, flush=True)
+    if failure is not None:
+        raise failure
     return summary

@@ -12,57 +12,80 @@ key expression                 publisher    subscriber      payload
 =============================  ===========  ==============  ===================================
 
 Transport: Zenoh peers over ``tcp/127.0.0.1:<port>`` (default port 7447), multicast scouting
-off, no router. ``serve`` *listens* on the endpoint, ``control`` *connects* to it (it retries
-in the background, so either can start first; the controller holds until actions arrive).
+off, no router (``deploy.transport``). ``serve`` *listens* on the endpoint, ``control``
+*connects* to it (it retries in the background, so either can start first; the controller holds
+until actions arrive).
 
-Both messages are little-endian, fixed size, with this common 32-byte header::
+Both messages are little-endian, fixed size, with this common 48-byte header::
 
     offset size type    field
     0      4    bytes   magic       b"PRLO" (observation) or b"PRLA" (action)
-    4      2    u16     version     PROTOCOL_VERSION (= 1)
+    4      2    u16     version     PROTOCOL_VERSION (= 2)
     6      2    u16     flags       action: bit 0 = recovery policy engaged; observation: 0
     8      8    u64     seq         observation sequence number (set by control, echoed)
     16     8    i64     t_obs_ns    control's CLOCK_MONOTONIC at the observation (echoed)
     24     4    u32     episode     control's episode index (echoed)
     28     2    u16     n           number of float32 values in the body
     30     2    u16     reserved    0
+    32     8    u64     stream      random id of the control run (set by control, echoed)
+    40     8    bytes   key_id      id of the signing key (deploy.auth.key_id); 0 = unsigned
 
-Observation (``OBS_SIZE`` = 32 + 9*4 = 68 bytes): header, then ``n = 9`` float32: the F/T
+and a 32-byte trailer, ``mac`` = HMAC-SHA256(key, ``"passive-rl/2\\0" PREFIX "\\0"`` + every
+byte before the trailer). The MAC covers the header (so the echoed ids, the flags and the key
+id cannot be altered) and binds the message to its deployment's prefix; the magic tells an
+observation from an action, so one can never pass for the other. A sender without a key
+(``--insecure-no-auth``) writes key id 0 and a zero MAC.
+
+Observation (``OBS_SIZE`` = 48 + 9*4 + 32 = 116 bytes): header, ``n = 9`` float32: the F/T
 wrench ``fx fy fz [N] tx ty tz [Nm]`` (world frame, bias removed) and the tool tip
-``px py pz [m]`` (world), i.e. ``PassiveMaze-v0``'s observation.
+``px py pz [m]`` (world), i.e. ``PassiveMaze-v0``'s observation; the MAC.
 
-Action (``ACTION_SIZE`` = 64 + 4*4 = 80 bytes): header, then::
+Action (``ACTION_SIZE`` = 80 + 4*4 + 32 = 128 bytes): header, then::
 
-    32     8    i64     t_recv_ns       server's CLOCK_MONOTONIC when the observation arrived
-    40     8    i64     t_send_ns       server's CLOCK_MONOTONIC when the action was sent
-    48     8    u64     policy_version  Agent.version of the weights that acted
-    56     4    f32     risk            Q_risk of the task policy's proposal
-    60     4    u32     reserved        0
-    64     16   f32[4]  action          normalised [-1, 1]^4 -> dp_x, dp_y, k1, k2
+    48     8    i64     t_recv_ns       server's CLOCK_MONOTONIC when the observation arrived
+    56     8    i64     t_send_ns       server's CLOCK_MONOTONIC when the action was sent
+    64     8    u64     policy_version  Agent.version of the weights that acted
+    72     4    f32     risk            Q_risk of the task policy's proposal
+    76     4    u32     reserved        0
+    80     16   f32[4]  action          normalised [-1, 1]^4 -> dp_x, dp_y, k1, k2
                                         (maze.wrappers.to_physical maps it to m, N/m)
+    96     32   bytes   mac
 
 The action's age is measured by the controller on its own clock from the echoed ``t_obs_ns``
 (no clock synchronisation between the machines is needed); ``t_recv_ns``/``t_send_ns`` are
 the server's and only meaningful as a difference (inference time).
 
-A receiver rejects, with one of :data:`DROP_REASONS`, a payload that is larger than
-``MAX_PAYLOAD`` or than its message (``oversized``), shorter (``truncated``), of another magic
-(``bad_magic``) or version (``bad_version``), of an unexpected ``n`` (``bad_shape``), or with a
-NaN/inf value (``non_finite``). Finite action values outside [-1, 1] are clipped, as the env
-clips physical actions. The controller adds its own reasons (see ``deploy.controller``):
-``unknown_seq`` (answers no observation it published), ``wrong_episode``, ``out_of_order``,
-``stale`` (older than ``--max-action-age-ms`` on arrival).
+A receiver with the key rejects, with one of :data:`DROP_REASONS`, a payload that is larger
+than ``MAX_PAYLOAD`` or than its message (``oversized``; the size is checked before anything
+is copied or parsed), shorter (``truncated``), of another magic (``bad_magic``) or version
+(``bad_version``), unsigned (``unauthenticated``), signed with another key (``wrong_key``),
+with a MAC that does not verify (``bad_mac``), of an unexpected ``n`` (``bad_shape``), or with
+a NaN/inf value (``non_finite``). The MAC is checked before the body is read, so a forged
+payload costs one HMAC. Finite action values outside [-1, 1] are clipped, as the env clips
+physical actions.
+
+Replay: the MAC proves who wrote a message, not that it is new, so each receiver also keeps
+order. The controller accepts an action only for an observation of its own run (``stream``),
+published recently (``seq`` and ``t_obs_ns`` match), of the current episode, for a ``seq``
+above the last accepted one, and not older than ``--max-action-age-ms``; a second copy of an
+accepted action is ``replay``. The server answers an observation only if its ``(episode, seq)``
+is above the last one it took from the same ``stream`` (else ``replay``). The controller's
+other reasons (``deploy.controller``): ``unknown_seq``, ``wrong_episode``, ``out_of_order``,
+``stale``.
 """
 
 from __future__ import annotations
 
+import hmac
 import math
 import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+from deploy.auth import KEY_ID_SIZE, Credentials
+
+PROTOCOL_VERSION = 2
 DEFAULT_PREFIX = "passive_rl/deploy"
 DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
@@ -72,21 +95,28 @@ ACTION_MAGIC = b"PRLA"
 OBS_DIM = 9
 ACT_DIM = 4
 FLAG_RECOVERY = 1
+MAC_SIZE = 32
 
-_HEADER = struct.Struct("<4sHHQqIHH")
+_HEADER = struct.Struct(f"<4sHHQqIHHQ{KEY_ID_SIZE}s")
 _ACTION_EXTRA = struct.Struct("<qqQfI")
-HEADER_SIZE = _HEADER.size  # 32
-ACTION_HEADER_SIZE = HEADER_SIZE + _ACTION_EXTRA.size  # 64
-OBS_SIZE = HEADER_SIZE + 4 * OBS_DIM  # 68
-ACTION_SIZE = ACTION_HEADER_SIZE + 4 * ACT_DIM  # 80
-#: Anything longer is dropped before it is parsed.
+HEADER_SIZE = _HEADER.size  # 48
+KEY_ID_OFFSET = HEADER_SIZE - KEY_ID_SIZE  # 40
+ACTION_HEADER_SIZE = HEADER_SIZE + _ACTION_EXTRA.size  # 80
+OBS_SIZE = HEADER_SIZE + 4 * OBS_DIM + MAC_SIZE  # 116
+ACTION_SIZE = ACTION_HEADER_SIZE + 4 * ACT_DIM + MAC_SIZE  # 128
+#: Anything longer is dropped before it is copied or parsed.
 MAX_PAYLOAD = 1024
 
 #: Reasons a payload is rejected by :func:`decode_observation` / :func:`decode_action`.
-DROP_REASONS = ("oversized", "truncated", "bad_magic", "bad_version", "bad_shape", "non_finite")
+DROP_REASONS = ("oversized", "truncated", "bad_magic", "bad_version", "unauthenticated",
+                "wrong_key", "bad_mac", "bad_shape", "non_finite")
+#: The reasons that mean "not written by a holder of this deployment's key".
+AUTH_REASONS = ("unauthenticated", "wrong_key", "bad_mac")
 
 _U64 = (1 << 64) - 1
 _U32 = (1 << 32) - 1
+_NO_KEY = bytes(KEY_ID_SIZE)
+_NO_MAC = bytes(MAC_SIZE)
 
 
 def keys(prefix: str = DEFAULT_PREFIX) -> dict[str, str]:
@@ -106,12 +136,59 @@ class ProtocolError(ValueError):
         self.reason = reason
 
 
+class MessageAuth:
+    """Signs outgoing and verifies incoming messages of one deployment (key and prefix).
+
+    ``credentials=None`` is the insecure mode: messages go out unsigned (key id 0) and
+    incoming ones are not verified, whoever wrote them.
+    """
+
+    def __init__(self, credentials: Credentials | None, prefix: str = DEFAULT_PREFIX) -> None:
+        self.credentials = credentials
+        self.prefix = prefix.strip("/")
+        self._context = b"passive-rl/%d\0" % PROTOCOL_VERSION + self.prefix.encode() + b"\0"
+        self._key = None if credentials is None else credentials.key
+        self.key_id = _NO_KEY if credentials is None else credentials.id
+
+    @property
+    def enabled(self) -> bool:
+        return self._key is not None
+
+    def __repr__(self) -> str:
+        kid = self.key_id.hex() if self.enabled else "none"
+        return f"MessageAuth(key_id={kid}, prefix={self.prefix!r})"
+
+    def mac(self, signed: bytes) -> bytes:
+        """The trailer for ``signed`` (every byte before it)."""
+        if self._key is None:
+            return _NO_MAC
+        return hmac.digest(self._key, self._context + signed, "sha256")
+
+    def verify(self, buf: bytes) -> None:
+        """Raise :class:`ProtocolError` unless ``buf`` (a whole message) is signed with our key."""
+        if self._key is None:
+            return
+        kid = buf[KEY_ID_OFFSET:HEADER_SIZE]
+        if kid == _NO_KEY:
+            raise ProtocolError("unauthenticated", "unsigned message (key id 0)")
+        if kid != self.key_id:
+            raise ProtocolError("wrong_key", f"key id {kid.hex()}, expected {self.key_id.hex()}")
+        want = hmac.digest(self._key, self._context + buf[:-MAC_SIZE], "sha256")
+        if not hmac.compare_digest(want, buf[-MAC_SIZE:]):
+            raise ProtocolError("bad_mac", "the MAC does not verify")
+
+
+#: Unsigned messages, unverified reading: the default of the encoders and decoders.
+NO_AUTH = MessageAuth(None)
+
+
 @dataclass(frozen=True)
 class Observation:
     seq: int
     t_obs_ns: int
     episode: int
     obs: np.ndarray  # (9,) float32
+    stream: int = 0
 
 
 @dataclass(frozen=True)
@@ -125,28 +202,34 @@ class Action:
     risk: float
     recovery: bool
     action: np.ndarray  # (4,) float64, normalised, clipped to [-1, 1]
+    stream: int = 0
 
 
-def _check_ids(seq: int, t_obs_ns: int, episode: int) -> None:
+def _check_ids(seq: int, t_obs_ns: int, episode: int, stream: int) -> None:
     if not 0 <= seq <= _U64:
         raise ValueError(f"seq={seq} must fit in u64")
     if not -(1 << 63) <= t_obs_ns < (1 << 63):
         raise ValueError(f"t_obs_ns={t_obs_ns} must fit in i64")
     if not 0 <= episode <= _U32:
         raise ValueError(f"episode={episode} must fit in u32")
+    if not 0 <= stream <= _U64:
+        raise ValueError(f"stream={stream} must fit in u64")
 
 
-def encode_observation(seq: int, t_obs_ns: int, episode: int, obs: np.ndarray) -> bytes:
+def encode_observation(seq: int, t_obs_ns: int, episode: int, obs: np.ndarray, *,
+                       stream: int = 0, auth: MessageAuth = NO_AUTH) -> bytes:
     o = np.asarray(obs, dtype="<f4").reshape(-1)
     if o.shape != (OBS_DIM,):
         raise ValueError(f"obs has shape {np.shape(obs)}, expected ({OBS_DIM},)")
-    _check_ids(seq, t_obs_ns, episode)
-    head = _HEADER.pack(OBS_MAGIC, PROTOCOL_VERSION, 0, seq, t_obs_ns, episode, OBS_DIM, 0)
-    return head + o.tobytes()
+    _check_ids(seq, t_obs_ns, episode, stream)
+    head = _HEADER.pack(OBS_MAGIC, PROTOCOL_VERSION, 0, seq, t_obs_ns, episode, OBS_DIM, 0,
+                        stream, auth.key_id)
+    signed = head + o.tobytes()
+    return signed + auth.mac(signed)
 
 
 def encode_action(
-    obs: Observation | tuple[int, int, int],
+    obs: Observation | tuple[int, ...],
     action: np.ndarray,
     *,
     t_recv_ns: int,
@@ -154,28 +237,40 @@ def encode_action(
     policy_version: int,
     risk: float = 0.0,
     recovery: bool = False,
+    auth: MessageAuth = NO_AUTH,
 ) -> bytes:
-    """Action answering ``obs`` (an :class:`Observation` or ``(seq, t_obs_ns, episode)``)."""
-    seq, t_obs_ns, episode = (
-        (obs.seq, obs.t_obs_ns, obs.episode) if isinstance(obs, Observation) else obs
-    )
+    """Action answering ``obs``: an :class:`Observation` or ``(seq, t_obs_ns, episode[,
+    stream])``."""
+    if isinstance(obs, Observation):
+        seq, t_obs_ns, episode, stream = obs.seq, obs.t_obs_ns, obs.episode, obs.stream
+    else:
+        seq, t_obs_ns, episode, *rest = obs
+        stream = rest[0] if rest else 0
     a = np.asarray(action, dtype="<f4").reshape(-1)
     if a.shape != (ACT_DIM,):
         raise ValueError(f"action has shape {np.shape(action)}, expected ({ACT_DIM},)")
-    _check_ids(seq, t_obs_ns, episode)
+    _check_ids(seq, t_obs_ns, episode, stream)
     flags = FLAG_RECOVERY if recovery else 0
-    head = _HEADER.pack(ACTION_MAGIC, PROTOCOL_VERSION, flags, seq, t_obs_ns, episode, ACT_DIM, 0)
+    head = _HEADER.pack(ACTION_MAGIC, PROTOCOL_VERSION, flags, seq, t_obs_ns, episode, ACT_DIM,
+                        0, stream, auth.key_id)
     extra = _ACTION_EXTRA.pack(t_recv_ns, t_send_ns, policy_version & _U64, float(risk), 0)
-    return head + extra + a.tobytes()
+    signed = head + extra + a.tobytes()
+    return signed + auth.mac(signed)
 
 
-def _parse(payload: bytes | bytearray | memoryview, magic: bytes, head_size: int, n_want: int):
+def check_size(n_bytes: int) -> None:
+    """``oversized`` before anything is copied: the receivers call it with ``len(payload)``."""
+    if n_bytes > MAX_PAYLOAD:
+        raise ProtocolError("oversized", f"{n_bytes} bytes > MAX_PAYLOAD={MAX_PAYLOAD}")
+
+
+def _parse(payload: bytes | bytearray | memoryview, magic: bytes, head_size: int, n_want: int,
+           auth: MessageAuth):
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError("bad_shape", f"payload of type {type(payload).__name__}")
+    check_size(len(payload))
     buf = bytes(payload)
-    size = head_size + 4 * n_want
-    if len(buf) > MAX_PAYLOAD:
-        raise ProtocolError("oversized", f"{len(buf)} bytes > MAX_PAYLOAD={MAX_PAYLOAD}")
+    size = head_size + 4 * n_want + MAC_SIZE
     if len(buf) < 6:
         raise ProtocolError("truncated", f"{len(buf)} bytes, no header")
     if buf[:4] != magic:
@@ -183,38 +278,39 @@ def _parse(payload: bytes | bytearray | memoryview, magic: bytes, head_size: int
     version = int.from_bytes(buf[4:6], "little")
     if version != PROTOCOL_VERSION:
         raise ProtocolError("bad_version", f"version {version}, this code reads {PROTOCOL_VERSION}")
-    if len(buf) < head_size:
-        raise ProtocolError("truncated", f"{len(buf)} bytes < header {head_size}")
-    fields = _HEADER.unpack_from(buf, 0)
-    n = fields[6]
-    if n != n_want:
-        raise ProtocolError("bad_shape", f"n={n} values, expected {n_want}")
     if len(buf) < size:
         raise ProtocolError("truncated", f"{len(buf)} bytes < {size}")
     if len(buf) > size:
         raise ProtocolError("oversized", f"{len(buf)} bytes > {size}")
+    auth.verify(buf)  # before the body is looked at: a forgery costs one HMAC
+    fields = _HEADER.unpack_from(buf, 0)
+    n = fields[6]
+    if n != n_want:
+        raise ProtocolError("bad_shape", f"n={n} values, expected {n_want}")
     values = np.frombuffer(buf, dtype="<f4", count=n_want, offset=head_size)
     if not np.all(np.isfinite(values)):
         raise ProtocolError("non_finite", f"values {values.tolist()} contain NaN or inf")
     return buf, fields, values
 
 
-def decode_observation(payload: bytes | bytearray | memoryview) -> Observation:
+def decode_observation(payload: bytes | bytearray | memoryview,
+                       auth: MessageAuth = NO_AUTH) -> Observation:
     """Parse an observation; raises :class:`ProtocolError` for anything not to be used."""
-    _, (_, _, _, seq, t_obs, episode, _, _), values = _parse(
-        payload, OBS_MAGIC, HEADER_SIZE, OBS_DIM
+    _, (_, _, _, seq, t_obs, episode, _, _, stream, _), values = _parse(
+        payload, OBS_MAGIC, HEADER_SIZE, OBS_DIM, auth
     )
-    return Observation(seq, t_obs, episode, values.astype(np.float32))
+    return Observation(seq, t_obs, episode, values.astype(np.float32), stream)
 
 
-def decode_action(payload: bytes | bytearray | memoryview) -> Action:
+def decode_action(payload: bytes | bytearray | memoryview,
+                  auth: MessageAuth = NO_AUTH) -> Action:
     """Parse an action; raises :class:`ProtocolError` for anything not to be applied."""
-    buf, (_, _, flags, seq, t_obs, episode, _, _), values = _parse(
-        payload, ACTION_MAGIC, ACTION_HEADER_SIZE, ACT_DIM
+    buf, (_, _, flags, seq, t_obs, episode, _, _, stream, _), values = _parse(
+        payload, ACTION_MAGIC, ACTION_HEADER_SIZE, ACT_DIM, auth
     )
     t_recv, t_send, version, risk, _ = _ACTION_EXTRA.unpack_from(buf, HEADER_SIZE)
     if not math.isfinite(risk):
         raise ProtocolError("non_finite", f"risk={risk}")
     action = np.clip(values.astype(np.float64), -1.0, 1.0)
     return Action(seq, t_obs, episode, t_recv, t_send, version, float(risk),
-                  bool(flags & FLAG_RECOVERY), action)
+                  bool(flags & FLAG_RECOVERY), action, stream)

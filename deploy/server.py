@@ -2,12 +2,20 @@
 
 The agent acts as in deployment: ``Agent.act(obs, deterministic=True)`` -- the task policy's
 mode, the safety critic's check and, above ``eps_risk``, the recovery policy. Each action
-echoes the observation's ``seq``, ``t_obs_ns`` and ``episode`` and carries the policy version
-(``deploy.protocol``). Only the newest observation is answered (``RingChannel(1)``): an older
-one waiting behind it would only produce a stale action.
+echoes the observation's ``seq``, ``t_obs_ns``, ``episode`` and ``stream``, carries the policy
+version and is signed with the deployment key (``--key FILE``; ``deploy.protocol``).
+
+Only observations signed with the key are answered, each ``(episode, seq)`` of a stream once
+and in order (``replay`` otherwise); every other payload is dropped and counted by reason. Per
+pass the server takes at most ``OBS_DRAIN`` payloads from its subscriber's ring (``OBS_RING``,
+larger than what Zenoh's per-peer rate limit lets in meanwhile, see ``deploy.transport``),
+verifies each, and answers only the newest valid one (the others are counted as
+``superseded``): an older one would only produce a stale action, and a flood of forgeries
+cannot push the controller's observation out of the ring unseen.
 
 The server listens on its endpoint; the controller connects. An info query on
-``PREFIX/policy/info`` answers JSON: checkpoint, config, policy version, counters.
+``PREFIX/policy/info`` answers JSON: checkpoint, config, policy version, counters (read-only,
+not authenticated).
 
 Hot switching: a background thread polls the checkpoint directory (``reload_s``, default 0.5 s;
 ``save_checkpoint`` replaces it atomically). When ``meta.json`` names other weights (SHA-256),
@@ -22,19 +30,27 @@ import json
 import os
 import threading
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from pathlib import Path
 from typing import Any
 
 from deploy import protocol
-from deploy.transport import session_config, stop_on_signals
+from deploy.transport import check_endpoint, check_port_free, session_config, stop_on_signals
+
+#: Capacity of the observation subscriber's ring; Zenoh keeps the newest when it is full.
+OBS_RING = 128
+#: Payloads verified per pass at most (the pass then answers the newest valid one).
+OBS_DRAIN = 64
+#: Streams (control runs) whose last ``(episode, seq)`` is remembered for replay checks.
+STREAM_MEMORY = 64
 
 
 class PolicyServer:
     """Holds the agent and the counters; :meth:`handle` turns one payload into an action."""
 
     def __init__(self, checkpoint: str | os.PathLike[str], *, prefix: str = protocol.DEFAULT_PREFIX,
-                 endpoint: str = protocol.DEFAULT_ENDPOINT) -> None:
+                 endpoint: str = protocol.DEFAULT_ENDPOINT,
+                 auth: protocol.MessageAuth = protocol.NO_AUTH) -> None:
         import torch
 
         torch.set_num_threads(1)  # share the cores with the 1 kHz process
@@ -46,6 +62,8 @@ class PolicyServer:
         self.last_reload_error: str | None = None
         self.keys = protocol.keys(prefix)
         self.endpoint = endpoint
+        self.auth = auth
+        self.streams: OrderedDict[int, tuple[int, int]] = OrderedDict()
         self.started = time.time()
         self.counters: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
@@ -110,15 +128,40 @@ class PolicyServer:
     def policy_version(self) -> int:
         return int(self.agent.version)
 
-    def handle(self, payload: bytes) -> bytes | None:
-        """The action payload answering an observation payload, or None if it was dropped."""
-        t_recv = time.monotonic_ns()
+    def accept(self, payload: bytes | Any) -> protocol.Observation | None:
+        """The observation in ``payload`` (bytes or Zenoh bytes) if it may be answered; else
+        None, counted by reason. Its size is checked before it is copied."""
         self.counters["observations"] += 1
         try:
-            obs = protocol.decode_observation(payload)
+            protocol.check_size(len(payload))
+            raw = payload if isinstance(payload, (bytes, bytearray)) else payload.to_bytes()
+            obs = protocol.decode_observation(raw, self.auth)
         except protocol.ProtocolError as e:
             self.dropped[e.reason] += 1
             return None
+        # Replay: each stream's (episode, seq) only goes up. Checked after the MAC, so that
+        # forgeries cannot move a stream's mark.
+        order = (obs.episode, obs.seq)
+        last = self.streams.get(obs.stream)
+        if last is not None and order <= last:
+            self.dropped["replay"] += 1
+            return None
+        self.streams[obs.stream] = order
+        self.streams.move_to_end(obs.stream)
+        while len(self.streams) > STREAM_MEMORY:
+            self.streams.popitem(last=False)
+        return obs
+
+    def handle(self, payload: bytes) -> bytes | None:
+        """The action payload answering an observation payload, or None if it was dropped."""
+        t_recv = time.monotonic_ns()
+        obs = self.accept(payload)
+        if obs is None:
+            return None
+        return self.answer(obs, t_recv)
+
+    def answer(self, obs: protocol.Observation, t_recv: int) -> bytes | None:
+        """The signed action for an accepted observation (None if the agent refuses it)."""
         t0 = time.perf_counter()
         try:
             action, info = self.agent.act(obs.obs, deterministic=True)
@@ -133,6 +176,7 @@ class PolicyServer:
         return protocol.encode_action(
             obs, action, t_recv_ns=t_recv, t_send_ns=time.monotonic_ns(),
             policy_version=self.policy_version, risk=info["risk"], recovery=info["recovery"],
+            auth=self.auth,
         )
 
     def info(self) -> dict[str, Any]:
@@ -149,13 +193,17 @@ class PolicyServer:
             "last_reload_error": self.last_reload_error,
             "endpoint": self.endpoint,
             "keys": self.keys,
+            "auth": {"mode": "hmac-sha256" if self.auth.enabled else "none",
+                     "key_id": self.auth.key_id.hex() if self.auth.enabled else None},
             "uptime_s": time.time() - self.started,
             "counters": {
                 "observations": self.counters["observations"],
                 "actions": n,
                 "recoveries": self.counters["recoveries"],
                 "queries": self.counters["queries"],
+                "superseded": self.counters["superseded"],
                 "dropped": dict(self.dropped),
+                "dropped_total": sum(self.dropped.values()),
             },
             "inference_ms": {
                 "mean": 1e3 * self.infer_s_total / n if n else None,
@@ -167,48 +215,70 @@ class PolicyServer:
 def serve(checkpoint: str, *, endpoint: str = protocol.DEFAULT_ENDPOINT,
           prefix: str = protocol.DEFAULT_PREFIX, duration: float | None = None,
           stop: threading.Event | None = None, poll_s: float = 0.0005,
-          reload_s: float | None = 0.5) -> dict[str, Any]:
+          reload_s: float | None = 0.5, auth: protocol.MessageAuth | None = None,
+          allow_remote: bool = False) -> dict[str, Any]:
     """Run the server until ``stop`` is set, SIGINT/SIGTERM, or ``duration`` seconds.
 
-    ``reload_s``: checkpoint polling period for hot switching (None: no switching)."""
-    server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint)
-    stop = stop or threading.Event()
-    with stop_on_signals(stop):
-        return _serve(server, stop, duration, poll_s, reload_s)
-
-
-def _serve(server: PolicyServer, stop: threading.Event, duration: float | None, poll_s: float,
-           reload_s: float | None) -> dict[str, Any]:
+    ``reload_s``: checkpoint polling period for hot switching (None: no switching). ``auth``:
+    the deployment's :class:`protocol.MessageAuth` (required; ``MessageAuth(None)`` is the
+    insecure mode). Raises ValueError, with no thread or Zenoh session left behind, when the
+    endpoint is refused or busy or the checkpoint cannot be loaded."""
     import zenoh
 
-    endpoint = server.endpoint
+    if auth is None:
+        raise ValueError("serve needs the deployment key (auth=MessageAuth(credentials))")
+    check_endpoint(endpoint, allow_remote=allow_remote)
+    check_port_free(endpoint)
+    stop = stop or threading.Event()
+    conf = session_config(listen=[endpoint], prefix=prefix, allow_remote=allow_remote)
+    try:
+        session_cm = zenoh.open(conf)
+    except zenoh.ZError as e:
+        raise ValueError(f"cannot listen on {endpoint}: {str(e).splitlines()[0][:200]}") from None
+    with session_cm as session, stop_on_signals(stop):
+        # The checkpoint loads with the endpoint already held: no other process can take it
+        # meanwhile, and a failing load still closes the session on the way out.
+        server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint, auth=auth)
+        return _serve(server, session, stop, duration, poll_s, reload_s)
+
+
+def _serve(server: PolicyServer, session, stop: threading.Event, duration: float | None,
+           poll_s: float, reload_s: float | None) -> dict[str, Any]:
+    import zenoh
+
     deadline = None if duration is None else time.monotonic() + duration
     keys = server.keys
+    sub = session.declare_subscriber(keys["obs"], zenoh.handlers.RingChannel(OBS_RING))
+    queryable = session.declare_queryable(keys["info"], zenoh.handlers.RingChannel(8))
+    pub = session.declare_publisher(keys["action"])
     watcher = None
     if reload_s is not None:
         watcher = threading.Thread(target=server.watch, args=(stop, reload_s), daemon=True,
                                    name="checkpoint-watch")
         watcher.start()
     try:
-        session_cm = zenoh.open(session_config(listen=[endpoint]))
-    except zenoh.ZError as e:
-        stop.set()
-        raise ValueError(f"cannot listen on {endpoint}: {str(e).splitlines()[0][:200]}") from e
-    with session_cm as session:
-        sub = session.declare_subscriber(keys["obs"], zenoh.handlers.RingChannel(1))
-        queryable = session.declare_queryable(keys["info"], zenoh.handlers.RingChannel(8))
-        pub = session.declare_publisher(keys["action"])
-        print(json.dumps({"event": "ready", "endpoint": endpoint, "keys": keys,
-                          "policy_version": server.policy_version}), flush=True)
+        print(json.dumps({"event": "ready", "endpoint": server.endpoint, "keys": keys,
+                          "policy_version": server.policy_version,
+                          "auth": server.info()["auth"]}), flush=True)
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             busy = False
             if server._pending is not None and server.swap():
                 print(json.dumps({"event": "reloaded",
                                   "policy_version": server.policy_version}), flush=True)
-            sample = sub.try_recv()
-            if sample is not None:
+            newest, t_recv = None, 0
+            for _ in range(OBS_DRAIN):
+                sample = sub.try_recv()
+                if sample is None:
+                    break
                 busy = True
-                out = server.handle(sample.payload.to_bytes())
+                t = time.monotonic_ns()
+                obs = server.accept(sample.payload)
+                if obs is not None:
+                    if newest is not None:
+                        server.counters["superseded"] += 1
+                    newest, t_recv = obs, t
+            if newest is not None:
+                out = server.answer(newest, t_recv)
                 if out is not None:
                     pub.put(out)
             query = queryable.try_recv()
@@ -219,9 +289,11 @@ def _serve(server: PolicyServer, stop: threading.Event, duration: float | None, 
                     query.reply(keys["info"], json.dumps(server.info()))
             if not busy:
                 time.sleep(poll_s)
-    stop.set()
-    if watcher is not None:
-        watcher.join(timeout=5)
+    finally:
+        # No thread outlives the session: one left running into interpreter exit can abort it.
+        stop.set()
+        if watcher is not None:
+            watcher.join(timeout=30)
     info = server.info()
     print(json.dumps({"event": "stopped", **info["counters"]}), flush=True)
     return info

@@ -1,43 +1,155 @@
 """Zenoh session configuration shared by ``serve`` and ``control`` (see ``deploy.protocol``).
 
-Peers with multicast scouting off and explicit endpoints: the default listen address of Zenoh
-binds every interface, so a session here always lists exactly what it listens on.
+Peers with multicast and gossip scouting off and explicit endpoints: the default listen address
+of Zenoh binds every interface, so a session here always lists exactly what it listens on.
+An endpoint off the loopback interface (``0.0.0.0``, ``[::]``, a host name or any address
+outside 127.0.0.0/8 and ::1) is refused unless the caller passes ``allow_remote``.
+
+Bounded input, enforced by Zenoh before a message reaches Python (:func:`session_config`):
+
+* no shared memory transport (a peer on the same machine could otherwise hand over buffers of
+  any size, past the size limits below);
+* ``transport/link/rx/max_message_size`` = ``RX_MAX_MESSAGE``: a fragmented message that grows
+  past it is dropped while it is reassembled;
+* ``low_pass_filter`` (ingress): puts on ``PREFIX/obs`` and ``PREFIX/action`` above
+  ``WIRE_SIZE_LIMIT`` bytes, and any message above ``RX_MAX_MESSAGE``, are dropped;
+* ``downsampling`` (ingress, per remote session): at most ``RATE_LIMIT_HZ`` messages a second
+  on each of ``PREFIX/obs``, ``PREFIX/action`` and the two info key expressions from any one
+  peer; more are dropped by Zenoh (they are not counted by the receiver);
+* ``transport/unicast/max_sessions`` = ``MAX_SESSIONS`` and a short ``accept_pending`` queue, so
+  that the total rate of messages that can reach a receiver is bounded too.
+
+The receivers (``deploy.controller``, ``deploy.server``) add their own checks on what passes.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ipaddress
 import json
 import re
 import signal
+import socket
 import threading
 from collections.abc import Iterator
 
-_ENDPOINT = re.compile(r"^tcp/(\[[0-9a-fA-F:]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
+from deploy.protocol import DEFAULT_PREFIX, keys
+
+_ENDPOINT = re.compile(r"^tcp/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
+
+#: Zenoh drops larger puts on the obs and action key expressions (the receivers count what is
+#: above ``protocol.MAX_PAYLOAD`` and below this as ``oversized``).
+WIRE_SIZE_LIMIT = 8192
+#: Zenoh drops any larger message (info replies, the largest legitimate ones, are a few KiB).
+RX_MAX_MESSAGE = 65536
+#: Per remote session and key expression: twice the highest policy rate ``control`` accepts.
+RATE_LIMIT_HZ = 2000.0
+#: Remote sessions at once: the controller and the server need one each, plus monitors.
+MAX_SESSIONS = 8
 
 
-def check_endpoint(endpoint: str) -> str:
-    """``tcp/HOST:PORT`` or raise ValueError."""
+def endpoint_host(endpoint: str) -> str:
+    """The host part of a ``tcp/HOST:PORT`` endpoint (brackets of IPv6 removed)."""
+    m = _ENDPOINT.match(endpoint or "")
+    if not m:
+        raise ValueError(f"endpoint={endpoint!r} must look like tcp/127.0.0.1:7447")
+    return m.group(1).strip("[]")
+
+
+def is_loopback(endpoint: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``; False for wildcards, names and the rest."""
+    host = endpoint_host(endpoint)
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a host name: it may resolve anywhere
+        return False
+
+
+def check_endpoint(endpoint: str, *, allow_remote: bool = False) -> str:
+    """``tcp/HOST:PORT`` on the loopback interface (any host with ``allow_remote``), or raise
+    ValueError."""
     m = _ENDPOINT.match(endpoint or "")
     if not m or not 0 < int(m.group(2)) < 65536:
         raise ValueError(
             f"endpoint={endpoint!r} must look like tcp/127.0.0.1:7447 (tcp/HOST:PORT, port 1-65535)"
         )
+    host = m.group(1)
+    if host.startswith("["):
+        try:
+            ipaddress.IPv6Address(host[1:-1])
+        except ValueError:
+            raise ValueError(f"endpoint={endpoint!r}: {host} is not an IPv6 address") from None
+    if not allow_remote and not is_loopback(endpoint):
+        what = ("every interface" if host.strip("[]") in ("0.0.0.0", "::")
+                else "an address off this machine's loopback interface")
+        raise ValueError(
+            f"endpoint={endpoint!r} is {what}: peers on the network could reach it; pass "
+            "--allow-remote to mean it (and give every process the deployment key, see "
+            "deploy/README.md)"
+        )
     return endpoint
 
 
-def session_config(*, listen: list[str] | None = None, connect: list[str] | None = None):
-    """A ``zenoh.Config`` for a peer listening on / connecting to the given endpoints only."""
+def check_port_free(endpoint: str) -> None:
+    """ValueError if ``endpoint``'s TCP port cannot be bound right now.
+
+    Checked with a plain socket before Zenoh is asked to listen, so that the common mistake (a
+    port in use) ends the process before any Zenoh runtime thread exists: a process that exits
+    after a failed ``zenoh.open``, with Zenoh's runtime threads still being torn down, can abort
+    (exit 134) instead of exiting with its error."""
+    host = endpoint_host(endpoint)
+    port = int(endpoint.rsplit(":", 1)[1])
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    try:
+        infos = socket.getaddrinfo(host, port, family, socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise ValueError(f"cannot listen on {endpoint}: {e}") from None
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        # As Zenoh binds: SO_REUSEADDR, so a port in TIME_WAIT counts as free.
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(infos[0][4])
+        except OSError as e:
+            raise ValueError(f"cannot listen on {endpoint}: {e.strerror}") from None
+
+
+def session_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
+                   prefix: str = DEFAULT_PREFIX, allow_remote: bool = False):
+    """A ``zenoh.Config`` for a peer listening on / connecting to the given endpoints only,
+    with the input bounds of the module docstring on ``prefix``'s key expressions."""
     import zenoh
 
-    listen = [check_endpoint(e) for e in (listen or [])]
-    connect = [check_endpoint(e) for e in (connect or [])]
+    listen = [check_endpoint(e, allow_remote=allow_remote) for e in (listen or [])]
+    connect = [check_endpoint(e, allow_remote=allow_remote) for e in (connect or [])]
+    k = keys(prefix)
     conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("listen/endpoints", json.dumps(listen))
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
+
+    def put(key: str, value) -> None:
+        conf.insert_json5(key, json.dumps(value))
+
+    put("mode", "peer")
+    put("scouting/multicast/enabled", False)
+    put("scouting/gossip/enabled", False)
+    put("listen/endpoints", listen)
+    put("connect/endpoints", connect)
+    put("transport/shared_memory/enabled", False)
+    put("transport/link/rx/max_message_size", RX_MAX_MESSAGE)
+    put("transport/unicast/max_sessions", MAX_SESSIONS)
+    put("transport/unicast/accept_pending", MAX_SESSIONS)
+    put("transport/unicast/accept_timeout", 2000)  # ms: a silent half-open link frees its slot
+    put("low_pass_filter", [
+        {"flows": ["ingress"], "messages": ["put", "delete"],
+         "key_exprs": [k["obs"], k["action"]], "size_limit": WIRE_SIZE_LIMIT},
+        {"flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
+         "key_exprs": ["**"], "size_limit": RX_MAX_MESSAGE},
+    ])
+    put("downsampling", [
+        {"flows": ["ingress"], "messages": ["put", "delete", "query"],
+         "rules": [{"key_expr": k[name], "freq": RATE_LIMIT_HZ}
+                   for name in ("obs", "action", "info", "control_info")]},
+    ])
     return conf
 
 

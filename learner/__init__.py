@@ -4,8 +4,8 @@ Pure torch + NumPy (no Ray, no MuJoCo): rollout actors import it for inference, 
 actor for training. Actions are normalised to [-1, 1]^act_dim; the env maps them to units.
 """
 
-from learner.agent import ACTING_MODULES, RISK_KEYS, TASK_KEYS, Agent
-from learner.bench import bench_learner
+from learner.agent import ACTING_MODULES, RISK_KEYS, TASK_KEYS, Agent, StackedLearner
+from learner.bench import bench_learner, bench_multi_learner
 from learner.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
@@ -13,8 +13,9 @@ from learner.checkpoint import (
     save_checkpoint,
 )
 from learner.config import AgentConfig
-from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy
-from learner.replay import RiskReplay, TaskReplay, make_replays, split_transition
+from learner.multi import MultiSeedAgent
+from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy, stacked_mlp
+from learner.replay import RiskReplay, TaskReplay, make_replays, row_layout, split_transition
 
 __all__ = [
     "ACTING_MODULES",
@@ -24,15 +25,20 @@ __all__ = [
     "Agent",
     "AgentConfig",
     "CheckpointError",
+    "MultiSeedAgent",
     "ObsView",
     "QNetwork",
     "RiskReplay",
     "SafetyCritic",
+    "StackedLearner",
     "TanhGaussianPolicy",
     "TaskReplay",
     "bench_learner",
+    "bench_multi_learner",
     "load_checkpoint",
     "make_replays",
+    "row_layout",
     "save_checkpoint",
     "split_transition",
+    "stacked_mlp",
 ]

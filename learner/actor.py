@@ -83,25 +83,20 @@ class LearnerActor:
     # -- learning ----------------------------------------------------------------------
 
     def train(self, n_updates: int, batch_size: int | None = None) -> dict[str, float]:
-        """n_updates full agent updates on fresh batches; returns mean metrics plus counters."""
+        """n_updates full agent updates on fresh batches; returns mean metrics plus counters.
+
+        The chunk runs without a host round trip per update: batches go from the replays
+        straight into the learner, and the metrics are read once at the end.
+        """
         n = int(n_updates)
         if n < 0:
             raise ValueError(f"n_updates={n_updates!r} must be >= 0")
         if n and len(self.task_replay) == 0:
             raise ValueError("cannot train: the replay is empty (add fragments first)")
-        bs = self.config.batch_size if batch_size is None else int(batch_size)
-        sums: dict[str, float] = {}
         # Plain SAC (use_recovery off) never consults the safety critic, so it is not trained:
         # that is a third less work per update.
-        safe = self.config.use_recovery
-        for _ in range(n):
-            m = self.agent.update(
-                self.task_replay.sample(bs, self.rng),
-                self.risk_replay.sample(bs, self.rng) if safe else None,
-            )
-            for k, v in m.items():
-                sums[k] = sums.get(k, 0.0) + v
-        out = {k: v / n for k, v in sums.items()} if n else {}
+        risk = self.risk_replay if self.config.use_recovery else None
+        out = self.agent.train_on(self.task_replay, risk, n, batch_size, self.rng) if n else {}
         out.update(self.counters())
         return out
 

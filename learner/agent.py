@@ -7,9 +7,17 @@ Acting:   a_task ~ pi_task(s); if Q_risk(s_risk, a_task) > eps_risk execute pi_r
 Learning: one `update` trains the SAC critics, actor and alpha on a task batch, then the
           safety critic and recovery policy on a risk batch.
 
-The networks always take the full observation; each picks and normalises its own view.
-Everything that crosses a process boundary (weights for rollout actors, state for
+The networks always take the full observation and pick and normalise their view of it: one
+task view (policy and critics) and one risk view (safety critic and recovery policy) per
+agent. Everything that crosses a process boundary (weights for rollout actors, state for
 checkpoints) is a flat dict of arrays or tensors, never a pickle.
+
+Training runs on `StackedLearner`, which updates S agents of one config at once (S = 1 for a
+lone `Agent`, more for `learner.multi.MultiSeedAgent`): the parameters of same-shape networks
+(twin critics, twin safety heads, and the same network across seeds) live stacked along a
+leading dimension and are evaluated with batched matmuls. Each agent's modules keep their
+own parameters as views into that storage, so acting, weights and checkpoints see ordinary
+per-network tensors under the same names as ever.
 """
 
 from __future__ import annotations
@@ -17,17 +25,24 @@ from __future__ import annotations
 import copy
 import math
 import warnings
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
 from learner.config import AgentConfig
-from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy
-from learner.replay import RiskReplay
+from learner.networks import (
+    ObsView,
+    QNetwork,
+    SafetyCritic,
+    TanhGaussianPolicy,
+    gaussian_params,
+    squashed_sample,
+    stacked_mlp,
+)
+from learner.replay import RiskReplay, TaskReplay, row_layout
 
 # Names of the networks, in state_dict order; the first three are all a rollout actor needs.
 ACTING_MODULES = ("actor", "safety_critic", "recovery")
@@ -37,24 +52,12 @@ _ADAM_KEYS = ("step", "exp_avg", "exp_avg_sq")
 TASK_KEYS = ("obs", "action", "reward", "next_obs", "done")
 RISK_KEYS = ("obs", "action", "cost", "next_obs", "done")
 
+# Networks that read the task view and the risk view of the observation.
+_TASK_VIEW_NETS = ("actor", "qf1", "qf2", "qf1_target", "qf2_target")
+_RISK_VIEW_NETS = ("safety_critic", "safety_critic_target", "recovery")
+_VIEW_BUFFERS = ("idx", "offset", "scale")
 
-@contextmanager
-def _frozen(*modules: nn.Module) -> Iterator[None]:
-    """Skip parameter gradients of `modules` (they are only differentiated through)."""
-    params = [p for m in modules for p in m.parameters()]
-    for p in params:
-        p.requires_grad_(False)
-    try:
-        yield
-    finally:
-        for p in params:
-            p.requires_grad_(True)
-
-
-@torch.no_grad()
-def _polyak(target: nn.Module, source: nn.Module, tau: float) -> None:
-    for t, s in zip(target.parameters(), source.parameters(), strict=True):
-        t.lerp_(s, tau)
+Batch = Mapping[str, np.ndarray]
 
 
 class Agent:
@@ -88,6 +91,9 @@ class Agent:
         self.qf1_target = copy.deepcopy(self.qf1).requires_grad_(False)
         self.qf2_target = copy.deepcopy(self.qf2).requires_grad_(False)
         self.safety_critic_target = copy.deepcopy(self.safety_critic).requires_grad_(False)
+        # One task view and one risk view, shared by every network that reads it: the update
+        # normalises each observation batch once, and the views cannot drift apart.
+        self._share_views(self.actor.view, self.safety_critic.view)
         for name in self._module_names():
             getattr(self, name).to(self.device)
 
@@ -108,15 +114,16 @@ class Agent:
         if cfg.autotune_alpha:
             groups["alpha"] = [("log_alpha", self.log_alpha)]
         self._optim_params = groups
-        self.optimizers: dict[str, torch.optim.Adam] = {
-            k: torch.optim.Adam([p for _, p in v], lr=cfg.lr) for k, v in groups.items()
-        }
 
         self._act_gen = torch.Generator(device=self.device).manual_seed(act_seed)
         self._learn_gen = torch.Generator(device=self.device).manual_seed(learn_seed)
         self.updates = 0  # full update() calls
         self.risk_updates = 0  # risk-only update_risk() calls
         self.version = 0  # bumped whenever the acting weights change
+        # The training engine; it stacks the parameters and owns the optimisers. A
+        # MultiSeedAgent later moves this agent into a larger stack.
+        self.optimizers: dict[str, StackedAdam] = {}
+        self._stack = StackedLearner([self])
 
     # -- acting ------------------------------------------------------------------------
 
@@ -176,27 +183,54 @@ class Agent:
 
     # -- learning ----------------------------------------------------------------------
 
-    def update(
-        self, task_batch: Mapping[str, np.ndarray], risk_batch: Mapping[str, np.ndarray] | None
-    ) -> dict[str, float]:
+    def update(self, task_batch: Batch, risk_batch: Batch | None) -> dict[str, float]:
         """One full step: SAC critics, actor, alpha; then safety critic and recovery policy.
 
         task_batch has TASK_KEYS, risk_batch RISK_KEYS (as the replays sample them).
         risk_batch=None skips the safety part (plain SAC without risk data).
         """
-        metrics = self._sac_step(self._batch_tensors(task_batch, TASK_KEYS))
-        if risk_batch is not None:
-            metrics.update(self._risk_step(self._batch_tensors(risk_batch, RISK_KEYS)))
-        self.updates += 1
-        self.version += 1
-        return self._to_floats(metrics)
+        self._own_stack("update")
+        risk = None if risk_batch is None else [risk_batch]
+        return self._stack.to_floats(self._stack.update([task_batch], risk))[0]
 
-    def update_risk(self, risk_batch: Mapping[str, np.ndarray]) -> dict[str, float]:
+    def update_risk(self, risk_batch: Batch) -> dict[str, float]:
         """Safety critic + recovery policy only (offline pre-training)."""
-        metrics = self._risk_step(self._batch_tensors(risk_batch, RISK_KEYS))
-        self.risk_updates += 1
-        self.version += 1
-        return self._to_floats(metrics)
+        self._own_stack("update_risk")
+        return self._stack.to_floats(self._stack.update(None, [risk_batch]))[0]
+
+    def update_many(self, batches: Iterable[tuple[Batch | None, Batch | None]]) -> dict[str, float]:
+        """Run update (task, risk) or update_risk (None, risk) for each pair; returns the mean
+        metrics, read from the device once at the end rather than after every step."""
+        self._own_stack("update_many")
+        mean = _MetricMean()
+        for task, risk in batches:
+            mean.add(self._stack.update(_one(task), _one(risk)))
+        return mean.result()[0]
+
+    def train_on(
+        self,
+        task_replay: TaskReplay | None,
+        risk_replay: RiskReplay | None,
+        n_updates: int,
+        batch_size: int | None = None,
+        rng: np.random.Generator | None = None,
+    ) -> dict[str, float]:
+        """n_updates steps on fresh batches drawn from the replays; returns mean metrics.
+
+        Each step samples a task batch, then a risk batch, from `rng` (the draws of
+        `update(task_replay.sample(...), risk_replay.sample(...))`) and runs update; without a
+        task replay it runs update_risk, without a risk replay plain SAC. Batches go straight
+        from the replays into the learner's input buffer, and metrics are read once.
+        """
+        self._own_stack("train_on")
+        rng = np.random.default_rng(self.config.seed) if rng is None else rng
+        return self._stack.train_on(
+            None if task_replay is None else [task_replay],
+            None if risk_replay is None else [risk_replay],
+            n_updates,
+            batch_size,
+            [rng],
+        )[0]
 
     def pretrain(
         self,
@@ -210,90 +244,17 @@ class Agent:
 
         progress(i, metrics) is called after every step (i counts from 1).
         """
-        batch_size = self.config.batch_size if batch_size is None else batch_size
+        self._own_stack("pretrain")
+        bs = self.config.batch_size if batch_size is None else int(batch_size)
         rng = np.random.default_rng(self.config.seed) if rng is None else rng
-        metrics: dict[str, float] = {}
+        stack = self._stack
+        metrics: dict[str, torch.Tensor] = {}
         for i in range(1, n_updates + 1):
-            metrics = self.update_risk(risk_replay.sample(batch_size, rng))
+            metrics = stack.update(None, stack.sample("risk", [risk_replay], bs, [rng]))
             if progress is not None:
-                progress(i, metrics)
-        return metrics
-
-    def _sac_step(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        cfg = self.config
-        obs, act, rew, next_obs, done = (b[k] for k in TASK_KEYS)
-        alpha = self.log_alpha.detach().exp()
-
-        with torch.no_grad():
-            next_a, next_logp = self.actor.sample(next_obs, self._learn_gen)
-            q_next = torch.minimum(
-                self.qf1_target(next_obs, next_a), self.qf2_target(next_obs, next_a)
-            )
-            # done is termination only, so truncated episodes still bootstrap.
-            q_target = cfg.reward_scale * rew + cfg.gamma * (1.0 - done) * (
-                q_next - alpha * next_logp
-            )
-        q1, q2 = self.qf1(obs, act), self.qf2(obs, act)
-        critic_loss = F.mse_loss(q1, q_target) + F.mse_loss(q2, q_target)
-        self._step("critic", critic_loss)
-
-        with _frozen(self.qf1, self.qf2):
-            a_pi, logp = self.actor.sample(obs, self._learn_gen)
-            q_pi = torch.minimum(self.qf1(obs, a_pi), self.qf2(obs, a_pi))
-            actor_loss = (alpha * logp - q_pi).mean()
-        self._step("actor", actor_loss)
-
-        metrics = {
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
-            "q_mean": q1.detach().mean(),
-            "entropy": -logp.detach().mean(),
-        }
-        if cfg.autotune_alpha:
-            alpha_loss = -(self.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
-            self._step("alpha", alpha_loss)
-            metrics["alpha_loss"] = alpha_loss.detach()
-        metrics["alpha"] = self.log_alpha.detach().exp()
-
-        _polyak(self.qf1_target, self.qf1, cfg.tau)
-        _polyak(self.qf2_target, self.qf2, cfg.tau)
-        return metrics
-
-    def _risk_step(self, b: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        cfg = self.config
-        obs, act, cost, next_obs, done = (b[k] for k in RISK_KEYS)
-
-        with torch.no_grad():
-            # a' comes from the TASK policy: Q_risk estimates the risk of following pi_task
-            # from s' on, which is what the switch at act time has to judge.
-            next_a, _ = self.actor.sample(next_obs, self._learn_gen)
-            risk_next = self.safety_critic_target.risk(next_obs, next_a)
-            # A violation (c = 1) ends the episode, so it contributes exactly 1; a goal
-            # termination (done, c = 0) has no future risk; truncation still bootstraps.
-            risk_target = cost + (1.0 - cost) * cfg.gamma_safe * (1.0 - done) * risk_next
-        r1, r2 = self.safety_critic(obs, act)
-        risk_loss = F.mse_loss(r1, risk_target) + F.mse_loss(r2, risk_target)
-        self._step("safety_critic", risk_loss)
-
-        with _frozen(self.safety_critic):
-            a_rec, _ = self.recovery.sample(obs, self._learn_gen)
-            # No entropy term (SAFE_RL.md): the recovery policy only minimises risk.
-            recovery_loss = self.safety_critic.risk(obs, a_rec).mean()
-        self._step("recovery", recovery_loss)
-
-        _polyak(self.safety_critic_target, self.safety_critic, cfg.tau_safe)
-        return {
-            "risk_loss": risk_loss.detach(),
-            "risk_mean": torch.maximum(r1, r2).detach().mean(),
-            "risk_target_mean": risk_target.mean(),
-            "recovery_risk": recovery_loss.detach(),
-        }
-
-    def _step(self, name: str, loss: torch.Tensor) -> None:
-        opt = self.optimizers[name]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+                progress(i, stack.to_floats(metrics)[0])
+        # Without a progress callback only the last step's metrics leave the device.
+        return stack.to_floats(metrics)[0] if metrics else {}
 
     # -- weights for rollout actors ----------------------------------------------------
 
@@ -314,6 +275,7 @@ class Agent:
         }
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in weights.items()}
         _check_tensors(tensors, expected, what="weights")
+        self._check_views(tensors, what="weights")
         for name in ACTING_MODULES:
             prefix = f"{name}."
             sub = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
@@ -366,6 +328,13 @@ class Agent:
         missing_rng = [k for k in rng_keys if k not in state]
         if missing_rng:
             raise ValueError(f"state: missing tensors {missing_rng}")
+        self._check_views(state, what="state")
+        for opt_name, params in self._optim_params.items():
+            steps = {float(state[f"optim.{opt_name}.{pname}.step"]) for pname, _ in params}
+            if len(steps) > 1:
+                # A group's parameters always step together, and the stacked Adam keeps one
+                # counter per group; differing counts cannot come from a real run.
+                raise ValueError(f"state: optimiser {opt_name!r} has differing steps {steps}")
 
         for name in self._module_names():
             prefix = f"{name}."
@@ -375,13 +344,10 @@ class Agent:
             self.log_alpha.copy_(state["log_alpha"])
         for opt_name, params in self._optim_params.items():
             opt = self.optimizers[opt_name]
-            opt_state = {
-                i: {key: state[f"optim.{opt_name}.{pname}.{key}"].clone() for key in _ADAM_KEYS}
-                for i, (pname, _) in enumerate(params)
-            }
-            opt.load_state_dict(
-                {"state": opt_state, "param_groups": opt.state_dict()["param_groups"]}
-            )
+            for pname, p in params:
+                prefix = f"optim.{opt_name}.{pname}."
+                opt.load_member(p, {key: state[prefix + key] for key in _ADAM_KEYS})
+            opt.refresh()
         self.updates = int(state["counters.updates"])
         self.risk_updates = int(state["counters.risk_updates"])
         self.version = int(state["counters.version"])
@@ -399,6 +365,42 @@ class Agent:
     def _module_names(self) -> tuple[str, ...]:
         return ("actor", "qf1", "qf2", "safety_critic", "recovery", *_TARGET_MODULES)
 
+    def _share_views(self, task_view: ObsView, risk_view: ObsView) -> None:
+        for name in _TASK_VIEW_NETS:
+            getattr(self, name).view = task_view
+        for name in _RISK_VIEW_NETS:
+            getattr(self, name).view = risk_view
+
+    def _check_views(self, tensors: Mapping[str, torch.Tensor], *, what: str) -> None:
+        """ValueError unless every view in `tensors` agrees with the others of its kind
+        (task or risk), and, inside a multi-seed stack, with the stack's views: each agent
+        has one view of each kind, and a stack one for all its seeds."""
+        shared = self._stack.size > 1
+        problems = []
+        roles = ((_TASK_VIEW_NETS, self.actor.view), (_RISK_VIEW_NETS, self.recovery.view))
+        for nets, view in roles:
+            for buf in _VIEW_BUFFERS:
+                keys = [f"{n}.view.{buf}" for n in nets if f"{n}.view.{buf}" in tensors]
+                if not keys:
+                    continue
+                ref = getattr(view, buf) if shared else tensors[keys[0]]
+                for k in keys:
+                    got = tensors[k]
+                    if got.shape != ref.shape or not torch.equal(got.cpu(), ref.cpu()):
+                        problems.append(k)
+        if problems:
+            whose = "the other seeds'" if shared else "the other networks' views of that kind"
+            raise ValueError(
+                f"{what}: observation views {problems[:5]} differ from {whose}; the task "
+                "networks share one view, the risk networks another"
+            )
+
+    def _own_stack(self, method: str) -> None:
+        if self._stack.size != 1:
+            raise RuntimeError(
+                f"Agent.{method}: this agent trains inside a MultiSeedAgent; update the group"
+            )
+
     def _obs_tensor(self, obs: np.ndarray, *, batched: bool) -> torch.Tensor:
         arr = np.ascontiguousarray(obs, dtype=np.float32)
         want = (-1, self.config.obs_dim) if batched else (self.config.obs_dim,)
@@ -409,26 +411,592 @@ class Agent:
             raise ValueError("obs contains NaN or inf")
         return torch.as_tensor(arr, device=self.device)
 
-    def _batch_tensors(
-        self, batch: Mapping[str, np.ndarray], keys: tuple[str, ...]
-    ) -> dict[str, torch.Tensor]:
-        missing = [k for k in keys if k not in batch]
-        if missing:
-            raise KeyError(f"batch lacks {missing}; expected keys {list(keys)}")
-        out = {
-            # ascontiguousarray: torch cannot view NumPy arrays with negative strides.
-            k: torch.as_tensor(np.ascontiguousarray(batch[k], np.float32), device=self.device)
-            for k in keys
-        }
-        for k in (keys[2], "done"):  # reward/cost and done: one scalar per transition
-            out[k] = out[k].reshape(-1)
-        return out
+
+# -- the training engine ---------------------------------------------------------------
+
+
+class _Stacked:
+    """Same-shape networks (G of them) with their parameters stacked along a leading dim.
+
+    params[l] is layer tensor l: weights (G, out, in), biases (G, out, 1) so that they
+    broadcast over the batch as they are. The modules' own parameters become views of the
+    slices, so module code, optimisers and checkpoints keep seeing ordinary per-network
+    tensors while the update runs one batched matmul for all G.
+    """
+
+    def __init__(self, nets: Sequence[nn.Module]) -> None:
+        names = [n for n, _ in nets[0].named_parameters()]
+        self.params: list[torch.Tensor] = []
+        self.members: list[list[nn.Parameter]] = []
+        for name in names:
+            ps = [net.get_parameter(name) for net in nets]
+            stacked = torch.stack([p.detach() for p in ps])
+            if stacked.dim() == 2:
+                stacked = stacked.unsqueeze(-1)
+            for p, view in zip(ps, self._split(stacked, ps), strict=True):
+                p.data = view
+            self.params.append(stacked.requires_grad_(ps[0].requires_grad))
+            self.members.append(ps)
 
     @staticmethod
-    def _to_floats(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
-        # One device-to-host transfer for all metrics instead of one sync per .item().
-        values = torch.stack([v.float() for v in metrics.values()]).tolist()
-        return dict(zip(metrics, values, strict=True))
+    def _split(stacked: torch.Tensor, ps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        return stacked.view(len(ps), *ps[0].shape).unbind(0)
+
+    def detached(self) -> list[torch.Tensor]:
+        return [p.detach() for p in self.params]
+
+    @torch.no_grad()
+    def lerp_from(self, source: _Stacked, tau: float) -> None:
+        for t, s in zip(self.params, source.params, strict=True):
+            t.lerp_(s, tau)
+
+
+# Networks of each stacked group, per agent, in the order they are stacked (per seed).
+_GROUPS: dict[str, Callable[[Agent], tuple[nn.Module, ...]]] = {
+    "actor": lambda a: (a.actor.net,),
+    "critic": lambda a: (a.qf1.net, a.qf2.net),
+    "critic_target": lambda a: (a.qf1_target.net, a.qf2_target.net),
+    "safety": lambda a: (a.safety_critic.head1, a.safety_critic.head2),
+    "safety_target": lambda a: (a.safety_critic_target.head1, a.safety_critic_target.head2),
+    "recovery": lambda a: (a.recovery.net,),
+}
+
+
+class StackedLearner:
+    """The update of S agents of one config at once; S = 1 is a lone Agent's update.
+
+    Seeds never interact: each has its own parameters (slices of the stacked tensors), Adam
+    state, learning RNG and counters, so a seed's result equals that agent's update alone.
+    Batches are packed rows (S, B, row_width) as `RiskReplay.sample_rows` writes them.
+    """
+
+    def __init__(self, agents: Sequence[Agent], compile: bool = False) -> None:
+        if not agents:
+            raise ValueError("StackedLearner needs at least one agent")
+        self.agents = list(agents)
+        self.size = len(self.agents)
+        self.config = cfg = self.agents[0].config
+        self.device = self.agents[0].device
+        self.task_view = self.agents[0].actor.view
+        self.risk_view = self.agents[0].recovery.view
+        for a in self.agents[1:]:
+            a._share_views(self.task_view, self.risk_view)
+        self.nets = {
+            name: _Stacked([m for a in self.agents for m in members(a)])
+            for name, members in _GROUPS.items()
+        }
+        self.log_alpha = torch.stack([a.log_alpha.detach() for a in self.agents])
+        for a, view in zip(self.agents, self.log_alpha.unbind(0), strict=True):
+            a.log_alpha.data = view
+
+        # The stacked tensors each optimiser steps, and the module parameters they hold.
+        stacks = {
+            "actor": self.nets["actor"],
+            "critic": self.nets["critic"],
+            "safety_critic": self.nets["safety"],
+            "recovery": self.nets["recovery"],
+        }
+        optimizers: dict[str, StackedAdam] = {}
+        for name in self.agents[0]._optim_params:
+            if name == "alpha":
+                params = [self.log_alpha]
+                members = [[a.log_alpha for a in self.agents]]
+            else:
+                params, members = stacks[name].params, stacks[name].members
+            opt = StackedAdam(params, members, self.size, cfg.lr)
+            for a in self.agents:  # an agent that trained before keeps its moments
+                old = a.optimizers.get(name)
+                for _, p in a._optim_params[name]:
+                    if old is not None and p in old.state:
+                        opt.load_member(p, old.state[p])
+            opt.refresh()
+            optimizers[name] = opt
+        self.optimizers = optimizers
+        for a in self.agents:
+            a.optimizers = optimizers
+            a._stack = self
+
+        layout = row_layout(cfg.obs_dim, cfg.act_dim)
+        self._obs, self._act, self._next_obs = layout["obs"], layout["action"], layout["next_obs"]
+        self._signal, self._done = layout["signal"].start, layout["done"].start
+        self.row_width = layout["done"].stop
+        self._staging: dict[tuple[str, int], np.ndarray] = {}
+        self._noise_bufs: dict[tuple[str, int], torch.Tensor] = {}
+        self._fns: dict[str, Callable[..., Any]] = dict(_LOSSES)
+        if compile:
+            self.compile()
+
+    def compile(self) -> None:
+        """Run the four losses (forward and backward) through torch.compile.
+
+        Off by default: on the CPUs measured it did not pay (see learner/bench.py), and the
+        first update then takes minutes of compilation. Results agree to float tolerance.
+        """
+        self._fns = {
+            k: torch.compile(f, fullgraph=True, dynamic=False) for k, f in _LOSSES.items()
+        }
+
+    # -- batches -----------------------------------------------------------------------
+
+    def pack(self, role: str, batches: Sequence[Batch]) -> torch.Tensor:
+        """Per-seed field dicts -> packed rows on the device, (S, B, row_width)."""
+        keys = TASK_KEYS if role == "task" else RISK_KEYS
+        if len(batches) != self.size:
+            raise ValueError(f"{len(batches)} {role} batches for {self.size} seeds")
+        for b in batches:
+            missing = [k for k in keys if k not in b]
+            if missing:
+                raise KeyError(f"batch lacks {missing}; expected keys {list(keys)}")
+        n = len(batches[0]["obs"])
+        rows = self._stage(role, n)
+        cols = (self._obs, self._act, self._signal, self._next_obs, self._done)
+        for s, b in enumerate(batches):
+            for key, col in zip(keys, cols, strict=True):
+                value = np.asarray(b[key], dtype=np.float32)
+                rows[s, :, col] = value.reshape(n) if isinstance(col, int) else value
+        return self._to_device(rows)
+
+    def sample(
+        self,
+        role: str,
+        replays: Sequence[TaskReplay | RiskReplay],
+        batch_size: int,
+        rngs: Sequence[np.random.Generator],
+    ) -> torch.Tensor:
+        """One batch per seed from that seed's replay and rng, packed on the device."""
+        rows = self._stage(role, batch_size)
+        for s, (replay, rng) in enumerate(zip(replays, rngs, strict=True)):
+            replay.sample_rows(batch_size, rng, out=rows[s])
+        return self._to_device(rows)
+
+    def _stage(self, role: str, batch_size: int) -> np.ndarray:
+        # Reused every step: on CPU the update reads it in place, and a copy to CUDA from
+        # pageable memory has consumed it by the time the copy call returns.
+        key = (role, batch_size)
+        if key not in self._staging:
+            self._staging[key] = np.zeros((self.size, batch_size, self.row_width), np.float32)
+        return self._staging[key]
+
+    def _to_device(self, rows: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(rows).to(self.device, non_blocking=True)
+
+    def _noise(self, role: str, batch_size: int) -> torch.Tensor:
+        """Two standard-normal draws (2, S, B, act_dim), each seed from its own stream, in
+        the order and shapes of the policies' sample() calls."""
+        key = (role, batch_size)
+        buf = self._noise_bufs.get(key)
+        if buf is None:
+            shape = (2, self.size, batch_size, self.config.act_dim)
+            buf = self._noise_bufs[key] = torch.empty(shape, device=self.device)
+        for j in range(2):
+            for s, a in enumerate(self.agents):
+                buf[j, s].normal_(generator=a._learn_gen)
+        return buf
+
+    # -- the update --------------------------------------------------------------------
+
+    def update(
+        self,
+        task: Sequence[Batch] | torch.Tensor | None,
+        risk: Sequence[Batch] | torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        """One step of every seed; metrics are (S,) tensors, left on the device.
+
+        task and risk: per-seed dicts or packed rows. With a task batch this is a full
+        update (risk=None: plain SAC); without, a risk-only update.
+        """
+        if task is None and risk is None:
+            raise ValueError("an update needs a task batch, a risk batch or both")
+        metrics: dict[str, torch.Tensor] = {}
+        if task is not None:
+            rows = task if isinstance(task, torch.Tensor) else self.pack("task", task)
+            metrics.update(self._sac_step(rows))
+        if risk is not None:
+            rows = risk if isinstance(risk, torch.Tensor) else self.pack("risk", risk)
+            metrics.update(self._risk_step(rows))
+        for a in self.agents:
+            if task is not None:
+                a.updates += 1
+            else:
+                a.risk_updates += 1
+            a.version += 1
+        return metrics
+
+    def train_on(
+        self,
+        task_replays: Sequence[TaskReplay] | None,
+        risk_replays: Sequence[RiskReplay] | None,
+        n_updates: int,
+        batch_size: int | None,
+        rngs: Sequence[np.random.Generator],
+    ) -> list[dict[str, float]]:
+        """n_updates steps on batches sampled from each seed's replays; per-seed means."""
+        bs = self.config.batch_size if batch_size is None else int(batch_size)
+        if len(rngs) != self.size:
+            raise ValueError(f"{len(rngs)} rngs for {self.size} seeds")
+        mean = _MetricMean()
+        for _ in range(int(n_updates)):
+            # Per seed the task batch is drawn before the risk batch, as update() callers do.
+            task = None if task_replays is None else self.sample("task", task_replays, bs, rngs)
+            risk = None if risk_replays is None else self.sample("risk", risk_replays, bs, rngs)
+            mean.add(self.update(task, risk))
+        return mean.result() if n_updates > 0 else [{} for _ in range(self.size)]
+
+    def _step(
+        self,
+        name: str,
+        nets: _Stacked,
+        loss: torch.Tensor,
+        also: tuple[str, torch.Tensor] | None = None,
+    ) -> None:
+        """Adam step of `nets` on loss (S,), plus `also` = (optimiser, gradient of its one
+        stacked tensor) in the same kernel call."""
+        # Seeds are independent, so the gradient of the summed loss is each seed's own.
+        grads = torch.autograd.grad(loss.sum(), nets.params)
+        items = [(self.optimizers[name], list(grads))]
+        if also is not None:
+            items.append((self.optimizers[also[0]], [also[1]]))
+        adam_step(items)
+
+    def _sac_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg, nets, fn = self.config, self.nets, self._fns
+        act = rows[..., self._act].transpose(1, 2)
+        rew, done = rows[..., self._signal], rows[..., self._done]
+        x = _feature_major(self.task_view(rows[..., self._obs]))
+        x_next = _feature_major(self.task_view(rows[..., self._next_obs]))
+        noise = self._noise("task", rows.shape[1])
+        alpha = self.log_alpha.detach().exp().unsqueeze(1)
+
+        critic_loss, q_mean = fn["critic"](
+            nets["critic"].params,
+            nets["critic_target"].params,
+            nets["actor"].params,
+            x, x_next, act, rew, done, noise[0], alpha, cfg.reward_scale, cfg.gamma,
+        )  # fmt: skip
+        self._step("critic", nets["critic"], critic_loss)
+        # The critics are only differentiated through here, so they enter detached.
+        actor_loss, logp = fn["actor"](
+            nets["actor"].params, nets["critic"].detached(), x, noise[1], alpha
+        )
+        metrics = {
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": actor_loss.detach(),
+            "q_mean": q_mean,
+            "entropy": -logp.mean(1),
+        }
+        also = None
+        if cfg.autotune_alpha:
+            shifted = (logp + cfg.target_entropy).mean(1)
+            # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
+            # Alpha's step does not depend on the actor's, so one kernel call does both.
+            metrics["alpha_loss"] = -self.log_alpha.detach() * shifted
+            also = ("alpha", -shifted)
+        self._step("actor", nets["actor"], actor_loss, also)
+        metrics["alpha"] = self.log_alpha.detach().exp()
+
+        nets["critic_target"].lerp_from(nets["critic"], cfg.tau)
+        return metrics
+
+    def _risk_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg, nets, fn = self.config, self.nets, self._fns
+        act = rows[..., self._act].transpose(1, 2)
+        cost, done = rows[..., self._signal], rows[..., self._done]
+        x = _feature_major(self.risk_view(rows[..., self._obs]))
+        x_next = _feature_major(self.risk_view(rows[..., self._next_obs]))
+        task_next = _feature_major(self.task_view(rows[..., self._next_obs]))
+        noise = self._noise("risk", rows.shape[1])
+
+        risk_loss, risk_mean, risk_target_mean = fn["safety"](
+            nets["safety"].params,
+            nets["safety_target"].params,
+            nets["actor"].params,
+            x, x_next, task_next, act, cost, done, noise[0], cfg.gamma_safe,
+        )  # fmt: skip
+        self._step("safety_critic", nets["safety"], risk_loss)
+        recovery_loss = fn["recovery"](
+            nets["recovery"].params, nets["safety"].detached(), x, noise[1]
+        )
+        self._step("recovery", nets["recovery"], recovery_loss)
+
+        nets["safety_target"].lerp_from(nets["safety"], cfg.tau_safe)
+        return {
+            "risk_loss": risk_loss.detach(),
+            "risk_mean": risk_mean,
+            "risk_target_mean": risk_target_mean,
+            "recovery_risk": recovery_loss.detach(),
+        }
+
+    @staticmethod
+    def to_floats(metrics: Mapping[str, torch.Tensor]) -> list[dict[str, float]]:
+        """Per-seed dicts of host floats, with one device-to-host transfer for all."""
+        values = torch.stack([v.float() for v in metrics.values()]).t().tolist()
+        return [dict(zip(metrics, row, strict=True)) for row in values]
+
+
+# -- the four losses, as functions of tensors (compilable) ---------------------------------
+#
+# Shapes: S seeds, B samples, feature-major activations (S, features, B); per-seed losses
+# (S,); params are a _Stacked's tensors (twins: 2 S members, seed-major).
+
+
+def _feature_major(x: torch.Tensor) -> torch.Tensor:
+    return x.transpose(1, 2)
+
+
+def _policy(
+    params: Sequence[torch.Tensor], x: torch.Tensor, noise: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Action (S, A, B) and log-probability (S, B); noise (S, B, A) as the sample() draws."""
+    mean, log_std = gaussian_params(stacked_mlp(x, params), dim=1)
+    return squashed_sample(mean, log_std, noise.transpose(1, 2), dim=1)
+
+
+def _pair(params: Sequence[torch.Tensor], x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+    """Both twins of every seed on cat(x, a): (S, d, B), (S, A, B) -> (S, 2, B)."""
+    inp = torch.cat([x, a], dim=1)
+    s, n, b = inp.shape
+    inp = inp.unsqueeze(1).expand(s, 2, n, b).reshape(2 * s, n, b)
+    return stacked_mlp(inp, params).view(s, 2, b)
+
+
+def _critic_loss(
+    critic: Sequence[torch.Tensor],
+    target: Sequence[torch.Tensor],
+    actor: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    x_next: torch.Tensor,
+    act: torch.Tensor,
+    rew: torch.Tensor,
+    done: torch.Tensor,
+    noise: torch.Tensor,
+    alpha: torch.Tensor,
+    reward_scale: float,
+    gamma: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Twin-critic loss (mse of each twin, summed) and the first twin's mean Q."""
+    with torch.no_grad():
+        next_a, next_logp = _policy(actor, x_next, noise)
+        q_next = _pair(target, x_next, next_a).amin(1)
+        # done is termination only, so truncated episodes still bootstrap.
+        q_target = reward_scale * rew + gamma * (1.0 - done) * (q_next - alpha * next_logp)
+    q = _pair(critic, x, act)
+    loss = (q - q_target.unsqueeze(1)).pow(2).mean(2).sum(1)
+    return loss, q.detach()[:, 0].mean(1)
+
+
+def _actor_loss(
+    actor: Sequence[torch.Tensor],
+    critic: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    noise: torch.Tensor,
+    alpha: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """SAC policy loss against the min of the (detached) twins, and the log-probabilities."""
+    a_pi, logp = _policy(actor, x, noise)
+    q_pi = _pair(critic, x, a_pi).amin(1)
+    return (alpha * logp - q_pi).mean(1), logp.detach()
+
+
+def _safety_loss(
+    safety: Sequence[torch.Tensor],
+    target: Sequence[torch.Tensor],
+    actor: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    x_next: torch.Tensor,
+    task_next: torch.Tensor,
+    act: torch.Tensor,
+    cost: torch.Tensor,
+    done: torch.Tensor,
+    noise: torch.Tensor,
+    gamma_safe: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Twin-head safety loss, the mean risk estimate and the mean target."""
+    with torch.no_grad():
+        # a' comes from the TASK policy: Q_risk estimates the risk of following pi_task
+        # from s' on, which is what the switch at act time has to judge.
+        next_a, _ = _policy(actor, task_next, noise)
+        risk_next = _pair(target, x_next, next_a).sigmoid().amax(1)
+        # A violation (c = 1) ends the episode, so it contributes exactly 1; a goal
+        # termination (done, c = 0) has no future risk; truncation still bootstraps.
+        risk_target = cost + (1.0 - cost) * gamma_safe * (1.0 - done) * risk_next
+    r = _pair(safety, x, act).sigmoid()
+    loss = (r - risk_target.unsqueeze(1)).pow(2).mean(2).sum(1)
+    return loss, r.detach().amax(1).mean(1), risk_target.mean(1)
+
+
+def _recovery_loss(
+    recovery: Sequence[torch.Tensor],
+    safety: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    noise: torch.Tensor,
+) -> torch.Tensor:
+    """Mean risk (max of the detached heads) of the recovery policy's actions."""
+    a_rec, _ = _policy(recovery, x, noise)
+    # No entropy term (SAFE_RL.md): the recovery policy only minimises risk.
+    return _pair(safety, x, a_rec).sigmoid().amax(1).mean(1)
+
+
+_LOSSES = {
+    "critic": _critic_loss,
+    "actor": _actor_loss,
+    "safety": _safety_loss,
+    "recovery": _recovery_loss,
+}
+
+
+class _MetricMean:
+    """Running sum of per-step metric dicts of (S,) tensors, kept on the device."""
+
+    def __init__(self) -> None:
+        self.keys: tuple[str, ...] | None = None
+        self.total: torch.Tensor | None = None
+        self.count = 0
+
+    def add(self, metrics: Mapping[str, torch.Tensor]) -> None:
+        keys = tuple(metrics)
+        values = torch.stack([v.float() for v in metrics.values()])
+        if self.total is None:
+            self.keys, self.total = keys, values.double()
+        elif keys != self.keys:
+            raise ValueError(f"metrics {keys} differ from earlier steps' {self.keys}")
+        else:
+            self.total.add_(values)
+        self.count += 1
+
+    def result(self) -> list[dict[str, float]]:
+        if self.total is None or self.keys is None:
+            return [{}]
+        rows = (self.total / self.count).t().tolist()
+        return [dict(zip(self.keys, row, strict=True)) for row in rows]
+
+
+def _one(batch: Batch | None) -> list[Batch] | None:
+    return None if batch is None else [batch]
+
+
+_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
+
+
+class StackedAdam:
+    """torch.optim.Adam's update (defaults betas, eps; no weight decay) on stacked tensors.
+
+    Each stacked tensor holds G = S * M member parameters, M per seed, seed-major. The
+    moments are stacked the same way, and each seed has one step counter for the whole
+    group, since a group's parameters always step together. `state` maps every member
+    parameter to views {"step", "exp_avg", "exp_avg_sq"}, the per-parameter layout of
+    torch.optim.Adam, so checkpoints keep that format. The update is torch's fused Adam
+    kernel on the few stacked tensors (one call for all seeds), which costs far less than
+    a call over hundreds of small per-member tensors; without that kernel, plain tensor
+    operations compute the same update.
+    """
+
+    betas = (0.9, 0.999)
+    eps = 1e-8
+
+    def __init__(
+        self,
+        params: Sequence[torch.Tensor],
+        members: Sequence[Sequence[torch.Tensor]],
+        seeds: int,
+        lr: float,
+    ) -> None:
+        self.params = list(params)
+        self.lr = float(lr)
+        self.seeds = seeds
+        dev = self.params[0].device
+        self.fused = _FUSED_ADAM is not None and dev.type in ("cpu", "cuda")
+        self.exp_avg = [torch.zeros_like(p, memory_format=torch.contiguous_format) for p in params]
+        self.exp_avg_sq = [torch.zeros_like(m) for m in self.exp_avg]
+        self.steps = torch.zeros(seeds, dtype=torch.float32, device=dev)
+        self.per_seed = [len(ps) // seeds for ps in members]
+        self.state: dict[torch.Tensor, dict[str, torch.Tensor]] = {}
+        for m, v, ps in zip(self.exp_avg, self.exp_avg_sq, members, strict=True):
+            shape = (len(ps), *ps[0].shape)
+            per_seed = len(ps) // seeds
+            for g, (p, mg, vg) in enumerate(
+                zip(ps, m.view(shape).unbind(0), v.view(shape).unbind(0), strict=True)
+            ):
+                self.state[p] = {"step": self.steps[g // per_seed], "exp_avg": mg, "exp_avg_sq": vg}
+        self.uniform = True  # all seeds at the same step: one kernel call covers them
+
+    @torch.no_grad()
+    def load_member(self, p: torch.Tensor, st: Mapping[str, torch.Tensor]) -> None:
+        """Copy one member parameter's Adam state in (call refresh() when done)."""
+        cur = self.state[p]
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            cur[key].copy_(st[key].detach())
+
+    def refresh(self) -> None:
+        self.uniform = bool(torch.all(self.steps == self.steps[0]))
+
+    def seed_slices(self) -> list[tuple[list[torch.Tensor], torch.Tensor, slice]]:
+        """Per seed: (views of params, its step, member slice); used when steps differ."""
+        out = []
+        for s in range(self.seeds):
+            views = [
+                p[s * n : (s + 1) * n] for p, n in zip(self.params, self.per_seed, strict=True)
+            ]
+            out.append((views, self.steps[s], s))
+        return out
+
+
+@torch.no_grad()
+def adam_step(items: Sequence[tuple[StackedAdam, list[torch.Tensor]]]) -> None:
+    """One Adam step of each (optimiser, gradients of its stacked tensors), in one fused
+    kernel call when every optimiser allows it."""
+    for opt, _ in items:
+        opt.steps.add_(1)
+    if not all(opt.fused for opt, _ in items):
+        for opt, grads in items:
+            _adam_math(opt, grads)
+        return
+    ps: list[torch.Tensor] = []
+    gs: list[torch.Tensor] = []
+    ms: list[torch.Tensor] = []
+    vs: list[torch.Tensor] = []
+    steps: list[torch.Tensor] = []
+    for opt, grads in items:
+        # The fused kernel needs contiguous gradients (autograd's are, here).
+        grads = [g if g.is_contiguous() else g.contiguous() for g in grads]
+        if opt.uniform:
+            ps += opt.params
+            gs += grads
+            ms += opt.exp_avg
+            vs += opt.exp_avg_sq
+            steps += [opt.steps[0]] * len(opt.params)
+            continue
+        for views, step, s in opt.seed_slices():
+            for p, g, m, v, n in zip(
+                views, grads, opt.exp_avg, opt.exp_avg_sq, opt.per_seed, strict=True
+            ):
+                sl = slice(s * n, (s + 1) * n)
+                ps.append(p)
+                gs.append(g[sl])
+                ms.append(m[sl])
+                vs.append(v[sl])
+                steps.append(step)
+    opt0 = items[0][0]
+    _FUSED_ADAM(
+        ps, gs, ms, vs, [], steps,
+        lr=opt0.lr, beta1=opt0.betas[0], beta2=opt0.betas[1], weight_decay=0.0,
+        eps=opt0.eps, amsgrad=False, maximize=False,
+    )  # fmt: skip
+
+
+def _adam_math(opt: StackedAdam, grads: Sequence[torch.Tensor]) -> None:
+    """The fused kernel's update in plain tensor operations (steps already incremented)."""
+    beta1, beta2 = opt.betas
+    for p, g, m, v, n in zip(
+        opt.params, grads, opt.exp_avg, opt.exp_avg_sq, opt.per_seed, strict=True
+    ):
+        # Per-member bias corrections from each member's seed step, shaped to broadcast.
+        step = opt.steps.repeat_interleave(n).view(-1, *([1] * (p.dim() - 1)))
+        bc1 = 1 - beta1**step
+        bc2_sqrt = (1 - beta2**step).sqrt()
+        m.lerp_(g, 1 - beta1)
+        v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        denom = (v.sqrt() / bc2_sqrt).add_(opt.eps)
+        p.sub_(m / denom * (opt.lr / bc1))
 
 
 def _check_tensors(

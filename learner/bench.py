@@ -1,82 +1,291 @@
-"""Learner throughput: full update steps per second on synthetic data.
+"""Learner throughput against the matmul-bound limit, on synthetic data.
 
-One "step" is what the online learner does per environment step: sample a task batch and a
-violation-enriched risk batch from NumPy replays, then Agent.update (SAC critics, actor,
-alpha, safety critic, recovery policy). Prints nothing; services/ formats the result.
+One "update" is what the online learner does per environment step: sample a task batch and a
+violation-enriched risk batch from NumPy replays, then a full update (SAC critics, actor,
+alpha, safety critic, recovery policy). The limit is the rate at which the device runs just
+the update's matrix products: every layer's forward product and the backward products the
+update needs (weight and input gradients of trained passes, input gradients through the
+critics the policies are trained against), each timed as a plain 2-D matmul of its exact
+shape and layout, on the same device and torch threads.
+
+The machine may be shared, so every figure is the best of several interleaved rounds: the
+least disturbed round is the closest to the true cost, and interleaving exposes the update
+and the limit to the same load. Prints nothing; services/ formats the result.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-from learner.agent import Agent
+from learner.agent import Agent, StackedLearner
 from learner.config import AgentConfig
+from learner.multi import MultiSeedAgent
 from learner.replay import RiskReplay, TaskReplay
 
 _N_SYNTHETIC = 20_000  # replay fill; about the size of the reference's offline data
 _VIOLATION_RATE = 0.034  # the paper's offline data: 1,363 violations in 40,000 tuples
 _WARMUP_STEPS = 5  # first steps allocate optimiser state and warm caches: not timed
+_ROUNDS = 5  # interleaved rounds of (limit, updates); the best of each is reported
+_CHUNK_S = 0.05  # length of one timed chunk of updates inside a round
+
+# A GEMM of the update: (m, k, n, how), how = "fwd" W @ X, "wgrad" dY @ X^T, "dgrad" W^T @ dY.
+Gemm = tuple[int, int, int, str]
+
+
+def update_gemms(cfg: AgentConfig, batch_size: int) -> Counter[Gemm]:
+    """Every matrix product of one full update, counted per network member.
+
+    Networks are feature-major (activations (features, batch)), as the update runs them.
+    """
+    a, h, b = cfg.act_dim, cfg.hidden, batch_size
+    task_dim, risk_dim = len(cfg.task_obs_idx), len(cfg.risk_obs_idx)
+    policy_task = [(h, task_dim), (h, h), (2 * a, h)]  # (out, in) per layer
+    policy_risk = [(h, risk_dim), (h, h), (2 * a, h)]
+    critic = [(h, task_dim + a), (h, h), (1, h)]
+    safety = [(h, risk_dim + a), (h, h), (1, h)]
+    out: Counter[Gemm] = Counter()
+
+    def forward(layers: list[tuple[int, int]], n: int) -> None:
+        for o, i in layers:
+            out[(o, i, b, "fwd")] += n
+
+    def trained(layers: list[tuple[int, int]], n: int) -> None:
+        # Weight gradients everywhere; input gradients except into the data-fed first layer.
+        forward(layers, n)
+        for j, (o, i) in enumerate(layers):
+            out[(o, b, i, "wgrad")] += n
+            if j > 0:
+                out[(i, o, b, "dgrad")] += n
+
+    def through(layers: list[tuple[int, int]], n: int) -> None:
+        # Frozen weights, gradient to the input (the action) only.
+        forward(layers, n)
+        for o, i in layers:
+            out[(i, o, b, "dgrad")] += n
+
+    # SAC: target policy, twin targets, twin critics, policy through the twin critics.
+    forward(policy_task, 1)
+    forward(critic, 2)
+    trained(critic, 2)
+    trained(policy_task, 1)
+    through(critic, 2)
+    # Safety: target policy, twin target heads, twin heads, recovery through the twin heads.
+    forward(policy_task, 1)
+    forward(safety, 2)
+    trained(safety, 2)
+    trained(policy_risk, 1)
+    through(safety, 2)
+    return out
+
+
+def update_flops(cfg: AgentConfig, batch_size: int) -> int:
+    """Floating-point operations (2 per multiply-add) of one update's matrix products."""
+    return sum(2 * m * k * n * c for (m, k, n, _), c in update_gemms(cfg, batch_size).items())
+
+
+def matmul_seconds(
+    cfg: AgentConfig, batch_size: int, device: torch.device, reps: int = 5, rounds: int = 3
+) -> float:
+    """Best-case time of one update's matrix products: each distinct GEMM timed alone as a
+    2-D matmul of its exact shape and operand layout, best of `rounds`, times its count."""
+    is_cuda = device.type == "cuda"
+    total = 0.0
+    for (m, k, n, how), count in update_gemms(cfg, batch_size).items():
+        fn = _gemm(m, k, n, how, device)
+        for _ in range(2):
+            fn()
+        best = float("inf")
+        for _ in range(rounds):
+            if is_cuda:
+                torch.cuda.synchronize(device)
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                fn()
+            if is_cuda:
+                torch.cuda.synchronize(device)
+            best = min(best, (time.perf_counter() - t0) / reps)
+        total += best * count
+    return total
+
+
+def _gemm(m: int, k: int, n: int, how: str, device: torch.device) -> Callable[[], Any]:
+    """A matmul (m, k) @ (k, n) with the operand layouts the update's product of `how` has."""
+    gen = torch.Generator().manual_seed(0)
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen).to(device)
+
+    if how == "fwd":  # W (out, in) @ X (in, batch)
+        lhs, rhs = rand(m, k), rand(k, n)
+    elif how == "wgrad":  # dY (out, batch) @ X^T, X stored (in, batch)
+        lhs, rhs = rand(m, k), rand(n, k).t()
+    else:  # dgrad: W^T, W stored (out, in), @ dY (out, batch)
+        lhs, rhs = rand(k, m).t(), rand(k, n)
+    return lambda: torch.mm(lhs, rhs)
 
 
 def bench_learner(
     device: str = "cpu", seconds: float = 10.0, batch_size: int = 256, hidden: int = 256
 ) -> dict[str, Any]:
-    """Run full update steps for about `seconds` on `device` and report the rate.
+    """Full updates for about `seconds` on `device`: the rate, the matmul-bound limit measured
+    in the same run, and their ratio.
 
     device: a torch device string, or "auto" for CUDA when available, else CPU.
     Raises RuntimeError for a CUDA device when torch has no CUDA.
     """
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
-    is_cuda = torch.device(device).type == "cuda"
-    if is_cuda and not torch.cuda.is_available():
-        raise RuntimeError(f"bench_learner: device {device!r} requested but CUDA is unavailable")
-
-    cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=device)
+    dev = _resolve(device, "bench_learner")
+    cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
     agent = Agent(cfg)
     task, risk = _synthetic_replays(cfg, np.random.default_rng(0))
     rng = np.random.default_rng(1)
+    out = _measure(
+        agent._stack,
+        lambda n: agent.train_on(task, risk, n, batch_size, rng),
+        lambda: (task.sample_rows(batch_size, rng), risk.sample_rows(batch_size, rng)),
+        cfg,
+        seconds,
+    )
+    out.update(_describe(agent.device, cfg))
+    # One update's samples from both replays, timed alone (the timed updates include them).
+    out["updates"] = out.pop("steps")
+    out["updates_per_s"] = out.pop("steps_per_s")
+    out["best_updates_per_s"] = out.pop("best_steps_per_s")
+    out["ms_per_update"] = 1e3 / out["updates_per_s"]
+    out["sample_ms_per_update"] = out.pop("sample_ms_per_step")
+    return out
 
-    def step() -> float:
-        t0 = time.perf_counter()
-        tb, rb = task.sample(batch_size, rng), risk.sample(batch_size, rng)
-        sample_s = time.perf_counter() - t0
-        agent.update(tb, rb)  # returns host floats, so each step is synchronous on CUDA too
-        return sample_s
 
-    for _ in range(_WARMUP_STEPS):
-        step()
-    if is_cuda:
-        torch.cuda.synchronize()
+def bench_multi_learner(
+    seeds: int = 5,
+    device: str = "cpu",
+    seconds: float = 10.0,
+    batch_size: int = 256,
+    hidden: int = 256,
+) -> dict[str, Any]:
+    """`seeds` agents trained at once by a MultiSeedAgent: seed-updates/s (one seed's full
+    update counts one), against the single agent's matmul-bound limit of the same run."""
+    dev = _resolve(device, "bench_multi_learner")
+    if seeds < 1:
+        raise ValueError(f"seeds={seeds} must be >= 1")
+    cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
+    group = MultiSeedAgent([AgentConfig(**{**cfg.to_dict(), "seed": s}) for s in range(seeds)])
+    replays = [_synthetic_replays(cfg, np.random.default_rng(s)) for s in range(seeds)]
+    tasks, risks = [r[0] for r in replays], [r[1] for r in replays]
+    rngs = [np.random.default_rng(100 + s) for s in range(seeds)]
 
-    n, sample_total = 0, 0.0
-    start = time.perf_counter()
-    while True:
-        sample_total += step()
-        n += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= seconds:
-            break
-    if is_cuda:
-        torch.cuda.synchronize()
-        elapsed = time.perf_counter() - start
+    def sample() -> None:
+        for t, r, g in zip(tasks, risks, rngs, strict=True):
+            t.sample_rows(batch_size, g)
+            r.sample_rows(batch_size, g)
 
+    out = _measure(
+        group._stack,
+        lambda n: group.train_on(tasks, risks, n, batch_size, rngs),
+        sample,
+        cfg,
+        seconds,
+        seeds=seeds,
+    )
+    out.update(_describe(dev, cfg))
+    out["seeds"] = seeds
+    out["group_updates"] = out.pop("steps")
+    out["group_updates_per_s"] = out.pop("steps_per_s")
+    out["seed_updates_per_s"] = seeds * out["group_updates_per_s"]
+    out["best_seed_updates_per_s"] = seeds * out.pop("best_steps_per_s")
+    out["sample_ms_per_group_update"] = out.pop("sample_ms_per_step")
+    return out
+
+
+def _measure(
+    stack: StackedLearner,
+    train: Callable[[int], Any],
+    sample: Callable[[], Any],
+    cfg: AgentConfig,
+    seconds: float,
+    seeds: int = 1,
+) -> dict[str, Any]:
+    """Interleaved rounds of (matmul limit, chunks of updates); best and overall figures."""
+    dev = stack.device
+    is_cuda = dev.type == "cuda"
+
+    def sync() -> None:
+        if is_cuda:
+            torch.cuda.synchronize(dev)
+
+    train(_WARMUP_STEPS)
+    sync()
+    # Chunk length: about _CHUNK_S of updates, from a first timed chunk.
+    t0 = time.perf_counter()
+    train(2)
+    sync()
+    chunk = max(1, int(_CHUNK_S / max((time.perf_counter() - t0) / 2, 1e-6)))
+
+    best_gemm, best_step = float("inf"), float("inf")
+    steps, elapsed = 0, 0.0
+    per_round = seconds / _ROUNDS
+    for _ in range(_ROUNDS):
+        best_gemm = min(best_gemm, matmul_seconds(cfg, cfg.batch_size, dev))
+        round_start = time.perf_counter()
+        while True:
+            t0 = time.perf_counter()
+            train(chunk)  # reads the metrics back once: on CUDA that waits for the chunk
+            sync()
+            dt = time.perf_counter() - t0
+            best_step = min(best_step, dt / chunk)
+            steps += chunk
+            elapsed += dt
+            if time.perf_counter() - round_start >= per_round:
+                break
+
+    n_sample = 50
+    t0 = time.perf_counter()
+    for _ in range(n_sample):
+        sample()
+    sample_s = (time.perf_counter() - t0) / n_sample
+
+    limit = 1.0 / best_gemm
+    best_rate = seeds / best_step
     return {
-        "device": str(agent.device),
-        "device_name": torch.cuda.get_device_name(agent.device) if is_cuda else "cpu",
+        "steps": steps,
+        "seconds": elapsed,
+        "steps_per_s": steps / elapsed,
+        "best_steps_per_s": 1.0 / best_step,
+        "sample_ms_per_step": 1e3 * sample_s,
+        "matmul_gflop_per_update": update_flops(cfg, cfg.batch_size) / 1e9,
+        "matmul_ms_per_update": 1e3 * best_gemm,
+        "matmul_gflop_per_s": update_flops(cfg, cfg.batch_size) * limit / 1e9,
+        "limit_updates_per_s": limit,
+        # Rate over limit, both from their least disturbed rounds; per seed for a group.
+        "ratio_to_limit": best_rate / limit,
+        # The same from the overall rate, which also carries whatever load the machine had.
+        "ratio_to_limit_overall": seeds * steps / elapsed / limit,
+    }
+
+
+def _resolve(device: str, who: str) -> torch.device:
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"{who}: device {device!r} requested but CUDA is unavailable")
+    return dev
+
+
+def _describe(dev: torch.device, cfg: AgentConfig) -> dict[str, Any]:
+    is_cuda = dev.type == "cuda"
+    return {
+        "device": str(dev),
+        "device_name": torch.cuda.get_device_name(dev) if is_cuda else "cpu",
         "torch_threads": torch.get_num_threads(),
         "torch_version": torch.__version__,
-        "batch_size": batch_size,
-        "hidden": hidden,
-        "updates": n,
-        "seconds": elapsed,
-        "updates_per_s": n / elapsed,
-        "ms_per_update": 1e3 * elapsed / n,
-        "sample_ms_per_update": 1e3 * sample_total / n,
+        "batch_size": cfg.batch_size,
+        "hidden": cfg.hidden,
     }
 
 

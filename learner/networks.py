@@ -4,6 +4,10 @@ Every network takes the FULL observation and picks its own view (task state or r
 through an `ObsView`, which also normalises it. Index and normalisation are buffers, so a
 checkpoint or a weight message carries them and a deployed policy cannot be fed the wrong
 scaling. Actions are normalised to [-1, 1] throughout.
+
+The modules serve acting and checkpoints. Training runs the same networks through
+`stacked_mlp`, which evaluates G networks of one shape with batched matmuls on weights
+stacked along a leading dimension (twin critics, twin safety heads, several seeds).
 """
 
 from __future__ import annotations
@@ -54,6 +58,46 @@ def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     )
 
 
+def stacked_mlp(x: torch.Tensor, params: Sequence[torch.Tensor]) -> torch.Tensor:
+    """G independent `mlp`s at once, feature-major: x (G, in, B) -> (G, out, B).
+
+    params: (w0, b0, w1, b1, w2, b2) with weights (G, out, in) and biases (G, out, 1): the
+    nn.Linear layout stacked along G (a member's slice is its module parameter), biases with
+    a trailing 1 so that they broadcast over the batch.
+    Feature-major activations make every product W @ X, so autograd's weight gradient
+    dY @ X^T comes out contiguous in that same layout (no copies before the optimiser).
+    """
+    w0, b0, w1, b1, w2, b2 = params
+    # The ReLUs may run in place: baddbmm's backward needs its inputs, not its output.
+    h = torch.baddbmm(b0, w0, x).relu_()
+    h = torch.baddbmm(b1, w1, h).relu_()
+    return torch.baddbmm(b2, w2, h)
+
+
+def gaussian_params(out: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and log-std of the pre-tanh Gaussian from a policy network's raw output, whose
+    `dim` holds the 2 * act_dim features."""
+    mean, raw_log_std = out.chunk(2, dim=dim)
+    # Smooth squash into [LOG_STD_MIN, LOG_STD_MAX] instead of a hard clamp, so the
+    # gradient does not die when the std hits a bound.
+    log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1)
+    return mean, log_std
+
+
+def squashed_sample(
+    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor, dim: int = -1
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """tanh(mean + std * noise) and its log-probability (tanh change of variables applied),
+    summed over the action features in `dim`."""
+    u = mean + log_std.exp() * noise
+    action = torch.tanh(u)
+    gauss_logp = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    # log(1 - tanh(u)^2) written as 2 (log 2 - u - softplus(-2u)): exact and stable for
+    # large |u|, where 1 - tanh(u)^2 underflows to zero.
+    log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
+    return action, (gauss_logp - log_det).sum(dim)
+
+
 class TanhGaussianPolicy(nn.Module):
     """Gaussian in pre-squash space, squashed by tanh into [-1, 1]^act_dim."""
 
@@ -66,11 +110,7 @@ class TanhGaussianPolicy(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and log-std of the pre-tanh Gaussian."""
-        mean, raw_log_std = self.net(self.view(obs)).chunk(2, dim=-1)
-        # Smooth squash into [LOG_STD_MIN, LOG_STD_MAX] instead of a hard clamp, so the
-        # gradient does not die when the std hits a bound.
-        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1)
-        return mean, log_std
+        return gaussian_params(self.net(self.view(obs)))
 
     def sample(
         self, obs: torch.Tensor, generator: torch.Generator | None = None
@@ -79,13 +119,7 @@ class TanhGaussianPolicy(nn.Module):
         mean, log_std = self(obs)
         # Explicit noise so the caller's generator (not the global RNG) makes runs reproducible.
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        u = mean + log_std.exp() * noise
-        action = torch.tanh(u)
-        gauss_logp = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-        # log(1 - tanh(u)^2) written as 2 (log 2 - u - softplus(-2u)): exact and stable for
-        # large |u|, where 1 - tanh(u)^2 underflows to zero.
-        log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
-        return action, (gauss_logp - log_det).sum(-1)
+        return squashed_sample(mean, log_std, noise)
 
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic action tanh(mean)."""

@@ -14,7 +14,11 @@ and push both dicts with `add_batch`.
 value of s' still counts, so pass gymnasium's `terminated`, never `terminated or truncated`,
 and pass the real final observation as next_obs (not the auto-reset one).
 
-Memory: arrays are allocated at construction with np.zeros. On Linux that maps zero pages
+Storage: one float32 row per transition, fields side by side in the order of `fields`
+(obs, action, reward or cost, next_obs, done; see `row_layout`). A sample is then a single
+gather of whole rows, and `sample_rows` hands the learner those packed rows directly.
+
+Memory: the array is allocated at construction with np.zeros. On Linux that maps zero pages
 that are committed only when written, so a 1M-capacity buffer costs RAM in proportion to
 what has been stored (about 100 bytes per transition for the 9-D maze observation).
 """
@@ -28,6 +32,17 @@ import numpy as np
 from learner.config import AgentConfig
 
 Batch = dict[str, np.ndarray]
+
+
+def row_layout(obs_dim: int, act_dim: int) -> dict[str, slice]:
+    """Columns of each field in a packed row; the signal is "reward" or "cost" by buffer, so
+    it is named "signal" here. Both buffers share this layout."""
+    widths = {"obs": obs_dim, "action": act_dim, "signal": 1, "next_obs": obs_dim, "done": 1}
+    out, start = {}, 0
+    for name, width in widths.items():
+        out[name] = slice(start, start + width)
+        start += width
+    return out
 
 
 class _RingBuffer:
@@ -48,9 +63,12 @@ class _RingBuffer:
             "next_obs": (obs_dim,),
             "done": (),
         }
-        self._data = {
-            k: np.zeros((capacity, *shape), dtype=np.float32) for k, shape in self._shapes.items()
-        }
+        layout = row_layout(obs_dim, act_dim)
+        self._cols = {k: layout["signal" if k == self.signal else k] for k in self._shapes}
+        self.row_width = layout["done"].stop
+        self._rows = np.zeros((capacity, self.row_width), dtype=np.float32)
+        # Per-field views of the rows (the signal and done as 1-D columns).
+        self._data = {k: self._column(self._rows, k) for k in self._shapes}
         self._ptr = 0  # next slot to write
         self._size = 0
 
@@ -91,15 +109,26 @@ class _RingBuffer:
             n = self.capacity
         slots = (self._ptr + np.arange(n)) % self.capacity
         self._before_write(slots, arrays)
+        rows = np.empty((n, self.row_width), dtype=np.float32)
         for k, v in arrays.items():
-            self._data[k][slots] = v
+            rows[:, self._cols[k]] = v.reshape(n, -1)
+        self._rows[slots] = rows
         self._ptr = int((self._ptr + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        """Uniform sample with replacement."""
+        """Uniform sample with replacement, as a dict of per-field arrays."""
+        return self._fields(self.sample_rows(batch_size, rng))
+
+    def sample_rows(
+        self, batch_size: int, rng: np.random.Generator, out: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The same draw as `sample` as packed rows (batch_size, row_width), see `row_layout`.
+
+        out: a C-contiguous float32 array of that shape to write into (no allocation).
+        """
         self._check_nonempty()
-        return self._gather(rng.integers(0, self._size, size=batch_size))
+        return self._gather(self._indices(batch_size, rng), out)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """Arrays only (no pickle): the stored part of every field plus ring position."""
@@ -144,8 +173,27 @@ class _RingBuffer:
     def _after_load(self) -> None:
         pass
 
-    def _gather(self, idx: np.ndarray) -> Batch:
-        return {k: v[idx] for k, v in self._data.items()}
+    def _indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.integers(0, self._size, size=batch_size)
+
+    def _gather(self, idx: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        if out is None:
+            out = np.empty((len(idx), self.row_width), dtype=np.float32)
+        elif out.shape != (len(idx), self.row_width) or out.dtype != np.float32:
+            raise ValueError(
+                f"out has shape {out.shape} and dtype {out.dtype}; expected "
+                f"{(len(idx), self.row_width)} float32"
+            )
+        # mode="clip" lets take write straight into `out` (the default buffers a copy); every
+        # index is in range anyway.
+        return np.take(self._rows, idx, axis=0, out=out, mode="clip")
+
+    def _column(self, rows: np.ndarray, field: str) -> np.ndarray:
+        col = rows[:, self._cols[field]]
+        return col[:, 0] if not self._shapes[field] else col
+
+    def _fields(self, rows: np.ndarray) -> Batch:
+        return {k: self._column(rows, k) for k in self._shapes}
 
     def _check_nonempty(self) -> None:
         if self._size == 0:
@@ -210,16 +258,17 @@ class RiskReplay(_RingBuffer):
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
         """round(violation_fraction * batch) draws from violations (if any), the rest uniform."""
-        self._check_nonempty()
+        return super().sample(batch_size, rng)
+
+    def _indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         viol = self._violations()
         n_viol = round(self.violation_fraction * batch_size) if len(viol) else 0
-        idx = np.concatenate(
-            [
-                viol[rng.integers(0, len(viol), size=n_viol)] if n_viol else np.empty(0, np.int64),
-                rng.integers(0, self._size, size=batch_size - n_viol),
-            ]
-        )
-        return self._gather(idx)
+        if not n_viol:
+            return rng.integers(0, self._size, size=batch_size)
+        idx = np.empty(batch_size, dtype=np.int64)
+        idx[:n_viol] = viol[rng.integers(0, len(viol), size=n_viol)]
+        idx[n_viol:] = rng.integers(0, self._size, size=batch_size - n_viol)
+        return idx
 
     def _violations(self) -> np.ndarray:
         if self._viol_idx is None:

@@ -5,11 +5,16 @@ One env step is one policy decision ``a = (dp_x, dp_y, k1, k2)`` held for ``tick
 for at most 0.3 m/s, a moderate speed for contact exploration; the impedance settles a 3 cm step
 in about 0.2 to 0.4 s at the allowed stiffnesses, so consecutive steps overlap smoothly.
 
-Setpoint semantics: at each decision the setpoint becomes the *measured* tool-tip position plus
-``(dp_x, dp_y, 0)`` (z held on the maze plane, orientation held at the reset orientation), as a
-step (not interpolated). Relative to the measurement, a policy pushing into a wall cannot wind
-the setpoint up: the static contact force is at most ``k1 * |dp|`` (42 N at the bounds), so the
-40 N force constraint is reachable only by stiff, large pushes and impacts.
+Setpoint semantics (``setpoint``): with ``"measured"`` (the default) each decision sets the setpoint
+to the *measured* tool-tip position plus ``(dp_x, dp_y, 0)`` (z held on the maze plane,
+orientation held at the reset orientation), as a step (not interpolated). Relative to the
+measurement, a policy pushing into a wall cannot wind the setpoint up: the static contact force
+is at most ``k1 * |dp|`` (42 N at the bounds), so the 40 N force constraint is reachable only by
+stiff, large pushes and impacts, which the wrench before the step does not show. With
+``"integrated"`` the action moves the previous setpoint, the paper's ``x_d <- x_d + dp``, and the
+result is kept within ``windup`` (default 6 cm) of the measured tip in the maze plane: pushing on
+into a wall builds the contact force up step by step (up to ``k1 * windup``), so the wrench shows
+a violation coming, while the bound keeps a blocked setpoint from running away.
 
 Observation ``Box(9)`` float32: F/T wrench ``[fx, fy, fz, tx, ty, tz]`` (N, Nm; world frame,
 external wrench on the tool with the tool's weight and inertia removed; torques about the sensor
@@ -68,6 +73,13 @@ R_POS, R_COL, R_GOAL = -400.0, -250.0, 1000.0
 #: Reward forms: "distance" is the paper's ``r_pos * d`` per step; "progress" pays ``-r_pos``
 #: per metre gained instead (the potential-based shaping of the same term).
 REWARDS = ("distance", "progress")
+#: Setpoint semantics (module docstring): relative to the measured tip, or integrated (the
+#: paper's ``x_d <- x_d + dp``) with the wind-up bounded by ``windup``.
+SETPOINTS = ("measured", "integrated")
+#: Default bound of the integrated setpoint's distance from the measured tip [m]: two of the
+#: largest steps, so one push shows its contact force before the next can violate (k1 = 1000
+#: N/m at 6 cm is 60 N).
+WINDUP_MAX = 0.06
 
 DP_MAX = 0.03
 K_MIN, K_MAX = 300.0, 1000.0
@@ -122,6 +134,8 @@ class PassiveMazeEnv(gym.Env):
         layout: MazeLayout | None = None,
         render_mode: str | None = None,
         native_loop: bool | None = None,
+        setpoint: str = "measured",
+        windup: float = WINDUP_MAX,
     ) -> None:
         self.config = ExperimentConfig.parse(config)
         self.tank_mode = TankMode.parse(tank_mode)
@@ -136,6 +150,14 @@ class PassiveMazeEnv(gym.Env):
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is not one of {REWARDS}")
         self.reward_kind = reward
+        if setpoint not in SETPOINTS:
+            raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
+        if isinstance(windup, bool) or not isinstance(windup, (int, float)) or not (
+            np.isfinite(windup) and windup > 0
+        ):
+            raise ValueError(f"windup={windup!r} must be a finite distance > 0 [m]")
+        self.setpoint_kind = setpoint
+        self.windup = float(windup)
         self.trace = bool(trace)
         self.render_mode = render_mode
         self.scene: SceneModel = build_scene(layout)
@@ -372,16 +394,28 @@ class PassiveMazeEnv(gym.Env):
         """Apply a physical action ``(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])`` without
         advancing the physics, exactly as ``step`` does before its ticks.
 
-        The setpoint becomes the *measured* tool tip plus ``(dp_x, dp_y, 0)`` with z on the
-        maze plane, the motion frame turns to the displacement (kept when it is near zero), and
-        the commanded stiffness becomes ``k1`` along it and ``k2`` across it. Finite values
-        outside the action space are clipped to it; a wrong size or a NaN / infinite entry
-        raises ValueError naming the action, and nothing changes. Returns the commanded gains.
+        The setpoint moves by ``(dp_x, dp_y, 0)`` from the *measured* tool tip (``setpoint=
+        "measured"``) or from the previous setpoint, kept within ``windup`` of the measured tip
+        (``"integrated"``), with z on the maze plane; the motion frame turns to the
+        displacement (kept when it is near zero), and the commanded stiffness becomes ``k1``
+        along it and ``k2`` across it. Finite values outside the action space are clipped to
+        it; a wrong size or a NaN / infinite entry raises ValueError naming the action, and
+        nothing changes. Returns the commanded gains.
         """
         self._require_reset("command")
         a = self._validate_action(action)
         x_meas = self.data.site_xpos[self.scene.tip_site]
-        self._x_des = np.array([x_meas[0] + a[0], x_meas[1] + a[1], self.layout.tip_z])
+        if self.setpoint_kind == "measured":
+            x, y = x_meas[0] + a[0], x_meas[1] + a[1]
+        else:
+            # Bounded wind-up: the lead over the measured tip is clipped in the plane, so a
+            # setpoint blocked by a wall presses with at most k * windup.
+            lead = self._x_des[:2] + a[:2] - x_meas[:2]
+            norm = float(np.hypot(lead[0], lead[1]))
+            if norm > self.windup:
+                lead *= self.windup / norm
+            x, y = x_meas[0] + lead[0], x_meas[1] + lead[1]
+        self._x_des = np.array([x, y, self.layout.tip_z])
         self._frame = motion_frame(a[:2], self._frame)
         self._commanded = impedance_gains(float(a[2]), float(a[3]), self._frame)
         return self._commanded

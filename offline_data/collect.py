@@ -61,7 +61,13 @@ STEP_COLUMNS = (
 class WorkerStream:
     """One worker's env, policy and generators: an endless, deterministic transition stream."""
 
-    def __init__(self, worker: int, seed: int, behaviour: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        worker: int,
+        seed: int,
+        behaviour: dict[str, Any] | None = None,
+        setpoint: str = "measured",
+    ) -> None:
         from maze.env import PassiveMazeEnv  # MuJoCo only where it runs
 
         self.worker = int(worker)
@@ -71,8 +77,9 @@ class WorkerStream:
         params = BehaviourParams.from_dict(behaviour) if behaviour else DEFAULT_PARAMS
         # ENV_KWARGS: config agnostic (only force enforced), tank in monitor mode (measures
         # budget and flow at the deployment values, changes nothing). The trace gives the tick
-        # powers that the budget relabelling needs.
-        self.env = PassiveMazeEnv(**ENV_KWARGS, trace=True)
+        # powers that the budget relabelling needs. The setpoint semantics must be those of
+        # the runs the data pre-trains: they change what an action does near a wall.
+        self.env = PassiveMazeEnv(**ENV_KWARGS, trace=True, setpoint=setpoint)
         self.policy = BehaviourPolicy(self.env.layout, params, np.random.default_rng(policy_ss))
         self.episode = -1  # worker-local episode index
         self.episode_seed = 0
@@ -169,8 +176,14 @@ def _stack(rows: dict[str, list]) -> dict[str, np.ndarray]:
 class CollectorActor:
     """Ray wrapper of :class:`WorkerStream` (one env per actor)."""
 
-    def __init__(self, worker: int, seed: int, behaviour: dict[str, Any] | None = None) -> None:
-        self.stream = WorkerStream(worker, seed, behaviour)
+    def __init__(
+        self,
+        worker: int,
+        seed: int,
+        behaviour: dict[str, Any] | None = None,
+        setpoint: str = "measured",
+    ) -> None:
+        self.stream = WorkerStream(worker, seed, behaviour, setpoint)
 
     def collect(self, n: int) -> dict[str, np.ndarray]:
         return self.stream.collect(n)
@@ -216,10 +229,16 @@ def collect_arrays(
     behaviour: BehaviourParams = DEFAULT_PARAMS,
     fragment: int = FRAGMENT,
     in_process: bool = False,
+    setpoint: str = "measured",
 ) -> dict[str, np.ndarray]:
     """Collect ``transitions`` transitions on ``workers`` Ray actors of the Ray this process
     is connected to (``training.ray_session``); returns the table. ``in_process`` runs the
-    workers' streams one after another in this process instead (same data, no Ray)."""
+    workers' streams one after another in this process instead (same data, no Ray);
+    ``setpoint`` is the env's setpoint semantics (``maze.env.SETPOINTS``)."""
+    from maze.env import SETPOINTS
+
+    if setpoint not in SETPOINTS:
+        raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
     if not isinstance(transitions, (int, np.integer)) or transitions < 1:
         raise ValueError(f"transitions={transitions!r} must be an int >= 1")
     if not isinstance(workers, (int, np.integer)) or workers < 1:
@@ -228,7 +247,7 @@ def collect_arrays(
         raise ValueError(f"fragment={fragment!r} must be an int >= 1")
     if in_process:
         return _collect_in_process(
-            int(transitions), int(workers), seed, progress, behaviour, fragment
+            int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint
         )
     if not ray.is_initialized():
         raise RuntimeError(
@@ -242,7 +261,9 @@ def collect_arrays(
                 f"workers={workers} needs {workers} CPUs (one env per actor) but Ray has {cpus:g}"
             )
         share = shares(int(transitions), int(workers))
-        actors = [CollectorActor.remote(w, seed, behaviour.to_dict()) for w in range(workers)]
+        actors = [
+            CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint) for w in range(workers)
+        ]
         remaining = list(share)
         fragments: list[list[dict[str, np.ndarray] | None]] = [[] for _ in range(workers)]
         pending: dict[ray.ObjectRef, tuple[int, int]] = {}
@@ -281,11 +302,12 @@ def _collect_in_process(
     progress: bool,
     behaviour: BehaviourParams,
     fragment: int,
+    setpoint: str = "measured",
 ) -> dict[str, np.ndarray]:
     fragments: list[list[dict[str, np.ndarray]]] = []
     with tqdm(total=transitions, unit="tr", desc="collect", disable=not progress) as bar:
         for w, share in enumerate(shares(transitions, workers)):
-            stream = WorkerStream(w, seed, behaviour.to_dict())
+            stream = WorkerStream(w, seed, behaviour.to_dict(), setpoint)
             fragments.append([])
             for start in range(0, share, fragment):
                 fragments[-1].append(stream.collect(min(fragment, share - start)))
@@ -302,18 +324,23 @@ def collect(
     behaviour: BehaviourParams = DEFAULT_PARAMS,
     overwrite: bool = False,
     in_process: bool = False,
+    setpoint: str = "measured",
 ) -> Path:
     """Collect an offline dataset and write it atomically to ``out``; returns the path.
 
     See :mod:`offline_data.dataset` for the format and :mod:`offline_data.labels` for the labels.
+    ``setpoint`` (the env's setpoint semantics) is recorded in the metadata's ``collection``.
     """
     out = Path(out).absolute()
     if out.exists() and not overwrite:
         # Fail before minutes of simulation rather than after.
         raise DatasetError(out, "already exists; choose another path or overwrite it")
     t0 = time.perf_counter()
-    arrays = collect_arrays(transitions, workers, seed, progress, behaviour, in_process=in_process)
+    arrays = collect_arrays(
+        transitions, workers, seed, progress, behaviour, in_process=in_process, setpoint=setpoint
+    )
     info = {
+        "setpoint": setpoint,
         "seed": int(seed),
         "workers": int(workers),
         "fragment": FRAGMENT,

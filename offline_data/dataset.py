@@ -191,6 +191,12 @@ class OfflineDataset:
         return ExperimentConfig.parse(dict(self.block["collection_config"]))
 
     @property
+    def setpoint(self) -> str:
+        """The env's setpoint semantics during the collection (``maze.env.SETPOINTS``); data
+        from before the option was collected with the measured setpoint."""
+        return str(self.block.get("collection", {}).get("setpoint", "measured"))
+
+    @property
     def behaviour(self) -> BehaviourParams:
         return BehaviourParams.from_dict(self.block["behaviour"]["params"])
 

@@ -135,118 +135,66 @@ def bench_sim(seconds: float) -> dict[str, float]:
     return out
 
 
-def bench_learner_cli(seconds: float) -> None:
+def bench_learner_cli(seconds: float) -> dict[str, dict]:
+    """The learner against its matmul-bound limit, one agent and groups of 5 and 10 seeds, on
+    CPU and (when present) CUDA; then offline collection per actor."""
     import torch
 
-    from learner.bench import bench_learner
+    from learner.bench import bench_learner, bench_multi_learner
     from offline_data.collect import WorkerStream
 
+    out: dict[str, dict] = {}
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:
         res = bench_learner(device=dev, seconds=seconds)
-        print(f"bench learner [{dev}]: " + "  ".join(
-            f"{k}={v:,.1f}" if isinstance(v, float) else f"{k}={v}" for k, v in res.items()))
+        out[f"{dev}/single"] = res
+        print(f"bench learner [{dev}: {res['device_name']}, torch {res['torch_version']}, "
+              f"{res['torch_threads']} threads, batch {res['batch_size']}, "
+              f"hidden {res['hidden']}; best of interleaved rounds]")
+        print(f"  matmul-bound limit      {res['limit_updates_per_s']:>8,.1f} updates/s   "
+              f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
+              f"{res['matmul_gflop_per_s']:,.0f} GFLOP/s)")
+        print(f"  single agent            {res['best_updates_per_s']:>8,.1f} updates/s   "
+              f"ratio {res['ratio_to_limit']:.2f}   (overall {res['updates_per_s']:,.1f}/s, "
+              f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
+              f"{res['sample_ms_per_update']:.3f} ms/update)")
+        for seeds in (5, 10):
+            m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds)
+            out[f"{dev}/seeds{seeds}"] = m
+            print(f"  {seeds:>2} seeds at once       {m['best_seed_updates_per_s']:>8,.1f} "
+                  f"seed-updates/s   ratio {m['ratio_to_limit']:.2f}   (overall "
+                  f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
+                  f"limit this run {m['limit_updates_per_s']:,.1f}/s)")
     # Offline collection per actor: one collector's stream, in this process (what each Ray
     # collector actor runs).
     stream = WorkerStream(0, seed=0)
     rate = _rate(lambda: stream.collect(50), seconds, 50)
     print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
+    return out
 
 
 def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) -> dict[str, float]:
-    """The distributed training path, side by side in one run (untrained, fixed policy).
+    """`training.bench.bench_train`, printed: collection only, learner only and training end
+    to end, for one seed and for a group of 5 seeds in one learner."""
+    from training.bench import bench_train as measure
 
-    * plain loop: one env stepped in this process with the same per-step policy inference
-      (``agent.act`` + ``env.step``, reset at episode end), no Ray;
-    * 1 and 2 rollout actors (`actors.rollout`): env steps/s of ARRIVED fragments, each actor
-      with one outstanding ``collect(fragment)`` request (as ``passive-rl train``), learner not
-      in the loop;
-    * learner (`learner.actor` as a Ray actor): updates/s in chunks of train's TRAIN_CHUNK, on a
-      replay filled with the collected fragments.
-    """
-    import ray
-
-    from actors.agents import maze_agent_config
-    from actors.rollout import RolloutActor, remote_rollout_actor
-    from learner.actor import remote_learner_actor
-    from training import ray_session
-    from training.driver import TRAIN_CHUNK
-
-    cfg = maze_agent_config(seed=0)
-    max_steps = 200
-
-    # -- plain loop (same process, no Ray) -----------------------------------------------
-    import torch
-
-    threads = torch.get_num_threads()
-    local = RolloutActor(cfg, config, seed=0, index=0, max_steps=max_steps)  # 1 torch thread
-    env, agent = local.env, local.agent
-    state = {"obs": env.reset(seed=0)[0]}
-
-    def plain_step():
-        action, _ = agent.act(state["obs"], deterministic=False)
-        obs, _, terminated, truncated, _ = env.step(action)
-        state["obs"] = env.reset()[0] if terminated or truncated else obs
-
-    plain = _rate(plain_step, seconds, 1)
-    torch.set_num_threads(threads)
-
-    with ray_session() as session:
-        cpus = session.cpus
-        if cpus < 2:
-            raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
-        Rollout = remote_rollout_actor(num_cpus=1, max_restarts=0)
-
-        actors = [  # built once; the 1-actor measurement uses the first, the other idles
-            Rollout.remote(cfg.to_dict(), config, 0, i, "monitor", max_steps) for i in range(2)
-        ]
-        ray.get([a.collect.remote(fragment) for a in actors])  # constructed and warm
-
-        def collect_rate(n_actors: int) -> tuple[float, list]:
-            pending = {a.collect.remote(fragment): a for a in actors[:n_actors]}
-            steps, keep, t0 = 0, [], time.perf_counter()
-            while True:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                ref = ready[0]
-                actor = pending.pop(ref)
-                steps += ray.get(ref)["steps"]
-                if len(keep) < 40:
-                    keep.append(ref)
-                if time.perf_counter() - t0 >= seconds:
-                    break
-                pending[actor.collect.remote(fragment)] = actor
-            rate = steps / (time.perf_counter() - t0)
-            ray.wait(list(pending), num_returns=len(pending))
-            return rate, keep
-
-        one, frags = collect_rate(1)
-        two, _ = collect_rate(2)
-        for a in actors:
-            ray.kill(a)
-
-        Learner = remote_learner_actor(num_cpus=1, num_gpus=0)
-        learner = Learner.remote(cfg.to_dict(), "cpu", 1)
-        ray.get([learner.add_fragment.remote(f) for f in frags])
-
-        def train_chunk():
-            ray.get(learner.train.remote(TRAIN_CHUNK))
-
-        updates = _rate(train_chunk, seconds, TRAIN_CHUNK)
-        ray.kill(learner)
-
-    out = {
-        "plain_loop_steps_per_s": plain,
-        "actors1_steps_per_s": one,
-        "actors2_steps_per_s": two,
-        "learner_updates_per_s": updates,
-        "ratio_actors2_to_actors1": two / one,
-        "ratio_per_actor1_to_plain": one / plain,
-        "ratio_per_actor2_to_plain": two / 2 / plain,
-    }
+    out = measure(seconds, config=config, fragment=fragment)
     print(
-        f"bench train [{config}, fragment {fragment}, untrained policy, {cpus} Ray CPUs, "
-        f"{seconds:g} s each]"
+        f"bench train [{config}, fragment {fragment}, untrained policy, {out['cpus']:.0f} Ray "
+        f"CPUs, {seconds:g} s each]"
     )
-    for k, v in out.items():
-        print(f"  {k:<28} {v:>10,.2f}")
+    rows = [
+        ("collection only", "plain loop in this process", "plain_loop_steps_per_s", "env steps/s"),
+        ("", "1 rollout actor", "collect_1_actor_steps_per_s", "env steps/s"),
+        ("", "2 rollout actors", "collect_2_actors_steps_per_s", "env steps/s"),
+        ("learner only", "1 seed", "learner_updates_per_s", "updates/s"),
+        ("", "5 seeds in one learner", "group5_learner_seed_updates_per_s", "seed-updates/s"),
+        ("", "5 seeds, pre-training", "group5_pretrain_seed_updates_per_s", "seed-updates/s"),
+        ("training", "1 seed", "train_1_seed_env_steps_per_s", "env steps/s"),
+        ("", "5 seeds in one learner", "train_group5_seed_env_steps_per_s", "seed-env-steps/s"),
+    ]
+    for part, what, key, unit in rows:
+        print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
+    print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     return out
+

@@ -1,8 +1,9 @@
 """Latency benchmark of the deployment pair (``passive-rl bench deploy``).
 
 :func:`bench_deploy` runs the real ``serve`` and ``control`` processes (subprocesses, over Zenoh
-on 127.0.0.1) with an untrained checkpoint made on the fly, for ``duration`` seconds of
-control loop, and reports, from the controller's raw timing arrays (``control --timing``):
+on 127.0.0.1) with an untrained checkpoint and a deployment key made on the fly (every message
+signed and verified, as deployed), for ``duration`` seconds of control loop, and reports, from
+the controller's raw timing arrays (``control --timing``):
 
 * tick period p50/p99/max and its error ``|period - 1 ms|`` (p50/p99/max), the share of
   missed 1 ms deadlines;
@@ -37,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from deploy.auth import write_key
 from services.subprocesses import PythonProcess, free_port
 
 ECHO_PREFIX = "passive_rl/bench"
@@ -79,6 +81,38 @@ def echo(endpoint: str, prefix: str = ECHO_PREFIX, duration: float | None = None
         print(json.dumps({"event": "ready", "endpoint": endpoint}), flush=True)
         stop.wait(duration)
         del sub, queryable
+
+
+def flood(endpoint: str, key_expr: str, size: int, duration: float, *,
+          magic: bytes = b"PRLA") -> int:
+    """Put junk on ``key_expr`` through a session connected to ``endpoint`` as fast as Zenoh
+    takes it, for ``duration`` s: ``size``-byte payloads that start like a message of ``magic``
+    (protocol version, then random bytes, so a receiver must check the MAC to tell). The load
+    of an attacker, for the robustness tests; prints ``ready`` and ``done`` JSON events.
+    Returns the number of puts."""
+    import zenoh
+
+    from deploy.protocol import PROTOCOL_VERSION
+    from deploy.transport import session_config, stop_on_signals
+
+    stop = threading.Event()
+    head = magic + PROTOCOL_VERSION.to_bytes(2, "little")
+    variants = [(head + os.urandom(max(0, size - len(head))))[:size] for _ in range(16)]
+    sent = 0
+    with stop_on_signals(stop), zenoh.open(session_config(connect=[endpoint])) as session:
+        pub = session.declare_publisher(key_expr)
+        # Wait until the session is up, so that the whole duration floods.
+        end = time.monotonic() + 30
+        while not list(session.info.peers_zid()) and time.monotonic() < end:
+            time.sleep(0.05)
+        print(json.dumps({"event": "ready", "endpoint": endpoint, "size": size}), flush=True)
+        end = time.monotonic() + duration
+        while not stop.is_set() and time.monotonic() < end:
+            for payload in variants:
+                pub.put(payload)
+            sent += len(variants)
+    print(json.dumps({"event": "done", "sent": sent}), flush=True)
+    return sent
 
 
 def zenoh_round_trip(
@@ -191,6 +225,9 @@ def bench_deploy(
             out = Path(out_dir)
             out.mkdir(parents=True, exist_ok=True)
         ckpt = Path(checkpoint) if checkpoint is not None else _make_checkpoint(out / "ckpt")
+        key = out / "deploy.key"
+        if not key.exists():
+            write_key(key)
         procs: list[PythonProcess] = []
 
         def stop_all() -> None:
@@ -202,7 +239,8 @@ def bench_deploy(
         ep_echo = f"tcp/127.0.0.1:{free_port()}"
         cli = ["-m", "services.deploy_cli"]
         server = PythonProcess(
-            [*cli, "serve", "--checkpoint", str(ckpt), "--endpoint", ep_server, "--reload-s", "0"],
+            [*cli, "serve", "--checkpoint", str(ckpt), "--endpoint", ep_server, "--reload-s", "0",
+             "--key", str(key)],
             out,
             "serve",
         )
@@ -231,6 +269,8 @@ def bench_deploy(
                 str(summary_path),
                 "--timing",
                 str(timing_path),
+                "--key",
+                str(key),
             ],
             out,
             "control",
@@ -326,6 +366,7 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
 
     period_ms = 1000.0 / result["policy_rate_hz"]
     m = result.get("machine", {})
+    cs = result.get("control_summary", {})
     ms = result["missed_share"]
     lines = [
         f"deploy bench: {result['duration_s']:g} s, policy {result['policy_rate_hz']:g} Hz "
@@ -334,7 +375,8 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
         f"{result['actions_applied']} actions applied, {result['hold_ticks']} hold ticks, "
         f"dropped {result['dropped'] or {}}",
         f"  machine: {m.get('cpus')} CPUs, 1-min load average {_num(m.get('loadavg_1min_before'))}"
-        f" before, {_num(m.get('loadavg_1min_after'))} after",
+        f" before, {_num(m.get('loadavg_1min_after'))} after; messages "
+        f"{(cs.get('auth') or {}).get('mode')}, loop {cs.get('realtime')}",
         f"  tick period [ms]          {_fmt(result['tick_period_ms'])}",
         f"  period error [ms]         {_fmt(result['period_error_ms'])}  "
         f"{mark('period_error_p99_lt_0p5ms')}",
@@ -360,9 +402,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="keep logs, summary and timing.npz here")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the result")
     p.add_argument("--echo", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
+    p.add_argument("--flood", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
+    p.add_argument("--flood-key", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--flood-size", type=int, default=128, help=argparse.SUPPRESS)
+    p.add_argument("--flood-s", type=float, default=5.0, help=argparse.SUPPRESS)
+    p.add_argument("--flood-magic", default="PRLA", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.echo:
         echo(args.echo)
+        return 0
+    if args.flood:
+        flood(args.flood, args.flood_key, args.flood_size, args.flood_s,
+              magic=args.flood_magic.encode())
         return 0
     result = bench_deploy(
         args.duration,

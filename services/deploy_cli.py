@@ -1,9 +1,11 @@
-"""``passive-rl serve`` (policy server) and ``passive-rl control`` (1 kHz control process).
+"""``passive-rl serve`` (policy server), ``passive-rl control`` (1 kHz control process) and
+``passive-rl deploy keygen`` (their shared key).
 
-Two terminals::
+Once, then two terminals::
 
-    passive-rl serve --checkpoint CKPT_DIR                      # listens on tcp/127.0.0.1:7447
-    passive-rl control --layer on --duration 30 --rerun save:run.rrd --summary run.json
+    passive-rl deploy keygen --out deploy.key                   # mode 0600, never overwritten
+    passive-rl serve --checkpoint CKPT_DIR --key deploy.key     # listens on tcp/127.0.0.1:7447
+    passive-rl control --key deploy.key --layer on --duration 30 --rerun save:run.rrd
 
 Latency benchmark of the pair: ``services.bench_deploy.bench_deploy``.
 Protocol, key expressions and payload layout: ``deploy/protocol.py``.
@@ -15,8 +17,27 @@ import argparse
 import sys
 
 
+def _add_security(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--key", default=None, metavar="FILE",
+                   help="the deployment key (from passive-rl deploy keygen; mode 0600): "
+                        "observations and actions are signed and checked with it (required)")
+    p.add_argument("--insecure-no-auth", action="store_true",
+                   help="run without a key: messages are neither signed nor checked, so any "
+                        "peer that reaches the endpoints can drive the robot (experiments only)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow endpoints off the loopback interface (0.0.0.0, [::], host names, "
+                        "other addresses); without it only 127.x.x.x, ::1 and localhost")
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from deploy.protocol import DEFAULT_ENDPOINT, DEFAULT_PREFIX
+
+    d = sub.add_parser("deploy", help="deployment credentials (keygen)")
+    dsub = d.add_subparsers(dest="deploy_command", required=True, metavar="ACTION")
+    k = dsub.add_parser("keygen", help="make a deployment key file (32 random bytes, mode 0600)")
+    k.add_argument("--out", required=True, metavar="FILE",
+                   help="where to write the key; an existing file is never overwritten")
+    k.set_defaults(func=run_keygen)
 
     p = sub.add_parser("serve", help="serve a checkpoint's policy over Zenoh (listens)")
     p.add_argument("--checkpoint", required=True, help="checkpoint directory (save_checkpoint)")
@@ -29,6 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reload-s", type=float, default=0.5,
                    help="poll the checkpoint this often and hot-switch to changed weights "
                         "(default: 0.5; 0 disables)")
+    _add_security(p)
     p.set_defaults(func=run_serve)
 
     c = sub.add_parser("control", help="run the 1 kHz passivity-filtered control process "
@@ -71,20 +93,41 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="write the raw tick periods and action latencies as .npz to PATH",
     )
+    c.add_argument("--realtime", choices=["auto", "on", "off"], default="auto",
+                   help="run the 1 kHz loop thread under SCHED_FIFO so that other threads and "
+                        "processes (a flood's receive work included) cannot delay it: auto = "
+                        "when permitted (default), on = fail if not, off = never")
+    _add_security(c)
     c.set_defaults(func=run_control)
 
 
+def run_keygen(args: argparse.Namespace) -> int:
+    from deploy.auth import write_key
+
+    creds = write_key(args.out)
+    print(f"wrote {args.out} (mode 0600), key id {creds.id_hex}; copy it to the other machine "
+          "over a secure channel and pass it to serve and control with --key")
+    return 0
+
+
 def run_serve(args: argparse.Namespace) -> int:
+    from deploy.auth import load_message_auth, warn_insecure
+    from deploy.protocol import keys
     from deploy.server import serve
     from deploy.transport import check_endpoint
 
-    check_endpoint(args.endpoint)
+    check_endpoint(args.endpoint, allow_remote=args.allow_remote)
+    keys(args.prefix)
     if args.duration is not None and not args.duration > 0:
         raise ValueError(f"--duration={args.duration} must be > 0")
     if not args.reload_s >= 0:
         raise ValueError(f"--reload-s={args.reload_s} must be >= 0")
+    auth = load_message_auth(args.key, args.insecure_no_auth, args.prefix)
+    if not auth.enabled:
+        warn_insecure("observations and actions", "feed the policy observations and read or "
+                      "forge its actions")
     serve(args.checkpoint, endpoint=args.endpoint, prefix=args.prefix, duration=args.duration,
-          reload_s=args.reload_s or None)
+          reload_s=args.reload_s or None, auth=auth, allow_remote=args.allow_remote)
     return 0
 
 
@@ -94,9 +137,9 @@ def run_control(args: argparse.Namespace) -> int:
     from deploy.recording import parse_sink
     from deploy.transport import check_endpoint
 
-    check_endpoint(args.endpoint)
+    check_endpoint(args.endpoint, allow_remote=args.allow_remote)
     if args.listen is not None:
-        check_endpoint(args.listen)
+        check_endpoint(args.listen, allow_remote=args.allow_remote)
     keys(args.prefix)
     parse_sink(args.rerun)
     settings = ControlSettings(
@@ -106,6 +149,10 @@ def run_control(args: argparse.Namespace) -> int:
         endpoint=args.endpoint, prefix=args.prefix, listen=args.listen, rerun=args.rerun,
         summary=args.summary,
         timing=args.timing,
+        key=args.key,
+        insecure_no_auth=args.insecure_no_auth,
+        allow_remote=args.allow_remote,
+        realtime=args.realtime,
     )
     control(settings)
     return 0

@@ -25,6 +25,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--out", required=True, help="dataset directory to create")
     c.add_argument("--workers", type=int, default=2, help="collector actors (default: 2)")
     c.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    c.add_argument(
+        "--setpoint",
+        choices=["measured", "integrated"],
+        default="measured",
+        help="setpoint semantics of the env (must match the runs it pre-trains; default: measured)",
+    )
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run_collect)
@@ -61,6 +67,7 @@ def run_collect(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=not args.no_progress,
             overwrite=args.overwrite,
+            setpoint=args.setpoint,
         )
     wall = time.perf_counter() - t0
     dataset = load(path)

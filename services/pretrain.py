@@ -33,9 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
     p.add_argument(
         "--risk-state",
-        default="wrench",
+        default="wrench+position",
         choices=["wrench", "wrench+position"],
-        help="what the safety critic sees (default: wrench, as in the paper)",
+        help="what the safety critic sees (default: wrench+position, as train; wrench: the "
+        "paper's)",
     )
     p.add_argument(
         "--violation-fraction",

@@ -2,7 +2,7 @@
 
 ::
 
-    passive-rl reproduce --scale small --out runs/reproduce-small   # 2 cores: under two hours
+    passive-rl reproduce --scale small --out runs/reproduce-small   # 2 cores: about two hours
     passive-rl reproduce --scale paper --out runs/reproduce-paper
     passive-rl reproduce --scale small --dry-run                    # print the stages only
 
@@ -11,7 +11,9 @@ Stages, in order, each a ``passive-rl`` command run in this process (``services.
 1. ``offline``: ``offline collect`` -> ``OUT/offline`` (skipped when it exists);
 2. ``sweep``: ``sweep`` -> ``OUT/sweep`` (skipped when ``summary.csv`` and every trial's
    ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
-   With Recovery RL (scale ``paper``) every trial pre-trains on the offline data set;
+   Recovery RL, the default learner: every trial pre-trains on the offline data set;
+   ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--no-recovery``) on
+   ``agnostic`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations per success;
 3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (skipped when
    ``model_test.csv`` exists);
 4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (skipped when ``deploy_summary.csv``
@@ -35,10 +37,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-#: Sizes per scale. small: about 1.5 h on 2 CPU cores; paper: the paper's sizes.
+#: Sizes per scale. small: about 2 h on 2 CPU cores (Recovery RL on three configs, plain
+#: SAC on one); paper: the paper's sizes.
 SCALES: dict[str, dict[str, object]] = {
     "small": {
-        "transitions": 5_000,
+        "transitions": 20_000,
         # The three configs of the paper's training comparison that 2 cores train in time:
         # none, a budget, a budget and a flow limit (claims 3 and 4 need nothing more).
         "configs": "agnostic,eb8,eb8-ef7",
@@ -46,10 +49,11 @@ SCALES: dict[str, dict[str, object]] = {
         "env_steps": 45_000,
         "episodes": 20,
         "test_seeds": 2,
-        "pretrain_updates": 1_000,
-        # Plain SAC under the tank constraints: Recovery RL did not learn the maze within a
-        # budget this small (README, "Recovery RL"), and claims 1-4 concern the tank only.
-        "train_args": ["--no-recovery"],
+        "pretrain_updates": 3_000,
+        "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
+        # Plain SAC beside it, on the unconstrained config only: what Recovery RL is for.
+        "comparison_configs": "agnostic",
+        "comparison_args": ["--no-recovery"],
     },
     "paper": {
         "transitions": 40_000,
@@ -60,6 +64,8 @@ SCALES: dict[str, dict[str, object]] = {
         "test_seeds": 3,
         "pretrain_updates": 10_000,
         "train_args": [],  # the paper's Recovery RL, pre-trained on the offline data
+        "comparison_configs": "",  # no plain SAC sweep at the paper's scale
+        "comparison_args": [],
     },
 }
 COMMANDS_FILE = "commands.txt"
@@ -78,7 +84,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scale", choices=sorted(SCALES), default="small", help="sizes (small)")
     p.add_argument("--out", default=None, help="output directory (default: runs/reproduce-SCALE)")
     p.add_argument("--report", default=None, help=f"report file (default: OUT/{REPORT_FILE})")
-    p.add_argument("--dry-run", action="store_true", help="print the stage commands only")
+    p.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="print the stage commands and the estimated wall time of each scale, here and on "
+        "a 16-core machine (from a short measurement of --estimate-seconds per rate)",
+    )
+    p.add_argument(
+        "--estimate-seconds",
+        type=float,
+        default=2.0,
+        help="dry run: seconds per measured rate for the estimate (0: no estimate; default 2)",
+    )
     p.set_defaults(func=run)
 
 
@@ -99,6 +116,11 @@ class Stage:
         return "passive-rl " + " ".join(shlex.quote(a) for a in rel)
 
 
+def _args(value: object) -> list[str]:
+    """A scale's list of extra training options."""
+    return [str(a) for a in value] if isinstance(value, list) else []
+
+
 def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
     if not (sweep / "summary.csv").is_file():
         return False
@@ -108,30 +130,39 @@ def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
 
 
 def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
-    """The five stages; with `report` outside OUT, the report reads the copies `publish` puts
-    next to it."""
+    """The stages (five; six with a plain SAC comparison); with `report` outside OUT, the
+    report reads the copies `publish` puts next to it."""
     sz = SCALES[scale]
     src = out if report is None or report.parent == out else report.parent
     configs = str(sz["configs"]).split(",")
     seeds = int(sz["seeds"])  # type: ignore[arg-type]
     offline, sweep = out / "offline", out / "sweep"
     model_test, deploy = out / "model-test", out / "deploy"
-    sweep_argv = [
+
+    def sweep_argv(configs_arg: str, dest: Path, train_args: list[str]) -> list[str]:
+        argv = ["sweep", "--configs", configs_arg, "--seeds", f"0-{seeds - 1}"]
+        argv += ["--env-steps", str(sz["env_steps"]), "--out", str(dest), *train_args]
+        if "--no-recovery" not in train_args:  # pre-training only matters to Recovery RL
+            argv += ["--pretrain-data", str(offline)]
+            argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
+        return argv
+
+    main_sweep = Stage(
         "sweep",
-        "--configs",
-        str(sz["configs"]),
-        "--seeds",
-        f"0-{seeds - 1}",
-        "--env-steps",
-        str(sz["env_steps"]),
-        "--out",
-        str(sweep),
-    ]
-    train_args = list(sz["train_args"])  # type: ignore[call-overload]
-    if "--no-recovery" not in train_args:  # pre-training only matters to Recovery RL
-        train_args += ["--pretrain-data", str(offline)]
-        train_args += ["--pretrain-updates", str(sz["pretrain_updates"])]
-    sweep_argv += train_args
+        sweep_argv(str(sz["configs"]), sweep, _args(sz["train_args"])),
+        _sweep_done(sweep, configs, seeds),
+    )
+    comparison: list[Stage] = []
+    if sz["comparison_configs"]:
+        sac = out / "sweep-sac"
+        sac_configs = str(sz["comparison_configs"])
+        comparison.append(
+            Stage(
+                "sweep-sac",
+                sweep_argv(sac_configs, sac, _args(sz["comparison_args"])),
+                _sweep_done(sac, sac_configs.split(","), seeds),
+            )
+        )
     eval_common = ["--runs", str(sweep), "--episodes", str(sz["episodes"])]
     eval_common += ["--seeds", str(sz["test_seeds"])]
     return [
@@ -148,7 +179,8 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
             ],
             offline.is_dir() and any(offline.iterdir()),
         ),
-        Stage("sweep", sweep_argv, _sweep_done(sweep, configs, seeds)),
+        main_sweep,
+        *comparison,
         Stage(
             "model-test",
             ["evaluate", "model-test", *eval_common, "--out", str(model_test)],
@@ -192,7 +224,7 @@ def publish(out: Path, dest: Path) -> None:
     if dest.resolve() == out.resolve():
         return
     files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
-    for sub in ("sweep", "model-test", "deploy"):
+    for sub in ("sweep", "sweep-sac", "model-test", "deploy"):
         shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
         if (out / sub).is_dir():
             files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]
@@ -213,6 +245,32 @@ def _record_time(out: Path, stage: str, start: float, end: float, rc: int) -> No
     os.replace(tmp, path)
 
 
+def print_estimates(seconds: float) -> None:
+    """Estimated wall time of every scale on this machine and on 16 cores, from a short
+    `training.bench.bench_train` measurement here."""
+    import os
+
+    from training.bench import bench_train, estimate_wall_time, rates_from_bench
+
+    print(f"measuring training rates ({seconds:g} s each) for the estimate ...", file=sys.stderr)
+    rates = rates_from_bench(bench_train(seconds))
+    here = os.cpu_count() or 1
+    print(
+        f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
+        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s):"
+    )
+    for name, scale in SCALES.items():
+        cells = []
+        for cpus in (here, 16):
+            est = estimate_wall_time(scale, rates, cpus)
+            cells.append(
+                f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
+                f"{est['train_s'] / 3600:.1f} h, pre-training {est['pretrain_s'] / 3600:.1f} h, "
+                f"{est['parallel_learners']:.0f} learners at once)"
+            )
+        print(f"  {name:<6} " + "; ".join(cells))
+
+
 def run(args: argparse.Namespace) -> int:
     from services import cli
 
@@ -225,6 +283,8 @@ def run(args: argparse.Namespace) -> int:
         for i, st in enumerate(plan, 1):
             state = "done, skipped" if st.done else "to run"
             print(f"{i}. {st.name} ({state}): {st.command}")
+        if args.estimate_seconds > 0:
+            print_estimates(args.estimate_seconds)
         return 0
     out.mkdir(parents=True, exist_ok=True)
     commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"

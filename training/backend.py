@@ -34,10 +34,10 @@ class RayBackend:
         cls = remote_learner_actor(num_cpus=num_cpus, num_gpus=num_gpus)
         return cls.remote(agent_config, None, threads)
 
-    def rollout_actor(self, *args: Any, **kwargs: Any) -> Any:
+    def rollout_actor(self, num_cpus: float, *args: Any, **kwargs: Any) -> Any:
         from actors.rollout import remote_rollout_actor
 
-        return remote_rollout_actor(num_cpus=1).remote(*args, **kwargs)
+        return remote_rollout_actor(num_cpus=num_cpus).remote(*args, **kwargs)
 
     def call(self, handle: Any, method: str, *args: Any) -> Any:
         return getattr(handle, method).remote(*args)
@@ -82,7 +82,7 @@ class InProcessBackend:
 
         return LearnerActor(agent_config, None, None)
 
-    def rollout_actor(self, *args: Any, **kwargs: Any) -> Any:
+    def rollout_actor(self, num_cpus: float, *args: Any, **kwargs: Any) -> Any:
         from actors.rollout import RolloutActor
 
         return RolloutActor(*args, **kwargs)

@@ -26,6 +26,7 @@ OUTPUT = {"role": "output"}
 TANK_MODES = ("off", "monitor", "filter")
 REWARDS = ("progress", "distance")
 RISK_STATES = ("wrench", "wrench+position")
+SETPOINTS = ("measured", "integrated")
 
 
 @dataclass(frozen=True)
@@ -63,12 +64,22 @@ class TrainConfig:
     """progress: 400 per metre gained; distance: the paper's -400 per metre still to go"""
     random_warmup: int = field(default=1000, metadata=TRAIN)
     """first env steps (over all actors) taken with uniform random actions"""
-    risk_state: Literal["wrench", "wrench+position"] = field(default="wrench", metadata=TRAIN)
-    """what safety critic and recovery policy see (wrench: the paper's)"""
+    risk_state: Literal["wrench", "wrench+position"] = field(
+        default="wrench+position", metadata=TRAIN
+    )
+    """what safety critic and recovery policy see (wrench: the paper's; blind to impacts)"""
     eps_risk: float = field(default=0.65, metadata=TRAIN)
     """risk above which the recovery policy acts"""
     violation_fraction: float = field(default=0.3, metadata=TRAIN)
     """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
+    setpoint: Literal["measured", "integrated"] = field(default="measured", metadata=TRAIN)
+    """setpoint per action: measured tip + dp, or previous setpoint + dp (bounded by windup)"""
+    windup: float = field(default=0.06, metadata=TRAIN)
+    """integrated setpoint: largest distance of the setpoint from the measured tip [m]"""
+    no_warmup_switch: bool = field(default=False, metadata=TRAIN)
+    """execute the random warm-up actions unchecked (default: through the safety switch)"""
+    recovery_sample: bool = field(default=False, metadata=TRAIN)
+    """sample the recovery policy in training instead of taking its mode (the reference's)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
     """plain SAC: never hand over to the recovery policy (ablation)"""
     pretrain_updates: int = field(default=10_000, metadata=TRAIN)
@@ -78,9 +89,9 @@ class TrainConfig:
     pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto unless plain SAC"""
 
-    eval_every: int = field(default=0, metadata=OUTPUT)
-    """evaluate every N updates (0: never)"""
-    eval_episodes: int = field(default=3, metadata=OUTPUT)
+    eval_every: int = field(default=5000, metadata=OUTPUT)
+    """evaluate every N updates and at the end (0: never)"""
+    eval_episodes: int = field(default=10, metadata=OUTPUT)
     """episodes per evaluation"""
     checkpoint_every: int = field(default=0, metadata=OUTPUT)
     """also checkpoint every N updates (0: only at the end)"""
@@ -97,7 +108,12 @@ class TrainConfig:
         from maze.config import ExperimentConfig
 
         ExperimentConfig.parse(self.config)  # the env's own message for unknown names
-        choices = {"tank_mode": TANK_MODES, "reward": REWARDS, "risk_state": RISK_STATES}
+        choices = {
+            "tank_mode": TANK_MODES,
+            "reward": REWARDS,
+            "risk_state": RISK_STATES,
+            "setpoint": SETPOINTS,
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(
@@ -127,6 +143,9 @@ class TrainConfig:
         ups = self.updates_per_step
         if not (isinstance(ups, (int, float)) and math.isfinite(ups) and ups > 0):
             raise ValueError(f"--updates-per-step={ups} must be a finite number > 0")
+        w = self.windup
+        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w > 0):
+            raise ValueError(f"--windup={w} must be a finite distance > 0 [m]")
         if not 0 < self.eps_risk < 1:
             raise ValueError(f"--eps-risk={self.eps_risk} must be in (0, 1)")
         if not 0 <= self.violation_fraction < 1:

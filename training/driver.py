@@ -298,7 +298,10 @@ class Driver:
             raise RuntimeError("all rollout actors died") from err
 
     def _on_train(self, ref: Any) -> None:
-        metrics = self.backend.get(ref)
+        self.after_train(self.backend.get(ref))
+
+    def after_train(self, metrics: dict[str, Any]) -> None:
+        """A train chunk's result (its mean metrics and the learner's counters) arrived."""
         self.train_inflight = 0
         self.updates = int(metrics["updates"])
         if self.recorder is not None:
@@ -359,6 +362,20 @@ class Driver:
         else:
             self._on_eval(ref, *rest)
 
+    @property
+    def done(self) -> bool:
+        """Every env step collected and every owed update done."""
+        return self.env_steps >= self.target and self.updates >= self.rule.due(self.target)
+
+    def final_evaluation(self) -> None:
+        """An evaluation of the last weights, when the run evaluates at all."""
+        if self.eval_every:
+            self.next_eval = self.updates
+            self._maybe_eval()
+            for ref in list(self.pending):
+                if self.pending[ref][0] == "eval":
+                    self._dispatch(ref)
+
     def loop(self) -> None:
         final_updates = self.rule.due(self.target)
         while True:
@@ -376,9 +393,4 @@ class Driver:
             if self.bar is not None and not ready:
                 self._postfix()
                 self.bar.refresh()
-        if self.eval_every:
-            self.next_eval = self.updates  # a final evaluation of the last weights
-            self._maybe_eval()
-            for ref in list(self.pending):
-                if self.pending[ref][0] == "eval":
-                    self._dispatch(ref)
+        self.final_evaluation()

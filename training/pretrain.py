@@ -17,6 +17,8 @@ import numpy as np
 
 #: Force above which an observation counts as contact [N].
 CONTACT_N = 0.5
+#: Share of the held-out safe transitions that the calibrated threshold flags.
+CALIBRATION_FLAGGED = 0.05
 
 
 def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
@@ -37,12 +39,23 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
     return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
-def offline_risk_records(path: str | Path, config: Any) -> dict[str, Any]:
+def offline_risk_records(
+    path: str | Path, config: Any, setpoint: str | None = None
+) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts.
-    ValueError for a damaged dataset or one without a violation under `config`."""
+    ValueError for a damaged dataset, one without a violation under `config`, or one collected
+    with other setpoint semantics than `setpoint` (when given): an action does not do the same
+    near a wall under the two, so the data would teach the critic the wrong risks."""
     from offline_data.dataset import load
 
-    records = load(path).risk_records(config)  # DatasetError is a ValueError
+    dataset = load(path)  # DatasetError is a ValueError
+    if setpoint is not None and dataset.setpoint != setpoint:
+        raise ValueError(
+            f"--pretrain-data {path} was collected with the {dataset.setpoint} setpoint, the "
+            f"run uses --setpoint {setpoint}; collect data with `passive-rl offline collect "
+            f"--setpoint {setpoint}`"
+        )
+    records = dataset.risk_records(config)
     n_viol = int(np.count_nonzero(records["cost"] > 0))
     if n_viol == 0:
         name = getattr(config, "name", config)
@@ -64,7 +77,7 @@ def pretrain(
     holdout: float = 0.1,
     seed: int = 0,
     progress: bool = True,
-    risk_state: str = "wrench",
+    risk_state: str = "wrench+position",
     violation_fraction: float = 0.3,
 ) -> dict[str, Any]:
     """Pre-train on a dataset and write a checkpoint to `out`; returns the figures."""
@@ -132,6 +145,16 @@ def pretrain(
         if 0 < result["holdout_violations"] < len(tst["cost"]):
             result["holdout_auc"] = roc_auc(risk, tst["cost"])
         risky = tst["cost"] > 0
+        if risky.any() and (~risky).any():
+            # The switch's operating point on held-out data: the share of violating
+            # transitions it catches at eps_risk, and the threshold that would flag a given
+            # share of the safe ones (a calibration of eps_risk to what the critic can know).
+            eps = agent.config.eps_risk
+            result["holdout_violations_caught"] = float((risk[risky] > eps).mean())
+            result["holdout_safe_flagged"] = float((risk[~risky] > eps).mean())
+            eps_cal = float(np.quantile(risk[~risky], 1.0 - CALIBRATION_FLAGGED))
+            result["eps_risk_calibrated"] = eps_cal
+            result["holdout_violations_caught_calibrated"] = float((risk[risky] > eps_cal).mean())
         if risky.any():
             rec = agent.recovery_action(tst["obs"][risky])
             result["risk_task_action_on_violations"] = float(risk[risky].mean())
@@ -142,11 +165,19 @@ def pretrain(
         # policy, in free space and in contact: a high share in free space locks the agent
         # into recovery before it learns anything.
         a = rng.uniform(-1.0, 1.0, tst["action"].shape).astype(np.float32)
-        flagged = agent.risk(tst["obs"], a) > agent.config.eps_risk
+        risk_random = agent.risk(tst["obs"], a)
+        flagged = risk_random > agent.config.eps_risk
         contact = np.linalg.norm(tst["obs"][:, :3], axis=1) > CONTACT_N
         for name, where in (("free", ~contact), ("contact", contact)):
             if where.any():
                 result[f"recovery_share_random_{name}"] = float(flagged[where].mean())
+                # The level the switch compares with eps_risk: a critic that cannot tell
+                # free-space states apart predicts about the same risk for all of them.
+                result[f"risk_random_{name}_mean"] = float(risk_random[where].mean())
+        # The share of held-out violations that start in free space (|f| < CONTACT_N): a
+        # wrench-only critic sees nothing of those coming.
+        if risky.any():
+            result["holdout_violations_from_free"] = float((~contact[risky]).mean())
     meta = {
         "spaces": env_spaces_meta(),
         "experiment": exp.to_dict(),

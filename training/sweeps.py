@@ -67,7 +67,9 @@ class SweepConfig:
     actors_per_trial: int = 1
     """rollout actors per trial"""
     max_parallel: int = 0
-    """at most this many trials at once (0: as many as the CPUs allow)"""
+    """at most this many learners at once (0: as many as the CPUs allow)"""
+    seeds_per_learner: int = 5
+    """seeds of one config trained together in one learner (stacked networks); 1: alone"""
     trial: TrainConfig = field(default_factory=TrainConfig)
     """the training options every trial gets (its run fields are set per trial)"""
 
@@ -77,6 +79,8 @@ class SweepConfig:
             raise ValueError(f"--actors-per-trial={self.actors_per_trial} must be >= 1")
         if self.max_parallel < 0:
             raise ValueError(f"--max-parallel={self.max_parallel} must be >= 0")
+        if self.seeds_per_learner < 1:
+            raise ValueError(f"--seeds-per-learner={self.seeds_per_learner} must be >= 1")
         if self.trial.rerun not in (None, "none"):
             raise ValueError(
                 f"--rerun={self.trial.rerun!r}: each trial records to "
@@ -256,6 +260,46 @@ def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) 
     return record
 
 
+def run_group(
+    cfgs: list[TrainConfig],
+    trials: list[tuple[str, int]],
+    params: dict[str, Any],
+    rollout_cpus: float,
+) -> list[dict]:
+    """Several seeds of one config in one learner (runs as a Ray task): `train_group`, then
+    each trial's marker. Returns the trials' records, in order."""
+    from training.group import train_group
+
+    results = train_group(cfgs, rollout_cpus=rollout_cpus)
+    records = []
+    for cfg, (config, seed), result in zip(cfgs, trials, results, strict=True):
+        if result.interrupted:
+            raise RuntimeError(f"train {config} seed {seed} was interrupted")
+        run_dir = RunDir(cfg.out or "")
+        meta = run_dir.read_meta()
+        record = trial_record(config, seed, params, meta["extra"]["counters"])
+        run_dir.write_marker(record)
+        records.append(record)
+    return records
+
+
+def learner_units(todo: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
+    """The trials grouped into learners: seeds of one config that start together (all fresh,
+    or all resumed from the same env step), at most `seeds_per_learner` per learner."""
+    buckets: dict[tuple[str, int], list[Trial]] = {}
+    for t in todo:
+        assert t.cfg is not None
+        start = -1
+        if t.cfg.resume is not None:
+            start = int(RunDir(t.dir).read_meta()["extra"]["counters"]["env_steps"])
+        buckets.setdefault((t.config, start), []).append(t)
+    units = []
+    for trials in buckets.values():
+        for k in range(0, len(trials), seeds_per_learner):
+            units.append(trials[k : k + seeds_per_learner])
+    return units
+
+
 # -- the sweep -------------------------------------------------------------------------------
 
 
@@ -302,7 +346,8 @@ def _offline_data(out: Path, sc: SweepConfig) -> Path:
             file=sys.stderr,
         )
         with ray_session():
-            collect(n, data, workers=max(1, min(2, os.cpu_count() or 1)), seed=0, progress=True)
+            workers = max(1, min(2, os.cpu_count() or 1))
+            collect(n, data, workers=workers, seed=0, progress=True, setpoint=sc.trial.setpoint)
     return data
 
 
@@ -344,46 +389,65 @@ def _run_trials(sc: SweepConfig, todo: list[Trial]) -> list[tuple[Trial, str]]:
                 )
         else:
             bundles = [{"CPU": 1}] * per_trial
-        task = ray.remote(num_cpus=0, max_retries=0)(run_trial)
+        solo = ray.remote(num_cpus=0, max_retries=0)(run_trial)
+        grouped = ray.remote(num_cpus=0, max_retries=0)(run_group)
+        units = learner_units(todo, sc.seeds_per_learner)
         print(
-            f"sweep: {cpus} CPUs, {gpus} GPUs, {per_trial} CPUs per trial, "
-            f"at most {parallel} trials at once",
+            f"sweep: {cpus} CPUs, {gpus} GPUs, {per_trial} CPUs per learner, at most "
+            f"{parallel} learners at once; {len(todo)} trials in {len(units)} learners "
+            f"(up to {sc.seeds_per_learner} seeds each)",
             file=sys.stderr,
         )
-        queue = list(todo)
-        inflight: dict[Any, tuple[Trial, Any, float]] = {}
+        queue = list(units)
+        inflight: dict[Any, tuple[list[Trial], Any, float]] = {}
         n_done = 0
         while queue or inflight:
             while queue and len(inflight) < parallel:
-                t = queue.pop(0)
+                unit = queue.pop(0)
                 pg = placement_group(bundles, strategy="PACK")
                 strategy = PlacementGroupSchedulingStrategy(
                     pg, placement_group_capture_child_tasks=True
                 )
-                ref = task.options(scheduling_strategy=strategy).remote(
-                    t.cfg, t.config, t.seed, t.params
-                )
-                inflight[ref] = (t, pg, time.perf_counter())
+                if len(unit) == 1:
+                    t = unit[0]
+                    ref = solo.options(scheduling_strategy=strategy).remote(
+                        t.cfg, t.config, t.seed, t.params
+                    )
+                else:
+                    # The group's rollout actors share the trial's actor CPUs.
+                    share = 1.0 / len(unit)
+                    ref = grouped.options(scheduling_strategy=strategy).remote(
+                        [t.cfg for t in unit],
+                        [(t.config, t.seed) for t in unit],
+                        unit[0].params,
+                        share,
+                    )
+                inflight[ref] = (unit, pg, time.perf_counter())
             ready, _ = ray.wait(list(inflight), num_returns=1)
             for ref in ready:
-                t, pg, t0 = inflight.pop(ref)
-                n_done += 1
+                unit, pg, t0 = inflight.pop(ref)
                 try:
-                    t.record = ray.get(ref)
-                    msg = (
+                    out = ray.get(ref)
+                    records = [out] if len(unit) == 1 else out
+                    for t, rec in zip(unit, records, strict=True):
+                        t.record = rec
+                    msgs = [
                         f"{t.record['successes']} successes, "
                         f"{t.record['violations_total']} violations"
-                    )
-                except Exception as e:  # a failed trial does not stop the others
-                    failures.append((t, f"{type(e).__name__}: {e}"))
-                    msg = "FAILED"
+                        for t in unit
+                    ]
+                except Exception as e:  # a failed learner does not stop the others
+                    failures += [(t, f"{type(e).__name__}: {e}") for t in unit]
+                    msgs = ["FAILED"] * len(unit)
                 finally:
                     remove_placement_group(pg)
-                print(
-                    f"sweep [{n_done}/{len(todo)}] {t.config} seed {t.seed}: {msg} "
-                    f"({time.perf_counter() - t0:.0f} s)",
-                    file=sys.stderr,
-                )
+                for t, msg in zip(unit, msgs, strict=True):
+                    n_done += 1
+                    print(
+                        f"sweep [{n_done}/{len(todo)}] {t.config} seed {t.seed}: {msg} "
+                        f"({time.perf_counter() - t0:.0f} s)",
+                        file=sys.stderr,
+                    )
     return failures
 
 

@@ -147,11 +147,11 @@ def prepare(cfg: TrainConfig) -> Plan:
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
-            pretrain = offline_risk_records(run_dir.offline, exp)
+            pretrain = offline_risk_records(run_dir.offline, exp, cfg.setpoint)
         else:
             collect_into = run_dir.offline
     elif source != "none":
-        pretrain = offline_risk_records(source, exp)
+        pretrain = offline_risk_records(source, exp, cfg.setpoint)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
 
@@ -182,16 +182,54 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
 
 
+def run_loops(runs: list[Any], loop: Any) -> tuple[bool, float]:
+    """Run `loop()` with every run's metrics file open, then checkpoint every run (also when
+    interrupted by Ctrl-C or SIGTERM). Returns (interrupted, wall seconds)."""
+    interrupted = False
+    t0 = time.perf_counter()
+    # SIGTERM (docker stop, a cluster's preemption) stops the run like Ctrl-C does: the
+    # driver checkpoints what it has, and resume continues from there.
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
+    try:
+        with contextlib.ExitStack() as files:
+            for r in runs:
+                r.driver.metrics_file = files.enter_context(
+                    open(r.plan.run_dir.metrics, "a", encoding="utf-8")
+                )
+            try:
+                loop()
+            except KeyboardInterrupt:
+                interrupted = True
+            for r in runs:
+                r.driver.bar.close()
+            wall = time.perf_counter() - t0
+            for r in runs:
+                r.driver.checkpoint()
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+    return interrupted, wall
+
+
 class _Run:
     """One session of a run: builds the learner and actors, runs the driver, checkpoints."""
 
-    def __init__(self, plan: Plan, ray_info: RaySession, driver_cls: type[Driver]) -> None:
+    def __init__(
+        self,
+        plan: Plan,
+        ray_info: RaySession,
+        driver_cls: type[Driver],
+        backend: Any = None,
+    ) -> None:
         from training.backend import InProcessBackend, RayBackend
 
         self.plan, self.cfg = plan, plan.cfg
         self.ray_info = ray_info
         self.driver_cls = driver_cls
-        self.backend: Any = RayBackend() if self.cfg.ray else InProcessBackend()
+        if backend is None:
+            backend = RayBackend() if self.cfg.ray else InProcessBackend()
+        self.backend: Any = backend
         self.learner: Any = None
         self.actors: list[Any] = []
         self.recorder: Any = None
@@ -201,44 +239,64 @@ class _Run:
 
     def run(self) -> TrainResult:
         try:
-            return self._run()
+            self.check_resources(self.cfg.actors)
+            records = self.offline_records()
+            agent_cfg = self._agent_config()
+            cpus, gpus = self.ray_info.cpus, self.ray_info.gpus
+            spare = cpus - self.cfg.actors
+            self.learner = self.backend.learner(
+                agent_cfg.to_dict(), min(1, spare), 1 if gpus else 0, max(1, min(spare, 4))
+            )
+            self.restore(self.learner, agent_cfg)
+            if records is not None:
+                self.pretrain_meta = self._pretrain(self.learner, records)
+            driver = self.build(self.learner, agent_cfg)
+            interrupted, wall = run_loops([self], lambda: driver.loop())
+            return self.result(interrupted, wall)
         finally:
-            if self.recorder is not None:
-                self.recorder.close()
-            if self.cfg.ray and not self.ray_info.started:
-                # A Ray we did not start: free the CPUs our actors hold.
-                for handle in [*self.actors, self.learner]:
-                    if handle is not None:
-                        self.backend.kill(handle)
+            self.close()
 
-    def _run(self) -> TrainResult:
-        cfg, plan, exp = self.cfg, self.plan, self.plan.experiment
-        cpus, gpus = self.ray_info.cpus, self.ray_info.gpus
-        if cfg.ray and cfg.actors > cpus:
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+        if self.cfg.ray and not self.ray_info.started:
+            # A Ray we did not start: free the CPUs our actors hold.
+            for handle in [*self.actors, self.learner]:
+                if handle is not None:
+                    self.backend.kill(handle)
+
+    def check_resources(self, n_actors: float) -> None:
+        cpus = self.ray_info.cpus
+        if self.cfg.ray and n_actors > cpus:
             raise ValueError(
-                f"--actors={cfg.actors} is more than the {cpus} CPU(s) Ray offers "
+                f"--actors={self.cfg.actors} is more than the {cpus} CPU(s) Ray offers "
                 "(one CPU per rollout actor)"
             )
-        out = plan.run_dir
-        out.path.mkdir(parents=True, exist_ok=True)
-        pretrain = plan.pretrain
-        if plan.collect_into is not None:
-            pretrain = self._collect_offline(plan.collect_into, cpus)
-        agent_cfg = self._agent_config()
-        spare = cpus - cfg.actors
-        self.learner = self.backend.learner(
-            agent_cfg.to_dict(), min(1, spare), 1 if gpus else 0, max(1, min(spare, 4))
-        )
-        resume = plan.resume
-        counters = resume.counters if resume else {}
-        start_steps = int(counters.get("env_steps", 0))
-        stats = EpisodeStats(counters)
-        resumes = int(counters.get("resumes", -1)) + 1
-        if resume:
-            self._restore_learner(resume, agent_cfg, start_steps)
-        pretrain_meta = self._pretrain(pretrain) if pretrain else None
-        self.actors = self._make_actors(agent_cfg, resume, resumes)
 
+    def offline_records(self) -> dict[str, Any] | None:
+        """The pre-training data: read by `prepare`, or collected now (pretrain_data auto)."""
+        self.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
+        if self.plan.collect_into is not None:
+            return self._collect_offline(self.plan.collect_into, self.ray_info.cpus)
+        return self.plan.pretrain
+
+    def restore(self, learner: Any, agent_cfg: Any) -> None:
+        """Counters from the resumed checkpoint, and the learner's state from it."""
+        resume = self.plan.resume
+        self.counters = resume.counters if resume else {}
+        self.start_steps = int(self.counters.get("env_steps", 0))
+        self.stats = EpisodeStats(self.counters)
+        self.resumes = int(self.counters.get("resumes", -1)) + 1
+        self.pretrain_meta: dict[str, Any] | None = None
+        if resume:
+            self._restore_learner(learner, resume, agent_cfg, self.start_steps)
+
+    def build(self, learner: Any, agent_cfg: Any, rollout_cpus: float = 1.0) -> Driver:
+        """The rollout actors and the driver of this run, with its checkpoint and recording."""
+        cfg, plan, exp = self.cfg, self.plan, self.plan.experiment
+        resume, out, stats = plan.resume, plan.run_dir, self.stats
+        self.actors = self._make_actors(agent_cfg, resume, self.resumes, rollout_cpus)
         run_meta = {
             "env_config": exp.name,
             "experiment": exp.to_dict(),
@@ -247,11 +305,10 @@ class _Run:
             "fragment": cfg.fragment,
             "updates_per_step": cfg.updates_per_step,
             "warmup": cfg.warmup,
-            "tank_mode": self.env["tank_mode"],
-            "max_steps": self.env["max_steps"],
-            "reward": self.env["reward"],
-            "pretrain": pretrain_meta
-            if pretrain_meta is not None
+            **{k: self.env[k] for k in ("tank_mode", "max_steps", "reward")},
+            **{k: v for k, v in self.env.items() if k not in ("tank_mode", "max_steps", "reward")},
+            "pretrain": self.pretrain_meta
+            if self.pretrain_meta is not None
             else (resume.run.get("pretrain") if resume else None),
         }
         from actors.episodes import EPISODE_FIELDS
@@ -260,17 +317,18 @@ class _Run:
         driver = self.driver_cls(
             self.backend,
             rule,
-            self.learner,
+            learner,
             self.actors,
             env_steps=cfg.env_steps,
-            start_steps=start_steps,
+            start_steps=self.start_steps,
             stats=stats,
             episode_fields=EPISODE_FIELDS,
             eval_every=cfg.eval_every,
             eval_episodes=cfg.eval_episodes,
             checkpoint_every=cfg.checkpoint_every,
-            fragments=int(counters.get("fragments", 0)),
+            fragments=int(self.counters.get("fragments", 0)),
         )
+        self.driver = driver
         if plan.rerun is not None:
             from training.recording import TrainingRecorder
 
@@ -283,14 +341,14 @@ class _Run:
 
         def checkpoint() -> None:
             actor_states = driver.quiesce()  # every fragment in flight arrives first
-            state = self.backend.get(self.backend.call(self.learner, "state"))
+            state = self.backend.get(self.backend.call(learner, "state"))
             extra = {
                 "run": run_meta,
                 "counters": {
                     "env_steps": driver.env_steps,
                     "updates": driver.updates,
                     "fragments": driver.fragments,
-                    "resumes": resumes,
+                    "resumes": self.resumes,
                     "actor_failures": driver.failures,
                     "actor_restarts": driver.restarts,
                     "steps_per_actor": driver.steps_per_actor,
@@ -304,37 +362,21 @@ class _Run:
         driver.checkpoint = checkpoint
         from tqdm import tqdm
 
-        bar = tqdm(
+        driver.bar = tqdm(
             total=cfg.env_steps,
-            initial=start_steps,
+            initial=self.start_steps,
             unit="step",
             file=sys.stderr,
             disable=not cfg.progress,
             dynamic_ncols=True,
-            desc=f"train {exp.name}",
+            desc=f"train {exp.name} s{cfg.seed}",
         )
-        interrupted = False
-        t0 = time.perf_counter()
-        # SIGTERM (docker stop, a cluster's preemption) stops the run like Ctrl-C does: the
-        # driver checkpoints what it has, and resume continues from there.
-        main_thread = threading.current_thread() is threading.main_thread()
-        previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
-        try:
-            with open(out.metrics, "a", encoding="utf-8") as metrics_file:
-                driver.metrics_file = metrics_file
-                driver.bar = bar
-                try:
-                    driver.loop()
-                except KeyboardInterrupt:
-                    interrupted = True
-                bar.close()
-                wall = time.perf_counter() - t0
-                checkpoint()
-        finally:
-            if main_thread:
-                signal.signal(signal.SIGTERM, previous)
+        return driver
+
+    def result(self, interrupted: bool, wall: float) -> TrainResult:
+        cfg, out, driver, stats = self.cfg, self.plan.run_dir, self.driver, self.stats
         return TrainResult(
-            config=exp.name,
+            config=self.plan.experiment.name,
             seed=cfg.seed,
             out=out.path,
             checkpoint=out.checkpoint,
@@ -344,7 +386,7 @@ class _Run:
             successes=stats.successes,
             violations=dict(stats.violations),
             wall_s=wall,
-            new_env_steps=driver.env_steps - start_steps,
+            new_env_steps=driver.env_steps - self.start_steps,
             new_updates=driver.updates - driver.start_updates,
             actors=cfg.actors,
             lost_actors=len(driver.lost),
@@ -354,7 +396,7 @@ class _Run:
                 "failures": driver.failures,
                 "restarts": driver.restarts,
                 "fragments": driver.fragments,
-                "resumes": resumes,
+                "resumes": self.resumes,
             },
         )
 
@@ -376,15 +418,24 @@ class _Run:
             seed=cfg.seed,
             progress=cfg.progress,
             in_process=not cfg.ray,
+            setpoint=cfg.setpoint,
         )
         return offline_risk_records(data, self.plan.experiment)
 
     def _agent_config(self) -> Any:
         cfg, resume = self.cfg, self.plan.resume
-        self.env = {"reward": cfg.reward, "tank_mode": cfg.tank_mode, "max_steps": cfg.max_steps}
+        self.env = {
+            "reward": cfg.reward,
+            "tank_mode": cfg.tank_mode,
+            "max_steps": cfg.max_steps,
+            "setpoint": cfg.setpoint,
+            "windup": cfg.windup,
+        }
         if resume:
             from learner import AgentConfig
 
+            # A run from before the setpoint option had the measured setpoint.
+            self.env.update(setpoint="measured", windup=0.06)
             for key in self.env:
                 if key in resume.run:
                     self.env[key] = resume.run[key]
@@ -399,14 +450,16 @@ class _Run:
             use_recovery=not cfg.no_recovery,
         )
 
-    def _restore_learner(self, resume: ResumePoint, agent_cfg: Any, start_steps: int) -> None:
+    def _restore_learner(
+        self, learner: Any, resume: ResumePoint, agent_cfg: Any, start_steps: int
+    ) -> None:
         from learner import load_checkpoint
 
         agent, _ = load_checkpoint(resume.dir, expected_config=agent_cfg, device="cpu")
         replays = RunDir(resume.dir.parent).load_replays()
         self.backend.get(
             self.backend.call(
-                self.learner,
+                learner,
                 "load_state",
                 agent.state_dict(),
                 replays["task_replay"],
@@ -415,19 +468,26 @@ class _Run:
             )
         )
 
-    def _pretrain(self, pretrain: dict[str, Any]) -> dict[str, Any]:
+    def _pretrain(self, learner: Any, pretrain: dict[str, Any]) -> dict[str, Any]:
         cfg = self.cfg
         t = time.perf_counter()
         m = self.backend.get(
-            self.backend.call(self.learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
+            self.backend.call(learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
         )
+        return self.pretrain_record(pretrain, m, time.perf_counter() - t)
+
+    def pretrain_record(
+        self, pretrain: dict[str, Any], m: dict[str, Any], seconds: float
+    ) -> dict[str, Any]:
+        """The run metadata of a pre-training (and its log line)."""
+        cfg = self.cfg
         meta = {
             "data": pretrain["path"],
             "transitions": pretrain["transitions"],
             "violations": pretrain["violations"],
             "updates": cfg.pretrain_updates,
             "risk_loss": m["risk_loss"],
-            "seconds": round(time.perf_counter() - t, 2),
+            "seconds": round(seconds, 2),
         }
         self.log(
             f"pretrained safety critic + recovery on {pretrain['transitions']} offline "
@@ -436,12 +496,15 @@ class _Run:
         )
         return meta
 
-    def _make_actors(self, agent_cfg: Any, resume: ResumePoint | None, resumes: int) -> list:
+    def _make_actors(
+        self, agent_cfg: Any, resume: ResumePoint | None, resumes: int, num_cpus: float = 1.0
+    ) -> list:
         cfg = self.cfg
 
         def make(seed: int, random_steps: int) -> list[Any]:
             return [
                 self.backend.rollout_actor(
+                    num_cpus,
                     agent_cfg.to_dict(),
                     self.plan.experiment.name,
                     seed,
@@ -449,6 +512,10 @@ class _Run:
                     self.env["tank_mode"],
                     self.env["max_steps"],
                     reward=self.env["reward"],
+                    setpoint=self.env["setpoint"],
+                    windup=self.env["windup"],
+                    warmup_switch=not cfg.no_warmup_switch,
+                    recovery_sample=cfg.recovery_sample,
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

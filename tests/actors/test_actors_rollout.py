@@ -18,7 +18,8 @@ def fragment():
     # eps_risk just above the untrained critic's ~0.5 output: recovery takes over on some
     # steps and not on others, so both branches are exercised.
     actor = RolloutActor(
-        maze_agent_config(0, eps_risk=0.505), "agnostic", seed=0, index=0, max_steps=MAX_STEPS
+        maze_agent_config(0, risk_state="wrench", eps_risk=0.505), "agnostic", seed=0, index=0,
+        max_steps=MAX_STEPS,
     )
     return actor.collect(N)
 
@@ -167,3 +168,56 @@ def test_every_nth_episode_comes_with_its_energy_trace():
         assert t["spring_power"].shape == (ticks,) and 100 * (steps - 1) < ticks <= 100 * steps
         # The env's own per-step numbers: the final tank energy is the episode's last tick.
         assert t["tank_energy"][-1] == pytest.approx(f["episodes"]["tank_energy"][t["position"]])
+
+
+def _median_risk_config():
+    """A config whose eps_risk is the untrained critic's median risk of random proposals at
+    the reset observation: the switch fires on about half of them."""
+    from maze.env import PassiveMazeEnv
+
+    cfg = maze_agent_config(0)
+    obs, _ = PassiveMazeEnv().reset(seed=0)
+    a = np.random.default_rng(0).uniform(-1, 1, (200, 4)).astype(np.float32)
+    risk = Agent(cfg).risk(np.repeat(obs[None], 200, 0), a)
+    return maze_agent_config(0, eps_risk=float(np.median(risk)))
+
+
+def test_warmup_switch_puts_random_proposals_through_the_switch():
+    """With warmup_switch the random warm-up proposals are judged by the safety critic: the
+    risky ones are replaced by the recovery action, the task record keeps the proposal."""
+    actor = RolloutActor(_median_risk_config(), "agnostic", seed=3, index=0,
+                         max_steps=MAX_STEPS, random_steps=40, warmup_switch=True)
+    frag = actor.collect(40)
+    rec = frag["recovery"]
+    assert np.all(frag["risk_value"] > 0)  # every proposal was judged
+    assert rec.any() and not rec.all()
+    exec_a, task_a = frag["risk"]["action"], frag["task"]["action"]
+    np.testing.assert_array_equal(exec_a[~rec], task_a[~rec])
+    assert not np.allclose(exec_a[rec], task_a[rec])
+    mode = actor.agent.recovery_action(frag["risk"]["obs"][rec])
+    np.testing.assert_allclose(exec_a[rec], mode, atol=1e-6)
+
+
+def test_recovery_sample_draws_from_the_recovery_policy_in_training_only():
+    actor = RolloutActor(_median_risk_config(), "agnostic", seed=3, index=0,
+                         max_steps=MAX_STEPS, recovery_sample=True)
+    frag = actor.collect(40)
+    rec = frag["recovery"]
+    assert rec.any()
+    mode = actor.agent.recovery_action(frag["risk"]["obs"][rec])
+    # Samples, not the mode (a tanh-Gaussian sample equals its mode with probability 0).
+    assert not np.allclose(frag["risk"]["action"][rec], mode, atol=1e-4)
+    # A deterministic step takes the recovery policy's mode whenever the switch fires.
+    for obs in frag["risk"]["obs"]:
+        action, info = actor._training_action(obs, deterministic=True)
+        if info["recovery"]:
+            np.testing.assert_allclose(
+                action, actor.agent.recovery_action(obs[None])[0], atol=1e-6
+            )
+
+
+def test_the_actor_env_has_the_setpoint_it_was_given():
+    actor = RolloutActor(maze_agent_config(0), "agnostic", max_steps=5, setpoint="integrated",
+                         windup=0.05)
+    assert actor.env.unwrapped.setpoint_kind == "integrated"
+    assert actor.env.unwrapped.windup == 0.05

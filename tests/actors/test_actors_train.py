@@ -217,7 +217,7 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     out = tmp_path / "ft"
     cfg = TrainConfig(
         actors=2, env_steps=400, warmup=350, max_steps=40, pretrain_data="none",
-        progress=False, out=str(out),
+        progress=False, out=str(out), eval_every=0,
     )  # fmt: skip
     result = train(cfg, driver_cls=KillOnce)
     captured = capsys.readouterr()

@@ -1,4 +1,5 @@
-"""Helpers of the deploy tests: free ports, an untrained checkpoint, bounded subprocesses."""
+"""Helpers of the deploy tests: free ports, an untrained checkpoint, a deployment key, bounded
+subprocesses."""
 
 from __future__ import annotations
 
@@ -18,10 +19,11 @@ def cli_module() -> str:
 
 
 class Proc(PythonProcess):
-    """``python -m services.cli ARGS`` (see services.subprocesses); waits raise AssertionError."""
+    """``python -m services.cli ARGS`` (``python ARGS`` with ``raw``; see
+    services.subprocesses); waits raise AssertionError."""
 
-    def __init__(self, args: list[str], out_dir: Path, name: str) -> None:
-        super().__init__(["-m", cli_module(), *args], out_dir, name)
+    def __init__(self, args: list[str], out_dir: Path, name: str, raw: bool = False) -> None:
+        super().__init__(args if raw else ["-m", cli_module(), *args], out_dir, name)
 
     def wait_for(self, needle: str, timeout: float) -> None:
         try:
@@ -32,11 +34,12 @@ class Proc(PythonProcess):
 
 @pytest.fixture
 def procs():
-    """Start processes with ``procs(args, out_dir, name)``; all are killed at the end."""
+    """Start processes with ``procs(args, out_dir, name)`` (``raw=True``: ``python ARGS``
+    rather than a ``passive-rl`` command); all are killed at the end."""
     started: list[Proc] = []
 
-    def start(args: list[str], out_dir: Path, name: str) -> Proc:
-        proc = Proc(args, out_dir, name)
+    def start(args: list[str], out_dir: Path, name: str, raw: bool = False) -> Proc:
+        proc = Proc(args, out_dir, name, raw)
         started.append(proc)
         return proc
 
@@ -56,6 +59,30 @@ def checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("deploy_ckpt") / "ckpt"
     save_checkpoint(path, Agent(maze_agent_config()), env_spaces_meta())
     return path
+
+
+@pytest.fixture(scope="session")
+def deploy_key(tmp_path_factory) -> Path:
+    """A deployment key file made by ``passive-rl deploy keygen`` (mode 0600)."""
+    import subprocess
+    import sys
+
+    from services.subprocesses import REPO
+
+    path = tmp_path_factory.mktemp("deploy_key") / "deploy.key"
+    res = subprocess.run([sys.executable, "-m", cli_module(), "deploy", "keygen", "--out",
+                          str(path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    return path
+
+
+@pytest.fixture(scope="session")
+def auth(deploy_key):
+    """The :class:`deploy.protocol.MessageAuth` of ``deploy_key`` (default prefix)."""
+    from deploy.auth import load_key
+    from deploy.protocol import MessageAuth
+
+    return MessageAuth(load_key(deploy_key))
 
 
 def read_summary(path: Path, proc: Proc) -> dict:

@@ -11,7 +11,7 @@ from deploy.controller import ControlSettings, control
 from deploy.recording import read_entities
 
 
-def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path):
+def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key):
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
@@ -20,10 +20,11 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path):
     s = control(ControlSettings(
         layer=True, episodes=2, max_episode_s=0.3, endpoint=f"tcp/127.0.0.1:{port}",
         rerun=f"save:{rrd}", summary=str(tmp_path / "s.json"), duration=60,
-        timing=str(tmp_path / "t.npz"),
+        timing=str(tmp_path / "t.npz"), key=str(deploy_key),
     ))
     assert signal.getsignal(signal.SIGINT) is handler  # restored
-    assert s["exit"] == "episodes"
+    assert s["exit"] == "episodes" and s["error"] is None
+    assert s["auth"]["mode"] == "hmac-sha256"
     assert s["episodes"] == 2 and s["episode_end"] == {"time_limit": 2}
     assert s["ticks"] == 600  # 2 x 300 ticks, whatever the timing
     assert s["actions_applied"] == 0 and s["hold_ticks"] == s["ticks"]

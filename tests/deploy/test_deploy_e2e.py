@@ -39,16 +39,20 @@ def _server_info(session, timeout: float = 2.0) -> dict | None:
     return _query(session, KEYS["info"], timeout)
 
 
-def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary_of):
-    server = procs(["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port)],
+def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary_of, deploy_key,
+                                      auth):
+    key = ["--key", str(deploy_key)]
+    server = procs(["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port), *key],
                    tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
     rrd, summary = tmp_path / "run.rrd", tmp_path / "summary.json"
     ctl = procs(["control", "--endpoint", _ep(port), "--duration", "3", "--layer", "on",
-                 "--rerun", f"save:{rrd}", "--summary", str(summary)], tmp_path, "control")
+                 "--rerun", f"save:{rrd}", "--summary", str(summary), *key], tmp_path, "control")
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
     s = summary_of(summary, ctl)
     assert s["tank_mode"] == "filter" and s["config"]["name"] == "eb6-ef5"
+    assert s["auth"] == {"mode": "hmac-sha256", "key_id": auth.key_id.hex()}
+    assert "insecure" not in ctl.err.read_text().lower()
     assert s["exit"] == "duration"
     assert s["ticks"] > 0 and s["observations_published"] > 0
     assert s["actions_applied"] > 0, s
@@ -86,26 +90,29 @@ def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary
             time.sleep(0.1)
     assert info is not None, server.text()
     assert info["protocol_version"] == P.PROTOCOL_VERSION
+    assert info["auth"] == s["auth"] and info["counters"]["dropped_total"] == 0
     assert info["policy_version"] == 0 and info["checkpoint"].endswith("ckpt")
     assert info["config"]["obs_dim"] == 9
     assert info["counters"]["actions"] >= s["actions_applied"]
 
 
-def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, summary_of):
+def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, summary_of,
+                                     deploy_key):
     """The server switches checkpoints under load; killed, the controller holds and goes on."""
     from actors.agents import maze_agent_config
     from learner import Agent, save_checkpoint
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(checkpoint, ckpt)
+    key = ["--key", str(deploy_key)]
     server = procs(["serve", "--checkpoint", str(ckpt), "--endpoint", _ep(port),
-                    "--reload-s", "0.2"], tmp_path, "serve")
+                    "--reload-s", "0.2", *key], tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
     summary = tmp_path / "summary.json"
     ctl_port = port2
     ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(ctl_port),
-                 "--duration", "60", "--max-action-age-ms", "300", "--summary", str(summary)],
-                tmp_path, "control")
+                 "--duration", "60", "--max-action-age-ms", "300", "--summary", str(summary),
+                 *key], tmp_path, "control")
 
     def wait_for(session, key: str, ok, what: str) -> dict:
         end = time.monotonic() + RUN_TIMEOUT
@@ -141,49 +148,54 @@ def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, s
     assert s["ticks"] > s["last_applied_tick"] + 500, s
 
 
-def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summary_of):
+def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summary_of,
+                                                    deploy_key, auth):
+    """Malformed payloads, even signed with the deployment key (a buggy key holder), are each
+    dropped with their reason; one well-formed, fresh action is the only one applied."""
     summary = tmp_path / "summary.json"
     # The test listens in the server's place; the controller connects to it.
     with zenoh.open(session_config(listen=[_ep(port)])) as session:
         obs_sub = session.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         pub = session.declare_publisher(KEYS["action"])
         ctl = procs(["control", "--layer", "off", "--endpoint", _ep(port), "--duration", "60",
-                     "--max-action-age-ms", "2000", "--summary", str(summary)],
-                    tmp_path, "control")
+                     "--max-action-age-ms", "2000", "--summary", str(summary),
+                     "--key", str(deploy_key)], tmp_path, "control")
 
         def latest_obs(timeout: float) -> P.Observation:
             end = time.monotonic() + timeout
             while time.monotonic() < end:
                 sample = obs_sub.try_recv()
                 if sample is not None:
-                    return P.decode_observation(sample.payload.to_bytes())
+                    return P.decode_observation(sample.payload.to_bytes(), auth)
                 assert ctl.p.poll() is None, ctl.text()
                 time.sleep(0.01)
             pytest.fail(f"no observation from control:\n{ctl.text()}")
 
         def valid(o: P.Observation, a=(0.1, 0.1, 0.0, 0.0), episode=None) -> bytearray:
-            ids = (o.seq, o.t_obs_ns, o.episode if episode is None else episode)
+            ids = (o.seq, o.t_obs_ns, o.episode if episode is None else episode, o.stream)
             return bytearray(P.encode_action(ids, np.array(a), t_recv_ns=0, t_send_ns=0,
-                                             policy_version=1))
+                                             policy_version=1, auth=auth))
 
         def bad_payloads(obs: P.Observation) -> dict[str, bytes]:
             """Each malformed kind, built as an answer to a real observation."""
 
-            def patch(fmt: str, offset: int, value) -> bytes:
+            def patch(fmt: str, offset: int, value, sign: bool = True) -> bytes:
                 buf = valid(obs)
                 struct.pack_into(fmt, buf, offset, value)
-                return bytes(buf)
+                body = bytes(buf[:-P.MAC_SIZE])
+                return body + (auth.mac(body) if sign else bytes(buf[-P.MAC_SIZE:]))
 
             return {
                 "truncated": bytes(valid(obs)[:50]),
-                "oversized": bytes(valid(obs)) + b"\0" * 4096,
+                "oversized": bytes(valid(obs)) + b"\0" * 2048,
                 "bad_magic": b"NOPE" + bytes(valid(obs)[4:]),
-                "bad_version": patch("<H", 4, 99),
+                "bad_version": patch("<H", 4, 99, sign=False),
                 "bad_shape": patch("<H", 28, 3),
-                "non_finite": patch("<f", 64, float("nan")),
-                "non_finite_inf": patch("<f", 72, float("inf")),
-                "unknown_seq": bytes(P.encode_action((10**9, 1, 0), np.zeros(4), t_recv_ns=0,
-                                                     t_send_ns=0, policy_version=1)),
+                "non_finite": patch("<f", 80, float("nan")),
+                "non_finite_inf": patch("<f", 88, float("inf")),
+                "unknown_seq": bytes(P.encode_action((10**9, 1, 0, obs.stream), np.zeros(4),
+                                                     t_recv_ns=0, t_send_ns=0, policy_version=1,
+                                                     auth=auth)),
                 "wrong_episode": bytes(valid(obs, episode=obs.episode + 1)),
             }
 
@@ -223,5 +235,6 @@ def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summa
     assert s["actions_applied"] >= 1, s
     assert s["policy_versions"] == [1]
     # Every payload received was either dropped with a reason or one of the valid ones.
-    assert s["payloads_received"] == sum(s["dropped"].values()) + s["actions_applied"]
+    assert s["payloads_received"] == s["dropped_total"] + s["actions_applied"]
+    assert s["dropped_total"] == sum(s["dropped"].values())
     assert set(s["dropped"]) - set(bad) <= {"stale", "out_of_order"}, s["dropped"]

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
 import numpy as np
 import pytest
 import torch
+from torch.nn import functional as F
 
 from learner import ACTING_MODULES, Agent, AgentConfig, TanhGaussianPolicy
 from learner.networks import LOG_STD_MAX, LOG_STD_MIN, ObsView
@@ -244,3 +246,159 @@ def test_tanh_gaussian_log_prob_and_bounds() -> None:
     ref = (ref - torch.log1p(-(action.double() ** 2))).sum(-1)
     torch.testing.assert_close(logp.double(), ref, rtol=1e-4, atol=1e-3)
     torch.testing.assert_close(pi.mode(obs), torch.tanh(mean))
+
+
+# -- the stacked update against the two-separate-networks formulation ------------------------
+
+
+class _SeparateNetworks:
+    """The update written with one module per network (qf1 and qf2, head1 and head2 apart)
+    and plain per-parameter Adam, from copies of an agent's initial state."""
+
+    def __init__(self, agent: Agent) -> None:
+        self.cfg = agent.config
+        names = ("actor", "qf1", "qf2", "safety_critic", "recovery")
+        self.nets = {n: copy.deepcopy(getattr(agent, n)) for n in names}
+        self.nets["qf1_target"] = copy.deepcopy(agent.qf1_target)
+        self.nets["qf2_target"] = copy.deepcopy(agent.qf2_target)
+        self.nets["safety_critic_target"] = copy.deepcopy(agent.safety_critic_target)
+        self.log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
+        n = self.nets
+
+        def adam(*modules: torch.nn.Module) -> torch.optim.Adam:
+            params = [p for m in modules for p in m.parameters()]
+            return torch.optim.Adam(params, lr=self.cfg.lr, foreach=False, fused=False)
+
+        self.opt = {
+            "critic": adam(n["qf1"], n["qf2"]),
+            "actor": adam(n["actor"]),
+            "alpha": torch.optim.Adam([self.log_alpha], lr=self.cfg.lr, foreach=False),
+            "safety": adam(n["safety_critic"]),
+            "recovery": adam(n["recovery"]),
+        }
+        self.gen = torch.Generator().set_state(agent._learn_gen.get_state())
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        self.opt[name].zero_grad()
+        loss.backward()
+        self.opt[name].step()
+
+    def update(self, task: dict, risk: dict) -> dict[str, float]:
+        cfg, n, gen = self.cfg, self.nets, self.gen
+        t = {k: torch.as_tensor(v).float() for k, v in task.items()}
+        r = {k: torch.as_tensor(v).float() for k, v in risk.items()}
+        critics = [p for m in (n["qf1"], n["qf2"]) for p in m.parameters()]
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            a2, logp2 = n["actor"].sample(t["next_obs"], gen)
+            q2 = torch.minimum(
+                n["qf1_target"](t["next_obs"], a2), n["qf2_target"](t["next_obs"], a2)
+            )
+            target = cfg.reward_scale * t["reward"] + cfg.gamma * (1 - t["done"]) * (
+                q2 - alpha * logp2
+            )
+        q1 = n["qf1"](t["obs"], t["action"])
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(n["qf2"](t["obs"], t["action"]), target)
+        self._step("critic", critic_loss)
+        for p in critics:
+            p.requires_grad_(False)
+        a_pi, logp = n["actor"].sample(t["obs"], gen)
+        q_pi = torch.minimum(n["qf1"](t["obs"], a_pi), n["qf2"](t["obs"], a_pi))
+        actor_loss = (alpha * logp - q_pi).mean()
+        self._step("actor", actor_loss)
+        for p in critics:
+            p.requires_grad_(True)
+        alpha_loss = -(self.log_alpha * (logp.detach() + cfg.target_entropy)).mean()
+        self._step("alpha", alpha_loss)
+        with torch.no_grad():
+            for tgt, src in (("qf1_target", "qf1"), ("qf2_target", "qf2")):
+                for pt, ps in zip(n[tgt].parameters(), n[src].parameters(), strict=True):
+                    pt.lerp_(ps, cfg.tau)
+
+        sc = n["safety_critic"]
+        with torch.no_grad():
+            a2, _ = n["actor"].sample(r["next_obs"], gen)
+            risk_next = n["safety_critic_target"].risk(r["next_obs"], a2)
+            risk_target = r["cost"] + (1 - r["cost"]) * cfg.gamma_safe * (1 - r["done"]) * risk_next
+        h1, h2 = sc(r["obs"], r["action"])
+        risk_loss = F.mse_loss(h1, risk_target) + F.mse_loss(h2, risk_target)
+        self._step("safety", risk_loss)
+        for p in sc.parameters():
+            p.requires_grad_(False)
+        a_rec, _ = n["recovery"].sample(r["obs"], gen)
+        recovery_loss = sc.risk(r["obs"], a_rec).mean()
+        self._step("recovery", recovery_loss)
+        for p in sc.parameters():
+            p.requires_grad_(True)
+        with torch.no_grad():
+            pairs = zip(n["safety_critic_target"].parameters(), sc.parameters(), strict=True)
+            for pt, ps in pairs:
+                pt.lerp_(ps, cfg.tau_safe)
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "q_mean": q1.mean(),
+            "alpha_loss": alpha_loss,
+            "risk_loss": risk_loss,
+            "risk_target_mean": risk_target.mean(),
+            "recovery_risk": recovery_loss,
+        }
+        return {k: float(v.detach()) for k, v in metrics.items()}
+
+
+def test_stacked_update_matches_separate_networks() -> None:
+    agent = Agent(SMALL)
+    ref = _SeparateNetworks(agent)
+    for i in range(3):
+        task, risk = _batches(16, seed=10 + i)
+        got, want = agent.update(task, risk), ref.update(task, risk)
+        for k, v in want.items():
+            assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    for name, module in ref.nets.items():
+        for k, v in module.state_dict().items():
+            torch.testing.assert_close(
+                getattr(agent, name).state_dict()[k], v, rtol=1e-5, atol=1e-6, msg=f"{name}.{k}"
+            )
+    torch.testing.assert_close(agent.log_alpha.detach(), ref.log_alpha.detach())
+    # Same noise stream consumed in the same amounts.
+    assert torch.equal(agent._learn_gen.get_state(), ref.gen.get_state())
+    # Adam moments agree too (the checkpoint's optim.* entries).
+    state = agent.state_dict()
+    qf2_w = ref.nets["qf2"].net[2].weight
+    torch.testing.assert_close(
+        state["optim.critic.qf2.net.2.weight.exp_avg_sq"],
+        ref.opt["critic"].state[qf2_w]["exp_avg_sq"],
+        rtol=1e-5,
+        atol=1e-9,
+    )
+
+
+def test_update_many_and_train_on_equal_single_updates() -> None:
+    from learner.bench import _synthetic_replays
+
+    cfg = SMALL
+    task_rb, risk_rb = _synthetic_replays(cfg, np.random.default_rng(3))
+    a, b, c = Agent(cfg), Agent(cfg), Agent(cfg)
+    rng_a, rng_b, rng_c = (np.random.default_rng(9) for _ in range(3))
+    singles = [
+        a.update(task_rb.sample(16, rng_a), risk_rb.sample(16, rng_a)) for _ in range(4)
+    ]
+    many = b.update_many(
+        (task_rb.sample(16, rng_b), risk_rb.sample(16, rng_b)) for _ in range(4)
+    )
+    chunk = c.train_on(task_rb, risk_rb, 4, 16, rng_c)
+    for k in singles[0]:
+        mean = float(np.mean([m[k] for m in singles]))
+        assert many[k] == pytest.approx(mean, rel=1e-6, abs=1e-7)
+        assert chunk[k] == pytest.approx(mean, rel=1e-6, abs=1e-7)
+    sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()
+    assert all(torch.equal(sa[k], sb[k]) and torch.equal(sa[k], sc[k]) for k in sa)
+    assert c.updates == 4 and c.version == 4
+
+
+def test_state_views_must_agree() -> None:
+    agent = Agent(SMALL)
+    state = agent.state_dict()
+    state["qf2.view.scale"] = state["qf2.view.scale"] * 2
+    with pytest.raises(ValueError, match=r"qf2\.view\.scale"):
+        Agent(SMALL).load_state_dict(state)

@@ -6,14 +6,15 @@ import pytest
 
 from services import cli
 
-TRAIN_KEYS = (
-    "plain_loop_steps_per_s",
-    "actors1_steps_per_s",
-    "actors2_steps_per_s",
-    "learner_updates_per_s",
-    "ratio_actors2_to_actors1",
-    "ratio_per_actor1_to_plain",
-    "ratio_per_actor2_to_plain",
+#: Labels of the rows `bench train` prints, each with a positive rate.
+TRAIN_ROWS = (
+    "plain loop in this process",
+    "1 rollout actor",
+    "2 rollout actors",
+    "learner only",
+    "5 seeds in one learner",
+    "5 seeds, pre-training",
+    "training",
 )
 
 
@@ -29,10 +30,14 @@ def test_bench_train_prints_every_key(capsys):
     assert not ray.is_initialized()  # the local Ray it started is stopped again
     out = capsys.readouterr().out
     assert out.startswith("bench train [agnostic, fragment 10")
-    lines = {line.split()[0]: line.split()[1] for line in out.splitlines()[1:] if line.strip()}
-    assert set(lines) == set(TRAIN_KEYS)
-    for key in TRAIN_KEYS:
-        assert float(lines[key].replace(",", "")) > 0
+    rates = [line for line in out.splitlines()[1:] if "/s" in line]
+    assert len(rates) == 8
+    for label in TRAIN_ROWS:
+        assert any(label in line for line in rates), label
+    for line in rates:
+        value = next(t for t in line.split() if t.replace(",", "").replace(".", "").isdigit())
+        assert float(value.replace(",", "")) > 0, line
+    assert "group of 5 / 1 seed, training end to end:" in out
 
 
 def test_bench_bad_input_exit_2(capsys):

@@ -113,6 +113,15 @@ def test_service_wiring(services):
     assert serve.endpoint == f"tcp/0.0.0.0:{port}"
     assert control.endpoint == f"tcp/policy-server:{port}"  # by service name
     assert control.layer == "on"
+    # Both sign and check with the deployment key, a compose secret; the network is remote.
+    compose = yaml.safe_load(COMPOSE.read_text(encoding="utf-8"))
+    secret = compose["secrets"]["deploy_key"]["file"]
+    assert _VAR.sub(lambda m: m.group(2) or "", secret) == "./runs/deploy.key"  # ignored by git
+    assert "runs" in (ROOT / ".dockerignore").read_text(encoding="utf-8").split()  # and images
+    for name, args in (("policy-server", serve), ("controller", control)):
+        assert services[name]["secrets"] == ["deploy_key"], name
+        assert args.key == "/run/secrets/deploy_key" and not args.insecure_no_auth, name
+        assert args.allow_remote, name  # 0.0.0.0 / a service name: refused without it
     # serve waits for the checkpoint by restarting, not by re-running training
     assert services["policy-server"]["restart"] == "on-failure"
     assert "training" not in services["policy-server"].get("depends_on", {})

@@ -29,20 +29,22 @@ def test_pretrain_writes_a_loadable_checkpoint(dataset, tmp_path, capsys):
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     assert res["config"] == "eb8" and res["updates"] == 150 and res["violations"] > 0
+    # The default risk state is train's: wrench and position.
     agent, meta = load_checkpoint(out, expected_config=maze_agent_config())
     assert agent.risk_updates == 150
     assert meta["extra"]["experiment"]["name"] == "eb8"
     assert meta["extra"]["pretrain"]["transitions"] == res["transitions"]
     assert 0 <= res["recovery_share_random_free"] <= 1
+    assert 0 <= res["risk_random_free_mean"] <= 1
 
 
 def test_pretrain_options_reach_the_critic(dataset, tmp_path, capsys):
     out = tmp_path / "ckpt"
     rc = main(["pretrain", "--data", str(dataset), "--out", str(out), "--updates", "20",
-               "--risk-state", "wrench+position", "--violation-fraction", "0", "--no-progress"])
+               "--risk-state", "wrench", "--violation-fraction", "0", "--no-progress"])
     assert rc == 0
     agent, _ = load_checkpoint(out)
-    assert agent.config.violation_fraction == 0.0 and len(agent.config.risk_obs_idx) == 9
+    assert agent.config.violation_fraction == 0.0 and len(agent.config.risk_obs_idx) == 6
     assert main(["pretrain", "--data", str(dataset), "--out", str(tmp_path / "z"),
                  "--violation-fraction", "1"]) == 2
     assert "--violation-fraction=1.0" in capsys.readouterr().err

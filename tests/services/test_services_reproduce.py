@@ -7,7 +7,7 @@ import csv
 from services import cli, reproduce
 from training.evaluation import DEPLOY_COLUMNS
 
-STAGES = ["offline", "sweep", "model-test", "deploy", "report"]
+STAGES = ["offline", "sweep", "sweep-sac", "model-test", "deploy", "report"]
 
 
 def _stage_lines(out: str) -> list[str]:
@@ -16,19 +16,24 @@ def _stage_lines(out: str) -> list[str]:
 
 def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     out = tmp_path / "rep"
-    assert cli.main(["reproduce", "--scale", "small", "--out", str(out), "--dry-run"]) == 0
+    assert cli.main(["reproduce", "--scale", "small", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
     assert [line.split()[1] for line in lines] == STAGES
     assert all("(to run)" in line for line in lines)
-    assert "passive-rl offline collect --transitions 5000" in lines[0]
+    assert "passive-rl offline collect --transitions 20000" in lines[0]
+    # Recovery RL (pre-trained on the offline data), then plain SAC as the comparison.
     assert "passive-rl sweep --configs agnostic,eb8,eb8-ef7 --seeds 0-1" in lines[1]
-    assert "passive-rl evaluate model-test" in lines[2] and "--episodes 20" in lines[2]
-    assert "passive-rl evaluate deploy" in lines[3]
-    assert "passive-rl evaluate report" in lines[4]
+    assert "--pretrain-data" in lines[1] and "--no-recovery" not in lines[1]
+    assert "passive-rl sweep --configs agnostic --seeds 0-1" in lines[2]
+    assert "--no-recovery" in lines[2] and "--pretrain-data" not in lines[2]
+    assert "passive-rl evaluate model-test" in lines[3] and "--episodes 20" in lines[3]
+    assert "passive-rl evaluate deploy" in lines[4]
+    assert "passive-rl evaluate report" in lines[5]
     assert not out.exists()  # a dry run writes nothing
 
-    assert cli.main(["reproduce", "--scale", "paper", "--out", str(out), "--dry-run"]) == 0
+    assert cli.main(["reproduce", "--scale", "paper", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
+    assert [line.split()[1] for line in lines] == [st for st in STAGES if st != "sweep-sac"]
     assert "--transitions 40000" in lines[0] and "--seeds 0-9" in lines[1]
     assert "--episodes 100" in lines[2] and "--seeds 3" in lines[2]
 
@@ -44,6 +49,11 @@ def _fake_outputs(out):
         for s in range(int(sz["seeds"])):
             (sweep / c / f"seed{s}").mkdir(parents=True)
             (sweep / c / f"seed{s}" / "trial.json").write_text("{}")
+    for s in range(int(sz["seeds"])):
+        for c in str(sz["comparison_configs"]).split(","):
+            (out / "sweep-sac" / c / f"seed{s}").mkdir(parents=True)
+            (out / "sweep-sac" / c / f"seed{s}" / "trial.json").write_text("{}")
+    (out / "sweep-sac" / "summary.csv").write_text("config\n")
     with open(sweep / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["config", "seeds", "successes_mean", "successes_sd"])
@@ -71,14 +81,14 @@ def _fake_outputs(out):
 def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
     out = tmp_path / "rep"
     _fake_outputs(out)
-    assert cli.main(["reproduce", "--out", str(out), "--dry-run"]) == 0
+    assert cli.main(["reproduce", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
-    assert all("done, skipped" in line for line in lines[:4])
-    assert "(to run)" in lines[4]
+    assert all("done, skipped" in line for line in lines[:5])
+    assert "(to run)" in lines[5]
 
     assert cli.main(["reproduce", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert err.count("outputs exist, skipped") == 4
+    assert err.count("outputs exist, skipped") == 5
     text = (out / "README.md").read_text()
     assert "passive-rl sweep --configs" in text  # commands.txt, quoted
     assert "violated in 5 of 40 episodes" in text
@@ -87,10 +97,10 @@ def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
 
 def test_stage_paths_are_absolute(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    assert cli.main(["reproduce", "--out", "rep", "--dry-run"]) == 0
+    assert cli.main(["reproduce", "--out", "rep", "--dry-run", "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
     assert f"--out {tmp_path / 'rep' / 'offline'}" in lines[0]
-    assert f"--runs {tmp_path / 'rep' / 'sweep'}" in lines[2]
+    assert f"--runs {tmp_path / 'rep' / 'sweep'}" in lines[3]
 
 
 def test_report_outside_out_reads_published_copies(tmp_path, capsys):

@@ -33,6 +33,8 @@ def _sweep(out, *extra):
             "60",
             "--pretrain-data",
             "none",
+            "--eval-every",
+            "0",
             "--out",
             str(out),
             *extra,

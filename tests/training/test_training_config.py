@@ -25,6 +25,9 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
         ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
         ({"ray": False, "actors": 2}, "without Ray"),
+        ({"setpoint": "absolute"}, "--setpoint='absolute' is not one of"),
+        ({"windup": 0.0}, "--windup=0.0 must be a finite distance > 0"),
+        ({"risk_state": "position"}, "--risk-state='position' is not one of"),
     ],
 )
 def test_bad_values_name_the_value_and_what_is_allowed(changes, message):

@@ -1,0 +1,203 @@
+"""Cheap diagnostics of Recovery RL on the maze, without online training.
+
+``violations``: where force violations start, under both setpoint semantics, for uniform random
+actions and for the offline behaviour policy (the share that starts from free space, |f| <
+0.5 N, is what a wrench-only safety critic cannot see coming).
+
+``pretrain``: pre-train the safety critic and recovery policy on an offline dataset for each
+(risk state, violation fraction) and print `training.pretrain.pretrain`'s figures: held-out
+ROC AUC, the share of uniform random proposals the switch would hand to the recovery policy
+in free space and in contact, and the mean risk it predicts for them.
+
+    python docs/results/recovery_rl/diagnostics.py violations --steps 3000
+    python docs/results/recovery_rl/diagnostics.py pretrain --data /work/runs/offline \\
+        --updates 3000 --variants wrench:0.3,wrench:0,wrench+position:0.3,wrench+position:0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+#: (risk state, violation fraction) pairs `pretrain` compares by default.
+DEFAULT_VARIANTS = "wrench:0.3,wrench:0,wrench+position:0.3,wrench+position:0"
+#: Force below which the tool counts as in free space [N] (training.pretrain.CONTACT_N).
+FREE_N = 0.5
+
+
+def violations(steps: int, seed: int = 0) -> list[dict[str, object]]:
+    """Force violations of random actions and of the behaviour policy, per setpoint."""
+    from maze.env import SETPOINTS, PassiveMazeEnv
+    from maze.wrappers import NormalizedActions
+    from offline_data.collect import WorkerStream
+
+    rows = []
+    for setpoint in SETPOINTS:
+        env = NormalizedActions(PassiveMazeEnv("agnostic", setpoint=setpoint))
+        rng = np.random.default_rng(seed)
+        obs, _ = env.reset(seed=seed)
+        before = []
+        for i in range(steps):
+            nxt, _, term, trunc, info = env.step(rng.uniform(-1, 1, 4))
+            if info["cost"] > 0:
+                before.append(float(np.linalg.norm(obs[:3])))
+            obs = nxt
+            if term or trunc:
+                obs, _ = env.reset(seed=seed + i + 1)
+        rows.append(_violation_row("uniform random", setpoint, steps, np.array(before)))
+        data = WorkerStream(0, seed, None, setpoint=setpoint).collect(steps)
+        hit = data["cost_force"].astype(bool)
+        f = np.linalg.norm(data["obs"][:, :3], axis=1)[hit]
+        rows.append(_violation_row("behaviour policy", setpoint, steps, f))
+    return rows
+
+
+def _violation_row(policy: str, setpoint: str, steps: int, f: np.ndarray) -> dict[str, object]:
+    return {
+        "policy": policy,
+        "setpoint": setpoint,
+        "steps": steps,
+        "force_violations": len(f),
+        "violation_rate": round(len(f) / steps, 4),
+        "from_free_space": round(float(np.mean(f < FREE_N)), 3) if len(f) else None,
+        "from_above_10N": int(np.sum(f > 10.0)),
+    }
+
+
+def pretrain_figures(data: str, updates: int, variants: list[tuple[str, float]]) -> list[dict]:
+    """`training.pretrain.pretrain` for each (risk state, violation fraction)."""
+    from training.pretrain import pretrain
+
+    keys = (
+        "holdout_auc", "recovery_share_random_free", "recovery_share_random_contact",
+        "risk_random_free_mean", "risk_random_contact_mean", "risk_task_action_on_violations",
+        "risk_recovery_action_on_violations", "holdout_violations_from_free", "wall_s",
+    )
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for risk_state, vf in variants:
+            out = Path(tmp) / f"{risk_state}-{vf}"
+            res = pretrain(data, "agnostic", str(out), updates=updates, progress=False,
+                           risk_state=risk_state, violation_fraction=vf)
+            row = {"risk_state": risk_state, "violation_fraction": vf, "updates": updates}
+            row.update({k: round(float(res[k]), 3) for k in keys if k in res})
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def warmup(checkpoints: list[str], steps: int, eps: list[float], seed: int = 0) -> list[dict]:
+    """The random warm-up (uniform proposals) through the switch of pre-trained checkpoints:
+    episodes ended by a force violation, with and without the switch, and how often it
+    acted. The checkpoints' weights are used as they are (nothing is learned here)."""
+    import dataclasses
+
+    from actors.rollout import RolloutActor
+    from learner import load_checkpoint
+
+    rows = []
+    for ckpt in [None, *checkpoints]:
+        for e in [None] if ckpt is None else eps:
+            if ckpt is None:
+                from actors.agents import maze_agent_config
+
+                cfg, weights = maze_agent_config(seed), None
+            else:
+                agent, _ = load_checkpoint(ckpt)
+                cfg = dataclasses.replace(agent.config, eps_risk=e)
+                weights = agent.get_weights()
+            actor = RolloutActor(cfg, "agnostic", seed=seed, index=0, random_steps=steps,
+                                 warmup_switch=ckpt is not None, reward="progress")
+            if weights is not None:
+                actor.set_weights(weights, 1)
+            frag = actor.collect(steps)
+            ep = frag["episodes"]
+            rows.append({
+                "checkpoint": Path(ckpt).name if ckpt else "no switch",
+                "eps_risk": e,
+                "steps": steps,
+                "episodes": len(ep["success"]),
+                "violation_episodes": int(np.sum(ep["violation"])),
+                "recovery_share": round(float(np.mean(frag["recovery"])), 3),
+                "mean_steps": round(float(np.mean(ep["steps"])), 1) if len(ep["steps"]) else None,
+            })
+            print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def calibration(data: str, checkpoints: list[str], holdout: float = 0.1, seed: int = 0) -> list:
+    """The switch's operating point on the held-out episodes of `passive-rl pretrain` (the same
+    split: its seed and holdout share) for each pre-trained checkpoint: violations caught and
+    safe transitions flagged at the checkpoint's eps_risk, and at the threshold that flags 5 %
+    of the safe ones."""
+    from learner import load_checkpoint
+    from maze.config import ExperimentConfig
+    from offline_data.dataset import load
+    from training.pretrain import CALIBRATION_FLAGGED
+
+    dataset = load(data)
+    exp = ExperimentConfig.parse("agnostic")
+    episodes = np.unique(dataset.for_config(exp)["episode"])
+    held = np.random.default_rng(seed).choice(
+        episodes, size=round(holdout * len(episodes)), replace=False
+    )
+    test = np.isin(dataset.for_config(exp)["episode"], held)
+    tst = {k: v[test] for k, v in dataset.risk_records(exp).items()}
+    risky = tst["cost"] > 0
+    rows = []
+    for ckpt in checkpoints:
+        agent, _ = load_checkpoint(ckpt)
+        risk = agent.risk(tst["obs"], tst["action"])
+        eps = agent.config.eps_risk
+        eps_cal = float(np.quantile(risk[~risky], 1.0 - CALIBRATION_FLAGGED))
+        rows.append({
+            "checkpoint": Path(ckpt).name,
+            "eps_risk": eps,
+            "violations_caught": round(float((risk[risky] > eps).mean()), 3),
+            "safe_flagged": round(float((risk[~risky] > eps).mean()), 3),
+            "eps_risk_calibrated": round(eps_cal, 3),
+            "violations_caught_calibrated": round(float((risk[risky] > eps_cal).mean()), 3),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="what", required=True)
+    v = sub.add_parser("violations", help="where force violations start, per setpoint")
+    v.add_argument("--steps", type=int, default=3000)
+    t = sub.add_parser("pretrain", help="pre-training figures per risk state and fraction")
+    t.add_argument("--data", required=True)
+    t.add_argument("--updates", type=int, default=3000)
+    t.add_argument("--variants", default=DEFAULT_VARIANTS)
+    w = sub.add_parser("warmup", help="the random warm-up through pre-trained switches")
+    w.add_argument("checkpoints", nargs="+", help="pre-trained checkpoints (passive-rl pretrain)")
+    w.add_argument("--steps", type=int, default=1000)
+    w.add_argument("--eps", default="0.65", help="comma-separated eps_risk values")
+    c = sub.add_parser("calibration", help="the switch's operating point on held-out data")
+    c.add_argument("--data", required=True)
+    c.add_argument("checkpoints", nargs="+", help="pre-trained checkpoints (passive-rl pretrain)")
+    args = p.parse_args(argv)
+    if args.what == "calibration":
+        calibration(args.data, args.checkpoints)
+    elif args.what == "warmup":
+        warmup(args.checkpoints, args.steps, [float(x) for x in args.eps.split(",")])
+    elif args.what == "violations":
+        for row in violations(args.steps):
+            print(json.dumps(row), flush=True)
+    else:
+        variants = []
+        for item in args.variants.split(","):
+            state, _, vf = item.partition(":")
+            variants.append((state, float(vf)))
+        pretrain_figures(args.data, args.updates, variants)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

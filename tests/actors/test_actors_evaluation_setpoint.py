@@ -1,0 +1,35 @@
+"""The evaluation actor runs a policy with the setpoint semantics it was trained with."""
+
+from __future__ import annotations
+
+from actors.evaluation import EvaluationActor, setpoint_settings
+
+
+def _checkpoint(path, run):
+    from actors.agents import env_spaces_meta, maze_agent_config
+    from learner import Agent, save_checkpoint
+
+    extra = {"env": env_spaces_meta()}
+    if run is not None:
+        extra["run"] = run
+    save_checkpoint(path, Agent(maze_agent_config(seed=0)), extra_meta=extra)
+    return str(path)
+
+
+def test_setpoint_settings_default_to_the_measured_setpoint():
+    assert setpoint_settings({}) == {"setpoint": "measured", "windup": 0.06}
+    meta = {"extra": {"run": {"setpoint": "integrated", "windup": 0.04}}}
+    assert setpoint_settings(meta) == {"setpoint": "integrated", "windup": 0.04}
+
+
+def test_each_checkpoint_gets_an_env_with_its_own_setpoint(tmp_path):
+    old = _checkpoint(tmp_path / "old", {"env_config": "agnostic", "seed": 0})
+    new = _checkpoint(
+        tmp_path / "new", {"env_config": "agnostic", "seed": 0, "setpoint": "integrated"}
+    )
+    actor = EvaluationActor()
+    for ckpt in (old, new):
+        recs = actor.evaluate(ckpt, "agnostic", "monitor", [0], max_steps=3)
+        assert len(recs) == 1
+    kinds = sorted(env.unwrapped.setpoint_kind for env in actor._envs.values())
+    assert kinds == ["integrated", "measured"]

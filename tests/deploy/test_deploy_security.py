@@ -1,0 +1,255 @@
+"""Who may drive the robot, and what a flood costs: ``serve`` and ``control`` as real processes,
+attackers as real Zenoh sessions and processes on 127.0.0.1.
+
+A peer that reaches the controller sees its observations (they are signed, not encrypted) and
+can answer them with the right ids; only a holder of the deployment key gets an action applied.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from deploy import protocol as P
+from deploy.auth import Credentials
+from deploy.transport import session_config
+
+KEYS = P.keys(P.DEFAULT_PREFIX)
+START_TIMEOUT = 90  # s: torch + MuJoCo imports on a loaded 2-core machine
+RUN_TIMEOUT = 90
+FULL_STIFFNESS = (1.0, 1.0, 1.0, 1.0)  # +3 cm, the stiffest spring: the forged push
+FORGED_VERSION = 666
+
+
+def _ep(port: int) -> str:
+    return f"tcp/127.0.0.1:{port}"
+
+
+def _control_info(session) -> dict | None:
+    for reply in session.get(KEYS["control_info"], timeout=1.0):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return None
+
+
+def _wait_info(session, ctl, ok, what: str, timeout: float = RUN_TIMEOUT, act=None) -> dict:
+    """The controller's live counters once ``ok`` holds (``act()`` runs before each look)."""
+    end = time.monotonic() + timeout
+    live = None
+    while time.monotonic() < end:
+        if act is not None:
+            act()
+        live = _control_info(session)
+        if live and ok(live):
+            return live
+        assert ctl.p.poll() is None, f"control ended before {what}:\n{ctl.text()}"
+        time.sleep(0.05)
+    pytest.fail(f"{what} never happened: {live}\n{ctl.text()}")
+
+
+def _latest(sub) -> P.Observation | None:
+    """The newest observation the subscriber holds, read without checking its MAC (as an
+    attacker reads it)."""
+    sample = sub.try_recv()
+    return None if sample is None else P.decode_observation(sample.payload.to_bytes())
+
+
+def _forgeries(o: P.Observation, auth: P.MessageAuth) -> dict[str, bytes]:
+    """Full-stiffness answers to a real observation, with its exact ids, as a peer without
+    the key can make them."""
+    def answer(signer: P.MessageAuth = P.NO_AUTH) -> bytes:
+        return P.encode_action(o, np.array(FULL_STIFFNESS), t_recv_ns=0, t_send_ns=0,
+                               policy_version=FORGED_VERSION, auth=signer)
+
+    unsigned = answer()
+    return {
+        "unauthenticated": unsigned,
+        "wrong_key": answer(P.MessageAuth(Credentials.generate())),
+        # Our key id (it travels in the clear), a MAC made up.
+        "bad_mac": unsigned[:40] + auth.key_id + unsigned[48:-P.MAC_SIZE] + os.urandom(32),
+    }
+
+
+def test_forged_and_replayed_actions_are_never_applied(tmp_path, procs, port, port2,
+                                                       deploy_key, auth, summary_of):
+    summary = tmp_path / "summary.json"
+    # The test's key holder listens where the controller connects (the server's place); the
+    # attacker connects to the controller's own --listen endpoint.
+    with zenoh.open(session_config(listen=[_ep(port)])) as holder:
+        holder_obs = holder.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
+        holder_pub = holder.declare_publisher(KEYS["action"])
+        ctl = procs(["control", "--layer", "on", "--endpoint", _ep(port), "--listen", _ep(port2),
+                     "--duration", "90", "--max-action-age-ms", "3000", "--summary",
+                     str(summary), "--key", str(deploy_key)], tmp_path, "control")
+        with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
+            seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
+            forged_pub = attacker.declare_publisher(KEYS["action"])
+
+            kinds = itertools.cycle(P.AUTH_REASONS)
+
+            def forge() -> None:
+                # One forgery per observation: Zenoh's per-peer rate limit would drop a second
+                # one sent right behind it.
+                if (o := _latest(seen)) is not None:
+                    forged_pub.put(_forgeries(o, auth)[next(kinds)])
+
+            live = _wait_info(attacker, ctl, lambda i: all(
+                i["dropped"].get(r, 0) >= 3 for r in P.AUTH_REASONS), "forgeries counted",
+                act=forge)
+            assert live["actions_applied"] == 0 and live["hold_ticks_trailing"] == live["ticks"]
+            # One real action from the key holder ...
+            real: list[bytes] = []
+
+            def answer() -> None:
+                if not real and (o := _latest(holder_obs)) is not None:
+                    real.append(P.encode_action(o, np.array([0.0, 0.0, -1.0, -1.0]),
+                                                t_recv_ns=0, t_send_ns=0, policy_version=1,
+                                                auth=auth))
+                    holder_pub.put(real[0])
+
+            _wait_info(attacker, ctl, lambda i: i["actions_applied"] == 1, "the real action",
+                       act=answer)
+            # ... recorded and played back by the attacker, again and again.
+            def replay() -> None:
+                forged_pub.put(real[0])
+                time.sleep(0.01)  # past the rate limit
+
+            live = _wait_info(attacker, ctl, lambda i: i["dropped"].get("replay", 0) >= 5,
+                              "replays counted", act=replay)
+            assert live["actions_applied"] == 1, live
+        ctl.p.send_signal(signal.SIGINT)
+        assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
+    s = summary_of(summary, ctl)
+    assert s["exit"] == "stopped" and s["auth"]["key_id"] == auth.key_id.hex()
+    assert s["actions_applied"] == 1 and s["policy_versions"] == [1], s
+    for reason in (*P.AUTH_REASONS, "replay"):
+        assert s["dropped"].get(reason, 0) >= 3, (reason, s["dropped"])
+    assert s["payloads_received"] == s["dropped_total"] + s["actions_applied"]
+
+
+def test_insecure_mode_says_so_and_applies_anyones_actions(tmp_path, procs, port, port2,
+                                                           summary_of):
+    """The attack of the test above works against ``--insecure-no-auth``: that is the mode's
+    point, and it says so at start."""
+    summary = tmp_path / "summary.json"
+    ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(port2), "--duration", "90",
+                 "--max-action-age-ms", "3000", "--summary", str(summary),
+                 "--insecure-no-auth"], tmp_path, "control")
+    with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
+        seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
+        forged_pub = attacker.declare_publisher(KEYS["action"])
+
+        def forge() -> None:
+            if (o := _latest(seen)) is not None:
+                forged_pub.put(_forgeries(o, P.NO_AUTH)["unauthenticated"])
+
+        _wait_info(attacker, ctl, lambda i: i["actions_applied"] >= 1, "a forged action applied",
+                   act=forge)
+    ctl.p.send_signal(signal.SIGINT)
+    assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
+    s = summary_of(summary, ctl)
+    assert s["auth"] == {"mode": "none", "key_id": None}
+    assert FORGED_VERSION in s["policy_versions"]
+    err = ctl.err.read_text()
+    assert "WARNING: --insecure-no-auth" in err and "can have its actions applied" in err
+
+
+def _flood(procs, tmp_path, endpoint: str, key: str, size: int, seconds: float, name: str,
+           magic: str = "PRLA"):
+    proc = procs(["-m", "services.bench_deploy", "--flood", endpoint, "--flood-key", key,
+                  "--flood-size", str(size), "--flood-s", str(seconds), "--flood-magic", magic],
+                 tmp_path, name, raw=True)
+    proc.wait_for('"event": "ready"', START_TIMEOUT)
+    return proc
+
+
+def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
+        tmp_path, procs, port, port2, checkpoint, deploy_key, summary_of):
+    """1 MB payloads, then forged 128-byte actions as fast as a peer can put them, on the
+    controller's own endpoint; then forged observations at the server. Real actions keep being
+    applied and the 1 kHz loop keeps most of its deadlines."""
+    key = ["--key", str(deploy_key)]
+    server = procs(["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port),
+                    "--reload-s", "0", *key], tmp_path, "serve")
+    server.wait_for('"event": "ready"', START_TIMEOUT)
+    summary = tmp_path / "summary.json"
+    ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(port2), "--duration", "120",
+                 "--max-action-age-ms", "1000", "--summary", str(summary), *key],
+                tmp_path, "control")
+    phases = {}
+    with zenoh.open(session_config(connect=[_ep(port2), _ep(port)])) as monitor:
+        _wait_info(monitor, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
+
+        def server_actions() -> int:
+            for _ in range(10):
+                for reply in monitor.get(KEYS["info"], timeout=1.0):
+                    if reply.ok is not None:
+                        return json.loads(reply.ok.payload.to_bytes())["counters"]["actions"]
+            pytest.fail(f"no answer from the server:\n{server.text()}")
+
+        def measured(name: str, endpoint: str, key_expr: str, size: int, magic: str = "PRLA"):
+            flooder = None
+            if size:
+                flooder = _flood(procs, tmp_path, endpoint, key_expr, size, 6.0, name, magic)
+            time.sleep(0.5)  # let the flood reach full rate
+            before, sent_before = _control_info(monitor), server_actions()
+            time.sleep(4.0)
+            after, sent_after = _control_info(monitor), server_actions()
+            if flooder is not None:
+                assert flooder.wait(60) == 0, flooder.text()
+            assert before and after, "no live counters during the flood"
+            phases[name] = {k: after[k] - before[k] for k in (
+                "ticks", "missed_deadlines", "observations_published", "actions_applied",
+                "payloads_received", "hold_ticks", "drain_limit_ticks")}
+            phases[name]["dropped"] = {r: after["dropped"].get(r, 0) - before["dropped"].get(r, 0)
+                                       for r in after["dropped"]}
+            phases[name]["server_actions"] = sent_after - sent_before
+            phases[name]["sent"] = (0 if flooder is None else
+                                    json.loads(flooder.out.read_text().splitlines()[-1])["sent"])
+
+        measured("quiet", "", "", 0)  # the same measurement without a flood, for comparison
+        measured("big", _ep(port2), KEYS["action"], 1_000_000)
+        measured("small", _ep(port2), KEYS["action"], P.ACTION_SIZE)
+        measured("obs", _ep(port), KEYS["obs"], P.OBS_SIZE, magic="PRLO")
+    ctl.p.send_signal(signal.SIGINT)
+    assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
+    s = summary_of(summary, ctl)
+    (tmp_path / "phases.json").write_text(json.dumps(phases, indent=1))
+    print(json.dumps({"phases": phases, "realtime": s.get("realtime")}))
+    realtime = str(s["realtime"]).startswith("SCHED_FIFO")
+    quiet = phases["quiet"]["missed_deadlines"] / phases["quiet"]["ticks"]
+    junk = ("oversized", "truncated", "bad_magic", "bad_version", *P.AUTH_REASONS)
+    for name, ph in phases.items():
+        # Every action the server sent in the window reached the gate (but for those in flight
+        # at its two ends): none was pushed out of the ring by the junk. How many the server
+        # sends depends on how busy the machine is, not on the flood at the controller.
+        genuine = ph["payloads_received"] - sum(ph["dropped"].get(r, 0) for r in junk)
+        assert genuine >= ph["server_actions"] - 3, (name, ph)
+        assert ph["actions_applied"] >= 1, (name, ph)
+        # The loop kept its 1 ms deadline (73 % missed under such a flood before): with the
+        # real-time loop on nearly every tick; under ordinary scheduling the flood's receive
+        # work competes for the cores, so only a loose bound holds there.
+        share = ph["missed_deadlines"] / ph["ticks"]
+        assert share <= (0.05 if realtime else max(0.6, quiet + 0.35)), (name, ph, s["realtime"])
+        assert ph["ticks"] >= 0.6 * 4000, (name, ph)  # the loop is not starved (891 before)
+    small = phases["small"]
+    assert small["sent"] > 20 * small["payloads_received"], small  # Zenoh's rate limit
+    assert small["dropped"].get("wrong_key", 0) >= 1, small
+    assert phases["big"]["dropped"].get("oversized", 0) == 0  # never reached Python
+    assert s["policy_versions"] == [0]
+    with zenoh.open(session_config(connect=[_ep(port)])) as session:
+        info = None
+        for _ in range(20):
+            replies = [r.ok for r in session.get(KEYS["info"], timeout=1.0) if r.ok is not None]
+            if replies:
+                info = json.loads(replies[0].payload.to_bytes())
+                break
+    assert info is not None, server.text()
+    assert info["counters"]["dropped"].get("wrong_key", 0) >= 1, info  # the forged observations

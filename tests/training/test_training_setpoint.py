@@ -1,0 +1,23 @@
+"""A run's setpoint semantics reach its actors, its checkpoint and its evaluation."""
+
+from __future__ import annotations
+
+from learner import load_checkpoint
+from training import TrainConfig, train
+
+
+def test_the_setpoint_is_recorded_and_kept_on_resume(tmp_path):
+    out = tmp_path / "run"
+    cfg = TrainConfig(
+        ray=False, env_steps=60, warmup=30, max_steps=20, pretrain_data="none",
+        progress=False, out=str(out), rerun="none", setpoint="integrated", windup=0.05,
+        random_warmup=20, eval_every=0,
+    )  # fmt: skip
+    result = train(cfg)
+    _, meta = load_checkpoint(result.checkpoint)
+    run = meta["extra"]["run"]
+    assert (run["setpoint"], run["windup"]) == ("integrated", 0.05)
+    # A resumed run keeps its own semantics, whatever is given again.
+    resumed = train(cfg.replace(resume=str(out), env_steps=90, setpoint="measured"))
+    _, meta = load_checkpoint(resumed.checkpoint)
+    assert meta["extra"]["run"]["setpoint"] == "integrated"

@@ -1,0 +1,202 @@
+"""Throughput of the training path, measured side by side in one run (`bench_train`), and
+the wall time of a whole experiment estimated from it (`estimate_wall_time`).
+
+`bench_train` measures, on the Ray this process runs on:
+
+* collection only: env steps/s of 1 and 2 rollout actors (one outstanding ``collect`` each,
+  as in training; learner not in the loop), next to one env stepped in this process;
+* learner only: updates/s of one learner in chunks (as in training) and seed-updates/s of a
+  group learner of 5 seeds, on replays filled with collected fragments;
+* training end to end: env steps/s of a real `train` run of one seed, and seed-env-steps/s of
+  `train_group` with 5 seeds (one learner, 5 rollout actors sharing a CPU).
+
+The lowest rate of a row names the bottleneck.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def _rate(fn: Callable[[], Any], seconds: float, batch: int) -> float:
+    """Calls of `fn` (each doing `batch` units) per second, over about `seconds`."""
+    fn()  # warm up
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        fn()
+        n += batch
+    return n / (time.perf_counter() - t0)
+
+
+def bench_train(
+    seconds: float, config: str = "agnostic", fragment: int = 50, group: int = 5
+) -> dict[str, float]:
+    import numpy as np
+    import ray
+    import torch
+
+    from actors.agents import maze_agent_config
+    from actors.rollout import RolloutActor, remote_rollout_actor
+    from learner.actor import remote_learner_actor
+    from training.config import TrainConfig
+    from training.driver import TRAIN_CHUNK
+    from training.group import RemoteGroupLearner, train_group
+    from training.session import ray_session
+    from training.trainer import train
+
+    cfg = maze_agent_config(seed=0)
+    max_steps = 200
+    out: dict[str, float] = {}
+
+    # -- plain loop (same process, no Ray) ---------------------------------------------------
+    threads = torch.get_num_threads()
+    local = RolloutActor(cfg, config, seed=0, index=0, max_steps=max_steps)  # 1 torch thread
+    env, agent = local.env, local.agent
+    state = {"obs": env.reset(seed=0)[0]}
+
+    def plain_step() -> None:
+        action, _ = agent.act(state["obs"], deterministic=False)
+        obs, _, terminated, truncated, _ = env.step(action)
+        state["obs"] = env.reset()[0] if terminated or truncated else obs
+
+    out["plain_loop_steps_per_s"] = _rate(plain_step, seconds, 1)
+    torch.set_num_threads(threads)
+
+    with ray_session() as session:
+        cpus = session.cpus
+        if cpus < 2:
+            raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
+        # -- collection only -----------------------------------------------------------------
+        rollout = remote_rollout_actor(num_cpus=1, max_restarts=0)
+        actors = [rollout.remote(cfg.to_dict(), config, 0, i, "monitor", max_steps) for i in (0, 1)]
+        ray.get([a.collect.remote(fragment) for a in actors])  # constructed and warm
+
+        def collect_rate(n_actors: int) -> tuple[float, list]:
+            pending = {a.collect.remote(fragment): a for a in actors[:n_actors]}
+            steps, keep, t0 = 0, [], time.perf_counter()
+            while True:
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                ref = ready[0]
+                actor = pending.pop(ref)
+                steps += ray.get(ref)["steps"]
+                if len(keep) < 40:
+                    keep.append(ref)
+                if time.perf_counter() - t0 >= seconds:
+                    break
+                pending[actor.collect.remote(fragment)] = actor
+            rate = steps / (time.perf_counter() - t0)
+            ray.wait(list(pending), num_returns=len(pending))
+            return rate, keep
+
+        out["collect_1_actor_steps_per_s"], frags = collect_rate(1)
+        out["collect_2_actors_steps_per_s"], _ = collect_rate(2)
+        for a in actors:
+            ray.kill(a)
+
+        # -- learner only --------------------------------------------------------------------
+        learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict(), "cpu", 1)
+        ray.get([learner.add_fragment.remote(f) for f in frags])
+        out["learner_updates_per_s"] = _rate(
+            lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
+        )
+        ray.kill(learner)
+        configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
+        glearner = ray.remote(num_cpus=1)(RemoteGroupLearner).remote(configs, None, 1)
+        ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
+        out[f"group{group}_learner_seed_updates_per_s"] = _rate(
+            lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group
+        )
+        risk = {k: np.concatenate([ray.get(f)["risk"][k] for f in frags]) for k in
+                ("obs", "action", "cost", "next_obs", "done")}  # fmt: skip
+        risk["cost"][::20] = 1.0  # some violations, as offline data has
+        out[f"group{group}_pretrain_seed_updates_per_s"] = _rate(
+            lambda: ray.get(glearner.pretrain.remote(risk, TRAIN_CHUNK)), seconds,
+            TRAIN_CHUNK * group,
+        )  # fmt: skip
+        ray.kill(glearner)
+
+        # -- training end to end -------------------------------------------------------------
+        warmup = 200
+        with tempfile.TemporaryDirectory() as tmp:
+            base = TrainConfig(
+                config=config, warmup=warmup, random_warmup=warmup, fragment=fragment,
+                pretrain_data="none", progress=False, rerun="none", max_steps=max_steps,
+            )  # fmt: skip
+            steps = warmup + max(fragment, int(seconds * out["learner_updates_per_s"]))
+            one = train(base.replace(env_steps=steps, out=str(Path(tmp) / "one")))
+            out["train_1_seed_env_steps_per_s"] = one.env_steps_per_s
+            steps = warmup + max(
+                fragment, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
+            )
+            results = train_group(
+                [base.replace(seed=s, env_steps=steps, out=str(Path(tmp) / f"g{s}"))
+                 for s in range(group)]
+            )  # fmt: skip
+            out[f"train_group{group}_seed_env_steps_per_s"] = float(
+                np.sum([r.new_env_steps for r in results]) / results[0].wall_s
+            )
+    out["speedup_group_to_1_seed"] = (
+        out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
+    )
+    out["cpus"] = float(cpus)
+    return out
+
+
+def rates_from_bench(bench: dict[str, float], group: int = 5) -> dict[str, float]:
+    """The rates `estimate_wall_time` needs, from a `bench_train` result."""
+    return {
+        "one_seed_env_steps_per_s": bench["train_1_seed_env_steps_per_s"],
+        "group_seed_env_steps_per_s": bench[f"train_group{group}_seed_env_steps_per_s"],
+        "group_size": float(group),
+        "pretrain_seed_updates_per_s": bench[f"group{group}_pretrain_seed_updates_per_s"],
+        "collect_steps_per_s_per_core": bench["collect_1_actor_steps_per_s"],
+    }
+
+
+def estimate_wall_time(
+    scale: dict[str, Any],
+    rates: dict[str, float],
+    cpus: int,
+    actors_per_trial: int = 1,
+    seeds_per_learner: int = 5,
+) -> dict[str, float]:
+    """Seconds each stage of an experiment of `scale` (reproduce's SCALES entry) would take on
+    a machine with `cpus` cores, from measured rates on this one (`measure_rates`).
+
+    Learners run in parallel, one per ``actors_per_trial + 1`` cores; a learner trains up to
+    `seeds_per_learner` seeds at the group rate. Evaluation episodes run on every core.
+    """
+    import math
+
+    n_configs = len(str(scale["configs"]).split(","))
+    n_cmp = len([c for c in str(scale.get("comparison_configs", "")).split(",") if c])
+    seeds = int(scale["seeds"])
+    parallel = max(1, cpus // (actors_per_trial + 1))
+    groups_per_config = math.ceil(seeds / seeds_per_learner)
+    group_size = min(seeds, seeds_per_learner)
+    learners = (n_configs + n_cmp) * groups_per_config
+    waves = math.ceil(learners / parallel)
+    # A learner of g seeds moves all of them at its seed-steps rate.
+    group_rate = rates["group_seed_env_steps_per_s"] / rates["group_size"] * group_size
+    if group_size == 1:
+        group_rate = rates["one_seed_env_steps_per_s"]
+    per_learner_steps = group_size * int(scale["env_steps"])
+    train_s = waves * per_learner_steps / group_rate
+    pre_s = (
+        waves * group_size * int(scale["pretrain_updates"]) / rates["pretrain_seed_updates_per_s"]
+    )
+    offline_s = int(scale["transitions"]) / (rates["collect_steps_per_s_per_core"] * min(cpus, 2))
+    episodes = (n_configs + n_cmp) * int(scale["test_seeds"]) * int(scale["episodes"])
+    eval_s = 3 * episodes * 200 / (rates["collect_steps_per_s_per_core"] * cpus)
+    return {
+        "offline_s": offline_s,
+        "pretrain_s": pre_s,
+        "train_s": train_s,
+        "eval_s": eval_s,
+        "total_s": offline_s + pre_s + train_s + eval_s,
+        "parallel_learners": float(parallel),
+    }
