@@ -85,6 +85,7 @@ class RolloutActor:
         windup: float | None = None,
         warmup_switch: bool = False,
         recovery_sample: bool = False,
+        recovery_penalty: float = 0.0,
     ) -> None:
         import torch
 
@@ -122,6 +123,10 @@ class RolloutActor:
         # too, and samples the recovery policy (rather than taking its mode) while training.
         self.warmup_switch = bool(warmup_switch)
         self.recovery_sample = bool(recovery_sample)
+        # The task record of a step the recovery policy took over stores the proposal with
+        # the recovery's outcome, which spares the proposal the collision it risked; this
+        # reward, added to that record only, makes proposals that trip the switch cost.
+        self.recovery_penalty = float(recovery_penalty)
         # Every trace_every-th episode of this actor (0: none) also returns its tick-level
         # tank energy and spring power (for the training recording's energy traces).
         self.trace_every = int(trace_every)
@@ -282,7 +287,8 @@ class RolloutActor:
             else:
                 self._obs = next_obs
 
-        task, risk_rec = split_transition(obs_buf, a_task, a_exec, rew, cost, next_buf, term)
+        task_rew = rew + np.float32(self.recovery_penalty) * rec if self.recovery_penalty else rew
+        task, risk_rec = split_transition(obs_buf, a_task, a_exec, task_rew, cost, next_buf, term)
         return {
             "task": task,
             "risk": risk_rec,

@@ -80,6 +80,8 @@ class TrainConfig:
     """execute the random warm-up actions unchecked (default: through the safety switch)"""
     recovery_sample: bool = field(default=False, metadata=TRAIN)
     """sample the recovery policy in training instead of taking its mode (the reference's)"""
+    recovery_penalty: float = field(default=0.0, metadata=TRAIN)
+    """reward added to the task policy's record of a step the recovery policy took over"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
     """plain SAC: never hand over to the recovery policy (ablation)"""
     pretrain_updates: int = field(default=10_000, metadata=TRAIN)
@@ -143,6 +145,9 @@ class TrainConfig:
         ups = self.updates_per_step
         if not (isinstance(ups, (int, float)) and math.isfinite(ups) and ups > 0):
             raise ValueError(f"--updates-per-step={ups} must be a finite number > 0")
+        pen = self.recovery_penalty
+        if isinstance(pen, bool) or not (isinstance(pen, (int, float)) and math.isfinite(pen)):
+            raise ValueError(f"--recovery-penalty={pen} must be a finite number")
         w = self.windup
         if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w > 0):
             raise ValueError(f"--windup={w} must be a finite distance > 0 [m]")

@@ -516,6 +516,7 @@ class _Run:
                     windup=self.env["windup"],
                     warmup_switch=not cfg.no_warmup_switch,
                     recovery_sample=cfg.recovery_sample,
+                    recovery_penalty=cfg.recovery_penalty,
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

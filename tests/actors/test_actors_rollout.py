@@ -221,3 +221,17 @@ def test_the_actor_env_has_the_setpoint_it_was_given():
                          windup=0.05)
     assert actor.env.unwrapped.setpoint_kind == "integrated"
     assert actor.env.unwrapped.windup == 0.05
+
+
+def test_recovery_penalty_reaches_only_the_task_records_of_recovery_steps():
+    cfg = _median_risk_config()
+    kw = {"seed": 3, "index": 0, "max_steps": MAX_STEPS}
+    plain = RolloutActor(cfg, "agnostic", **kw).collect(40)
+    pen = RolloutActor(cfg, "agnostic", recovery_penalty=-250.0, **kw).collect(40)
+    rec = pen["recovery"]
+    assert rec.any() and (~rec).any()
+    np.testing.assert_array_equal(plain["risk"]["action"], pen["risk"]["action"])
+    diff = pen["task"]["reward"] - plain["task"]["reward"]
+    np.testing.assert_allclose(diff, np.where(rec, -250.0, 0.0))
+    np.testing.assert_array_equal(plain["risk"]["cost"], pen["risk"]["cost"])
+    np.testing.assert_array_equal(plain["episodes"]["return"], pen["episodes"]["return"])

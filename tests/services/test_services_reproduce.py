@@ -16,7 +16,21 @@ def _stage_lines(out: str) -> list[str]:
 
 def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     out = tmp_path / "rep"
-    assert cli.main(["reproduce", "--scale", "small", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
+    assert (
+        cli.main(
+            [
+                "reproduce",
+                "--scale",
+                "small",
+                "--out",
+                str(out),
+                "--dry-run",
+                "--estimate-seconds",
+                "0",
+            ]
+        )
+        == 0
+    )
     lines = _stage_lines(capsys.readouterr().out)
     assert [line.split()[1] for line in lines] == STAGES
     assert all("(to run)" in line for line in lines)
@@ -31,7 +45,21 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert "passive-rl evaluate report" in lines[5]
     assert not out.exists()  # a dry run writes nothing
 
-    assert cli.main(["reproduce", "--scale", "paper", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
+    assert (
+        cli.main(
+            [
+                "reproduce",
+                "--scale",
+                "paper",
+                "--out",
+                str(out),
+                "--dry-run",
+                "--estimate-seconds",
+                "0",
+            ]
+        )
+        == 0
+    )
     lines = _stage_lines(capsys.readouterr().out)
     assert [line.split()[1] for line in lines] == [st for st in STAGES if st != "sweep-sac"]
     assert "--transitions 40000" in lines[0] and "--seeds 0-9" in lines[1]

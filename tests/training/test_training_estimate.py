@@ -13,8 +13,16 @@ RATES = {
     "pretrain_seed_updates_per_s": 300.0,
     "collect_steps_per_s_per_core": 500.0,
 }
-SCALE = {"configs": "agnostic,eb8", "comparison_configs": "", "seeds": 10, "env_steps": 20_000,
-         "pretrain_updates": 10_000, "transitions": 40_000, "test_seeds": 3, "episodes": 100}  # fmt: skip
+SCALE = {
+    "configs": "agnostic,eb8",
+    "comparison_configs": "",
+    "seeds": 10,
+    "env_steps": 20_000,
+    "pretrain_updates": 10_000,
+    "transitions": 40_000,
+    "test_seeds": 3,
+    "episodes": 100,
+}
 
 
 def test_training_time_is_seed_steps_over_the_group_rate_in_waves():

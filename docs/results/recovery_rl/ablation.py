@@ -166,15 +166,16 @@ def markdown(root: Path) -> list[str]:
     with open(root / "ablation.csv", newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
     head = (
-        "| variant | changes | env steps | episodes | successes | ended by a violation "
+        "| variant | seed | changes | env steps | episodes | successes | ended by a violation "
         "| violations per success | recovery acted | successes in the last 50 | final evaluation |"
     )
-    lines = [head, "|" + "---|" * 10]
+    lines = [head, "|" + "---|" * 11]
     for r in rows:
         vps = r["violations_per_success"] or "-"
         ev = f"{float(r['final_eval_success']):.0%}" if r["final_eval_success"] else "-"
         lines.append(
-            f"| {r['variant']} | `{r['changes']}` | {r['target_env_steps']} | {r['episodes']} "
+            f"| {r['variant']} | {r['seed']} | `{r['changes']}` | {r['target_env_steps']} "
+            f"| {r['episodes']} "
             f"| {r['successes']} | {r['violation_episodes']} | {vps} "
             f"| {float(r['recovery_rate']):.1%} | {r['last50_successes']} | {ev} |"
         )

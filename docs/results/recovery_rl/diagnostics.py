@@ -9,6 +9,10 @@ actions and for the offline behaviour policy (the share that starts from free sp
 ROC AUC, the share of uniform random proposals the switch would hand to the recovery policy
 in free space and in contact, and the mean risk it predicts for them.
 
+``calibration``: the switch's operating point on the held-out offline transitions of
+pre-trained checkpoints. ``warmup``: the random warm-up through their switches. ``switch``: a
+trained checkpoint's deterministic episodes with and without its switch.
+
     python docs/results/recovery_rl/diagnostics.py violations --steps 3000
     python docs/results/recovery_rl/diagnostics.py pretrain --data /work/runs/offline \\
         --updates 3000 --variants wrench:0.3,wrench:0,wrench+position:0.3,wrench+position:0
@@ -166,6 +170,48 @@ def calibration(data: str, checkpoints: list[str], holdout: float = 0.1, seed: i
     return rows
 
 
+def switch(checkpoint: str, episodes: int, first_seed: int = 10_000) -> list[dict]:
+    """A trained checkpoint's deterministic episodes with its safety switch and without it:
+    successes, episodes ended by a violation, the recovery share and the final distance to
+    the exit [m]. Tells a task policy that has not learned from one the switch holds back."""
+    import dataclasses
+
+    from learner import Agent, load_checkpoint
+    from maze.env import PassiveMazeEnv
+    from maze.wrappers import NormalizedActions
+
+    trained, meta = load_checkpoint(checkpoint)
+    run = (meta.get("extra") or {}).get("run") or {}
+    env = NormalizedActions(
+        PassiveMazeEnv(run.get("env_config", "agnostic"), setpoint=run.get("setpoint", "measured"))
+    )
+    rows = []
+    for use in (True, False):
+        agent = Agent(dataclasses.replace(trained.config, use_recovery=use))
+        agent.set_weights(trained.get_weights())
+        succ = viol = rec = steps = 0
+        dist = []
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=first_seed + ep)
+            while True:
+                action, act_info = agent.act(obs, deterministic=True)
+                obs, _, term, trunc, info = env.step(action)
+                rec += int(act_info["recovery"])
+                steps += 1
+                if term or trunc:
+                    break
+            succ += int(info["success"])
+            viol += int(info["cost"] > 0)
+            dist.append(info["distance"])
+        rows.append({
+            "switch": use, "episodes": episodes, "successes": succ, "violations": viol,
+            "recovery_share": round(rec / steps, 3),
+            "mean_final_distance_m": round(float(np.mean(dist)), 3),
+        })
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -182,8 +228,13 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("calibration", help="the switch's operating point on held-out data")
     c.add_argument("--data", required=True)
     c.add_argument("checkpoints", nargs="+", help="pre-trained checkpoints (passive-rl pretrain)")
+    s = sub.add_parser("switch", help="a trained checkpoint with and without its switch")
+    s.add_argument("checkpoint")
+    s.add_argument("--episodes", type=int, default=10)
     args = p.parse_args(argv)
-    if args.what == "calibration":
+    if args.what == "switch":
+        switch(args.checkpoint, args.episodes)
+    elif args.what == "calibration":
         calibration(args.data, args.checkpoints)
     elif args.what == "warmup":
         warmup(args.checkpoints, args.steps, [float(x) for x in args.eps.split(",")])
