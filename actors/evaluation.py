@@ -78,9 +78,7 @@ class EvaluationActor:
             self._agents[key] = agent
         return self._agents[key]
 
-    def _env(
-        self, config: Any, tank_mode: str, max_steps: int, setpoint: Mapping[str, Any]
-    ) -> Any:
+    def _env(self, config: Any, tank_mode: str, max_steps: int, setpoint: Mapping[str, Any]) -> Any:
         key = (
             _config_key(config),
             str(tank_mode),

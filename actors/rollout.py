@@ -339,8 +339,10 @@ class RolloutActor:
         """The finished episode's trace; `position`: its index in the fragment's episodes."""
         record: dict[str, Any] = {"position": position, "episode": self.total_episodes}
         for k in TRACE_KEYS:
-            record[k] = np.concatenate([t[k] for t in self._ep_trace]) if self._ep_trace else (
-                np.zeros(0, np.float32)
+            record[k] = (
+                np.concatenate([t[k] for t in self._ep_trace])
+                if self._ep_trace
+                else (np.zeros(0, np.float32))
             )
         return record
 

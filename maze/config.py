@@ -46,8 +46,11 @@ class ExperimentConfig:
         bad = set(self.enforce) - set(CONSTRAINTS)
         if bad:
             raise ValueError(f"enforce={sorted(bad)} not in allowed constraints {CONSTRAINTS}")
-        if not (isinstance(self.force_limit, (int, float)) and math.isfinite(self.force_limit)
-                and self.force_limit > 0):
+        if not (
+            isinstance(self.force_limit, (int, float))
+            and math.isfinite(self.force_limit)
+            and self.force_limit > 0
+        ):
             raise ValueError(f"force_limit={self.force_limit!r} N must be finite and > 0")
 
     @classmethod
@@ -90,13 +93,17 @@ class ExperimentConfig:
         if e_up <= 0:
             raise ValueError(f"config={config!r}: budget {e_up} J must be > 0")
         if match.group(2) is None:
-            return cls(name=name, tank=TankParams(e_up, 0.0, DEPLOY_EDOT_LOW),
-                       enforce=frozenset({"force", "tank"}))
+            return cls(
+                name=name,
+                tank=TankParams(e_up, 0.0, DEPLOY_EDOT_LOW),
+                enforce=frozenset({"force", "tank"}),
+            )
         flow = float(match.group(2))
         if flow <= 0:
             raise ValueError(f"config={config!r}: flow limit {flow}/10 W must be > 0")
-        return cls(name=name, tank=TankParams(e_up, 0.0, -flow / 10.0),
-                   enforce=frozenset(CONSTRAINTS))
+        return cls(
+            name=name, tank=TankParams(e_up, 0.0, -flow / 10.0), enforce=frozenset(CONSTRAINTS)
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {

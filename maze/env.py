@@ -152,8 +152,10 @@ class PassiveMazeEnv(gym.Env):
         self.reward_kind = reward
         if setpoint not in SETPOINTS:
             raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
-        if isinstance(windup, bool) or not isinstance(windup, (int, float)) or not (
-            np.isfinite(windup) and windup > 0
+        if (
+            isinstance(windup, bool)
+            or not isinstance(windup, (int, float))
+            or not (np.isfinite(windup) and windup > 0)
         ):
             raise ValueError(f"windup={windup!r} must be a finite distance > 0 [m]")
         self.setpoint_kind = setpoint
@@ -260,8 +262,12 @@ class PassiveMazeEnv(gym.Env):
         self._energy_used = 0.0
         self._last_distance = self._distance()
         obs = self.observation()
-        info = {"tool_pos": obs[6:].copy(), "wrench": obs[:6].copy(),
-                "tank_energy": self.tank.energy, "distance": self._distance()}
+        info = {
+            "tool_pos": obs[6:].copy(),
+            "wrench": obs[:6].copy(),
+            "tank_energy": self.tank.energy,
+            "distance": self._distance(),
+        }
         return obs, info
 
     # ------------------------------------------------------------------ sensing
@@ -308,9 +314,11 @@ class PassiveMazeEnv(gym.Env):
         wrong size or a NaN / infinite entry."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (4,):
-            raise ValueError(f"action={np.asarray(action).tolist()!r} has shape "
-                             f"{np.shape(action)}; expected (4,) = "
-                             "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])")
+            raise ValueError(
+                f"action={np.asarray(action).tolist()!r} has shape "
+                f"{np.shape(action)}; expected (4,) = "
+                "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])"
+            )
         if not np.all(np.isfinite(a)):
             raise ValueError(
                 f"action={a.tolist()} contains NaN or inf; allowed: dp_x, dp_y in "
@@ -483,7 +491,10 @@ class PassiveMazeEnv(gym.Env):
             ptr = {key: v.ctypes.data_as(_DOUBLE_P) for key, v in trace.items()}
             k.tr_qvel, k.tr_tau = ptr["qvel"], ptr["tau"]
             k.tr_energy, k.tr_power, k.tr_alpha = (
-                ptr["tank_energy"], ptr["spring_power"], ptr["alpha"])
+                ptr["tank_energy"],
+                ptr["spring_power"],
+                ptr["alpha"],
+            )
         else:
             k.tr_qvel = k.tr_tau = k.tr_energy = k.tr_power = k.tr_alpha = None
         if self._kernel.run_ticks(m._address, d._address, ctypes.byref(k), n_ticks) != 0:
@@ -499,9 +510,15 @@ class PassiveMazeEnv(gym.Env):
         else:
             self._gains = commanded
         stats = StepStats(
-            force_max=k.force_max2**0.5, flow_min=k.flow_min, alpha_min=k.alpha_min,
-            spring_work=k.work, interventions=k.interventions, ticks=k.ticks,
-            force=bool(k.viol_f), tank=bool(k.viol_t), flow=bool(k.viol_q),
+            force_max=k.force_max2**0.5,
+            flow_min=k.flow_min,
+            alpha_min=k.alpha_min,
+            spring_work=k.work,
+            interventions=k.interventions,
+            ticks=k.ticks,
+            force=bool(k.viol_f),
+            tank=bool(k.viol_t),
+            flow=bool(k.viol_q),
         )
         if trace is not None and k.ticks < n_ticks:
             trace = {key: v[: k.ticks] for key, v in trace.items()}
@@ -553,8 +570,11 @@ class PassiveMazeEnv(gym.Env):
             eta = ja @ qvel
             rr = rd @ rot.reshape(3, 3).T
             err[:3] = x_des - x
-            err[3:] = (0.5 * (rr[2, 1] - rr[1, 2]), 0.5 * (rr[0, 2] - rr[2, 0]),
-                       0.5 * (rr[1, 0] - rr[0, 1]))
+            err[3:] = (
+                0.5 * (rr[2, 1] - rr[1, 2]),
+                0.5 * (rr[0, 2] - rr[2, 0]),
+                0.5 * (rr[1, 0] - rr[0, 1]),
+            )
             w_cmd = k6c @ err
             p_cmd = float(w_cmd @ eta)
             if same:
@@ -599,13 +619,22 @@ class PassiveMazeEnv(gym.Env):
             viol_force |= vf
             viol_tank |= t.budget_violation
             viol_flow |= t.flow_violation
-            if ((vf and enforce_f) or (t.budget_violation and enforce_t)
-                    or (t.flow_violation and enforce_q)):
+            if (
+                (vf and enforce_f)
+                or (t.budget_violation and enforce_t)
+                or (t.flow_violation and enforce_q)
+            ):
                 break
         self._gains = held if filt else commanded
         stats = StepStats(
-            force_max=force_max2**0.5, flow_min=flow_min, alpha_min=alpha_min, spring_work=work,
-            interventions=interventions, ticks=ticks, force=viol_force, tank=viol_tank,
+            force_max=force_max2**0.5,
+            flow_min=flow_min,
+            alpha_min=alpha_min,
+            spring_work=work,
+            interventions=interventions,
+            ticks=ticks,
+            force=viol_force,
+            tank=viol_tank,
             flow=viol_flow,
         )
         if trace is not None and ticks < n_ticks:
@@ -631,8 +660,10 @@ class PassiveMazeEnv(gym.Env):
 def _new_trace(n_ticks: int) -> dict[str, np.ndarray]:
     """Per-tick trace arrays of one step (see ``trace=True``)."""
     return {
-        "qvel": np.zeros((n_ticks, 7)), "tau": np.zeros((n_ticks, 7)),
-        "tank_energy": np.zeros(n_ticks), "spring_power": np.zeros(n_ticks),
+        "qvel": np.zeros((n_ticks, 7)),
+        "tau": np.zeros((n_ticks, 7)),
+        "tank_energy": np.zeros(n_ticks),
+        "spring_power": np.zeros(n_ticks),
         "alpha": np.zeros(n_ticks),
     }
 

@@ -166,11 +166,15 @@ class MazeLayout:
         and one in the turnaround."""
         ya, yb = self.lane_y
         r = self.sphere_radius
-        return [
-            (-0.03, 0.03, ya - 0.025, ya + 0.025),
-            (self.turn_x - 0.015, self.turn_x + 0.015, -0.03, 0.03),
-            (-0.05, 0.01, yb - 0.025, yb + 0.025),
-        ] if r > 0 else []
+        return (
+            [
+                (-0.03, 0.03, ya - 0.025, ya + 0.025),
+                (self.turn_x - 0.015, self.turn_x + 0.015, -0.03, 0.03),
+                (-0.05, 0.01, yb - 0.025, yb + 0.025),
+            ]
+            if r > 0
+            else []
+        )
 
 
 TOOL_MASS = 0.15
@@ -197,13 +201,19 @@ def build_spec(layout: MazeLayout | None = None) -> mujoco.MjSpec:
     world = spec.worldbody
     world.add_light(pos=[0.5, 0.0, 1.8], dir=[0, 0, -1], diffuse=[0.8, 0.8, 0.8])
     world.add_geom(
-        name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05],
-        rgba=[0.35, 0.37, 0.4, 1], contype=0, conaffinity=0,
+        name="floor",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[2, 2, 0.05],
+        rgba=[0.35, 0.37, 0.4, 1],
+        contype=0,
+        conaffinity=0,
     )
     _add_tool(spec)
     _add_maze(spec, layout)
     world.add_camera(
-        name="overview", pos=[1.35, -0.95, 1.05], xyaxes=[0.6, 0.8, 0, -0.35, 0.26, 0.9],
+        name="overview",
+        pos=[1.35, -0.95, 1.05],
+        xyaxes=[0.6, 0.8, 0, -0.35, 0.26, 0.9],
     )
     world.add_camera(name="top", pos=[*layout.center, 1.1], xyaxes=[1, 0, 0, 0, 1, 0])
     return spec
@@ -214,31 +224,51 @@ def _add_tool(spec: mujoco.MjSpec) -> None:
     link7 = spec.body("link7")
     sensor = link7.add_body(name="ft_sensor", pos=flange.pos, gravcomp=1)
     sensor.add_geom(
-        type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.035, SENSOR_HEIGHT / 2, 0],
-        pos=[0, 0, SENSOR_HEIGHT / 2], mass=0.3, rgba=[0.2, 0.3, 0.6, 1],
-        contype=0, conaffinity=0,
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[0.035, SENSOR_HEIGHT / 2, 0],
+        pos=[0, 0, SENSOR_HEIGHT / 2],
+        mass=0.3,
+        rgba=[0.2, 0.3, 0.6, 1],
+        contype=0,
+        conaffinity=0,
     )
     tool = sensor.add_body(name="tool", pos=[0, 0, SENSOR_HEIGHT], gravcomp=1)
     # The F/T sensor measures what passes between sensor and tool, at their interface.
     tool.add_site(name="ft_site", size=[0.01, 0, 0])
     tool.add_geom(
-        name="tool_mount", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.02, 0.005, 0],
-        pos=[0, 0, 0.005], mass=0.05, rgba=[0.6, 0.6, 0.6, 1], contype=0, conaffinity=0,
+        name="tool_mount",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[0.02, 0.005, 0],
+        pos=[0, 0, 0.005],
+        mass=0.05,
+        rgba=[0.6, 0.6, 0.6, 1],
+        contype=0,
+        conaffinity=0,
     )
     tool.add_geom(
-        name="tool_stick", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[TOOL_RADIUS, 0, 0],
-        fromto=[0, 0, 0.01, 0, 0, TOOL_LENGTH], mass=TOOL_MASS - 0.05,
-        rgba=[0.85, 0.45, 0.1, 1], friction=[0.3, 0.005, 0.0001], condim=3,
-        contype=1, conaffinity=1,  # the arm's class makes geoms visual-only; the stick touches
+        name="tool_stick",
+        type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+        size=[TOOL_RADIUS, 0, 0],
+        fromto=[0, 0, 0.01, 0, 0, TOOL_LENGTH],
+        mass=TOOL_MASS - 0.05,
+        rgba=[0.85, 0.45, 0.1, 1],
+        friction=[0.3, 0.005, 0.0001],
+        condim=3,
+        contype=1,
+        conaffinity=1,  # the arm's class makes geoms visual-only; the stick touches
     )
     tool.add_site(name="tool_tip", pos=[0, 0, TOOL_LENGTH], size=[0.004, 0, 0])
     spec.add_sensor(
-        name="ft_force", type=mujoco.mjtSensor.mjSENS_FORCE,
-        objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_site",
+        name="ft_force",
+        type=mujoco.mjtSensor.mjSENS_FORCE,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="ft_site",
     )
     spec.add_sensor(
-        name="ft_torque", type=mujoco.mjtSensor.mjSENS_TORQUE,
-        objtype=mujoco.mjtObj.mjOBJ_SITE, objname="ft_site",
+        name="ft_torque",
+        type=mujoco.mjtSensor.mjSENS_TORQUE,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="ft_site",
     )
 
 
@@ -247,25 +277,37 @@ def _add_maze(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
     cx, cy = layout.center
     table = world.add_body(name="table", pos=[cx, cy, layout.table_z])
     table.add_geom(
-        name="table_top", type=mujoco.mjtGeom.mjGEOM_BOX,
-        size=[layout.half_x + 0.12, layout.half_y + 0.08, 0.01], pos=[-0.04, 0, -0.01],
-        rgba=[0.75, 0.68, 0.55, 1], friction=[0.4, 0.005, 0.0001],
+        name="table_top",
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[layout.half_x + 0.12, layout.half_y + 0.08, 0.01],
+        pos=[-0.04, 0, -0.01],
+        rgba=[0.75, 0.68, 0.55, 1],
+        friction=[0.4, 0.005, 0.0001],
     )
     h = layout.wall_height / 2
     for name, (x, y), (sx, sy) in layout.walls():
         table.add_geom(
-            name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, h], pos=[x, y, h],
-            rgba=[0.3, 0.55, 0.35, 1], friction=[0.3, 0.005, 0.0001],
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[sx, sy, h],
+            pos=[x, y, h],
+            rgba=[0.3, 0.55, 0.35, 1],
+            friction=[0.3, 0.005, 0.0001],
         )
     gx, gy = layout.goal
     table.add_site(
-        name="goal", pos=[gx, gy, 0.001], size=[0.03, 0.001, 0],
-        type=mujoco.mjtGeom.mjGEOM_CYLINDER, rgba=[0.9, 0.2, 0.2, 0.6],
+        name="goal",
+        pos=[gx, gy, 0.001],
+        size=[0.03, 0.001, 0],
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        rgba=[0.9, 0.2, 0.2, 0.6],
     )
     x0, x1, y0, y1 = layout.start_box
     table.add_site(
-        name="start", pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0.001],
-        size=[(x1 - x0) / 2, (y1 - y0) / 2, 0.001], type=mujoco.mjtGeom.mjGEOM_BOX,
+        name="start",
+        pos=[(x0 + x1) / 2, (y0 + y1) / 2, 0.001],
+        size=[(x1 - x0) / 2, (y1 - y0) / 2, 0.001],
+        type=mujoco.mjtGeom.mjGEOM_BOX,
         rgba=[0.2, 0.4, 0.9, 0.5],
     )
     r = layout.sphere_radius
@@ -275,8 +317,12 @@ def _add_maze(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
         )
         ball.add_freejoint(name=f"sphere{i}")
         ball.add_geom(
-            type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0], mass=layout.sphere_mass,
-            rgba=[0.85, 0.2, 0.25, 1], condim=6, friction=[0.3, 0.01, 0.001],
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[r, 0, 0],
+            mass=layout.sphere_mass,
+            rgba=[0.85, 0.2, 0.25, 1],
+            condim=6,
+            friction=[0.3, 0.01, 0.001],
         )
 
 

@@ -108,16 +108,18 @@ class BehaviourParams:
         return p / p.sum()
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
+        return {
+            k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BehaviourParams:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown behaviour parameters {sorted(unknown)}; "
-                             f"allowed: {sorted(names)}")
+            raise ValueError(
+                f"unknown behaviour parameters {sorted(unknown)}; allowed: {sorted(names)}"
+            )
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
 
 
@@ -194,8 +196,12 @@ class BehaviourPolicy:
             if rng.random() < p.jump_probability:
                 self._k_high = not self._k_high
             c, s = np.cos(self._turn), np.sin(self._turn)
-            self._direction = np.array([c * self._direction[0] - s * self._direction[1],
-                                        s * self._direction[0] + c * self._direction[1]])
+            self._direction = np.array(
+                [
+                    c * self._direction[0] - s * self._direction[1],
+                    s * self._direction[0] + c * self._direction[1],
+                ]
+            )
             dp = self._step * self._direction
             k1 = k2 = K_MAX if self._k_high else K_MIN
         action = np.array([dp[0], dp[1], k1, k2], dtype=np.float32)

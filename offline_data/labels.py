@@ -56,7 +56,15 @@ from maze.config import ExperimentConfig
 #: Configurations whose counts the dataset metadata and ``inspect`` report (the paper's runs and
 #: the deployment layer's ``eb6-ef5``). Any other served name can be asked for.
 REPORTED_CONFIGS = (
-    "agnostic", "eb4", "eb6", "eb8", "eb10", "eb8-ef3", "eb8-ef5", "eb8-ef7", "eb6-ef5",
+    "agnostic",
+    "eb4",
+    "eb6",
+    "eb8",
+    "eb10",
+    "eb8-ef3",
+    "eb8-ef5",
+    "eb8-ef7",
+    "eb6-ef5",
 )
 
 
@@ -103,8 +111,9 @@ def budget_violations(
     start = np.ones(n, dtype=bool)
     start[1:] = episode[1:] != episode[:-1]
     # Python floats in the loop: the recursion is sequential, and NumPy scalars are slower here.
-    net_l, peak_l, trough_l = (np.asarray(a, dtype=np.float64).tolist()
-                               for a in (net, peak, trough))
+    net_l, peak_l, trough_l = (
+        np.asarray(a, dtype=np.float64).tolist() for a in (net, peak, trough)
+    )
     start_l, always_l = start.tolist(), always.tolist()
     e = e_up
     for t in range(n):
@@ -132,8 +141,9 @@ def check_served(config: ExperimentConfig, collection: ExperimentConfig) -> None
         )
 
 
-def violations_for(arrays: dict[str, np.ndarray], config: ExperimentConfig,
-                   collection: ExperimentConfig) -> dict[str, np.ndarray]:
+def violations_for(
+    arrays: dict[str, np.ndarray], config: ExperimentConfig, collection: ExperimentConfig
+) -> dict[str, np.ndarray]:
     """Per-step violation flags ``{force, tank, flow}`` measured against the thresholds of
     ``config`` (whether enforced or not), along the collected trajectories."""
     check_served(config, collection)
@@ -143,14 +153,20 @@ def violations_for(arrays: dict[str, np.ndarray], config: ExperimentConfig,
         force = arrays["force_max"] > config.force_limit
     flow = arrays["flow_min"] < config.tank.edot_low
     tank, _ = budget_violations(
-        arrays["episode"], arrays["tank_net"], arrays["tank_peak"], arrays["tank_trough"],
-        arrays["tank_drawdown"], config.tank.e_up, config.tank.e_low,
+        arrays["episode"],
+        arrays["tank_net"],
+        arrays["tank_peak"],
+        arrays["tank_trough"],
+        arrays["tank_drawdown"],
+        config.tank.e_up,
+        config.tank.e_low,
     )
     return {"force": force, "tank": tank, "flow": flow}
 
 
-def cost_and_valid(episode: np.ndarray, violations: dict[str, np.ndarray],
-                   enforce: frozenset[str]) -> tuple[np.ndarray, np.ndarray]:
+def cost_and_valid(
+    episode: np.ndarray, violations: dict[str, np.ndarray], enforce: frozenset[str]
+) -> tuple[np.ndarray, np.ndarray]:
     """Cost of the enforced constraints and the mask of transitions before (and at) an episode's
     first cost."""
     cost = np.zeros(len(episode), dtype=bool)
@@ -166,8 +182,9 @@ def cost_and_valid(episode: np.ndarray, violations: dict[str, np.ndarray],
     return cost, valid
 
 
-def config_summary(arrays: dict[str, np.ndarray], config: ExperimentConfig,
-                   collection: ExperimentConfig) -> dict[str, Any]:
+def config_summary(
+    arrays: dict[str, np.ndarray], config: ExperimentConfig, collection: ExperimentConfig
+) -> dict[str, Any]:
     """Counts of one configuration's view of the data (what ``inspect`` and the metadata show)."""
     viol = violations_for(arrays, config, collection)
     cost, valid = cost_and_valid(arrays["episode"], viol, config.enforce)

@@ -22,7 +22,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train: env steps per collect request (default: 50)",
     )
     p.add_argument(
-        "--duration", type=float, default=60.0,
+        "--duration",
+        type=float,
+        default=60.0,
         help="deploy: seconds of real-time control (default: 60)",
     )
     p.set_defaults(func=run)
@@ -120,15 +122,19 @@ def bench_sim(seconds: float) -> dict[str, float]:
         fns[f"{name}_ticks"] = (loop(tick_envs[name]), chunk)
         fns[f"{name}_steps"] = (stepper(step_envs[name]), 1)
     best = _best_of(fns, seconds)
-    print(f"bench sim (same compiled model, one process; best of 5 interleaved rounds, "
-          f"{seconds:.0f} s per variant; {ref.ticks_per_step} ticks/step = "
-          f"{1 / (ref.ticks_per_step * ref.dt):.0f} Hz policy)")
+    print(
+        f"bench sim (same compiled model, one process; best of 5 interleaved rounds, "
+        f"{seconds:.0f} s per variant; {ref.ticks_per_step} ticks/step = "
+        f"{1 / (ref.ticks_per_step * ref.dt):.0f} Hz policy)"
+    )
     print(f"  bare mj_step                          {best['bare']:>10,.0f} ticks/s")
     out = {"bare_mj_step_ticks_per_s": best["bare"]}
     for name in loops:
         ticks, steps = best[f"{name}_ticks"], best[f"{name}_steps"]
-        print(f"  {name:<6} loop: controller+filter+step  {ticks:>10,.0f} ticks/s   "
-              f"ratio to bare {ticks / best['bare']:.2f}   env {steps:,.0f} steps/s")
+        print(
+            f"  {name:<6} loop: controller+filter+step  {ticks:>10,.0f} ticks/s   "
+            f"ratio to bare {ticks / best['bare']:.2f}   env {steps:,.0f} steps/s"
+        )
         out[f"{name}_ticks_per_s"] = ticks
         out[f"{name}_ratio_to_bare"] = ticks / best["bare"]
         out[f"{name}_env_steps_per_s"] = steps
@@ -148,23 +154,31 @@ def bench_learner_cli(seconds: float) -> dict[str, dict]:
     for dev in devices:
         res = bench_learner(device=dev, seconds=seconds)
         out[f"{dev}/single"] = res
-        print(f"bench learner [{dev}: {res['device_name']}, torch {res['torch_version']}, "
-              f"{res['torch_threads']} threads, batch {res['batch_size']}, "
-              f"hidden {res['hidden']}; best of interleaved rounds]")
-        print(f"  matmul-bound limit      {res['limit_updates_per_s']:>8,.1f} updates/s   "
-              f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
-              f"{res['matmul_gflop_per_s']:,.0f} GFLOP/s)")
-        print(f"  single agent            {res['best_updates_per_s']:>8,.1f} updates/s   "
-              f"ratio {res['ratio_to_limit']:.2f}   (overall {res['updates_per_s']:,.1f}/s, "
-              f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
-              f"{res['sample_ms_per_update']:.3f} ms/update)")
+        print(
+            f"bench learner [{dev}: {res['device_name']}, torch {res['torch_version']}, "
+            f"{res['torch_threads']} threads, batch {res['batch_size']}, "
+            f"hidden {res['hidden']}; best of interleaved rounds]"
+        )
+        print(
+            f"  matmul-bound limit      {res['limit_updates_per_s']:>8,.1f} updates/s   "
+            f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
+            f"{res['matmul_gflop_per_s']:,.0f} GFLOP/s)"
+        )
+        print(
+            f"  single agent            {res['best_updates_per_s']:>8,.1f} updates/s   "
+            f"ratio {res['ratio_to_limit']:.2f}   (overall {res['updates_per_s']:,.1f}/s, "
+            f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
+            f"{res['sample_ms_per_update']:.3f} ms/update)"
+        )
         for seeds in (5, 10):
             m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds)
             out[f"{dev}/seeds{seeds}"] = m
-            print(f"  {seeds:>2} seeds at once       {m['best_seed_updates_per_s']:>8,.1f} "
-                  f"seed-updates/s   ratio {m['ratio_to_limit']:.2f}   (overall "
-                  f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
-                  f"limit this run {m['limit_updates_per_s']:,.1f}/s)")
+            print(
+                f"  {seeds:>2} seeds at once       {m['best_seed_updates_per_s']:>8,.1f} "
+                f"seed-updates/s   ratio {m['ratio_to_limit']:.2f}   (overall "
+                f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
+                f"limit this run {m['limit_updates_per_s']:,.1f}/s)"
+            )
     # Offline collection per actor: one collector's stream, in this process (what each Ray
     # collector actor runs).
     stream = WorkerStream(0, seed=0)
@@ -197,4 +211,3 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
         print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
     print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     return out
-

@@ -20,8 +20,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("curves", help="plot success and violations over training runs")
     p.add_argument("runs", nargs="+", help="run directories (each with metrics.jsonl)")
     p.add_argument("--out", required=True, help="PNG to write")
-    p.add_argument("--label", action="append", default=None,
-                   help="label of a run, repeatable, in the order of the runs (default: names)")
+    p.add_argument(
+        "--label",
+        action="append",
+        default=None,
+        help="label of a run, repeatable, in the order of the runs (default: names)",
+    )
     p.set_defaults(func=run)
 
 
@@ -31,8 +35,10 @@ def read_metrics(run_dir: str | Path) -> tuple[list[dict], list[dict]]:
     if not path.is_file():
         raise ValueError(f"{run_dir}: no metrics.jsonl (is it a passive-rl train run dir?)")
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return ([r for r in rows if r.get("kind") == "episode"],
-            [r for r in rows if r.get("kind") == "eval"])
+    return (
+        [r for r in rows if r.get("kind") == "episode"],
+        [r for r in rows if r.get("kind") == "eval"],
+    )
 
 
 def rolling(x: np.ndarray, window: int = WINDOW) -> np.ndarray:
@@ -49,12 +55,14 @@ def plot_curves(run_dirs: list[str], out: str, labels: list[str] | None = None) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = labels or [Path(d).name if Path(d).name not in ("seed0", "") else
-                        Path(d).parent.name for d in run_dirs]
+    labels = labels or [
+        Path(d).name if Path(d).name not in ("seed0", "") else Path(d).parent.name for d in run_dirs
+    ]
     if len(labels) != len(run_dirs):
         raise ValueError(f"--label given {len(labels)} times for {len(run_dirs)} runs")
-    fig, (ax_s, ax_v) = plt.subplots(2, 1, figsize=(8, 6.5), sharex=True,
-                                     gridspec_kw={"height_ratios": [3, 2]})
+    fig, (ax_s, ax_v) = plt.subplots(
+        2, 1, figsize=(8, 6.5), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
+    )
     summary = {}
     for d, label in zip(run_dirs, labels, strict=True):
         episodes, evals = read_metrics(d)
@@ -64,13 +72,27 @@ def plot_curves(run_dirs: list[str], out: str, labels: list[str] | None = None) 
         succ = rolling([e["success"] for e in episodes])
         (line,) = ax_s.plot(steps, 100 * succ, label=label)
         if evals:
-            ax_s.plot([e["env_steps"] for e in evals], [100 * e["mean_success"] for e in evals],
-                      "o", color=line.get_color(), ms=4)
-        viol = rolling([e["violation_force"] or e["violation_tank"] or e["violation_flow"]
-                        if e["terminated"] and not e["success"] else False for e in episodes])
+            ax_s.plot(
+                [e["env_steps"] for e in evals],
+                [100 * e["mean_success"] for e in evals],
+                "o",
+                color=line.get_color(),
+                ms=4,
+            )
+        viol = rolling(
+            [
+                e["violation_force"] or e["violation_tank"] or e["violation_flow"]
+                if e["terminated"] and not e["success"]
+                else False
+                for e in episodes
+            ]
+        )
         ax_v.plot(steps, 100 * viol, color=line.get_color(), label=label)
-        summary[label] = {"episodes": len(episodes), "env_steps": int(steps[-1]),
-                          "final_rolling_success": float(succ[-1])}
+        summary[label] = {
+            "episodes": len(episodes),
+            "env_steps": int(steps[-1]),
+            "final_rolling_success": float(succ[-1]),
+        }
     ax_s.set_ylabel(f"success, last {WINDOW} episodes [%]")
     ax_s.set_ylim(-3, 103)
     ax_s.legend(loc="center right", fontsize=8)
@@ -90,8 +112,10 @@ def plot_curves(run_dirs: list[str], out: str, labels: list[str] | None = None) 
 def run(args: argparse.Namespace) -> int:
     summary = plot_curves(args.runs, args.out, args.label)
     for label, s in summary.items():
-        print(f"{label}: {s['episodes']} episodes, {s['env_steps']} env steps, success over the "
-              f"last {WINDOW} episodes {100 * s['final_rolling_success']:.0f} %")
+        print(
+            f"{label}: {s['episodes']} episodes, {s['env_steps']} env steps, success over the "
+            f"last {WINDOW} episodes {100 * s['final_rolling_success']:.0f} %"
+        )
     print(f"wrote {args.out}")
     return 0
 
@@ -143,4 +167,3 @@ def plot_sweep_curves(sweep_dir: str | Path, out: str | Path, points: int = 200)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return summary
-

@@ -10,14 +10,25 @@ import numpy as np
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("rollout", help="run the scripted wall follower through the maze")
-    p.add_argument("--config", default="eb6-ef5",
-                   help="experiment: agnostic, eb<B>, eb<B>-ef<F> (default: eb6-ef5)")
-    p.add_argument("--tank-mode", default="filter", choices=["off", "monitor", "filter"],
-                   help="tank mode (default: filter, the passivity layer)")
+    p.add_argument(
+        "--config",
+        default="eb6-ef5",
+        help="experiment: agnostic, eb<B>, eb<B>-ef<F> (default: eb6-ef5)",
+    )
+    p.add_argument(
+        "--tank-mode",
+        default="filter",
+        choices=["off", "monitor", "filter"],
+        help="tank mode (default: filter, the passivity layer)",
+    )
     p.add_argument("--episodes", type=int, default=3, help="number of episodes (default: 3)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    p.add_argument("--policy", default="scripted", choices=["scripted", "random"],
-                   help="scripted wall follower or uniformly random actions")
+    p.add_argument(
+        "--policy",
+        default="scripted",
+        choices=["scripted", "random"],
+        help="scripted wall follower or uniformly random actions",
+    )
     p.add_argument("--max-steps", type=int, default=300, help="time limit in env steps")
     p.set_defaults(func=run)
 
@@ -30,16 +41,21 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} must be >= 1")
-    env = gym.make(maze.ENV_ID, config=args.config, tank_mode=args.tank_mode,
-                   max_steps=args.max_steps)
+    env = gym.make(
+        maze.ENV_ID, config=args.config, tank_mode=args.tank_mode, max_steps=args.max_steps
+    )
     base = env.unwrapped
     policy = WallFollower(base.layout)
     env.action_space.seed(args.seed)
-    print(f"PassiveMaze-v0  config={base.config.name}  tank_mode={base.tank_mode.value}  "
-          f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W  "
-          f"policy={args.policy}  {base.ticks_per_step} ticks/step")
-    header = (f"{'ep':>3} {'steps':>5} {'time s':>6} {'success':>7} {'E used J':>8} "
-              f"{'E end J':>7} {'flow min W':>10} {'F max N':>7} {'violations':<18} {'wall s':>6}")
+    print(
+        f"PassiveMaze-v0  config={base.config.name}  tank_mode={base.tank_mode.value}  "
+        f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W  "
+        f"policy={args.policy}  {base.ticks_per_step} ticks/step"
+    )
+    header = (
+        f"{'ep':>3} {'steps':>5} {'time s':>6} {'success':>7} {'E used J':>8} "
+        f"{'E end J':>7} {'flow min W':>10} {'F max N':>7} {'violations':<18} {'wall s':>6}"
+    )
     print(header)
     successes = 0
     for ep in range(args.episodes):
@@ -61,9 +77,11 @@ def run(args: argparse.Namespace) -> int:
                 break
         successes += info["success"]
         vtxt = ",".join(k for k, v in viol.items() if v) or "none"
-        print(f"{ep:>3} {steps:>5} {steps * base.ticks_per_step * base.dt:>6.1f} "
-              f"{info['success']!s:>7} {used:>8.3f} {info['tank_energy']:>7.3f} "
-              f"{flow_min:>10.3f} {f_max:>7.1f} {vtxt:<18} {time.perf_counter() - t0:>6.1f}")
+        print(
+            f"{ep:>3} {steps:>5} {steps * base.ticks_per_step * base.dt:>6.1f} "
+            f"{info['success']!s:>7} {used:>8.3f} {info['tank_energy']:>7.3f} "
+            f"{flow_min:>10.3f} {f_max:>7.1f} {vtxt:<18} {time.perf_counter() - t0:>6.1f}"
+        )
     print(f"success {successes}/{args.episodes}")
     env.close()
     return 0

@@ -18,7 +18,10 @@ def fragment():
     # eps_risk just above the untrained critic's ~0.5 output: recovery takes over on some
     # steps and not on others, so both branches are exercised.
     actor = RolloutActor(
-        maze_agent_config(0, risk_state="wrench", eps_risk=0.505), "agnostic", seed=0, index=0,
+        maze_agent_config(0, risk_state="wrench", eps_risk=0.505),
+        "agnostic",
+        seed=0,
+        index=0,
         max_steps=MAX_STEPS,
     )
     return actor.collect(N)
@@ -107,8 +110,14 @@ def test_unknown_config_fails_with_env_message():
 
 
 def test_random_warmup_steps_then_the_policy():
-    actor = RolloutActor(maze_agent_config(0, eps_risk=0.505), "agnostic", seed=3, index=0,
-                         max_steps=MAX_STEPS, random_steps=6)
+    actor = RolloutActor(
+        maze_agent_config(0, eps_risk=0.505),
+        "agnostic",
+        seed=3,
+        index=0,
+        max_steps=MAX_STEPS,
+        random_steps=6,
+    )
     frag = actor.collect(12)
     # Uniform random actions first: no recovery, no risk query, proposed == executed.
     assert not frag["recovery"][:6].any() and np.all(frag["risk_value"][:6] == 0)
@@ -185,8 +194,15 @@ def _median_risk_config():
 def test_warmup_switch_puts_random_proposals_through_the_switch():
     """With warmup_switch the random warm-up proposals are judged by the safety critic: the
     risky ones are replaced by the recovery action, the task record keeps the proposal."""
-    actor = RolloutActor(_median_risk_config(), "agnostic", seed=3, index=0,
-                         max_steps=MAX_STEPS, random_steps=40, warmup_switch=True)
+    actor = RolloutActor(
+        _median_risk_config(),
+        "agnostic",
+        seed=3,
+        index=0,
+        max_steps=MAX_STEPS,
+        random_steps=40,
+        warmup_switch=True,
+    )
     frag = actor.collect(40)
     rec = frag["recovery"]
     assert np.all(frag["risk_value"] > 0)  # every proposal was judged
@@ -199,8 +215,14 @@ def test_warmup_switch_puts_random_proposals_through_the_switch():
 
 
 def test_recovery_sample_draws_from_the_recovery_policy_in_training_only():
-    actor = RolloutActor(_median_risk_config(), "agnostic", seed=3, index=0,
-                         max_steps=MAX_STEPS, recovery_sample=True)
+    actor = RolloutActor(
+        _median_risk_config(),
+        "agnostic",
+        seed=3,
+        index=0,
+        max_steps=MAX_STEPS,
+        recovery_sample=True,
+    )
     frag = actor.collect(40)
     rec = frag["recovery"]
     assert rec.any()
@@ -211,14 +233,13 @@ def test_recovery_sample_draws_from_the_recovery_policy_in_training_only():
     for obs in frag["risk"]["obs"]:
         action, info = actor._training_action(obs, deterministic=True)
         if info["recovery"]:
-            np.testing.assert_allclose(
-                action, actor.agent.recovery_action(obs[None])[0], atol=1e-6
-            )
+            np.testing.assert_allclose(action, actor.agent.recovery_action(obs[None])[0], atol=1e-6)
 
 
 def test_the_actor_env_has_the_setpoint_it_was_given():
-    actor = RolloutActor(maze_agent_config(0), "agnostic", max_steps=5, setpoint="integrated",
-                         windup=0.05)
+    actor = RolloutActor(
+        maze_agent_config(0), "agnostic", max_steps=5, setpoint="integrated", windup=0.05
+    )
     assert actor.env.unwrapped.setpoint_kind == "integrated"
     assert actor.env.unwrapped.windup == 0.05
 

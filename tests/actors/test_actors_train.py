@@ -128,7 +128,15 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     assert (
         _train(
             # --max-steps and --eps-risk are not repeated / differ: the run's own settings win.
-            out, "--env-steps", "500", "--warmup", "200", "--eps-risk", "0.9", "--resume", str(out)
+            out,
+            "--env-steps",
+            "500",
+            "--warmup",
+            "200",
+            "--eps-risk",
+            "0.9",
+            "--resume",
+            str(out),
         )
         == 0
     )
@@ -153,7 +161,8 @@ def _assert_streams_continue(out, env_steps):
     with np.load(out / CHECKPOINT_DIR / ACTORS_FILE) as z:
         states = {k: z[k] for k in z.files}
     episodes = [
-        json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()
+        json.loads(line)
+        for line in (out / METRICS_FILE).read_text().splitlines()
         if json.loads(line)["kind"] == "episode"
     ]
     totals = 0
@@ -291,9 +300,26 @@ def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, ca
 def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, capsys):
     """Recovery RL's default: no --pretrain-data means auto (collect, then pre-train)."""
     out = tmp_path / "auto"
-    argv = ["train", "--config", "agnostic", "--actors", "1", "--env-steps", "60", "--warmup",
-            "30", "--max-steps", "40", "--no-progress", "--out", str(out),
-            "--pretrain-transitions", "400", "--pretrain-updates", "10"]
+    argv = [
+        "train",
+        "--config",
+        "agnostic",
+        "--actors",
+        "1",
+        "--env-steps",
+        "60",
+        "--warmup",
+        "30",
+        "--max-steps",
+        "40",
+        "--no-progress",
+        "--out",
+        str(out),
+        "--pretrain-transitions",
+        "400",
+        "--pretrain-updates",
+        "10",
+    ]
     assert cli.main(argv) == 0
     err = capsys.readouterr().err
     assert "collecting 400 offline transitions" in err and "pretrained safety critic" in err
@@ -325,9 +351,23 @@ def test_sigterm_checkpoints_and_resume_continues(tmp_path):
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "services.cli", "train", "--pretrain-data", "none",
-           "--env-steps", "100000", "--warmup",
-           "100", "--max-steps", "40", "--out", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "services.cli",
+        "train",
+        "--pretrain-data",
+        "none",
+        "--env-steps",
+        "100000",
+        "--warmup",
+        "100",
+        "--max-steps",
+        "40",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 240

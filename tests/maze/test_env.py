@@ -60,8 +60,17 @@ def test_info_keys_and_trace():
     env = PassiveMazeEnv("eb6-ef5", tank_mode="filter", trace=True, ticks_per_step=50)
     env.reset(seed=0)
     _, reward, _, _, info = env.step(np.array([0.02, 0.0, 800, 300]))
-    for key in ("wrench", "tool_pos", "tank_energy", "tank_flow_min", "alpha_min", "stiffness",
-                "violations", "cost", "success"):
+    for key in (
+        "wrench",
+        "tool_pos",
+        "tank_energy",
+        "tank_flow_min",
+        "alpha_min",
+        "stiffness",
+        "violations",
+        "cost",
+        "success",
+    ):
         assert key in info
     assert set(info["violations"]) == {"force", "tank", "flow"}
     tr = info["trace"]

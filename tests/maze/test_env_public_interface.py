@@ -52,15 +52,21 @@ def _is_env(node: ast.expr, bound: set[str]) -> bool:
         if name is None:
             return False
         # PassiveMazeEnv(...), make_env(...), gym.make(...) / gymnasium.make(...).
-        return (name.endswith("Env") or bool(ENV_NAME.match(name))
-                or (name == "make" and isinstance(node.func, ast.Attribute)))
+        return (
+            name.endswith("Env")
+            or bool(ENV_NAME.match(name))
+            or (name == "make" and isinstance(node.func, ast.Attribute))
+        )
     return False
 
 
 def _iterates_envs(node: ast.expr, bound: set[str]) -> bool:
     """``envs``, ``envs.values()``: something whose items are envs."""
-    if (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-            and node.func.attr == "values"):
+    if (
+        isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Attribute)
+        and node.func.attr == "values"
+    ):
         return _is_env(node.func.value, bound)
     return _is_env(node, bound)
 
@@ -77,8 +83,7 @@ def _scope_nodes(scope: ast.AST) -> Iterator[ast.AST]:
 
 def _bind(target: ast.expr, value: ast.expr | None, bound: set[str], items: bool) -> None:
     if isinstance(target, ast.Name):
-        if value is not None and (_iterates_envs(value, bound) if items else
-                                  _is_env(value, bound)):
+        if value is not None and (_iterates_envs(value, bound) if items else _is_env(value, bound)):
             bound.add(target.id)
     elif isinstance(target, (ast.Tuple, ast.List)) and isinstance(value, (ast.Tuple, ast.List)):
         for t, v in zip(target.elts, value.elts, strict=False):
@@ -123,13 +128,18 @@ def _named_private_access(call: ast.Call, bound: set[str]) -> bool:
     """``getattr(env, "_x")``, ``setattr(env, "_x", v)``, ``env.get_wrapper_attr("_x")``."""
     if _name_of(call.func) in NAMED_ATTR_CALLS and len(call.args) >= 2:
         subject, attr = call.args[0], call.args[1]
-    elif (isinstance(call.func, ast.Attribute) and call.func.attr in NAMED_ATTR_METHODS
-          and call.args):
+    elif (
+        isinstance(call.func, ast.Attribute) and call.func.attr in NAMED_ATTR_METHODS and call.args
+    ):
         subject, attr = call.func.value, call.args[0]
     else:
         return False
-    return (isinstance(attr, ast.Constant) and isinstance(attr.value, str)
-            and _is_private(attr.value) and _is_env(subject, bound))
+    return (
+        isinstance(attr, ast.Constant)
+        and isinstance(attr.value, str)
+        and _is_private(attr.value)
+        and _is_env(subject, bound)
+    )
 
 
 def env_private_accesses(source: str, filename: str = "<source>") -> list[str]:
@@ -159,8 +169,11 @@ def _project_files() -> Iterator[Path]:
         rel = path.relative_to(ROOT)
         parts = rel.parts
         if parts[0] in SKIP_TOP or any(
-            p.startswith(".") or p == "__pycache__" or p.endswith(".egg-info")
-            or p == "site-packages" for p in parts[:-1]
+            p.startswith(".")
+            or p == "__pycache__"
+            or p.endswith(".egg-info")
+            or p == "site-packages"
+            for p in parts[:-1]
         ):
             continue
         yield path
@@ -170,8 +183,11 @@ def test_code_outside_maze_uses_only_the_public_interface():
     files = list(_project_files())
     names = {p.relative_to(ROOT).parts[0] for p in files}
     assert {"deploy", "services", "tests"} <= names  # the scan does see the project
-    found = [hit for path in files
-             for hit in env_private_accesses(path.read_text(), str(path.relative_to(ROOT)))]
+    found = [
+        hit
+        for path in files
+        for hit in env_private_accesses(path.read_text(), str(path.relative_to(ROOT)))
+    ]
     assert not found, "private env attributes used outside maze/:\n" + "\n".join(found)
 
 
@@ -220,8 +236,10 @@ def test_the_scan_allows_public_access(source):
 
 
 def test_names_bound_in_one_function_do_not_leak_into_another():
-    source = ("def a():\n    ref = envs['python']\n    return ref.model\n"
-              "def b(ready):\n    ref = ready[0]\n    return ref._private\n")
+    source = (
+        "def a():\n    ref = envs['python']\n    return ref.model\n"
+        "def b(ready):\n    ref = ready[0]\n    return ref._private\n"
+    )
     assert env_private_accesses(source) == []
 
 
@@ -237,8 +255,9 @@ ACTIONS = [
 @pytest.mark.parametrize("native", NATIVE)
 @pytest.mark.parametrize("config, mode", [("agnostic", "monitor"), ("eb6-ef5", "filter")])
 def test_command_then_run_ticks_is_step(native, config, mode):
-    envs = [PassiveMazeEnv(config, tank_mode=mode, trace=True, native_loop=native)
-            for _ in range(2)]
+    envs = [
+        PassiveMazeEnv(config, tank_mode=mode, trace=True, native_loop=native) for _ in range(2)
+    ]
     for env in envs:
         env.reset(seed=3)
     stepper, driver = envs
@@ -255,7 +274,10 @@ def test_command_then_run_ticks_is_step(native, config, mode):
         assert driver.tank.energy == stepper.tank.energy == info["tank_energy"]
         assert driver.gains.k_action[:2] == tuple(info["stiffness"])
         assert (stats.force_max, stats.flow_min, stats.spring_work) == (
-            info["force_max"], info["tank_flow_min"], info["spring_work"])
+            info["force_max"],
+            info["tank_flow_min"],
+            info["spring_work"],
+        )
         for key, v in info["trace"].items():
             np.testing.assert_array_equal(stats.trace[key], v)
         if terminated:
@@ -337,8 +359,12 @@ def test_setpoint_is_read_only():
 
 @pytest.mark.parametrize(
     "bad, shown",
-    [([np.nan, 0, 300, 300], "nan"), ([0, 0, np.inf, 300], "inf"), ([0, 0, 300], r"\[0, 0, 300\]"),
-     ([[0, 0], [300, 300], [1, 1]], r"\[\[0, 0\], \[300, 300\], \[1, 1\]\]")],
+    [
+        ([np.nan, 0, 300, 300], "nan"),
+        ([0, 0, np.inf, 300], "inf"),
+        ([0, 0, 300], r"\[0, 0, 300\]"),
+        ([[0, 0], [300, 300], [1, 1]], r"\[\[0, 0\], \[300, 300\], \[1, 1\]\]"),
+    ],
 )
 def test_bad_actions_raise_naming_the_value_and_change_nothing(bad, shown):
     env = PassiveMazeEnv(native_loop=False)
@@ -362,8 +388,12 @@ def test_run_ticks_wants_a_positive_int(n):
 def test_the_interface_wants_a_reset_first():
     env = PassiveMazeEnv(native_loop=False)
     assert env.gains is None and env.commanded_gains is None
-    for call in (lambda: env.command([0, 0, 300, 300]), env.hold, lambda: env.run_ticks(1),
-                 lambda: env.set_setpoint([0, 0, 0])):
+    for call in (
+        lambda: env.command([0, 0, 300, 300]),
+        env.hold,
+        lambda: env.run_ticks(1),
+        lambda: env.set_setpoint([0, 0, 0]),
+    ):
         with pytest.raises(RuntimeError, match="reset"):
             call()
 

@@ -20,12 +20,18 @@ ACTIONS = [
 
 @pytest.mark.parametrize(
     "config, mode",
-    [("agnostic", "monitor"), ("eb6-ef5", "filter"), ({"e_up": 0.3, "enforce": []}, "filter"),
-     ("eb8-ef7", "monitor")],
+    [
+        ("agnostic", "monitor"),
+        ("eb6-ef5", "filter"),
+        ({"e_up": 0.3, "enforce": []}, "filter"),
+        ("eb8-ef7", "monitor"),
+    ],
 )
 def test_native_equals_python(config, mode):
-    envs = [PassiveMazeEnv(config, tank_mode=mode, trace=True, native_loop=flag)
-            for flag in (False, True)]
+    envs = [
+        PassiveMazeEnv(config, tank_mode=mode, trace=True, native_loop=flag)
+        for flag in (False, True)
+    ]
     lay = envs[0].layout
     start = np.array([*lay.to_world([-0.05, -0.11]), lay.tip_z])  # next to a wall
     for env in envs:
@@ -42,7 +48,11 @@ def test_native_equals_python(config, mode):
         assert i0["tank_energy"] == pytest.approx(i1["tank_energy"], abs=1e-9)
         t0, t1 = envs[0].tank.last, envs[1].tank.last
         assert (t0.hold, t0.budget_violation, t0.flow_violation, t0.intervened) == (
-            t1.hold, t1.budget_violation, t1.flow_violation, t1.intervened)
+            t1.hold,
+            t1.budget_violation,
+            t1.flow_violation,
+            t1.intervened,
+        )
         assert t0.alpha == pytest.approx(t1.alpha, abs=1e-6)
         assert t0.flow == pytest.approx(t1.flow, abs=1e-6)
         if te0:

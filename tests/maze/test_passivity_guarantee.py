@@ -18,8 +18,9 @@ action = st.tuples(
     st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(300, 1000), st.floats(300, 1000)
 ).map(np.array)
 # Adversarial moves: corners of the action box (maximal jumps, reversals, wall rams, releases).
-corner = st.tuples(*(st.sampled_from([lo, hi]) for lo, hi in zip(ACTION_LOW, ACTION_HIGH,
-                                                                   strict=True))).map(np.array)
+corner = st.tuples(
+    *(st.sampled_from([lo, hi]) for lo, hi in zip(ACTION_LOW, ACTION_HIGH, strict=True))
+).map(np.array)
 sequences = st.lists(st.one_of(action, corner), min_size=3, max_size=25)
 
 _ENVS: dict = {}
@@ -29,8 +30,9 @@ def _env(mode: str) -> PassiveMazeEnv:
     if mode not in _ENVS:
         # A small budget so that sequences reach the empty tank as well.
         cfg = {"e_up": 1.0, "edot_low": -0.5, "enforce": []}  # nothing ends an episode
-        _ENVS[mode] = PassiveMazeEnv(cfg, tank_mode=mode, trace=True, ticks_per_step=60,
-                                     max_steps=10_000)
+        _ENVS[mode] = PassiveMazeEnv(
+            cfg, tank_mode=mode, trace=True, ticks_per_step=60, max_steps=10_000
+        )
     return _ENVS[mode]
 
 

@@ -25,8 +25,9 @@ def ray_local():
 
 @pytest.fixture(scope="module")
 def dataset(ray_local, tmp_path_factory):
-    path = collect(N, tmp_path_factory.mktemp("col") / "ds", workers=WORKERS, seed=SEED,
-                   progress=False)
+    path = collect(
+        N, tmp_path_factory.mktemp("col") / "ds", workers=WORKERS, seed=SEED, progress=False
+    )
     return load(path)
 
 
@@ -39,8 +40,7 @@ def test_collected_data_has_every_kind_of_violation(dataset):
     assert force >= 10 and tank >= 1 and flow >= 10
     # Force violations end the (agnostic) episodes: the share the behaviour policy is tuned for.
     assert 0.015 < force / N < 0.07
-    np.testing.assert_array_equal(dataset.terminal,
-                                  dataset.cost_force | dataset.arrays["success"])
+    np.testing.assert_array_equal(dataset.terminal, dataset.cost_force | dataset.arrays["success"])
     # A worker's last episode is cut at its share unless it happened to end right there.
     worker_last = np.flatnonzero(np.diff(dataset.arrays["worker"], append=-1))
     assert set(np.flatnonzero(dataset.arrays["cut"])) <= set(worker_last)
@@ -114,8 +114,24 @@ def test_relabelled_cost_matches_running_the_env_with_that_config(dataset, confi
 
 def test_cli_collect_and_inspect(ray_local, tmp_path, capsys):
     out = tmp_path / "cli"
-    assert main(["offline", "collect", "--transitions", "150", "--out", str(out),
-                 "--workers", "2", "--seed", "5", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "offline",
+                "collect",
+                "--transitions",
+                "150",
+                "--out",
+                str(out),
+                "--workers",
+                "2",
+                "--seed",
+                "5",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     text = capsys.readouterr().out
     assert "transitions 150" in text and "force" in text and "eb8-ef7" in text
     assert main(["offline", "inspect", str(out), "--config", "eb6-ef5"]) == 0

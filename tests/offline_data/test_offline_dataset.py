@@ -32,8 +32,12 @@ def table():
 
 @pytest.fixture(scope="module")
 def written(table, tmp_path_factory):
-    return save(table, tmp_path_factory.mktemp("ds") / "data", collection=COLLECTION,
-                behaviour=DEFAULT_PARAMS)
+    return save(
+        table,
+        tmp_path_factory.mktemp("ds") / "data",
+        collection=COLLECTION,
+        behaviour=DEFAULT_PARAMS,
+    )
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -75,8 +79,11 @@ def test_round_trip_arrays_and_metadata(table, written):
 
 def test_resave_of_loaded_data_is_identical(written, tmp_path):
     ds = load(written)
-    again = load(save(ds.arrays, tmp_path / "again", collection=ds.block["collection"],
-                      behaviour=ds.behaviour))
+    again = load(
+        save(
+            ds.arrays, tmp_path / "again", collection=ds.block["collection"], behaviour=ds.behaviour
+        )
+    )
     for name in COLUMNS:
         np.testing.assert_array_equal(again.arrays[name], ds.arrays[name], err_msg=name)
     a, b = dict(ds.block), dict(again.block)
@@ -111,8 +118,9 @@ def test_crash_mid_write_leaves_nothing(table, tmp_path, monkeypatch):
 def test_crash_while_overwriting_keeps_the_old_dataset(table, written, tmp_path, monkeypatch):
     target = _copy(written, tmp_path / "data")
     before = verify(target)
-    monkeypatch.setattr(dataset_mod, "_fsync_tree",
-                        lambda root: (_ for _ in ()).throw(KeyboardInterrupt()))
+    monkeypatch.setattr(
+        dataset_mod, "_fsync_tree", lambda root: (_ for _ in ()).throw(KeyboardInterrupt())
+    )
     with pytest.raises(KeyboardInterrupt):
         save(table, target, collection=COLLECTION, behaviour=DEFAULT_PARAMS, overwrite=True)
     assert verify(target) == before

@@ -54,8 +54,9 @@ def test_summary_reintegration_equals_the_tick_by_tick_tank(episodes, e_up, e_lo
     viol, energy = budget_violations(np.array(episode), *summaries.T, e_up=e_up, e_low=e_low)
     expect = []
     for e in range(len(episodes)):
-        expect += _tank_reference([s for s, k in zip(steps, episode, strict=True) if k == e],
-                                  e_up, e_low)
+        expect += _tank_reference(
+            [s for s, k in zip(steps, episode, strict=True) if k == e], e_up, e_low
+        )
     exp_viol = np.array([v for v, _, _ in expect])
     exp_energy = np.array([x for _, x, _ in expect])
     margin = np.array([m for _, _, m in expect])
@@ -118,10 +119,15 @@ def test_behaviour_params_validate_and_round_trip():
     p = BehaviourParams(p_random=1, p_wall=2, p_jump=1, segment_steps=(2, 4))
     assert BehaviourParams.from_dict(p.to_dict()) == p
     np.testing.assert_allclose(p.mode_probabilities, [0.25, 0.5, 0.25])
-    for bad in ({"p_wall": -1.0}, {"p_random": 0, "p_wall": 0, "p_jump": 0},
-                {"segment_steps": (0, 3)}, {"wall_step": (0.0, 0.05)},
-                {"wall_stiffness": (100.0, 900.0)}, {"jump_probability": 1.5},
-                {"jump_turn": (0.0, 4.0)}):
+    for bad in (
+        {"p_wall": -1.0},
+        {"p_random": 0, "p_wall": 0, "p_jump": 0},
+        {"segment_steps": (0, 3)},
+        {"wall_step": (0.0, 0.05)},
+        {"wall_stiffness": (100.0, 900.0)},
+        {"jump_probability": 1.5},
+        {"jump_turn": (0.0, 4.0)},
+    ):
         with pytest.raises(ValueError):
             BehaviourParams(**bad)
     with pytest.raises(ValueError, match="unknown behaviour"):
@@ -159,8 +165,9 @@ def test_policy_actions_are_in_bounds_deterministic_and_mix_modes():
 
 def test_wall_seeking_points_at_the_nearest_wall():
     layout = MazeLayout()
-    pol = BehaviourPolicy(layout, BehaviourParams(p_random=0, p_wall=1, p_jump=0),
-                          rng=np.random.default_rng(0))
+    pol = BehaviourPolicy(
+        layout, BehaviourParams(p_random=0, p_wall=1, p_jump=0), rng=np.random.default_rng(0)
+    )
     # Near the south wall of lane A: push in -y, with a stiffness along the motion >= 800.
     dist, direction = pol.nearest_wall(np.array([0.0, -0.11]))
     assert dist == pytest.approx(layout.half_y - 0.11)

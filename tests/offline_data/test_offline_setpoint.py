@@ -10,8 +10,15 @@ from training.pretrain import offline_risk_records
 
 
 def test_collection_records_the_setpoint_and_pretraining_checks_it(tmp_path):
-    path = collect(60, tmp_path / "ds", workers=1, seed=0, progress=False, in_process=True,
-                   setpoint="integrated")
+    path = collect(
+        60,
+        tmp_path / "ds",
+        workers=1,
+        seed=0,
+        progress=False,
+        in_process=True,
+        setpoint="integrated",
+    )
     assert load(path).setpoint == "integrated"
     with pytest.raises(ValueError, match="integrated setpoint"):
         offline_risk_records(path, "agnostic", setpoint="measured")

@@ -10,9 +10,7 @@ from passivity.impedance import small_orientation_error
 
 
 @settings(max_examples=200, deadline=None)
-@given(
-    st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(300, 1000), st.floats(300, 1000)
-)
+@given(st.floats(-0.03, 0.03), st.floats(-0.03, 0.03), st.floats(300, 1000), st.floats(300, 1000))
 def test_k1_acts_along_motion_and_damping_is_spd(dx, dy, k1, k2):
     if np.hypot(dx, dy) < 1e-4:
         return
@@ -67,8 +65,9 @@ def test_orientation_error_matches_small_angle_form():
 
     e = orientation_error(rz(0.3), np.eye(3))
     np.testing.assert_allclose(e, [0, 0, 0.3], atol=1e-12)
-    np.testing.assert_allclose(small_orientation_error(rz(0.01), np.eye(3)), [0, 0, 0.01],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        small_orientation_error(rz(0.01), np.eye(3)), [0, 0, 0.01], atol=1e-6
+    )
 
 
 def test_negative_stiffness_refused():

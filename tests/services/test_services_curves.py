@@ -11,9 +11,18 @@ from services.curves import rolling
 def _run(tmp_path, name, successes):
     d = tmp_path / name
     d.mkdir()
-    rows = [{"kind": "episode", "env_steps": 100 * (i + 1), "success": s, "terminated": True,
-             "violation_force": not s, "violation_tank": False, "violation_flow": False}
-            for i, s in enumerate(successes)]
+    rows = [
+        {
+            "kind": "episode",
+            "env_steps": 100 * (i + 1),
+            "success": s,
+            "terminated": True,
+            "violation_force": not s,
+            "violation_tank": False,
+            "violation_flow": False,
+        }
+        for i, s in enumerate(successes)
+    ]
     rows.append({"kind": "eval", "env_steps": 100 * len(successes), "mean_success": 1.0})
     (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows))
     return d

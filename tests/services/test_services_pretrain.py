@@ -18,14 +18,34 @@ from training.pretrain import roc_auc
 def dataset(tmp_path_factory):
     stream = WorkerStream(0, seed=5)
     table = assemble([[stream.collect(300), stream.collect(300)]])
-    return save(table, tmp_path_factory.mktemp("ds") / "data",
-                collection={"seed": 5, "workers": 1, "fragment": 300}, behaviour=DEFAULT_PARAMS)
+    return save(
+        table,
+        tmp_path_factory.mktemp("ds") / "data",
+        collection={"seed": 5, "workers": 1, "fragment": 300},
+        behaviour=DEFAULT_PARAMS,
+    )
 
 
 def test_pretrain_writes_a_loadable_checkpoint(dataset, tmp_path, capsys):
     out = tmp_path / "ckpt"
-    rc = main(["pretrain", "--data", str(dataset), "--config", "eb8", "--out", str(out),
-               "--updates", "150", "--batch-size", "64", "--holdout", "0.3", "--no-progress"])
+    rc = main(
+        [
+            "pretrain",
+            "--data",
+            str(dataset),
+            "--config",
+            "eb8",
+            "--out",
+            str(out),
+            "--updates",
+            "150",
+            "--batch-size",
+            "64",
+            "--holdout",
+            "0.3",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
     assert res["config"] == "eb8" and res["updates"] == 150 and res["violations"] > 0
@@ -40,19 +60,47 @@ def test_pretrain_writes_a_loadable_checkpoint(dataset, tmp_path, capsys):
 
 def test_pretrain_options_reach_the_critic(dataset, tmp_path, capsys):
     out = tmp_path / "ckpt"
-    rc = main(["pretrain", "--data", str(dataset), "--out", str(out), "--updates", "20",
-               "--risk-state", "wrench", "--violation-fraction", "0", "--no-progress"])
+    rc = main(
+        [
+            "pretrain",
+            "--data",
+            str(dataset),
+            "--out",
+            str(out),
+            "--updates",
+            "20",
+            "--risk-state",
+            "wrench",
+            "--violation-fraction",
+            "0",
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     agent, _ = load_checkpoint(out)
     assert agent.config.violation_fraction == 0.0 and len(agent.config.risk_obs_idx) == 6
-    assert main(["pretrain", "--data", str(dataset), "--out", str(tmp_path / "z"),
-                 "--violation-fraction", "1"]) == 2
+    assert (
+        main(
+            [
+                "pretrain",
+                "--data",
+                str(dataset),
+                "--out",
+                str(tmp_path / "z"),
+                "--violation-fraction",
+                "1",
+            ]
+        )
+        == 2
+    )
     assert "--violation-fraction=1.0" in capsys.readouterr().err
 
 
 def test_pretrain_bad_input(dataset, tmp_path, capsys):
-    assert main(["pretrain", "--data", str(dataset), "--config", "eb0", "--out",
-                 str(tmp_path / "x")]) == 2
+    assert (
+        main(["pretrain", "--data", str(dataset), "--config", "eb0", "--out", str(tmp_path / "x")])
+        == 2
+    )
     assert "eb0" in capsys.readouterr().err
     assert main(["pretrain", "--data", str(tmp_path), "--out", str(tmp_path / "y")]) == 2
     assert not (tmp_path / "y").exists()

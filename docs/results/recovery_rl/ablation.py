@@ -42,10 +42,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "eps0.65": {"eps_risk": 0.65},
     "wrench+position": {"risk_state": "wrench+position"},
     "wp-vf0": {
-        "risk_state": "wrench+position", "no_warmup_switch": True, "violation_fraction": 0.0
+        "risk_state": "wrench+position",
+        "no_warmup_switch": True,
+        "violation_fraction": 0.0,
     },
     "wp-vf0.3": {
-        "risk_state": "wrench+position", "no_warmup_switch": True, "violation_fraction": 0.3
+        "risk_state": "wrench+position",
+        "no_warmup_switch": True,
+        "violation_fraction": 0.3,
     },
     "no-warmup-switch": {"no_warmup_switch": True},
     "recovery-sample": {"recovery_sample": True},
@@ -53,9 +57,20 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 #: Columns of ablation.csv.
 COLUMNS = (
-    "variant", "seed", "changes", "target_env_steps", "env_steps", "episodes", "successes",
-    "violation_episodes", "violations_per_success", "recovery_rate", "last50_successes",
-    "final_eval_success", "wall_s", "command",
+    "variant",
+    "seed",
+    "changes",
+    "target_env_steps",
+    "env_steps",
+    "episodes",
+    "successes",
+    "violation_episodes",
+    "violations_per_success",
+    "recovery_rate",
+    "last50_successes",
+    "final_eval_success",
+    "wall_s",
+    "command",
 )
 
 
@@ -190,8 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names")
     p.add_argument("--seeds", default="0", help="comma-separated seeds")
     p.add_argument("--env-steps", type=int, default=10_000, help="env steps per run")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
-                   help="a TrainConfig change for every run, e.g. pretrain_updates=3000")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=JSON",
+        help="a TrainConfig change for every run, e.g. pretrain_updates=3000",
+    )
     args = p.parse_args(argv)
     base = {}
     for item in args.set:

@@ -77,16 +77,29 @@ def pretrain_figures(data: str, updates: int, variants: list[tuple[str, float]])
     from training.pretrain import pretrain
 
     keys = (
-        "holdout_auc", "recovery_share_random_free", "recovery_share_random_contact",
-        "risk_random_free_mean", "risk_random_contact_mean", "risk_task_action_on_violations",
-        "risk_recovery_action_on_violations", "holdout_violations_from_free", "wall_s",
+        "holdout_auc",
+        "recovery_share_random_free",
+        "recovery_share_random_contact",
+        "risk_random_free_mean",
+        "risk_random_contact_mean",
+        "risk_task_action_on_violations",
+        "risk_recovery_action_on_violations",
+        "holdout_violations_from_free",
+        "wall_s",
     )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for risk_state, vf in variants:
             out = Path(tmp) / f"{risk_state}-{vf}"
-            res = pretrain(data, "agnostic", str(out), updates=updates, progress=False,
-                           risk_state=risk_state, violation_fraction=vf)
+            res = pretrain(
+                data,
+                "agnostic",
+                str(out),
+                updates=updates,
+                progress=False,
+                risk_state=risk_state,
+                violation_fraction=vf,
+            )
             row = {"risk_state": risk_state, "violation_fraction": vf, "updates": updates}
             row.update({k: round(float(res[k]), 3) for k in keys if k in res})
             rows.append(row)
@@ -114,21 +127,32 @@ def warmup(checkpoints: list[str], steps: int, eps: list[float], seed: int = 0) 
                 agent, _ = load_checkpoint(ckpt)
                 cfg = dataclasses.replace(agent.config, eps_risk=e)
                 weights = agent.get_weights()
-            actor = RolloutActor(cfg, "agnostic", seed=seed, index=0, random_steps=steps,
-                                 warmup_switch=ckpt is not None, reward="progress")
+            actor = RolloutActor(
+                cfg,
+                "agnostic",
+                seed=seed,
+                index=0,
+                random_steps=steps,
+                warmup_switch=ckpt is not None,
+                reward="progress",
+            )
             if weights is not None:
                 actor.set_weights(weights, 1)
             frag = actor.collect(steps)
             ep = frag["episodes"]
-            rows.append({
-                "checkpoint": Path(ckpt).name if ckpt else "no switch",
-                "eps_risk": e,
-                "steps": steps,
-                "episodes": len(ep["success"]),
-                "violation_episodes": int(np.sum(ep["violation"])),
-                "recovery_share": round(float(np.mean(frag["recovery"])), 3),
-                "mean_steps": round(float(np.mean(ep["steps"])), 1) if len(ep["steps"]) else None,
-            })
+            rows.append(
+                {
+                    "checkpoint": Path(ckpt).name if ckpt else "no switch",
+                    "eps_risk": e,
+                    "steps": steps,
+                    "episodes": len(ep["success"]),
+                    "violation_episodes": int(np.sum(ep["violation"])),
+                    "recovery_share": round(float(np.mean(frag["recovery"])), 3),
+                    "mean_steps": round(float(np.mean(ep["steps"])), 1)
+                    if len(ep["steps"])
+                    else None,
+                }
+            )
             print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -158,14 +182,16 @@ def calibration(data: str, checkpoints: list[str], holdout: float = 0.1, seed: i
         risk = agent.risk(tst["obs"], tst["action"])
         eps = agent.config.eps_risk
         eps_cal = float(np.quantile(risk[~risky], 1.0 - CALIBRATION_FLAGGED))
-        rows.append({
-            "checkpoint": Path(ckpt).name,
-            "eps_risk": eps,
-            "violations_caught": round(float((risk[risky] > eps).mean()), 3),
-            "safe_flagged": round(float((risk[~risky] > eps).mean()), 3),
-            "eps_risk_calibrated": round(eps_cal, 3),
-            "violations_caught_calibrated": round(float((risk[risky] > eps_cal).mean()), 3),
-        })
+        rows.append(
+            {
+                "checkpoint": Path(ckpt).name,
+                "eps_risk": eps,
+                "violations_caught": round(float((risk[risky] > eps).mean()), 3),
+                "safe_flagged": round(float((risk[~risky] > eps).mean()), 3),
+                "eps_risk_calibrated": round(eps_cal, 3),
+                "violations_caught_calibrated": round(float((risk[risky] > eps_cal).mean()), 3),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -203,11 +229,16 @@ def switch(checkpoint: str, episodes: int, first_seed: int = 10_000) -> list[dic
             succ += int(info["success"])
             viol += int(info["cost"] > 0)
             dist.append(info["distance"])
-        rows.append({
-            "switch": use, "episodes": episodes, "successes": succ, "violations": viol,
-            "recovery_share": round(rec / steps, 3),
-            "mean_final_distance_m": round(float(np.mean(dist)), 3),
-        })
+        rows.append(
+            {
+                "switch": use,
+                "episodes": episodes,
+                "successes": succ,
+                "violations": viol,
+                "recovery_share": round(rec / steps, 3),
+                "mean_final_distance_m": round(float(np.mean(dist)), 3),
+            }
+        )
         print(json.dumps(rows[-1]), flush=True)
     return rows
 
