@@ -34,13 +34,16 @@ from torch import nn
 
 from learner.config import AgentConfig
 from learner.networks import (
+    HeadCache,
+    MLPCache,
     ObsView,
     QNetwork,
     SafetyCritic,
     TanhGaussianPolicy,
-    gaussian_params,
-    squashed_sample,
-    stacked_mlp,
+    policy_head,
+    policy_head_backward,
+    stacked_mlp_backward,
+    stacked_mlp_forward,
 )
 from learner.replay import RiskReplay, TaskReplay, row_layout
 
@@ -419,9 +422,10 @@ class _Stacked:
     """Same-shape networks (G of them) with their parameters stacked along a leading dim.
 
     params[l] is layer tensor l: weights (G, out, in), biases (G, out, 1) so that they
-    broadcast over the batch as they are. The modules' own parameters become views of the
-    slices, so module code, optimisers and checkpoints keep seeing ordinary per-network
-    tensors while the update runs one batched matmul for all G.
+    broadcast over the batch as they are; a group of one is kept 2-D, without G, for
+    plain matmuls. The modules' own parameters become views of the slices, so module code,
+    optimisers and checkpoints keep seeing ordinary per-network tensors while the update
+    runs one batched matmul for all G.
     """
 
     def __init__(self, nets: Sequence[nn.Module]) -> None:
@@ -430,20 +434,18 @@ class _Stacked:
         self.members: list[list[nn.Parameter]] = []
         for name in names:
             ps = [net.get_parameter(name) for net in nets]
-            stacked = torch.stack([p.detach() for p in ps])
-            if stacked.dim() == 2:
+            stacked = torch.stack([p.detach() for p in ps]) if len(ps) > 1 else ps[0].detach()
+            if stacked.dim() == (2 if len(ps) > 1 else 1):
                 stacked = stacked.unsqueeze(-1)
+            stacked = stacked.clone(memory_format=torch.contiguous_format)
             for p, view in zip(ps, self._split(stacked, ps), strict=True):
                 p.data = view
-            self.params.append(stacked.requires_grad_(ps[0].requires_grad))
+            self.params.append(stacked)
             self.members.append(ps)
 
     @staticmethod
     def _split(stacked: torch.Tensor, ps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
         return stacked.view(len(ps), *ps[0].shape).unbind(0)
-
-    def detached(self) -> list[torch.Tensor]:
-        return [p.detach() for p in self.params]
 
     @torch.no_grad()
     def lerp_from(self, source: _Stacked, tau: float) -> None:
@@ -522,19 +524,18 @@ class StackedLearner:
         self.row_width = layout["done"].stop
         self._staging: dict[tuple[str, int], np.ndarray] = {}
         self._noise_bufs: dict[tuple[str, int], torch.Tensor] = {}
-        self._fns: dict[str, Callable[..., Any]] = dict(_LOSSES)
+        self._fns: dict[str, Callable[..., Any]] = dict(_STEPS)
         if compile:
             self.compile()
 
     def compile(self) -> None:
-        """Run the four losses (forward and backward) through torch.compile.
+        """Run the four steps' loss-and-gradient functions through torch.compile.
 
-        Off by default: on the CPUs measured it did not pay (see learner/bench.py), and the
-        first update then takes minutes of compilation. Results agree to float tolerance.
+        Off by default: on the CPU measured (2 cores, torch 2.13) compiled updates ran
+        slower than these eager ones, after minutes of compilation on the first update.
+        Results agree to float tolerance.
         """
-        self._fns = {
-            k: torch.compile(f, fullgraph=True, dynamic=False) for k, f in _LOSSES.items()
-        }
+        self._fns = {k: torch.compile(f, fullgraph=True, dynamic=False) for k, f in _STEPS.items()}
 
     # -- batches -----------------------------------------------------------------------
 
@@ -595,6 +596,7 @@ class StackedLearner:
 
     # -- the update --------------------------------------------------------------------
 
+    @torch.no_grad()
     def update(
         self,
         task: Sequence[Batch] | torch.Tensor | None,
@@ -642,63 +644,47 @@ class StackedLearner:
             mean.add(self.update(task, risk))
         return mean.result() if n_updates > 0 else [{} for _ in range(self.size)]
 
-    def _step(
-        self,
-        name: str,
-        nets: _Stacked,
-        loss: torch.Tensor,
-        also: tuple[str, torch.Tensor] | None = None,
-    ) -> None:
-        """Adam step of `nets` on loss (S,), plus `also` = (optimiser, gradient of its one
-        stacked tensor) in the same kernel call."""
-        # Seeds are independent, so the gradient of the summed loss is each seed's own.
-        grads = torch.autograd.grad(loss.sum(), nets.params)
-        items = [(self.optimizers[name], list(grads))]
-        if also is not None:
-            items.append((self.optimizers[also[0]], [also[1]]))
-        adam_step(items)
-
     def _sac_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
-        cfg, nets, fn = self.config, self.nets, self._fns
+        cfg, nets, fn, opt = self.config, self.nets, self._fns, self.optimizers
         act = rows[..., self._act].transpose(1, 2)
         rew, done = rows[..., self._signal], rows[..., self._done]
         x = _feature_major(self.task_view(rows[..., self._obs]))
         x_next = _feature_major(self.task_view(rows[..., self._next_obs]))
         noise = self._noise("task", rows.shape[1])
-        alpha = self.log_alpha.detach().exp().unsqueeze(1)
+        alpha = self.log_alpha.exp().unsqueeze(1)
 
-        critic_loss, q_mean = fn["critic"](
+        grads, critic_loss, q_mean = fn["critic"](
             nets["critic"].params,
             nets["critic_target"].params,
             nets["actor"].params,
             x, x_next, act, rew, done, noise[0], alpha, cfg.reward_scale, cfg.gamma,
         )  # fmt: skip
-        self._step("critic", nets["critic"], critic_loss)
-        # The critics are only differentiated through here, so they enter detached.
-        actor_loss, logp = fn["actor"](
-            nets["actor"].params, nets["critic"].detached(), x, noise[1], alpha
+        adam_step([(opt["critic"], grads)])
+        # Against the critics just updated, as the sequential SAC update does.
+        grads, actor_loss, logp = fn["actor"](
+            nets["actor"].params, nets["critic"].params, x, noise[1], alpha
         )
         metrics = {
-            "critic_loss": critic_loss.detach(),
-            "actor_loss": actor_loss.detach(),
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
             "q_mean": q_mean,
             "entropy": -logp.mean(1),
         }
-        also = None
+        items = [(opt["actor"], grads)]
         if cfg.autotune_alpha:
             shifted = (logp + cfg.target_entropy).mean(1)
             # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
             # Alpha's step does not depend on the actor's, so one kernel call does both.
-            metrics["alpha_loss"] = -self.log_alpha.detach() * shifted
-            also = ("alpha", -shifted)
-        self._step("actor", nets["actor"], actor_loss, also)
-        metrics["alpha"] = self.log_alpha.detach().exp()
+            metrics["alpha_loss"] = -self.log_alpha * shifted
+            items.append((opt["alpha"], [-shifted]))
+        adam_step(items)
+        metrics["alpha"] = self.log_alpha.exp()
 
         nets["critic_target"].lerp_from(nets["critic"], cfg.tau)
         return metrics
 
     def _risk_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
-        cfg, nets, fn = self.config, self.nets, self._fns
+        cfg, nets, fn, opt = self.config, self.nets, self._fns, self.optimizers
         act = rows[..., self._act].transpose(1, 2)
         cost, done = rows[..., self._signal], rows[..., self._done]
         x = _feature_major(self.risk_view(rows[..., self._obs]))
@@ -706,24 +692,24 @@ class StackedLearner:
         task_next = _feature_major(self.task_view(rows[..., self._next_obs]))
         noise = self._noise("risk", rows.shape[1])
 
-        risk_loss, risk_mean, risk_target_mean = fn["safety"](
+        grads, risk_loss, risk_mean, risk_target_mean = fn["safety"](
             nets["safety"].params,
             nets["safety_target"].params,
             nets["actor"].params,
             x, x_next, task_next, act, cost, done, noise[0], cfg.gamma_safe,
         )  # fmt: skip
-        self._step("safety_critic", nets["safety"], risk_loss)
-        recovery_loss = fn["recovery"](
-            nets["recovery"].params, nets["safety"].detached(), x, noise[1]
+        adam_step([(opt["safety_critic"], grads)])
+        grads, recovery_loss = fn["recovery"](
+            nets["recovery"].params, nets["safety"].params, x, noise[1]
         )
-        self._step("recovery", nets["recovery"], recovery_loss)
+        adam_step([(opt["recovery"], grads)])
 
         nets["safety_target"].lerp_from(nets["safety"], cfg.tau_safe)
         return {
-            "risk_loss": risk_loss.detach(),
+            "risk_loss": risk_loss,
             "risk_mean": risk_mean,
             "risk_target_mean": risk_target_mean,
-            "recovery_risk": recovery_loss.detach(),
+            "recovery_risk": recovery_loss,
         }
 
     @staticmethod
@@ -733,10 +719,15 @@ class StackedLearner:
         return [dict(zip(metrics, row, strict=True)) for row in values]
 
 
-# -- the four losses, as functions of tensors (compilable) ---------------------------------
+# -- the four steps' losses and gradients, as functions of tensors ------------------------
 #
 # Shapes: S seeds, B samples, feature-major activations (S, features, B); per-seed losses
-# (S,); params are a _Stacked's tensors (twins: 2 S members, seed-major).
+# (S,); params are a _Stacked's tensors (twins: 2 S members, seed-major). The gradients are
+# written out (stacked_mlp_backward, policy_head_backward) rather than taken by autograd:
+# the same products, without a graph and its per-operation bookkeeping, which at these
+# sizes costs about as much as the matrix products themselves.
+
+_PolicyCache = tuple[MLPCache, HeadCache]
 
 
 def _feature_major(x: torch.Tensor) -> torch.Tensor:
@@ -744,22 +735,53 @@ def _feature_major(x: torch.Tensor) -> torch.Tensor:
 
 
 def _policy(
-    params: Sequence[torch.Tensor], x: torch.Tensor, noise: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Action (S, A, B) and log-probability (S, B); noise (S, B, A) as the sample() draws."""
-    mean, log_std = gaussian_params(stacked_mlp(x, params), dim=1)
-    return squashed_sample(mean, log_std, noise.transpose(1, 2), dim=1)
+    params: Sequence[torch.Tensor], x: torch.Tensor, noise: torch.Tensor, with_logp: bool
+) -> tuple[torch.Tensor, torch.Tensor | None, _PolicyCache]:
+    """Action (S, A, B), log-probability (S, B) or None, and the backward's cache; noise
+    (S, B, A) is laid out as the policies' sample() draws it."""
+    out, cache = stacked_mlp_forward(x, params)
+    action, logp, head = policy_head(out, noise.transpose(1, 2), 1, with_logp)
+    return action, logp, (cache, head)
 
 
-def _pair(params: Sequence[torch.Tensor], x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+def _policy_grads(
+    params: Sequence[torch.Tensor],
+    cache: _PolicyCache,
+    d_action: torch.Tensor,
+    d_logp: torch.Tensor | None,
+) -> list[torch.Tensor]:
+    d_out = policy_head_backward(cache[1], d_action, d_logp, 1)
+    grads, _ = stacked_mlp_backward(params, cache[0], d_out, want_dw=True, want_dx=False)
+    assert grads is not None
+    return grads
+
+
+def _pair(
+    params: Sequence[torch.Tensor], x: torch.Tensor, a: torch.Tensor
+) -> tuple[torch.Tensor, MLPCache]:
     """Both twins of every seed on cat(x, a): (S, d, B), (S, A, B) -> (S, 2, B)."""
     inp = torch.cat([x, a], dim=1)
-    s, n, b = inp.shape
-    inp = inp.unsqueeze(1).expand(s, 2, n, b).reshape(2 * s, n, b)
-    return stacked_mlp(inp, params).view(s, 2, b)
+    out, cache = stacked_mlp_forward(inp, params, share=2)
+    return out.view(inp.shape[0], 2, inp.shape[2]), cache
 
 
-def _critic_loss(
+def _pair_backward(
+    params: Sequence[torch.Tensor], cache: MLPCache, d_out: torch.Tensor, *, want_dw: bool
+) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
+    s, _, b = d_out.shape
+    return stacked_mlp_backward(
+        params, cache, d_out.reshape(2 * s, 1, b), want_dw=want_dw, want_dx=not want_dw
+    )
+
+
+def _picked(values: torch.Tensor, picked: torch.Tensor, grad: float) -> torch.Tensor:
+    """Gradient `grad` of min/max over the twins (dim 1), shared evenly among ties as
+    autograd's amin/amax backward shares it."""
+    mask = (values == picked.unsqueeze(1)).to(values.dtype)
+    return mask * (grad / mask.sum(1, keepdim=True))
+
+
+def _critic_grads(
     critic: Sequence[torch.Tensor],
     target: Sequence[torch.Tensor],
     actor: Sequence[torch.Tensor],
@@ -772,32 +794,44 @@ def _critic_loss(
     alpha: torch.Tensor,
     reward_scale: float,
     gamma: float,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Twin-critic loss (mse of each twin, summed) and the first twin's mean Q."""
-    with torch.no_grad():
-        next_a, next_logp = _policy(actor, x_next, noise)
-        q_next = _pair(target, x_next, next_a).amin(1)
-        # done is termination only, so truncated episodes still bootstrap.
-        q_target = reward_scale * rew + gamma * (1.0 - done) * (q_next - alpha * next_logp)
-    q = _pair(critic, x, act)
-    loss = (q - q_target.unsqueeze(1)).pow(2).mean(2).sum(1)
-    return loss, q.detach()[:, 0].mean(1)
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Gradients of the twin-critic loss (mse of each twin, summed), the loss and the first
+    twin's mean Q."""
+    next_a, next_logp, _ = _policy(actor, x_next, noise, with_logp=True)
+    assert next_logp is not None
+    q_next = _pair(target, x_next, next_a)[0].amin(1)
+    # done is termination only, so truncated episodes still bootstrap.
+    q_target = reward_scale * rew + gamma * (1.0 - done) * (q_next - alpha * next_logp)
+    q, cache = _pair(critic, x, act)
+    diff = q - q_target.unsqueeze(1)
+    loss = diff.pow(2).mean(2).sum(1)
+    grads, _ = _pair_backward(critic, cache, diff * (2.0 / diff.shape[2]), want_dw=True)
+    assert grads is not None
+    return grads, loss, q[:, 0].mean(1)
 
 
-def _actor_loss(
+def _actor_grads(
     actor: Sequence[torch.Tensor],
     critic: Sequence[torch.Tensor],
     x: torch.Tensor,
     noise: torch.Tensor,
     alpha: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """SAC policy loss against the min of the (detached) twins, and the log-probabilities."""
-    a_pi, logp = _policy(actor, x, noise)
-    q_pi = _pair(critic, x, a_pi).amin(1)
-    return (alpha * logp - q_pi).mean(1), logp.detach()
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Gradients of the SAC policy loss mean(alpha logp - min of the twins), the loss and
+    the log-probabilities; the critics are only differentiated through."""
+    a_pi, logp, cache = _policy(actor, x, noise, with_logp=True)
+    assert logp is not None
+    q, q_cache = _pair(critic, x, a_pi)
+    q_min = q.amin(1)
+    b = q.shape[2]
+    _, dx = _pair_backward(critic, q_cache, _picked(q, q_min, -1.0 / b), want_dw=False)
+    assert dx is not None
+    d_logp = (alpha / b).expand_as(logp)
+    grads = _policy_grads(actor, cache, dx[:, x.shape[1] :], d_logp)
+    return grads, (alpha * logp - q_min).mean(1), logp
 
 
-def _safety_loss(
+def _safety_grads(
     safety: Sequence[torch.Tensor],
     target: Sequence[torch.Tensor],
     actor: Sequence[torch.Tensor],
@@ -809,38 +843,51 @@ def _safety_loss(
     done: torch.Tensor,
     noise: torch.Tensor,
     gamma_safe: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Twin-head safety loss, the mean risk estimate and the mean target."""
-    with torch.no_grad():
-        # a' comes from the TASK policy: Q_risk estimates the risk of following pi_task
-        # from s' on, which is what the switch at act time has to judge.
-        next_a, _ = _policy(actor, task_next, noise)
-        risk_next = _pair(target, x_next, next_a).sigmoid().amax(1)
-        # A violation (c = 1) ends the episode, so it contributes exactly 1; a goal
-        # termination (done, c = 0) has no future risk; truncation still bootstraps.
-        risk_target = cost + (1.0 - cost) * gamma_safe * (1.0 - done) * risk_next
-    r = _pair(safety, x, act).sigmoid()
-    loss = (r - risk_target.unsqueeze(1)).pow(2).mean(2).sum(1)
-    return loss, r.detach().amax(1).mean(1), risk_target.mean(1)
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of the twin-head safety loss, the loss, the mean risk estimate and the
+    mean target."""
+    # a' comes from the TASK policy: Q_risk estimates the risk of following pi_task
+    # from s' on, which is what the switch at act time has to judge.
+    next_a, _, _ = _policy(actor, task_next, noise, with_logp=False)
+    risk_next = _pair(target, x_next, next_a)[0].sigmoid().amax(1)
+    # A violation (c = 1) ends the episode, so it contributes exactly 1; a goal
+    # termination (done, c = 0) has no future risk; truncation still bootstraps.
+    risk_target = cost + (1.0 - cost) * gamma_safe * (1.0 - done) * risk_next
+    z, cache = _pair(safety, x, act)
+    r = z.sigmoid()
+    diff = r - risk_target.unsqueeze(1)
+    loss = diff.pow(2).mean(2).sum(1)
+    d_z = diff * (2.0 / diff.shape[2]) * r * (1.0 - r)
+    grads, _ = _pair_backward(safety, cache, d_z, want_dw=True)
+    assert grads is not None
+    return grads, loss, r.amax(1).mean(1), risk_target.mean(1)
 
 
-def _recovery_loss(
+def _recovery_grads(
     recovery: Sequence[torch.Tensor],
     safety: Sequence[torch.Tensor],
     x: torch.Tensor,
     noise: torch.Tensor,
-) -> torch.Tensor:
-    """Mean risk (max of the detached heads) of the recovery policy's actions."""
-    a_rec, _ = _policy(recovery, x, noise)
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Gradients of the mean risk (max of the heads) of the recovery policy's actions, and
+    that risk; the safety critic is only differentiated through."""
+    a_rec, _, cache = _policy(recovery, x, noise, with_logp=False)
+    z, z_cache = _pair(safety, x, a_rec)
+    r = z.sigmoid()
+    r_max = r.amax(1)
     # No entropy term (SAFE_RL.md): the recovery policy only minimises risk.
-    return _pair(safety, x, a_rec).sigmoid().amax(1).mean(1)
+    d_z = _picked(r, r_max, 1.0 / r.shape[2]) * r * (1.0 - r)
+    _, dx = _pair_backward(safety, z_cache, d_z, want_dw=False)
+    assert dx is not None
+    grads = _policy_grads(recovery, cache, dx[:, x.shape[1] :], None)
+    return grads, r_max.mean(1)
 
 
-_LOSSES = {
-    "critic": _critic_loss,
-    "actor": _actor_loss,
-    "safety": _safety_loss,
-    "recovery": _recovery_loss,
+_STEPS = {
+    "critic": _critic_grads,
+    "actor": _actor_grads,
+    "safety": _safety_grads,
+    "recovery": _recovery_grads,
 }
 
 

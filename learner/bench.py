@@ -32,7 +32,10 @@ _N_SYNTHETIC = 20_000  # replay fill; about the size of the reference's offline 
 _VIOLATION_RATE = 0.034  # the paper's offline data: 1,363 violations in 40,000 tuples
 _WARMUP_STEPS = 5  # first steps allocate optimiser state and warm caches: not timed
 _ROUNDS = 5  # interleaved rounds of (limit, updates); the best of each is reported
-_CHUNK_S = 0.05  # length of one timed chunk of updates inside a round
+# Length of one timed chunk of updates inside a round. Short on CPU, where a chunk of even
+# one update has no device round trip, so that a machine shared with periodic work still
+# yields undisturbed chunks; longer on CUDA, where each chunk ends with one metrics read.
+_CHUNK_S = {"cpu": 0.02, "cuda": 0.05}
 
 # A GEMM of the update: (m, k, n, how), how = "fwd" W @ X, "wgrad" dY @ X^T, "dgrad" W^T @ dY.
 Gemm = tuple[int, int, int, str]
@@ -131,17 +134,25 @@ def _gemm(m: int, k: int, n: int, how: str, device: torch.device) -> Callable[[]
 
 
 def bench_learner(
-    device: str = "cpu", seconds: float = 10.0, batch_size: int = 256, hidden: int = 256
+    device: str = "cpu",
+    seconds: float = 10.0,
+    batch_size: int = 256,
+    hidden: int = 256,
+    compile: bool = False,
 ) -> dict[str, Any]:
     """Full updates for about `seconds` on `device`: the rate, the matmul-bound limit measured
     in the same run, and their ratio.
 
     device: a torch device string, or "auto" for CUDA when available, else CPU.
+    compile: run the update through torch.compile (StackedLearner.compile); the
+    compilation happens in the untimed warm-up.
     Raises RuntimeError for a CUDA device when torch has no CUDA.
     """
     dev = _resolve(device, "bench_learner")
     cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
     agent = Agent(cfg)
+    if compile:
+        agent._stack.compile()
     task, risk = _synthetic_replays(cfg, np.random.default_rng(0))
     rng = np.random.default_rng(1)
     out = _measure(
@@ -151,7 +162,7 @@ def bench_learner(
         cfg,
         seconds,
     )
-    out.update(_describe(agent.device, cfg))
+    out.update(_describe(agent.device, cfg), compiled=compile)
     # One update's samples from both replays, timed alone (the timed updates include them).
     out["updates"] = out.pop("steps")
     out["updates_per_s"] = out.pop("steps_per_s")
@@ -167,14 +178,18 @@ def bench_multi_learner(
     seconds: float = 10.0,
     batch_size: int = 256,
     hidden: int = 256,
+    compile: bool = False,
 ) -> dict[str, Any]:
     """`seeds` agents trained at once by a MultiSeedAgent: seed-updates/s (one seed's full
-    update counts one), against the single agent's matmul-bound limit of the same run."""
+    update counts one), against the single agent's matmul-bound limit of the same run.
+    Arguments as bench_learner."""
     dev = _resolve(device, "bench_multi_learner")
     if seeds < 1:
         raise ValueError(f"seeds={seeds} must be >= 1")
     cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
     group = MultiSeedAgent([AgentConfig(**{**cfg.to_dict(), "seed": s}) for s in range(seeds)])
+    if compile:
+        group._stack.compile()
     replays = [_synthetic_replays(cfg, np.random.default_rng(s)) for s in range(seeds)]
     tasks, risks = [r[0] for r in replays], [r[1] for r in replays]
     rngs = [np.random.default_rng(100 + s) for s in range(seeds)]
@@ -192,7 +207,7 @@ def bench_multi_learner(
         seconds,
         seeds=seeds,
     )
-    out.update(_describe(dev, cfg))
+    out.update(_describe(dev, cfg), compiled=compile)
     out["seeds"] = seeds
     out["group_updates"] = out.pop("steps")
     out["group_updates_per_s"] = out.pop("steps_per_s")
@@ -220,11 +235,12 @@ def _measure(
 
     train(_WARMUP_STEPS)
     sync()
-    # Chunk length: about _CHUNK_S of updates, from a first timed chunk.
+    # Chunk length in updates, from a first timed chunk.
     t0 = time.perf_counter()
     train(2)
     sync()
-    chunk = max(1, int(_CHUNK_S / max((time.perf_counter() - t0) / 2, 1e-6)))
+    chunk_s = _CHUNK_S.get(dev.type, 0.05)
+    chunk = max(1, int(chunk_s / max((time.perf_counter() - t0) / 2, 1e-6)))
 
     best_gemm, best_step = float("inf"), float("inf")
     steps, elapsed = 0, 0.0
@@ -236,11 +252,11 @@ def _measure(
             t0 = time.perf_counter()
             train(chunk)  # reads the metrics back once: on CUDA that waits for the chunk
             sync()
-            dt = time.perf_counter() - t0
-            best_step = min(best_step, dt / chunk)
+            t1 = time.perf_counter()
+            best_step = min(best_step, (t1 - t0) / chunk)
             steps += chunk
-            elapsed += dt
-            if time.perf_counter() - round_start >= per_round:
+            if t1 - round_start >= per_round:
+                elapsed += t1 - round_start
                 break
 
     n_sample = 50

@@ -58,44 +58,212 @@ def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     )
 
 
-def stacked_mlp(x: torch.Tensor, params: Sequence[torch.Tensor]) -> torch.Tensor:
-    """G independent `mlp`s at once, feature-major: x (G, in, B) -> (G, out, B).
+def stacked_linear(
+    w: torch.Tensor, b: torch.Tensor, x: torch.Tensor, relu: bool = False
+) -> torch.Tensor:
+    """w (G, out, in) @ x (G, in, B) + b (G, out, 1) -> (G, out, B), ReLU'd if `relu`.
+
+    A single network may come 2-D, w (out, in) and b (out, 1): then the result is 2-D
+    (out, B), as a plain 2-D product, which runs faster than a batched one of one on CPU.
+    """
+    if w.dim() == 2 and x.dim() == 3:
+        x = x.squeeze(0)
+    if relu and _ADD_RELU is not None and w.device.type == "cpu" and not _records(w, b, x):
+        # The product alone, then bias and ReLU in one pass: this skips the copy of the
+        # broadcast bias into the output that the GEMM with bias would first make. (The
+        # fused kernel has no autograd formula, hence only where nothing is recorded.)
+        return _ADD_RELU(torch.mm(w, x) if w.dim() == 2 else torch.bmm(w, x), b)
+    y = torch.addmm(b, w, x) if w.dim() == 2 else torch.baddbmm(b, w, x)
+    # In place: the backward needs the activations, never the pre-activations.
+    return y.relu_() if relu else y
+
+
+# Fused in-place relu(x + y) of ATen's CPU backend, where this torch has it.
+_ADD_RELU = getattr(torch.ops.aten, "_add_relu_", None)
+
+
+def _records(*tensors: torch.Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def stacked_mlp(x: torch.Tensor, params: Sequence[torch.Tensor], share: int = 1) -> torch.Tensor:
+    """G independent `mlp`s at once, feature-major: x (G // share, in, B) -> (G, out, B).
 
     params: (w0, b0, w1, b1, w2, b2) with weights (G, out, in) and biases (G, out, 1): the
     nn.Linear layout stacked along G (a member's slice is its module parameter), biases with
-    a trailing 1 so that they broadcast over the batch.
-    Feature-major activations make every product W @ X, so autograd's weight gradient
-    dY @ X^T comes out contiguous in that same layout (no copies before the optimiser).
+    a trailing 1 so that they broadcast over the batch; for G = 1 they may be 2-D (no G).
+    Feature-major activations make every product W @ X, so the weight gradient dY @ X^T
+    comes out contiguous in that same layout.
+
+    share: consecutive members that read the same input (twins): their first layers then
+    run as one product with share * hidden output rows, without copying the input.
     """
-    w0, b0, w1, b1, w2, b2 = params
-    # The ReLUs may run in place: baddbmm's backward needs its inputs, not its output.
-    h = torch.baddbmm(b0, w0, x).relu_()
-    h = torch.baddbmm(b1, w1, h).relu_()
-    return torch.baddbmm(b2, w2, h)
+    return stacked_mlp_forward(x, params, share)[0]
+
+
+MLPCache = tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]
+
+
+def stacked_mlp_forward(
+    x: torch.Tensor, params: Sequence[torch.Tensor], share: int = 1
+) -> tuple[torch.Tensor, MLPCache]:
+    """`stacked_mlp` and what `stacked_mlp_backward` needs: (input, h1, h2, share)."""
+    w0, b0, w1, b1, w2, _ = params
+    g = 1 if w0.dim() == 2 else w0.shape[0]
+    hidden = w0.shape[-2]
+    w0, b0 = _first_layer(w0, b0, g, share)
+    if w0.dim() == 2 and x.dim() == 3:
+        x = x.squeeze(0)
+    h1 = stacked_linear(w0, b0, x, relu=True)
+    h2 = stacked_linear(w1, b1, _hidden_view(h1, g, hidden, share), relu=True)
+    out = stacked_linear(w2, params[5], h2)
+    return (out if out.dim() == 3 else out.unsqueeze(0)), (x, h1, h2, share)
+
+
+def stacked_mlp_backward(
+    params: Sequence[torch.Tensor],
+    cache: MLPCache,
+    d_out: torch.Tensor,
+    *,
+    want_dw: bool,
+    want_dx: bool,
+) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
+    """Gradients of a `stacked_mlp_forward` pass given d_out = dLoss/dout (G, out, B).
+
+    Returns (gradients of the six parameter tensors in their shapes, or None unless
+    want_dw; dLoss/dx (G // share, in, B), or None unless want_dx). Only the products asked
+    for run: a pass trained on data needs no dx, one through frozen weights no dw.
+    """
+    w0, b0, w1, _, w2, _ = params
+    x, h1, h2, share = cache
+    g = 1 if w0.dim() == 2 else w0.shape[0]
+    hidden = w0.shape[-2]
+    w0g, _ = _first_layer(w0, b0, g, share)
+    if w2.dim() == 2:
+        d_out = d_out.squeeze(0)
+    h1v = _hidden_view(h1, g, hidden, share)
+    w2t = w2.transpose(-1, -2)
+    # With one output feature (the critics) this product is an outer one (K = 1), which a
+    # broadcast multiply computes faster than a GEMM.
+    dz2 = _relu_backward(w2t * d_out if w2.shape[-2] == 1 else _mm(w2t, d_out), h2)
+    dz1 = _relu_backward(_mm(w1.transpose(-1, -2), dz2).view(h1.shape), h1)
+    grads = None
+    if want_dw:
+        grads = [
+            _mm(dz1, x.transpose(-1, -2)).view(w0.shape),
+            dz1.sum(-1, keepdim=True).view(b0.shape),
+            _mm(dz2, h1v.transpose(-1, -2)),
+            dz2.sum(-1, keepdim=True),
+            _mm(d_out, h2.transpose(-1, -2)),
+            d_out.sum(-1, keepdim=True),
+        ]
+    dx = None
+    if want_dx:
+        dx = _mm(w0g.transpose(-1, -2), dz1)
+        dx = dx if dx.dim() == 3 else dx.unsqueeze(0)
+    return grads, dx
+
+
+def _first_layer(
+    w0: torch.Tensor, b0: torch.Tensor, g: int, share: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    if share == 1:
+        return w0, b0
+    # One product per shared input; 2-D when there is a single input.
+    lead = () if g == share else (g // share,)
+    return w0.view(*lead, share * w0.shape[-2], w0.shape[-1]), b0.view(*lead, -1, 1)
+
+
+def _hidden_view(h1: torch.Tensor, g: int, hidden: int, share: int) -> torch.Tensor:
+    return h1.view(g, hidden, -1) if share > 1 else h1
+
+
+def _mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.mm(a, b) if a.dim() == 2 else torch.bmm(a, b)
+
+
+def _relu_backward(grad: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """grad where the ReLU passed (out > 0), else 0, as autograd's ReLU backward; written
+    into `grad`, a fresh product the caller no longer needs (no new allocation to fill)."""
+    return torch.ops.aten.threshold_backward.grad_input(grad, out, 0.0, grad_input=grad)
+
+
+_HALF_RANGE = 0.5 * (LOG_STD_MAX - LOG_STD_MIN)
 
 
 def gaussian_params(out: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor]:
     """Mean and log-std of the pre-tanh Gaussian from a policy network's raw output, whose
     `dim` holds the 2 * act_dim features."""
     mean, raw_log_std = out.chunk(2, dim=dim)
+    return mean, _log_std(torch.tanh(raw_log_std))
+
+
+def _log_std(tanh_raw: torch.Tensor) -> torch.Tensor:
     # Smooth squash into [LOG_STD_MIN, LOG_STD_MAX] instead of a hard clamp, so the
     # gradient does not die when the std hits a bound.
-    log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(raw_log_std) + 1)
-    return mean, log_std
+    return (tanh_raw * _HALF_RANGE).add_(LOG_STD_MIN + _HALF_RANGE)
 
 
 def squashed_sample(
-    mean: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor, dim: int = -1
-) -> tuple[torch.Tensor, torch.Tensor]:
+    mean: torch.Tensor,
+    log_std: torch.Tensor,
+    noise: torch.Tensor,
+    dim: int = -1,
+    with_logp: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """tanh(mean + std * noise) and its log-probability (tanh change of variables applied),
-    summed over the action features in `dim`."""
-    u = mean + log_std.exp() * noise
+    summed over the action features in `dim`; None for it unless with_logp."""
+    u = torch.addcmul(mean, log_std.exp(), noise)
     action = torch.tanh(u)
-    gauss_logp = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-    # log(1 - tanh(u)^2) written as 2 (log 2 - u - softplus(-2u)): exact and stable for
-    # large |u|, where 1 - tanh(u)^2 underflows to zero.
-    log_det = 2.0 * (_LOG_2 - u - F.softplus(-2.0 * u))
-    return action, (gauss_logp - log_det).sum(dim)
+    return action, _squashed_logp(u, log_std, noise, dim) if with_logp else None
+
+
+def _squashed_logp(
+    u: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor, dim: int
+) -> torch.Tensor:
+    # log N(noise) - log(1 - tanh(u)^2) per feature, with log(1 - tanh(u)^2) written as
+    # 2 (log 2 - u - softplus(-2u)): exact and stable for large |u|, where 1 - tanh(u)^2
+    # underflows to zero. The constants are summed once per sample.
+    gauss = -0.5 * noise.pow(2) - log_std
+    per_feature = torch.add(gauss, u + F.softplus(-2.0 * u), alpha=2.0)
+    const = u.shape[dim] * (0.5 * math.log(2 * math.pi) + 2.0 * _LOG_2)
+    return per_feature.sum(dim) - const
+
+
+HeadCache = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+def policy_head(
+    out: torch.Tensor, noise: torch.Tensor, dim: int, with_logp: bool
+) -> tuple[torch.Tensor, torch.Tensor | None, HeadCache]:
+    """`gaussian_params` + `squashed_sample` on a raw output, keeping what
+    `policy_head_backward` needs."""
+    mean, raw_log_std = out.chunk(2, dim=dim)
+    tanh_raw = torch.tanh(raw_log_std)
+    log_std = _log_std(tanh_raw)
+    std = log_std.exp()
+    u = torch.addcmul(mean, std, noise)
+    action = torch.tanh(u)
+    logp = _squashed_logp(u, log_std, noise, dim) if with_logp else None
+    return action, logp, (tanh_raw, std, noise, action)
+
+
+def policy_head_backward(
+    cache: HeadCache, d_action: torch.Tensor, d_logp: torch.Tensor | None, dim: int
+) -> torch.Tensor:
+    """dLoss/d(raw output) from dLoss/d(action) and dLoss/d(logp) (logp summed over dim)."""
+    tanh_raw, std, noise, action = cache
+    # d action / du = 1 - tanh(u)^2; d logp / du = 2 tanh(u) (the derivative of
+    # 2 (u + softplus(-2u))); d u / d log_std = std * noise; d logp / d log_std = -1.
+    d_u = d_action * (1.0 - action * action)
+    if d_logp is not None:
+        d_logp = d_logp.unsqueeze(dim)
+        d_u = torch.addcmul(d_u, action, d_logp, value=2.0)
+    d_log_std = d_u * std * noise
+    if d_logp is not None:
+        d_log_std = d_log_std - d_logp
+    d_raw = d_log_std * (_HALF_RANGE * (1.0 - tanh_raw * tanh_raw))
+    return torch.cat([d_u, d_raw], dim=dim)
 
 
 class TanhGaussianPolicy(nn.Module):
@@ -119,7 +287,9 @@ class TanhGaussianPolicy(nn.Module):
         mean, log_std = self(obs)
         # Explicit noise so the caller's generator (not the global RNG) makes runs reproducible.
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
-        return squashed_sample(mean, log_std, noise)
+        action, logp = squashed_sample(mean, log_std, noise)
+        assert logp is not None
+        return action, logp
 
     def mode(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic action tanh(mean)."""

@@ -380,12 +380,8 @@ def test_update_many_and_train_on_equal_single_updates() -> None:
     task_rb, risk_rb = _synthetic_replays(cfg, np.random.default_rng(3))
     a, b, c = Agent(cfg), Agent(cfg), Agent(cfg)
     rng_a, rng_b, rng_c = (np.random.default_rng(9) for _ in range(3))
-    singles = [
-        a.update(task_rb.sample(16, rng_a), risk_rb.sample(16, rng_a)) for _ in range(4)
-    ]
-    many = b.update_many(
-        (task_rb.sample(16, rng_b), risk_rb.sample(16, rng_b)) for _ in range(4)
-    )
+    singles = [a.update(task_rb.sample(16, rng_a), risk_rb.sample(16, rng_a)) for _ in range(4)]
+    many = b.update_many((task_rb.sample(16, rng_b), risk_rb.sample(16, rng_b)) for _ in range(4))
     chunk = c.train_on(task_rb, risk_rb, 4, 16, rng_c)
     for k in singles[0]:
         mean = float(np.mean([m[k] for m in singles]))
