@@ -46,7 +46,7 @@ def bench_train(
     from training.driver import TRAIN_CHUNK
     from training.group import RemoteGroupLearner, train_group
     from training.session import ray_session
-    from training.trainer import train
+    from training.trainer import learner_threads, train
 
     cfg = maze_agent_config(seed=0)
     max_steps = 200
@@ -98,14 +98,15 @@ def bench_train(
             ray.kill(a)
 
         # -- learner only --------------------------------------------------------------------
-        learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict(), "cpu", 1)
+        threads = learner_threads(TrainConfig(), cpus - 1)  # as in training, 1 actor
+        learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict(), "cpu", threads)
         ray.get([learner.add_fragment.remote(f) for f in frags])
         out["learner_updates_per_s"] = _rate(
             lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
         )
         ray.kill(learner)
         configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
-        glearner = ray.remote(num_cpus=1)(RemoteGroupLearner).remote(configs, None, 1)
+        glearner = ray.remote(num_cpus=1)(RemoteGroupLearner).remote(configs, None, threads)
         ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
         out[f"group{group}_learner_seed_updates_per_s"] = _rate(
             lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group

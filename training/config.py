@@ -91,6 +91,8 @@ class TrainConfig:
     pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto unless plain SAC"""
 
+    learner_threads: int = field(default=0, metadata=OUTPUT)
+    """torch threads of the learner (0: the CPUs the rollout actors leave, at most 4)"""
     eval_every: int = field(default=5000, metadata=OUTPUT)
     """evaluate every N updates and at the end (0: never)"""
     eval_episodes: int = field(default=10, metadata=OUTPUT)
@@ -135,6 +137,7 @@ class TrainConfig:
             "pretrain_updates": 1,
             "trace_every": 0,
             "pretrain_transitions": 1,
+            "learner_threads": 0,
         }
         for name, low in at_least.items():
             value = getattr(self, name)

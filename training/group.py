@@ -26,7 +26,7 @@ import numpy as np
 
 from training.config import TrainConfig
 from training.driver import Driver
-from training.trainer import TrainResult, _Run, prepare, run_loops
+from training.trainer import TrainResult, _Run, learner_threads, prepare, run_loops
 
 
 class GroupLearner:
@@ -338,7 +338,7 @@ def train_group(
             for r in runs[1:]:  # one config: every seed pre-trains on the same records
                 r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
             agent_cfgs = [r._agent_config() for r in runs]
-            threads = max(1, min(int(cpus - n_actors * share), 4))
+            threads = learner_threads(cfgs[0], cpus - n_actors * share)
             if use_ray:
                 import ray
 
