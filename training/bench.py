@@ -181,8 +181,9 @@ def estimate_wall_time(
     group_size = min(seeds, seeds_per_learner)
     learners = (n_configs + n_cmp) * groups_per_config
     waves = math.ceil(learners / parallel)
-    # A learner of g seeds moves all of them at its seed-steps rate.
-    group_rate = rates["group_seed_env_steps_per_s"] / rates["group_size"] * group_size
+    # A learner is the bottleneck: it moves its seeds together at about the seed-steps rate
+    # measured for a group, whatever the group's size (one seed alone: the lone rate).
+    group_rate = rates["group_seed_env_steps_per_s"]
     if group_size == 1:
         group_rate = rates["one_seed_env_steps_per_s"]
     per_learner_steps = group_size * int(scale["env_steps"])
