@@ -105,13 +105,16 @@ def load_key(path: str | os.PathLike[str]) -> Credentials:
     except ValueError:
         key = b""
     if len(key) != KEY_SIZE:
-        raise ValueError(f"key file {path} does not hold {2 * KEY_SIZE} hex digits "
-                         "(make one with: passive-rl deploy keygen --out FILE)")
+        raise ValueError(
+            f"key file {path} does not hold {2 * KEY_SIZE} hex digits "
+            "(make one with: passive-rl deploy keygen --out FILE)"
+        )
     return Credentials(key)
 
 
-def load_message_auth(key: str | os.PathLike[str] | None, insecure_no_auth: bool,
-                      prefix: str | None = None) -> MessageAuth:
+def load_message_auth(
+    key: str | os.PathLike[str] | None, insecure_no_auth: bool, prefix: str | None = None
+) -> MessageAuth:
     """``--key FILE`` / ``--insecure-no-auth`` as a ``deploy.protocol.MessageAuth`` for the
     key expressions under ``prefix`` (default: the protocol's); ValueError when neither or both
     is given, or the key file is refused (:func:`load_key`)."""
@@ -120,9 +123,11 @@ def load_message_auth(key: str | os.PathLike[str] | None, insecure_no_auth: bool
     if key is not None and insecure_no_auth:
         raise ValueError("--key and --insecure-no-auth exclude each other")
     if key is None and not insecure_no_auth:
-        raise ValueError("--key FILE is required: every observation and action is signed with "
-                         "the deployment key (make one with: passive-rl deploy keygen --out "
-                         "deploy.key); --insecure-no-auth runs without, for experiments only")
+        raise ValueError(
+            "--key FILE is required: every observation and action is signed with "
+            "the deployment key (make one with: passive-rl deploy keygen --out "
+            "deploy.key); --insecure-no-auth runs without, for experiments only"
+        )
     return MessageAuth(None if key is None else load_key(key), prefix or DEFAULT_PREFIX)
 
 

@@ -204,8 +204,7 @@ def realtime_scheduling(mode: str = "auto", priority: int = RT_PRIORITY) -> Iter
     try:
         # The guard first, then the policy it guards.
         resource.setrlimit(resource.RLIMIT_RTTIME, (min(limit, new_hard), new_hard))
-        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
-                              os.sched_param(priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
     except (OSError, AttributeError, ValueError) as e:
         with contextlib.suppress(OSError, ValueError):
             resource.setrlimit(resource.RLIMIT_RTTIME, (soft, hard))
@@ -232,8 +231,14 @@ class ActionGate:
     and not be older than ``max_age_ns`` on arrival.
     """
 
-    def __init__(self, max_age_ns: int, memory: int = 64, *,
-                 auth: protocol.MessageAuth = protocol.NO_AUTH, stream: int = 0) -> None:
+    def __init__(
+        self,
+        max_age_ns: int,
+        memory: int = 64,
+        *,
+        auth: protocol.MessageAuth = protocol.NO_AUTH,
+        stream: int = 0,
+    ) -> None:
         self.max_age_ns = int(max_age_ns)
         self.memory = memory
         self.auth = auth
@@ -289,8 +294,13 @@ class ActionGate:
 class ControlCore:
     """The simulated robot and its impedance/tank loop, one tick at a time (no clock, no I/O)."""
 
-    def __init__(self, config: str = "eb6-ef5", layer: bool = True, seed: int = 0,
-                 ticks_per_policy: int = 100) -> None:
+    def __init__(
+        self,
+        config: str = "eb6-ef5",
+        layer: bool = True,
+        seed: int = 0,
+        ticks_per_policy: int = 100,
+    ) -> None:
         from maze.env import PassiveMazeEnv
         from passivity import TankMode
 
@@ -371,8 +381,9 @@ class Controller:
         self.error: str | None = None
         self.realtime: str | None = None
         self.core: ControlCore | None = None
-        self.gate = ActionGate(int(settings.max_action_age_ms * 1e6), auth=self.auth,
-                               stream=self.stream)
+        self.gate = ActionGate(
+            int(settings.max_action_age_ms * 1e6), auth=self.auth, stream=self.stream
+        )
         # Raw timing samples (see the module docstring).
         self.periods = array("q")
         self.ages_us = array("i")
@@ -407,9 +418,13 @@ class Controller:
         max_payload = protocol.MAX_PAYLOAD
         recorder = None
         if self.rerun_sink is not None:
-            recorder = EnergyRecorder(self.rerun_sink, flow_limit=cfg.tank.edot_low,
-                                      force_limit=cfg.force_limit, e_up=cfg.tank.e_up,
-                                      e_low=cfg.tank.e_low)
+            recorder = EnergyRecorder(
+                self.rerun_sink,
+                flow_limit=cfg.tank.edot_low,
+                force_limit=cfg.force_limit,
+                e_up=cfg.tank.e_up,
+                e_low=cfg.tank.e_low,
+            )
         tank = env.tank
         c = self.c
         seq = 0
@@ -422,19 +437,24 @@ class Controller:
         listen = [s.listen] if s.listen else []
         for endpoint in listen:
             check_port_free(endpoint)
-        conf = session_config(connect=[s.endpoint], listen=listen, prefix=s.prefix,
-                              allow_remote=s.allow_remote)
+        conf = session_config(
+            connect=[s.endpoint], listen=listen, prefix=s.prefix, allow_remote=s.allow_remote
+        )
         try:
             session_cm = zenoh.open(conf)
         except zenoh.ZError as e:
-            raise ValueError(f"cannot open the Zenoh session (connect {s.endpoint}, listen "
-                             f"{listen}): {str(e).splitlines()[0][:200]}") from None
+            raise ValueError(
+                f"cannot open the Zenoh session (connect {s.endpoint}, listen "
+                f"{listen}): {str(e).splitlines()[0][:200]}"
+            ) from None
         with session_cm as session, contextlib.ExitStack() as loop_scope:
             pub = session.declare_publisher(self.keys["obs"])
-            sub = session.declare_subscriber(self.keys["action"],
-                                             zenoh.handlers.RingChannel(ACTION_RING))
-            info_q = session.declare_queryable(self.keys["control_info"],
-                                               zenoh.handlers.RingChannel(4))
+            sub = session.declare_subscriber(
+                self.keys["action"], zenoh.handlers.RingChannel(ACTION_RING)
+            )
+            info_q = session.declare_queryable(
+                self.keys["control_info"], zenoh.handlers.RingChannel(4)
+            )
             if recorder is not None:
                 recorder.marker(0, "episode 0 start", episode=0)
             _tight_timer_slack()
@@ -505,9 +525,16 @@ class Controller:
                         seq += 1
                         t_obs = time.monotonic_ns()
                         gate.publish(seq, t_obs)
-                        pub.put(protocol.encode_observation(seq, t_obs, core.episode,
-                                                            core.observation(), stream=stream,
-                                                            auth=auth))
+                        pub.put(
+                            protocol.encode_observation(
+                                seq,
+                                t_obs,
+                                core.episode,
+                                core.observation(),
+                                stream=stream,
+                                auth=auth,
+                            )
+                        )
                         c["observations_published"] += 1
                 # 4. One control tick.
                 if end is None:
@@ -526,8 +553,16 @@ class Controller:
                         # One-tick stats: flow_min, alpha_min are this tick's flow and alpha
                         # (valid for the native kernel too, which does not fill tank.last).
                         g = env.gains.k_action
-                        recorder.record(tick, tank.energy, stats.flow_min, stats.alpha_min,
-                                        g[0], g[1], stats.force_max, core.tip_xy())
+                        recorder.record(
+                            tick,
+                            tank.energy,
+                            stats.flow_min,
+                            stats.alpha_min,
+                            g[0],
+                            g[1],
+                            stats.force_max,
+                            core.tip_xy(),
+                        )
                 # 5. Episode end: reset, forget the action, re-anchor the clock.
                 if end is not None:
                     c["episodes"] += 1
@@ -543,8 +578,7 @@ class Controller:
                     gate.new_episode(core.episode)
                     current, holding = None, True
                     if recorder is not None:
-                        recorder.marker(tick, f"episode {core.episode} start",
-                                        episode=core.episode)
+                        recorder.marker(tick, f"episode {core.episode} start", episode=core.episode)
                     release = time.monotonic_ns()
                     prev_start = None
                     continue
@@ -568,8 +602,9 @@ class Controller:
                     query = info_q.try_recv()
                     if query is not None:  # live counters, answered in the slack only
                         with query:
-                            query.reply(self.keys["control_info"],
-                                        json.dumps(self.summary(), default=float))
+                            query.reply(
+                                self.keys["control_info"], json.dumps(self.summary(), default=float)
+                            )
                     elif recorder is not None:
                         recorder.pump()
                 remaining = release - time.monotonic_ns()
@@ -596,8 +631,10 @@ class Controller:
             "settings": asdict(self.s),
             "tank_mode": None if env is None else env.tank_mode.value,
             "config": None if env is None else env.config.to_dict(),
-            "auth": {"mode": "hmac-sha256" if self.auth.enabled else "none",
-                     "key_id": self.auth.key_id.hex() if self.auth.enabled else None},
+            "auth": {
+                "mode": "hmac-sha256" if self.auth.enabled else "none",
+                "key_id": self.auth.key_id.hex() if self.auth.enabled else None,
+            },
             "stream": f"{self.stream:016x}",
             "realtime": self.realtime,
             "running": running,
@@ -611,15 +648,19 @@ class Controller:
             "missed_share": c["missed_deadlines"] / ticks if ticks else None,
             "late_over_1ms": c["late_over_1ms"],
             "max_lag_ms": self.max_lag_ms,
-            "tick_work_us": {"mean": self.work_ns_sum / 1e3 / ticks if ticks else None,
-                             "max": self.work_ns_max / 1e3 if ticks else None},
+            "tick_work_us": {
+                "mean": self.work_ns_sum / 1e3 / ticks if ticks else None,
+                "max": self.work_ns_max / 1e3 if ticks else None,
+            },
             "slips": c["slips"],
             "observations_published": c["observations_published"],
             "payloads_received": c["payloads_received"],
             "actions_applied": applied,
             "recoveries": c["recoveries"],
-            "action_age_ms": {"mean": self.age_sum_ms / applied if applied else None,
-                              "max": self.age_max_ms if applied else None},
+            "action_age_ms": {
+                "mean": self.age_sum_ms / applied if applied else None,
+                "max": self.age_max_ms if applied else None,
+            },
             "policy_versions": sorted(self.versions),
             "hold_ticks": c["hold_ticks"],
             "holds_entered": c["holds_entered"],
@@ -637,9 +678,13 @@ class Controller:
         if not running:
             out["timing"] = self.timing_stats()
         if recorder is not None:
-            out["rerun"] = {"sink": str(recorder.sink), "uri": recorder.uri,
-                            "path": None if recorder.path is None else str(recorder.path),
-                            "sends": recorder.sent, "dropped_jobs": recorder.dropped}
+            out["rerun"] = {
+                "sink": str(recorder.sink),
+                "uri": recorder.uri,
+                "path": None if recorder.path is None else str(recorder.path),
+                "sends": recorder.sent,
+                "dropped_jobs": recorder.dropped,
+            }
         return out
 
     def timing_arrays(self) -> dict[str, np.ndarray]:

@@ -108,8 +108,17 @@ ACTION_SIZE = ACTION_HEADER_SIZE + 4 * ACT_DIM + MAC_SIZE  # 128
 MAX_PAYLOAD = 1024
 
 #: Reasons a payload is rejected by :func:`decode_observation` / :func:`decode_action`.
-DROP_REASONS = ("oversized", "truncated", "bad_magic", "bad_version", "unauthenticated",
-                "wrong_key", "bad_mac", "bad_shape", "non_finite")
+DROP_REASONS = (
+    "oversized",
+    "truncated",
+    "bad_magic",
+    "bad_version",
+    "unauthenticated",
+    "wrong_key",
+    "bad_mac",
+    "bad_shape",
+    "non_finite",
+)
 #: The reasons that mean "not written by a holder of this deployment's key".
 AUTH_REASONS = ("unauthenticated", "wrong_key", "bad_mac")
 
@@ -124,8 +133,12 @@ def keys(prefix: str = DEFAULT_PREFIX) -> dict[str, str]:
     prefix = prefix.strip("/")
     if not prefix or any(c in prefix for c in "*$?#"):
         raise ValueError(f"prefix={prefix!r} must be a non-empty key expression without wildcards")
-    return {"obs": f"{prefix}/obs", "action": f"{prefix}/action", "info": f"{prefix}/policy/info",
-            "control_info": f"{prefix}/control/info"}
+    return {
+        "obs": f"{prefix}/obs",
+        "action": f"{prefix}/action",
+        "info": f"{prefix}/policy/info",
+        "control_info": f"{prefix}/control/info",
+    }
 
 
 class ProtocolError(ValueError):
@@ -216,14 +229,22 @@ def _check_ids(seq: int, t_obs_ns: int, episode: int, stream: int) -> None:
         raise ValueError(f"stream={stream} must fit in u64")
 
 
-def encode_observation(seq: int, t_obs_ns: int, episode: int, obs: np.ndarray, *,
-                       stream: int = 0, auth: MessageAuth = NO_AUTH) -> bytes:
+def encode_observation(
+    seq: int,
+    t_obs_ns: int,
+    episode: int,
+    obs: np.ndarray,
+    *,
+    stream: int = 0,
+    auth: MessageAuth = NO_AUTH,
+) -> bytes:
     o = np.asarray(obs, dtype="<f4").reshape(-1)
     if o.shape != (OBS_DIM,):
         raise ValueError(f"obs has shape {np.shape(obs)}, expected ({OBS_DIM},)")
     _check_ids(seq, t_obs_ns, episode, stream)
-    head = _HEADER.pack(OBS_MAGIC, PROTOCOL_VERSION, 0, seq, t_obs_ns, episode, OBS_DIM, 0,
-                        stream, auth.key_id)
+    head = _HEADER.pack(
+        OBS_MAGIC, PROTOCOL_VERSION, 0, seq, t_obs_ns, episode, OBS_DIM, 0, stream, auth.key_id
+    )
     signed = head + o.tobytes()
     return signed + auth.mac(signed)
 
@@ -251,8 +272,18 @@ def encode_action(
         raise ValueError(f"action has shape {np.shape(action)}, expected ({ACT_DIM},)")
     _check_ids(seq, t_obs_ns, episode, stream)
     flags = FLAG_RECOVERY if recovery else 0
-    head = _HEADER.pack(ACTION_MAGIC, PROTOCOL_VERSION, flags, seq, t_obs_ns, episode, ACT_DIM,
-                        0, stream, auth.key_id)
+    head = _HEADER.pack(
+        ACTION_MAGIC,
+        PROTOCOL_VERSION,
+        flags,
+        seq,
+        t_obs_ns,
+        episode,
+        ACT_DIM,
+        0,
+        stream,
+        auth.key_id,
+    )
     extra = _ACTION_EXTRA.pack(t_recv_ns, t_send_ns, policy_version & _U64, float(risk), 0)
     signed = head + extra + a.tobytes()
     return signed + auth.mac(signed)
@@ -264,8 +295,13 @@ def check_size(n_bytes: int) -> None:
         raise ProtocolError("oversized", f"{n_bytes} bytes > MAX_PAYLOAD={MAX_PAYLOAD}")
 
 
-def _parse(payload: bytes | bytearray | memoryview, magic: bytes, head_size: int, n_want: int,
-           auth: MessageAuth):
+def _parse(
+    payload: bytes | bytearray | memoryview,
+    magic: bytes,
+    head_size: int,
+    n_want: int,
+    auth: MessageAuth,
+):
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError("bad_shape", f"payload of type {type(payload).__name__}")
     check_size(len(payload))
@@ -293,8 +329,9 @@ def _parse(payload: bytes | bytearray | memoryview, magic: bytes, head_size: int
     return buf, fields, values
 
 
-def decode_observation(payload: bytes | bytearray | memoryview,
-                       auth: MessageAuth = NO_AUTH) -> Observation:
+def decode_observation(
+    payload: bytes | bytearray | memoryview, auth: MessageAuth = NO_AUTH
+) -> Observation:
     """Parse an observation; raises :class:`ProtocolError` for anything not to be used."""
     _, (_, _, _, seq, t_obs, episode, _, _, stream, _), values = _parse(
         payload, OBS_MAGIC, HEADER_SIZE, OBS_DIM, auth
@@ -302,8 +339,7 @@ def decode_observation(payload: bytes | bytearray | memoryview,
     return Observation(seq, t_obs, episode, values.astype(np.float32), stream)
 
 
-def decode_action(payload: bytes | bytearray | memoryview,
-                  auth: MessageAuth = NO_AUTH) -> Action:
+def decode_action(payload: bytes | bytearray | memoryview, auth: MessageAuth = NO_AUTH) -> Action:
     """Parse an action; raises :class:`ProtocolError` for anything not to be applied."""
     buf, (_, _, flags, seq, t_obs, episode, _, _, stream, _), values = _parse(
         payload, ACTION_MAGIC, ACTION_HEADER_SIZE, ACT_DIM, auth
@@ -312,5 +348,15 @@ def decode_action(payload: bytes | bytearray | memoryview,
     if not math.isfinite(risk):
         raise ProtocolError("non_finite", f"risk={risk}")
     action = np.clip(values.astype(np.float64), -1.0, 1.0)
-    return Action(seq, t_obs, episode, t_recv, t_send, version, float(risk),
-                  bool(flags & FLAG_RECOVERY), action, stream)
+    return Action(
+        seq,
+        t_obs,
+        episode,
+        t_recv,
+        t_send,
+        version,
+        float(risk),
+        bool(flags & FLAG_RECOVERY),
+        action,
+        stream,
+    )

@@ -43,8 +43,14 @@ from pathlib import Path
 
 import numpy as np
 
-SCALARS = ("tank/energy", "tank/flow", "filter/alpha", "stiffness/k1", "stiffness/k2",
-           "wrench/force")
+SCALARS = (
+    "tank/energy",
+    "tank/flow",
+    "filter/alpha",
+    "stiffness/k1",
+    "stiffness/k2",
+    "wrench/force",
+)
 #: Constant limit lines, written at both ends of each chunk.
 LIMITS = ("tank/energy_up", "tank/energy_low", "tank/flow_limit", "wrench/force_limit")
 DEFAULT_VIEWER_PORT = 9876
@@ -112,8 +118,10 @@ def parse_sink(spec: str | None) -> RerunSink | None:
             raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
         host, _, port = rest.rpartition(":")
         if host and host not in (LOOPBACK, "localhost"):
-            raise ValueError(f"--rerun {spec!r}: serve binds {LOOPBACK} only (the recording "
-                             f"would be readable from the network); use serve:PORT")
+            raise ValueError(
+                f"--rerun {spec!r}: serve binds {LOOPBACK} only (the recording "
+                f"would be readable from the network); use serve:PORT"
+            )
         return RerunSink("serve", port=_port(port, spec) if port else DEFAULT_VIEWER_PORT)
     raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
 
@@ -145,12 +153,17 @@ def default_blueprint():
 
     from maze.scene import MazeLayout
 
-    whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(),
-                              end=rrb.TimeRangeBoundary.infinite())
+    whole_run = rrb.TimeRange(
+        start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+    )
 
     def plot(name: str, *entities: str):
-        return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ /{e}" for e in entities],
-                                  axis_x=rrb.TimeAxis(view_range=whole_run))
+        return rrb.TimeSeriesView(
+            name=name,
+            origin="/",
+            contents=[f"+ /{e}" for e in entities],
+            axis_x=rrb.TimeAxis(view_range=whole_run),
+        )
 
     lay = MazeLayout()
     (cx, cy), mx, my = lay.center, lay.half_x + 0.04, lay.half_y + 0.03
@@ -164,16 +177,20 @@ def default_blueprint():
     )
     top = rrb.Spatial2DView(
         name="Tool path over the maze (from above; robot base below, +x up, +y left)",
-        origin="/", contents=["+ /maze/**", "+ /tool/path"],
-        visual_bounds=rrb.VisualBounds2D(x_range=[-cy - my, -cy + my],
-                                         y_range=[-cx - mx, -cx + mx]),
-        time_ranges=rrb.VisibleTimeRange("tick", start=rrb.TimeRangeBoundary.infinite(),
-                                         end=rrb.TimeRangeBoundary.cursor_relative()),
+        origin="/",
+        contents=["+ /maze/**", "+ /tool/path"],
+        visual_bounds=rrb.VisualBounds2D(
+            x_range=[-cy - my, -cy + my], y_range=[-cx - mx, -cx + mx]
+        ),
+        time_ranges=rrb.VisibleTimeRange(
+            "tick",
+            start=rrb.TimeRangeBoundary.infinite(),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        ),
     )
     events = rrb.TextLogView(name="Episodes", origin="/events")
     return rrb.Blueprint(
-        rrb.Horizontal(plots, rrb.Vertical(top, events, row_shares=[3, 1]),
-                       column_shares=[3, 2]),
+        rrb.Horizontal(plots, rrb.Vertical(top, events, row_shares=[3, 1]), column_shares=[3, 2]),
         collapse_panels=True,
     )
 
@@ -190,25 +207,52 @@ def log_maze(rec, layout=None) -> None:
         rec.log(parent, rr.Transform3D(mat3x3=TOP_VIEW), static=True)
     walls = lay.walls()
     centers = np.array([lay.to_world(np.array(c)) for _, c, _ in walls])
-    rec.log("maze/walls", rr.Boxes2D(centers=centers, half_sizes=[h for _, _, h in walls],
-                                     labels=[n for n, _, _ in walls], colors=(77, 140, 89),
-                                     show_labels=False), static=True)
+    rec.log(
+        "maze/walls",
+        rr.Boxes2D(
+            centers=centers,
+            half_sizes=[h for _, _, h in walls],
+            labels=[n for n, _, _ in walls],
+            colors=(77, 140, 89),
+            show_labels=False,
+        ),
+        static=True,
+    )
     x0, x1, y0, y1 = lay.start_box
-    rec.log("maze/start", rr.Boxes2D(centers=[lay.to_world(np.array([(x0 + x1) / 2,
-                                                                     (y0 + y1) / 2]))],
-                                     half_sizes=[((x1 - x0) / 2, (y1 - y0) / 2)],
-                                     labels=["start"], colors=(51, 102, 230)), static=True)
-    rec.log("maze/goal", rr.Points2D([lay.to_world(lay.goal)], radii=0.008, labels=["goal"],
-                                     colors=(230, 51, 51)), static=True)
+    rec.log(
+        "maze/start",
+        rr.Boxes2D(
+            centers=[lay.to_world(np.array([(x0 + x1) / 2, (y0 + y1) / 2]))],
+            half_sizes=[((x1 - x0) / 2, (y1 - y0) / 2)],
+            labels=["start"],
+            colors=(51, 102, 230),
+        ),
+        static=True,
+    )
+    rec.log(
+        "maze/goal",
+        rr.Points2D([lay.to_world(lay.goal)], radii=0.008, labels=["goal"], colors=(230, 51, 51)),
+        static=True,
+    )
 
 
 class EnergyRecorder:
     """Batches per-tick traces into ``rr.send_columns`` calls on an explicit RecordingStream."""
 
-    def __init__(self, sink: str | Path | RerunSink, *, flow_limit: float, force_limit: float,
-                 e_up: float = 6.0, e_low: float = 0.0, chunk: int = 250, path_every: int = 10,
-                 max_jobs: int = 2000, application_id: str = "passive_rl_control",
-                 blueprint: bool = True) -> None:
+    def __init__(
+        self,
+        sink: str | Path | RerunSink,
+        *,
+        flow_limit: float,
+        force_limit: float,
+        e_up: float = 6.0,
+        e_low: float = 0.0,
+        chunk: int = 250,
+        path_every: int = 10,
+        max_jobs: int = 2000,
+        application_id: str = "passive_rl_control",
+        blueprint: bool = True,
+    ) -> None:
         import rerun as rr
 
         self._rr = rr
@@ -221,9 +265,12 @@ class EnergyRecorder:
             sink, application_id, default_blueprint() if blueprint else None
         )
         self.flow_limit, self.force_limit = float(flow_limit), float(force_limit)
-        self.limits = {"tank/energy_up": float(e_up), "tank/energy_low": float(e_low),
-                       "tank/flow_limit": self.flow_limit,
-                       "wrench/force_limit": self.force_limit}
+        self.limits = {
+            "tank/energy_up": float(e_up),
+            "tank/energy_low": float(e_low),
+            "tank/flow_limit": self.flow_limit,
+            "wrench/force_limit": self.force_limit,
+        }
         self.chunk, self.path_every, self.max_jobs = int(chunk), int(path_every), int(max_jobs)
         self._ticks = np.zeros(self.chunk, np.int64)
         self._vals = np.zeros((len(SCALARS), self.chunk))
@@ -242,8 +289,17 @@ class EnergyRecorder:
         self.rec.set_time("tick", sequence=0)
         self.rec.log("events", rr.TextLog("control process started"))
 
-    def record(self, tick: int, energy: float, flow: float, alpha: float, k1: float, k2: float,
-               force: float, xy) -> None:
+    def record(
+        self,
+        tick: int,
+        energy: float,
+        flow: float,
+        alpha: float,
+        k1: float,
+        k2: float,
+        force: float,
+        xy,
+    ) -> None:
         """One tick's values (cheap: array stores only)."""
         i = self._n
         self._ticks[i] = tick
@@ -265,8 +321,9 @@ class EnergyRecorder:
         """An episode marker (text event, and the episode index at an episode start)."""
         self._push(("text", "events", tick, text))
         if episode is not None:
-            self._push(("scalars", "episode/index", np.array([tick], np.int64),
-                        np.array([float(episode)])))
+            self._push(
+                ("scalars", "episode/index", np.array([tick], np.int64), np.array([float(episode)]))
+            )
 
     def seal(self) -> None:
         """Turn the buffered ticks into send jobs."""
@@ -280,8 +337,14 @@ class EnergyRecorder:
                 self._push(("scalars", name, ends, np.full(2, value)))
             self._n = 0
         if self._path_ticks:
-            self._push(("points", "tool/path", np.array(self._path_ticks, np.int64),
-                        np.array(self._path_xy)))
+            self._push(
+                (
+                    "points",
+                    "tool/path",
+                    np.array(self._path_ticks, np.int64),
+                    np.array(self._path_xy),
+                )
+            )
             self._path_ticks, self._path_xy = [], []
 
     def _push(self, job) -> None:
@@ -305,11 +368,17 @@ class EnergyRecorder:
             self.rec.set_time("tick", sequence=int(job[2]))
             self.rec.log(entity, rr.TextLog(job[3]))
         elif kind == "points":
-            self.rec.send_columns(entity, indexes=[rr.TimeColumn("tick", sequence=job[2])],
-                                  columns=rr.Points2D.columns(positions=job[3]))
+            self.rec.send_columns(
+                entity,
+                indexes=[rr.TimeColumn("tick", sequence=job[2])],
+                columns=rr.Points2D.columns(positions=job[3]),
+            )
         else:
-            self.rec.send_columns(entity, indexes=[rr.TimeColumn("tick", sequence=job[2])],
-                                  columns=rr.Scalars.columns(scalars=job[3]))
+            self.rec.send_columns(
+                entity,
+                indexes=[rr.TimeColumn("tick", sequence=job[2])],
+                columns=rr.Scalars.columns(scalars=job[3]),
+            )
         self.sent += 1
 
     def close(self) -> None:

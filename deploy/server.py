@@ -48,9 +48,14 @@ STREAM_MEMORY = 64
 class PolicyServer:
     """Holds the agent and the counters; :meth:`handle` turns one payload into an action."""
 
-    def __init__(self, checkpoint: str | os.PathLike[str], *, prefix: str = protocol.DEFAULT_PREFIX,
-                 endpoint: str = protocol.DEFAULT_ENDPOINT,
-                 auth: protocol.MessageAuth = protocol.NO_AUTH) -> None:
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike[str],
+        *,
+        prefix: str = protocol.DEFAULT_PREFIX,
+        endpoint: str = protocol.DEFAULT_ENDPOINT,
+        auth: protocol.MessageAuth = protocol.NO_AUTH,
+    ) -> None:
         import torch
 
         torch.set_num_threads(1)  # share the cores with the 1 kHz process
@@ -174,8 +179,13 @@ class PolicyServer:
         self.counters["actions"] += 1
         self.counters["recoveries"] += bool(info["recovery"])
         return protocol.encode_action(
-            obs, action, t_recv_ns=t_recv, t_send_ns=time.monotonic_ns(),
-            policy_version=self.policy_version, risk=info["risk"], recovery=info["recovery"],
+            obs,
+            action,
+            t_recv_ns=t_recv,
+            t_send_ns=time.monotonic_ns(),
+            policy_version=self.policy_version,
+            risk=info["risk"],
+            recovery=info["recovery"],
             auth=self.auth,
         )
 
@@ -193,8 +203,10 @@ class PolicyServer:
             "last_reload_error": self.last_reload_error,
             "endpoint": self.endpoint,
             "keys": self.keys,
-            "auth": {"mode": "hmac-sha256" if self.auth.enabled else "none",
-                     "key_id": self.auth.key_id.hex() if self.auth.enabled else None},
+            "auth": {
+                "mode": "hmac-sha256" if self.auth.enabled else "none",
+                "key_id": self.auth.key_id.hex() if self.auth.enabled else None,
+            },
             "uptime_s": time.time() - self.started,
             "counters": {
                 "observations": self.counters["observations"],
@@ -212,11 +224,18 @@ class PolicyServer:
         }
 
 
-def serve(checkpoint: str, *, endpoint: str = protocol.DEFAULT_ENDPOINT,
-          prefix: str = protocol.DEFAULT_PREFIX, duration: float | None = None,
-          stop: threading.Event | None = None, poll_s: float = 0.0005,
-          reload_s: float | None = 0.5, auth: protocol.MessageAuth | None = None,
-          allow_remote: bool = False) -> dict[str, Any]:
+def serve(
+    checkpoint: str,
+    *,
+    endpoint: str = protocol.DEFAULT_ENDPOINT,
+    prefix: str = protocol.DEFAULT_PREFIX,
+    duration: float | None = None,
+    stop: threading.Event | None = None,
+    poll_s: float = 0.0005,
+    reload_s: float | None = 0.5,
+    auth: protocol.MessageAuth | None = None,
+    allow_remote: bool = False,
+) -> dict[str, Any]:
     """Run the server until ``stop`` is set, SIGINT/SIGTERM, or ``duration`` seconds.
 
     ``reload_s``: checkpoint polling period for hot switching (None: no switching). ``auth``:
@@ -242,8 +261,14 @@ def serve(checkpoint: str, *, endpoint: str = protocol.DEFAULT_ENDPOINT,
         return _serve(server, session, stop, duration, poll_s, reload_s)
 
 
-def _serve(server: PolicyServer, session, stop: threading.Event, duration: float | None,
-           poll_s: float, reload_s: float | None) -> dict[str, Any]:
+def _serve(
+    server: PolicyServer,
+    session,
+    stop: threading.Event,
+    duration: float | None,
+    poll_s: float,
+    reload_s: float | None,
+) -> dict[str, Any]:
     import zenoh
 
     deadline = None if duration is None else time.monotonic() + duration
@@ -253,18 +278,30 @@ def _serve(server: PolicyServer, session, stop: threading.Event, duration: float
     pub = session.declare_publisher(keys["action"])
     watcher = None
     if reload_s is not None:
-        watcher = threading.Thread(target=server.watch, args=(stop, reload_s), daemon=True,
-                                   name="checkpoint-watch")
+        watcher = threading.Thread(
+            target=server.watch, args=(stop, reload_s), daemon=True, name="checkpoint-watch"
+        )
         watcher.start()
     try:
-        print(json.dumps({"event": "ready", "endpoint": server.endpoint, "keys": keys,
-                          "policy_version": server.policy_version,
-                          "auth": server.info()["auth"]}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "event": "ready",
+                    "endpoint": server.endpoint,
+                    "keys": keys,
+                    "policy_version": server.policy_version,
+                    "auth": server.info()["auth"],
+                }
+            ),
+            flush=True,
+        )
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             busy = False
             if server._pending is not None and server.swap():
-                print(json.dumps({"event": "reloaded",
-                                  "policy_version": server.policy_version}), flush=True)
+                print(
+                    json.dumps({"event": "reloaded", "policy_version": server.policy_version}),
+                    flush=True,
+                )
             newest, t_recv = None, 0
             for _ in range(OBS_DRAIN):
                 sample = sub.try_recv()

@@ -82,8 +82,11 @@ def check_endpoint(endpoint: str, *, allow_remote: bool = False) -> str:
         except ValueError:
             raise ValueError(f"endpoint={endpoint!r}: {host} is not an IPv6 address") from None
     if not allow_remote and not is_loopback(endpoint):
-        what = ("every interface" if host.strip("[]") in ("0.0.0.0", "::")
-                else "an address off this machine's loopback interface")
+        what = (
+            "every interface"
+            if host.strip("[]") in ("0.0.0.0", "::")
+            else "an address off this machine's loopback interface"
+        )
         raise ValueError(
             f"endpoint={endpoint!r} is {what}: peers on the network could reach it; pass "
             "--allow-remote to mean it (and give every process the deployment key, see "
@@ -115,8 +118,13 @@ def check_port_free(endpoint: str) -> None:
             raise ValueError(f"cannot listen on {endpoint}: {e.strerror}") from None
 
 
-def session_config(*, listen: list[str] | None = None, connect: list[str] | None = None,
-                   prefix: str = DEFAULT_PREFIX, allow_remote: bool = False):
+def session_config(
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    prefix: str = DEFAULT_PREFIX,
+    allow_remote: bool = False,
+):
     """A ``zenoh.Config`` for a peer listening on / connecting to the given endpoints only,
     with the input bounds of the module docstring on ``prefix``'s key expressions."""
     import zenoh
@@ -139,17 +147,36 @@ def session_config(*, listen: list[str] | None = None, connect: list[str] | None
     put("transport/unicast/max_sessions", MAX_SESSIONS)
     put("transport/unicast/accept_pending", MAX_SESSIONS)
     put("transport/unicast/accept_timeout", 2000)  # ms: a silent half-open link frees its slot
-    put("low_pass_filter", [
-        {"flows": ["ingress"], "messages": ["put", "delete"],
-         "key_exprs": [k["obs"], k["action"]], "size_limit": WIRE_SIZE_LIMIT},
-        {"flows": ["ingress"], "messages": ["put", "delete", "query", "reply"],
-         "key_exprs": ["**"], "size_limit": RX_MAX_MESSAGE},
-    ])
-    put("downsampling", [
-        {"flows": ["ingress"], "messages": ["put", "delete", "query"],
-         "rules": [{"key_expr": k[name], "freq": RATE_LIMIT_HZ}
-                   for name in ("obs", "action", "info", "control_info")]},
-    ])
+    put(
+        "low_pass_filter",
+        [
+            {
+                "flows": ["ingress"],
+                "messages": ["put", "delete"],
+                "key_exprs": [k["obs"], k["action"]],
+                "size_limit": WIRE_SIZE_LIMIT,
+            },
+            {
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "query", "reply"],
+                "key_exprs": ["**"],
+                "size_limit": RX_MAX_MESSAGE,
+            },
+        ],
+    )
+    put(
+        "downsampling",
+        [
+            {
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "query"],
+                "rules": [
+                    {"key_expr": k[name], "freq": RATE_LIMIT_HZ}
+                    for name in ("obs", "action", "info", "control_info")
+                ],
+            },
+        ],
+    )
     return conf
 
 

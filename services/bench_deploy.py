@@ -83,8 +83,9 @@ def echo(endpoint: str, prefix: str = ECHO_PREFIX, duration: float | None = None
         del sub, queryable
 
 
-def flood(endpoint: str, key_expr: str, size: int, duration: float, *,
-          magic: bytes = b"PRLA") -> int:
+def flood(
+    endpoint: str, key_expr: str, size: int, duration: float, *, magic: bytes = b"PRLA"
+) -> int:
     """Put junk on ``key_expr`` through a session connected to ``endpoint`` as fast as Zenoh
     takes it, for ``duration`` s: ``size``-byte payloads that start like a message of ``magic``
     (protocol version, then random bytes, so a receiver must check the MAC to tell). The load
@@ -239,8 +240,18 @@ def bench_deploy(
         ep_echo = f"tcp/127.0.0.1:{free_port()}"
         cli = ["-m", "services.deploy_cli"]
         server = PythonProcess(
-            [*cli, "serve", "--checkpoint", str(ckpt), "--endpoint", ep_server, "--reload-s", "0",
-             "--key", str(key)],
+            [
+                *cli,
+                "serve",
+                "--checkpoint",
+                str(ckpt),
+                "--endpoint",
+                ep_server,
+                "--reload-s",
+                "0",
+                "--key",
+                str(key),
+            ],
             out,
             "serve",
         )
@@ -285,8 +296,11 @@ def bench_deploy(
         summary = json.loads(summary_path.read_text())
         raw = dict(np.load(timing_path))
     res = _result(duration, policy_rate, layer, summary, raw, zenoh_rt)
-    res["machine"] = {"cpus": os.cpu_count(), "loadavg_1min_before": load_before,
-                      "loadavg_1min_after": _loadavg()}
+    res["machine"] = {
+        "cpus": os.cpu_count(),
+        "loadavg_1min_before": load_before,
+        "loadavg_1min_after": _loadavg(),
+    }
     return res
 
 
@@ -412,8 +426,13 @@ def main(argv: list[str] | None = None) -> int:
         echo(args.echo)
         return 0
     if args.flood:
-        flood(args.flood, args.flood_key, args.flood_size, args.flood_s,
-              magic=args.flood_magic.encode())
+        flood(
+            args.flood,
+            args.flood_key,
+            args.flood_size,
+            args.flood_s,
+            magic=args.flood_magic.encode(),
+        )
         return 0
     result = bench_deploy(
         args.duration,

@@ -70,8 +70,13 @@ def deploy_key(tmp_path_factory) -> Path:
     from services.subprocesses import REPO
 
     path = tmp_path_factory.mktemp("deploy_key") / "deploy.key"
-    res = subprocess.run([sys.executable, "-m", cli_module(), "deploy", "keygen", "--out",
-                          str(path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    res = subprocess.run(
+        [sys.executable, "-m", cli_module(), "deploy", "keygen", "--out", str(path)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert res.returncode == 0, res.stderr
     return path
 

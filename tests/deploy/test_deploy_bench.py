@@ -9,12 +9,31 @@ STATS = {"n", "p50", "p99", "max"}
 
 def test_bench_deploy_short_run(tmp_path, checkpoint, capsys):
     res = bench_deploy(3.0, ping_count=50, checkpoint=checkpoint, out_dir=tmp_path)
-    for key in ("duration_s", "policy_rate_hz", "layer", "ticks", "ticks_per_s",
-                "missed_deadlines", "missed_share", "actions_applied", "observations_published",
-                "hold_ticks", "dropped", "goals", "goal_text", "machine", "control_summary"):
+    for key in (
+        "duration_s",
+        "policy_rate_hz",
+        "layer",
+        "ticks",
+        "ticks_per_s",
+        "missed_deadlines",
+        "missed_share",
+        "actions_applied",
+        "observations_published",
+        "hold_ticks",
+        "dropped",
+        "goals",
+        "goal_text",
+        "machine",
+        "control_summary",
+    ):
         assert key in res, key
-    for key in ("tick_period_ms", "period_error_ms", "obs_to_action_ms", "action_age_ms",
-                "inference_ms"):
+    for key in (
+        "tick_period_ms",
+        "period_error_ms",
+        "obs_to_action_ms",
+        "action_age_ms",
+        "inference_ms",
+    ):
         assert set(res[key]) == STATS, (key, res[key])
     assert set(res["zenoh"]) == {"pubsub_rtt_ms", "query_rtt_ms", "lost"}
     assert res["zenoh"]["pubsub_rtt_ms"]["n"] + res["zenoh"]["query_rtt_ms"]["n"] > 0

@@ -46,8 +46,11 @@ def test_serve_and_control_require_a_private_key(tmp_path, procs, port, deploy_k
     shared.chmod(0o644)
     for name in ("serve", "control"):
         extra = ["--checkpoint", str(tmp_path / "none")] if name == "serve" else []
-        proc = procs([name, "--endpoint", _ep(port), *extra, "--key", str(shared)], tmp_path,
-                     f"{name}-open-key")
+        proc = procs(
+            [name, "--endpoint", _ep(port), *extra, "--key", str(shared)],
+            tmp_path,
+            f"{name}-open-key",
+        )
         _refused(proc, "group or others", "chmod 600")
 
 
@@ -59,8 +62,19 @@ def test_serve_on_a_busy_port_exits_2_before_loading_anything(tmp_path, procs, d
         busy.listen()
         port = busy.getsockname()[1]
         for i in range(4):
-            proc = procs(["serve", "--checkpoint", str(tmp_path / "not-there"), "--endpoint",
-                          _ep(port), "--key", str(deploy_key)], tmp_path, f"serve{i}")
+            proc = procs(
+                [
+                    "serve",
+                    "--checkpoint",
+                    str(tmp_path / "not-there"),
+                    "--endpoint",
+                    _ep(port),
+                    "--key",
+                    str(deploy_key),
+                ],
+                tmp_path,
+                f"serve{i}",
+            )
             _refused(proc, f"cannot listen on {_ep(port)}", "in use")
             assert "ready" not in proc.out.read_text()
 
@@ -68,15 +82,39 @@ def test_serve_on_a_busy_port_exits_2_before_loading_anything(tmp_path, procs, d
 def test_endpoints_off_loopback_need_allow_remote(tmp_path, procs, port, deploy_key):
     key = ["--key", str(deploy_key)]
     cases = {
-        "serve-any4": ["serve", "--checkpoint", str(tmp_path / "none"), "--endpoint",
-                       f"tcp/0.0.0.0:{port}", *key],
-        "serve-any6": ["serve", "--checkpoint", str(tmp_path / "none"), "--endpoint",
-                       f"tcp/[::]:{port}", *key],
-        "serve-lan": ["serve", "--checkpoint", str(tmp_path / "none"), "--endpoint",
-                      f"tcp/192.168.7.7:{port}", *key],
+        "serve-any4": [
+            "serve",
+            "--checkpoint",
+            str(tmp_path / "none"),
+            "--endpoint",
+            f"tcp/0.0.0.0:{port}",
+            *key,
+        ],
+        "serve-any6": [
+            "serve",
+            "--checkpoint",
+            str(tmp_path / "none"),
+            "--endpoint",
+            f"tcp/[::]:{port}",
+            *key,
+        ],
+        "serve-lan": [
+            "serve",
+            "--checkpoint",
+            str(tmp_path / "none"),
+            "--endpoint",
+            f"tcp/192.168.7.7:{port}",
+            *key,
+        ],
         "control-host": ["control", "--endpoint", f"tcp/policy-server:{port}", *key],
-        "control-listen": ["control", "--endpoint", _ep(port), "--listen", f"tcp/0.0.0.0:{port}",
-                           *key],
+        "control-listen": [
+            "control",
+            "--endpoint",
+            _ep(port),
+            "--listen",
+            f"tcp/0.0.0.0:{port}",
+            *key,
+        ],
     }
     for name, args in cases.items():
         _refused(procs(args, tmp_path, name), "--allow-remote")
@@ -86,9 +124,21 @@ def test_control_refuses_an_unwritable_summary_before_running(tmp_path, procs, p
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder\n")
     for option in ("--summary", "--timing"):
-        proc = procs(["control", "--endpoint", _ep(port), "--duration", "120", option,
-                      str(blocker / "out"), "--key", str(deploy_key)], tmp_path,
-                     f"control{option}")
+        proc = procs(
+            [
+                "control",
+                "--endpoint",
+                _ep(port),
+                "--duration",
+                "120",
+                option,
+                str(blocker / "out"),
+                "--key",
+                str(deploy_key),
+            ],
+            tmp_path,
+            f"control{option}",
+        )
         _refused(proc, option, "not writable", timeout=60)  # not after a 120 s run
         assert '"ticks"' not in proc.out.read_text()  # it never ran
 
@@ -99,9 +149,23 @@ def test_a_failing_run_still_writes_its_summary(tmp_path, procs, port, deploy_ke
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         taken = busy.getsockname()[1]
-        proc = procs(["control", "--endpoint", _ep(port), "--listen", _ep(taken), "--duration",
-                      "60", "--summary", str(summary), "--key", str(deploy_key)], tmp_path,
-                     "control")
+        proc = procs(
+            [
+                "control",
+                "--endpoint",
+                _ep(port),
+                "--listen",
+                _ep(taken),
+                "--duration",
+                "60",
+                "--summary",
+                str(summary),
+                "--key",
+                str(deploy_key),
+            ],
+            tmp_path,
+            "control",
+        )
         _refused(proc, f"cannot listen on {_ep(taken)}")
     s = json.loads(summary.read_text())
     assert s["exit"] == "error" and "cannot listen" in s["error"] and s["ticks"] == 0

@@ -17,11 +17,19 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key
         port = sock.getsockname()[1]
     handler = signal.getsignal(signal.SIGINT)
     rrd = tmp_path / "e.rrd"
-    s = control(ControlSettings(
-        layer=True, episodes=2, max_episode_s=0.3, endpoint=f"tcp/127.0.0.1:{port}",
-        rerun=f"save:{rrd}", summary=str(tmp_path / "s.json"), duration=60,
-        timing=str(tmp_path / "t.npz"), key=str(deploy_key),
-    ))
+    s = control(
+        ControlSettings(
+            layer=True,
+            episodes=2,
+            max_episode_s=0.3,
+            endpoint=f"tcp/127.0.0.1:{port}",
+            rerun=f"save:{rrd}",
+            summary=str(tmp_path / "s.json"),
+            duration=60,
+            timing=str(tmp_path / "t.npz"),
+            key=str(deploy_key),
+        )
+    )
     assert signal.getsignal(signal.SIGINT) is handler  # restored
     assert s["exit"] == "episodes" and s["error"] is None
     assert s["auth"]["mode"] == "hmac-sha256"

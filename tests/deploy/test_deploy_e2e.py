@@ -39,15 +39,33 @@ def _server_info(session, timeout: float = 2.0) -> dict | None:
     return _query(session, KEYS["info"], timeout)
 
 
-def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary_of, deploy_key,
-                                      auth):
+def test_serve_and_control_end_to_end(
+    tmp_path, procs, port, checkpoint, summary_of, deploy_key, auth
+):
     key = ["--key", str(deploy_key)]
-    server = procs(["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port), *key],
-                   tmp_path, "serve")
+    server = procs(
+        ["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port), *key], tmp_path, "serve"
+    )
     server.wait_for('"event": "ready"', START_TIMEOUT)
     rrd, summary = tmp_path / "run.rrd", tmp_path / "summary.json"
-    ctl = procs(["control", "--endpoint", _ep(port), "--duration", "3", "--layer", "on",
-                 "--rerun", f"save:{rrd}", "--summary", str(summary), *key], tmp_path, "control")
+    ctl = procs(
+        [
+            "control",
+            "--endpoint",
+            _ep(port),
+            "--duration",
+            "3",
+            "--layer",
+            "on",
+            "--rerun",
+            f"save:{rrd}",
+            "--summary",
+            str(summary),
+            *key,
+        ],
+        tmp_path,
+        "control",
+    )
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
     s = summary_of(summary, ctl)
     assert s["tank_mode"] == "filter" and s["config"]["name"] == "eb6-ef5"
@@ -67,9 +85,17 @@ def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary
     rows = read_entities(rrd)
     assert rows.get("/tank/energy", 0) == s["ticks"], rows
     assert read_entities(rrd, static=True).get("/maze/walls") == 1
-    for entity in ("/tank/flow", "/tank/flow_limit", "/filter/alpha", "/stiffness/k1",
-                   "/stiffness/k2", "/wrench/force", "/wrench/force_limit", "/tool/path",
-                   "/events"):
+    for entity in (
+        "/tank/flow",
+        "/tank/flow_limit",
+        "/filter/alpha",
+        "/stiffness/k1",
+        "/stiffness/k2",
+        "/wrench/force",
+        "/wrench/force_limit",
+        "/tool/path",
+        "/events",
+    ):
         assert rows.get(entity, 0) > 0, (entity, rows)
     # The recorded traces show the passivity layer's guarantee (filter mode, eb6-ef5).
     ticks, energy = read_scalars(rrd, "tank/energy")
@@ -96,8 +122,9 @@ def test_serve_and_control_end_to_end(tmp_path, procs, port, checkpoint, summary
     assert info["counters"]["actions"] >= s["actions_applied"]
 
 
-def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, summary_of,
-                                     deploy_key):
+def test_hot_switch_then_server_dies(
+    tmp_path, procs, port, port2, checkpoint, summary_of, deploy_key
+):
     """The server switches checkpoints under load; killed, the controller holds and goes on."""
     from actors.agents import maze_agent_config
     from learner import Agent, save_checkpoint
@@ -105,14 +132,32 @@ def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, s
     ckpt = tmp_path / "ckpt"
     shutil.copytree(checkpoint, ckpt)
     key = ["--key", str(deploy_key)]
-    server = procs(["serve", "--checkpoint", str(ckpt), "--endpoint", _ep(port),
-                    "--reload-s", "0.2", *key], tmp_path, "serve")
+    server = procs(
+        ["serve", "--checkpoint", str(ckpt), "--endpoint", _ep(port), "--reload-s", "0.2", *key],
+        tmp_path,
+        "serve",
+    )
     server.wait_for('"event": "ready"', START_TIMEOUT)
     summary = tmp_path / "summary.json"
     ctl_port = port2
-    ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(ctl_port),
-                 "--duration", "60", "--max-action-age-ms", "300", "--summary", str(summary),
-                 *key], tmp_path, "control")
+    ctl = procs(
+        [
+            "control",
+            "--endpoint",
+            _ep(port),
+            "--listen",
+            _ep(ctl_port),
+            "--duration",
+            "60",
+            "--max-action-age-ms",
+            "300",
+            "--summary",
+            str(summary),
+            *key,
+        ],
+        tmp_path,
+        "control",
+    )
 
     def wait_for(session, key: str, ok, what: str) -> dict:
         end = time.monotonic() + RUN_TIMEOUT
@@ -125,19 +170,28 @@ def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, s
         pytest.fail(f"{what} never happened:\n{server.text()}\n{ctl.text()}")
 
     with zenoh.open(session_config(connect=[_ep(port), _ep(ctl_port)])) as session:
-        wait_for(session, KEYS["control_info"], lambda i: i["actions_applied"] >= 3,
-                 "3 actions applied")
+        wait_for(
+            session, KEYS["control_info"], lambda i: i["actions_applied"] >= 3, "3 actions applied"
+        )
         newer = Agent(maze_agent_config(seed=1))
         newer.version = 3
         save_checkpoint(ckpt, newer)
         wait_for(session, KEYS["info"], lambda i: i["reloads"] == 1, "the reload")
-        live = wait_for(session, KEYS["control_info"], lambda i: 3 in i["policy_versions"],
-                        "an action of version 3")
+        live = wait_for(
+            session,
+            KEYS["control_info"],
+            lambda i: 3 in i["policy_versions"],
+            "an action of version 3",
+        )
         assert live["hold_ticks_trailing"] < 300, live  # fresh actions: not holding
         server.kill()
         # The control process goes on ticking and holds (300 ms age limit).
-        live = wait_for(session, KEYS["control_info"], lambda i: i["hold_ticks_trailing"] > 500,
-                        "a hold after the kill")
+        live = wait_for(
+            session,
+            KEYS["control_info"],
+            lambda i: i["hold_ticks_trailing"] > 500,
+            "a hold after the kill",
+        )
         assert live["holds_entered"] >= 1 and live["running"], live
     ctl.p.send_signal(signal.SIGINT)
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
@@ -148,8 +202,9 @@ def test_hot_switch_then_server_dies(tmp_path, procs, port, port2, checkpoint, s
     assert s["ticks"] > s["last_applied_tick"] + 500, s
 
 
-def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summary_of,
-                                                    deploy_key, auth):
+def test_bad_payloads_are_counted_and_never_applied(
+    tmp_path, procs, port, summary_of, deploy_key, auth
+):
     """Malformed payloads, even signed with the deployment key (a buggy key holder), are each
     dropped with their reason; one well-formed, fresh action is the only one applied."""
     summary = tmp_path / "summary.json"
@@ -157,9 +212,25 @@ def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summa
     with zenoh.open(session_config(listen=[_ep(port)])) as session:
         obs_sub = session.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         pub = session.declare_publisher(KEYS["action"])
-        ctl = procs(["control", "--layer", "off", "--endpoint", _ep(port), "--duration", "60",
-                     "--max-action-age-ms", "2000", "--summary", str(summary),
-                     "--key", str(deploy_key)], tmp_path, "control")
+        ctl = procs(
+            [
+                "control",
+                "--layer",
+                "off",
+                "--endpoint",
+                _ep(port),
+                "--duration",
+                "60",
+                "--max-action-age-ms",
+                "2000",
+                "--summary",
+                str(summary),
+                "--key",
+                str(deploy_key),
+            ],
+            tmp_path,
+            "control",
+        )
 
         def latest_obs(timeout: float) -> P.Observation:
             end = time.monotonic() + timeout
@@ -173,8 +244,11 @@ def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summa
 
         def valid(o: P.Observation, a=(0.1, 0.1, 0.0, 0.0), episode=None) -> bytearray:
             ids = (o.seq, o.t_obs_ns, o.episode if episode is None else episode, o.stream)
-            return bytearray(P.encode_action(ids, np.array(a), t_recv_ns=0, t_send_ns=0,
-                                             policy_version=1, auth=auth))
+            return bytearray(
+                P.encode_action(
+                    ids, np.array(a), t_recv_ns=0, t_send_ns=0, policy_version=1, auth=auth
+                )
+            )
 
         def bad_payloads(obs: P.Observation) -> dict[str, bytes]:
             """Each malformed kind, built as an answer to a real observation."""
@@ -182,8 +256,8 @@ def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summa
             def patch(fmt: str, offset: int, value, sign: bool = True) -> bytes:
                 buf = valid(obs)
                 struct.pack_into(fmt, buf, offset, value)
-                body = bytes(buf[:-P.MAC_SIZE])
-                return body + (auth.mac(body) if sign else bytes(buf[-P.MAC_SIZE:]))
+                body = bytes(buf[: -P.MAC_SIZE])
+                return body + (auth.mac(body) if sign else bytes(buf[-P.MAC_SIZE :]))
 
             return {
                 "truncated": bytes(valid(obs)[:50]),
@@ -193,9 +267,16 @@ def test_bad_payloads_are_counted_and_never_applied(tmp_path, procs, port, summa
                 "bad_shape": patch("<H", 28, 3),
                 "non_finite": patch("<f", 80, float("nan")),
                 "non_finite_inf": patch("<f", 88, float("inf")),
-                "unknown_seq": bytes(P.encode_action((10**9, 1, 0, obs.stream), np.zeros(4),
-                                                     t_recv_ns=0, t_send_ns=0, policy_version=1,
-                                                     auth=auth)),
+                "unknown_seq": bytes(
+                    P.encode_action(
+                        (10**9, 1, 0, obs.stream),
+                        np.zeros(4),
+                        t_recv_ns=0,
+                        t_send_ns=0,
+                        policy_version=1,
+                        auth=auth,
+                    )
+                ),
                 "wrong_episode": bytes(valid(obs, episode=obs.episode + 1)),
             }
 

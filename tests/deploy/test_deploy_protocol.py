@@ -19,14 +19,23 @@ OBS = np.arange(9, dtype=np.float32) / 10
 AUTH = P.MessageAuth(Credentials(bytes(range(32))))
 
 
-def _action(seq=7, t_obs=123_456, episode=2, a=(0.5, -0.5, 1.0, -1.0), stream=0,
-            auth=P.NO_AUTH) -> bytes:
-    return P.encode_action((seq, t_obs, episode, stream), np.array(a), t_recv_ns=1, t_send_ns=2,
-                           policy_version=5, risk=0.25, recovery=True, auth=auth)
+def _action(
+    seq=7, t_obs=123_456, episode=2, a=(0.5, -0.5, 1.0, -1.0), stream=0, auth=P.NO_AUTH
+) -> bytes:
+    return P.encode_action(
+        (seq, t_obs, episode, stream),
+        np.array(a),
+        t_recv_ns=1,
+        t_send_ns=2,
+        policy_version=5,
+        risk=0.25,
+        recovery=True,
+        auth=auth,
+    )
 
 
 def _resign(buf: bytes | bytearray, auth: P.MessageAuth = AUTH) -> bytes:
-    body = bytes(buf[:-P.MAC_SIZE])
+    body = bytes(buf[: -P.MAC_SIZE])
     return body + auth.mac(body)
 
 
@@ -43,8 +52,9 @@ def test_round_trip_and_sizes():
     assert a.risk == pytest.approx(0.25)
     np.testing.assert_allclose(a.action, [0.5, -0.5, 1.0, -1.0])
     # An Observation answered directly carries its ids over.
-    a = P.decode_action(P.encode_action(o, np.zeros(4), t_recv_ns=0, t_send_ns=0,
-                                        policy_version=0, auth=AUTH), AUTH)
+    a = P.decode_action(
+        P.encode_action(o, np.zeros(4), t_recv_ns=0, t_send_ns=0, policy_version=0, auth=AUTH), AUTH
+    )
     assert (a.seq, a.t_obs_ns, a.episode, a.stream) == (3, -42, 1, 99)
     # Documented offsets: magic, version, seq, n, stream, key id, policy version, action, MAC.
     raw = _action(stream=99, auth=AUTH)
@@ -55,8 +65,9 @@ def test_round_trip_and_sizes():
     assert raw[40:48] == AUTH.key_id == AUTH.credentials.id
     assert struct.unpack_from("<Q", raw, 64)[0] == 5
     assert struct.unpack_from("<4f", raw, 80) == (0.5, -0.5, 1.0, -1.0)
-    assert raw[96:] == hmac.digest(bytes(range(32)), b"passive-rl/2\0passive_rl/deploy\0"
-                                   + raw[:96], "sha256")
+    assert raw[96:] == hmac.digest(
+        bytes(range(32)), b"passive-rl/2\0passive_rl/deploy\0" + raw[:96], "sha256"
+    )
     # Unsigned (insecure mode): key id 0, zero MAC.
     assert _action()[40:48] == bytes(8) and _action()[96:] == bytes(32)
     # Finite values outside [-1, 1] are clipped.
@@ -87,8 +98,11 @@ def _bad_payloads() -> dict[str, list[bytes]]:
         "bad_version": [bytes(wrong_version)],
         "unauthenticated": [_action()],
         "wrong_key": [_action(auth=other_key)],
-        "bad_mac": [bytes(tampered), _action(auth=other_prefix),
-                    good[:40] + AUTH.key_id + bytes(P.ACTION_SIZE - 48)],
+        "bad_mac": [
+            bytes(tampered),
+            _action(auth=other_prefix),
+            good[:40] + AUTH.key_id + bytes(P.ACTION_SIZE - 48),
+        ],
         "bad_shape": [_resign(bad_n)],
         "non_finite": [_resign(nan), _resign(inf), _resign(nan_risk)],
     }
@@ -125,16 +139,23 @@ def test_malformed_observations_are_rejected():
     good = P.encode_observation(1, 2, 3, OBS)
     nan = bytearray(good)
     struct.pack_into("<f", nan, 48, float("nan"))
-    for payload, reason in ((good[:-4], "truncated"), (good + b"x", "oversized"),
-                            (_action(), "bad_magic"), (bytes(nan), "non_finite")):
+    for payload, reason in (
+        (good[:-4], "truncated"),
+        (good + b"x", "oversized"),
+        (_action(), "bad_magic"),
+        (bytes(nan), "non_finite"),
+    ):
         with pytest.raises(P.ProtocolError) as e:
             P.decode_observation(payload)
         assert e.value.reason == reason
     signed = P.encode_observation(1, 2, 3, OBS, auth=AUTH)
     signed_nan = bytearray(signed)
     struct.pack_into("<f", signed_nan, 48 + 4 * 8, float("nan"))
-    for payload, reason in ((good, "unauthenticated"), (_resign(signed_nan), "non_finite"),
-                            (signed[:-1] + bytes([signed[-1] ^ 1]), "bad_mac")):
+    for payload, reason in (
+        (good, "unauthenticated"),
+        (_resign(signed_nan), "non_finite"),
+        (signed[:-1] + bytes([signed[-1] ^ 1]), "bad_mac"),
+    ):
         with pytest.raises(P.ProtocolError) as e:
             P.decode_observation(payload, AUTH)
         assert e.value.reason == reason
@@ -143,14 +164,23 @@ def test_malformed_observations_are_rejected():
 
 
 def test_keys_and_endpoints():
-    assert P.keys("a/b/") == {"obs": "a/b/obs", "action": "a/b/action", "info": "a/b/policy/info",
-                              "control_info": "a/b/control/info"}
+    assert P.keys("a/b/") == {
+        "obs": "a/b/obs",
+        "action": "a/b/action",
+        "info": "a/b/policy/info",
+        "control_info": "a/b/control/info",
+    }
     for bad in ("", "a/*", "x/$y"):
         with pytest.raises(ValueError):
             P.keys(bad)
     assert check_endpoint("tcp/127.0.0.1:7447")
-    for bad in ("127.0.0.1:7447", "udp/127.0.0.1:1", "tcp/127.0.0.1:0", "tcp/h:70000",
-                "tcp/[zz::1]:7447"):
+    for bad in (
+        "127.0.0.1:7447",
+        "udp/127.0.0.1:1",
+        "tcp/127.0.0.1:0",
+        "tcp/h:70000",
+        "tcp/[zz::1]:7447",
+    ):
         with pytest.raises(ValueError):
             check_endpoint(bad)
         with pytest.raises(ValueError):
@@ -158,8 +188,14 @@ def test_keys_and_endpoints():
     # Off the loopback interface only when asked for.
     for local in ("tcp/127.0.0.1:1", "tcp/127.3.2.1:7447", "tcp/[::1]:7447", "tcp/localhost:7"):
         assert is_loopback(local) and check_endpoint(local) == local
-    for remote in ("tcp/0.0.0.0:7447", "tcp/[::]:7447", "tcp/192.168.1.20:7447",
-                   "tcp/policy-server:7447", "tcp/10.0.0.1:1", "tcp/[fe80::1]:7447"):
+    for remote in (
+        "tcp/0.0.0.0:7447",
+        "tcp/[::]:7447",
+        "tcp/192.168.1.20:7447",
+        "tcp/policy-server:7447",
+        "tcp/10.0.0.1:1",
+        "tcp/[fe80::1]:7447",
+    ):
         assert not is_loopback(remote)
         with pytest.raises(ValueError, match="--allow-remote"):
             check_endpoint(remote)
@@ -194,9 +230,16 @@ def test_gate_accepts_only_fresh_answers_to_published_observations():
     assert gate.offer(act(seq=7, t_obs=1_000), 10_000) is None  # older than the applied
     assert gate.offer(b"junk", 10_000) is None
     assert gate.offer(act(seq=9, t_obs=3_000) + b"\0" * 2000, 10_000) is None
-    assert gate.dropped == {"unknown_seq": 3, "wrong_episode": 1, "stale": 1, "replay": 1,
-                            "out_of_order": 1, "truncated": 1, "unauthenticated": 1,
-                            "oversized": 1}
+    assert gate.dropped == {
+        "unknown_seq": 3,
+        "wrong_episode": 1,
+        "stale": 1,
+        "replay": 1,
+        "out_of_order": 1,
+        "truncated": 1,
+        "unauthenticated": 1,
+        "oversized": 1,
+    }
     assert gate.offer(act(seq=9, t_obs=3_000), 10_000).seq == 9
 
 

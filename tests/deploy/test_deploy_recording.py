@@ -118,8 +118,17 @@ def test_parse_sink():
     assert parse_sink("serve:9100") == RerunSink("serve", port=9100)
     assert parse_sink("serve:127.0.0.1:9100") == RerunSink("serve", port=9100)
     assert parse_sink("serve:localhost:9100").port == 9100
-    for bad in ("save:", "spawn:", "spawn:x", "serve:", "serve:0", "serve:70000",
-                "connect:x", "spawnx", ""):
+    for bad in (
+        "save:",
+        "spawn:",
+        "spawn:x",
+        "serve:",
+        "serve:0",
+        "serve:70000",
+        "connect:x",
+        "spawnx",
+        "",
+    ):
         with pytest.raises(ValueError):
             parse_sink(bad)
     with pytest.raises(ValueError, match=r"127\.0\.0\.1 only"):

@@ -64,30 +64,56 @@ def _latest(sub) -> P.Observation | None:
 def _forgeries(o: P.Observation, auth: P.MessageAuth) -> dict[str, bytes]:
     """Full-stiffness answers to a real observation, with its exact ids, as a peer without
     the key can make them."""
+
     def answer(signer: P.MessageAuth = P.NO_AUTH) -> bytes:
-        return P.encode_action(o, np.array(FULL_STIFFNESS), t_recv_ns=0, t_send_ns=0,
-                               policy_version=FORGED_VERSION, auth=signer)
+        return P.encode_action(
+            o,
+            np.array(FULL_STIFFNESS),
+            t_recv_ns=0,
+            t_send_ns=0,
+            policy_version=FORGED_VERSION,
+            auth=signer,
+        )
 
     unsigned = answer()
     return {
         "unauthenticated": unsigned,
         "wrong_key": answer(P.MessageAuth(Credentials.generate())),
         # Our key id (it travels in the clear), a MAC made up.
-        "bad_mac": unsigned[:40] + auth.key_id + unsigned[48:-P.MAC_SIZE] + os.urandom(32),
+        "bad_mac": unsigned[:40] + auth.key_id + unsigned[48 : -P.MAC_SIZE] + os.urandom(32),
     }
 
 
-def test_forged_and_replayed_actions_are_never_applied(tmp_path, procs, port, port2,
-                                                       deploy_key, auth, summary_of):
+def test_forged_and_replayed_actions_are_never_applied(
+    tmp_path, procs, port, port2, deploy_key, auth, summary_of
+):
     summary = tmp_path / "summary.json"
     # The test's key holder listens where the controller connects (the server's place); the
     # attacker connects to the controller's own --listen endpoint.
     with zenoh.open(session_config(listen=[_ep(port)])) as holder:
         holder_obs = holder.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         holder_pub = holder.declare_publisher(KEYS["action"])
-        ctl = procs(["control", "--layer", "on", "--endpoint", _ep(port), "--listen", _ep(port2),
-                     "--duration", "90", "--max-action-age-ms", "3000", "--summary",
-                     str(summary), "--key", str(deploy_key)], tmp_path, "control")
+        ctl = procs(
+            [
+                "control",
+                "--layer",
+                "on",
+                "--endpoint",
+                _ep(port),
+                "--listen",
+                _ep(port2),
+                "--duration",
+                "90",
+                "--max-action-age-ms",
+                "3000",
+                "--summary",
+                str(summary),
+                "--key",
+                str(deploy_key),
+            ],
+            tmp_path,
+            "control",
+        )
         with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
             seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
             forged_pub = attacker.declare_publisher(KEYS["action"])
@@ -100,29 +126,47 @@ def test_forged_and_replayed_actions_are_never_applied(tmp_path, procs, port, po
                 if (o := _latest(seen)) is not None:
                     forged_pub.put(_forgeries(o, auth)[next(kinds)])
 
-            live = _wait_info(attacker, ctl, lambda i: all(
-                i["dropped"].get(r, 0) >= 3 for r in P.AUTH_REASONS), "forgeries counted",
-                act=forge)
+            live = _wait_info(
+                attacker,
+                ctl,
+                lambda i: all(i["dropped"].get(r, 0) >= 3 for r in P.AUTH_REASONS),
+                "forgeries counted",
+                act=forge,
+            )
             assert live["actions_applied"] == 0 and live["hold_ticks_trailing"] == live["ticks"]
             # One real action from the key holder ...
             real: list[bytes] = []
 
             def answer() -> None:
                 if not real and (o := _latest(holder_obs)) is not None:
-                    real.append(P.encode_action(o, np.array([0.0, 0.0, -1.0, -1.0]),
-                                                t_recv_ns=0, t_send_ns=0, policy_version=1,
-                                                auth=auth))
+                    real.append(
+                        P.encode_action(
+                            o,
+                            np.array([0.0, 0.0, -1.0, -1.0]),
+                            t_recv_ns=0,
+                            t_send_ns=0,
+                            policy_version=1,
+                            auth=auth,
+                        )
+                    )
                     holder_pub.put(real[0])
 
-            _wait_info(attacker, ctl, lambda i: i["actions_applied"] == 1, "the real action",
-                       act=answer)
+            _wait_info(
+                attacker, ctl, lambda i: i["actions_applied"] == 1, "the real action", act=answer
+            )
+
             # ... recorded and played back by the attacker, again and again.
             def replay() -> None:
                 forged_pub.put(real[0])
                 time.sleep(0.01)  # past the rate limit
 
-            live = _wait_info(attacker, ctl, lambda i: i["dropped"].get("replay", 0) >= 5,
-                              "replays counted", act=replay)
+            live = _wait_info(
+                attacker,
+                ctl,
+                lambda i: i["dropped"].get("replay", 0) >= 5,
+                "replays counted",
+                act=replay,
+            )
             assert live["actions_applied"] == 1, live
         ctl.p.send_signal(signal.SIGINT)
         assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
@@ -134,14 +178,30 @@ def test_forged_and_replayed_actions_are_never_applied(tmp_path, procs, port, po
     assert s["payloads_received"] == s["dropped_total"] + s["actions_applied"]
 
 
-def test_insecure_mode_says_so_and_applies_anyones_actions(tmp_path, procs, port, port2,
-                                                           summary_of):
+def test_insecure_mode_says_so_and_applies_anyones_actions(
+    tmp_path, procs, port, port2, summary_of
+):
     """The attack of the test above works against ``--insecure-no-auth``: that is the mode's
     point, and it says so at start."""
     summary = tmp_path / "summary.json"
-    ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(port2), "--duration", "90",
-                 "--max-action-age-ms", "3000", "--summary", str(summary),
-                 "--insecure-no-auth"], tmp_path, "control")
+    ctl = procs(
+        [
+            "control",
+            "--endpoint",
+            _ep(port),
+            "--listen",
+            _ep(port2),
+            "--duration",
+            "90",
+            "--max-action-age-ms",
+            "3000",
+            "--summary",
+            str(summary),
+            "--insecure-no-auth",
+        ],
+        tmp_path,
+        "control",
+    )
     with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
         seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         forged_pub = attacker.declare_publisher(KEYS["action"])
@@ -150,8 +210,9 @@ def test_insecure_mode_says_so_and_applies_anyones_actions(tmp_path, procs, port
             if (o := _latest(seen)) is not None:
                 forged_pub.put(_forgeries(o, P.NO_AUTH)["unauthenticated"])
 
-        _wait_info(attacker, ctl, lambda i: i["actions_applied"] >= 1, "a forged action applied",
-                   act=forge)
+        _wait_info(
+            attacker, ctl, lambda i: i["actions_applied"] >= 1, "a forged action applied", act=forge
+        )
     ctl.p.send_signal(signal.SIGINT)
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
     s = summary_of(summary, ctl)
@@ -161,28 +222,80 @@ def test_insecure_mode_says_so_and_applies_anyones_actions(tmp_path, procs, port
     assert "WARNING: --insecure-no-auth" in err and "can have its actions applied" in err
 
 
-def _flood(procs, tmp_path, endpoint: str, key: str, size: int, seconds: float, name: str,
-           magic: str = "PRLA"):
-    proc = procs(["-m", "services.bench_deploy", "--flood", endpoint, "--flood-key", key,
-                  "--flood-size", str(size), "--flood-s", str(seconds), "--flood-magic", magic],
-                 tmp_path, name, raw=True)
+def _flood(
+    procs,
+    tmp_path,
+    endpoint: str,
+    key: str,
+    size: int,
+    seconds: float,
+    name: str,
+    magic: str = "PRLA",
+):
+    proc = procs(
+        [
+            "-m",
+            "services.bench_deploy",
+            "--flood",
+            endpoint,
+            "--flood-key",
+            key,
+            "--flood-size",
+            str(size),
+            "--flood-s",
+            str(seconds),
+            "--flood-magic",
+            magic,
+        ],
+        tmp_path,
+        name,
+        raw=True,
+    )
     proc.wait_for('"event": "ready"', START_TIMEOUT)
     return proc
 
 
 def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
-        tmp_path, procs, port, port2, checkpoint, deploy_key, summary_of):
+    tmp_path, procs, port, port2, checkpoint, deploy_key, summary_of
+):
     """1 MB payloads, then forged 128-byte actions as fast as a peer can put them, on the
     controller's own endpoint; then forged observations at the server. Real actions keep being
     applied and the 1 kHz loop keeps most of its deadlines."""
     key = ["--key", str(deploy_key)]
-    server = procs(["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port),
-                    "--reload-s", "0", *key], tmp_path, "serve")
+    server = procs(
+        [
+            "serve",
+            "--checkpoint",
+            str(checkpoint),
+            "--endpoint",
+            _ep(port),
+            "--reload-s",
+            "0",
+            *key,
+        ],
+        tmp_path,
+        "serve",
+    )
     server.wait_for('"event": "ready"', START_TIMEOUT)
     summary = tmp_path / "summary.json"
-    ctl = procs(["control", "--endpoint", _ep(port), "--listen", _ep(port2), "--duration", "120",
-                 "--max-action-age-ms", "1000", "--summary", str(summary), *key],
-                tmp_path, "control")
+    ctl = procs(
+        [
+            "control",
+            "--endpoint",
+            _ep(port),
+            "--listen",
+            _ep(port2),
+            "--duration",
+            "120",
+            "--max-action-age-ms",
+            "1000",
+            "--summary",
+            str(summary),
+            *key,
+        ],
+        tmp_path,
+        "control",
+    )
     phases = {}
     with zenoh.open(session_config(connect=[_ep(port2), _ep(port)])) as monitor:
         _wait_info(monitor, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
@@ -205,14 +318,28 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
             if flooder is not None:
                 assert flooder.wait(60) == 0, flooder.text()
             assert before and after, "no live counters during the flood"
-            phases[name] = {k: after[k] - before[k] for k in (
-                "ticks", "missed_deadlines", "observations_published", "actions_applied",
-                "payloads_received", "hold_ticks", "drain_limit_ticks")}
-            phases[name]["dropped"] = {r: after["dropped"].get(r, 0) - before["dropped"].get(r, 0)
-                                       for r in after["dropped"]}
+            phases[name] = {
+                k: after[k] - before[k]
+                for k in (
+                    "ticks",
+                    "missed_deadlines",
+                    "observations_published",
+                    "actions_applied",
+                    "payloads_received",
+                    "hold_ticks",
+                    "drain_limit_ticks",
+                )
+            }
+            phases[name]["dropped"] = {
+                r: after["dropped"].get(r, 0) - before["dropped"].get(r, 0)
+                for r in after["dropped"]
+            }
             phases[name]["server_actions"] = sent_after - sent_before
-            phases[name]["sent"] = (0 if flooder is None else
-                                    json.loads(flooder.out.read_text().splitlines()[-1])["sent"])
+            phases[name]["sent"] = (
+                0
+                if flooder is None
+                else json.loads(flooder.out.read_text().splitlines()[-1])["sent"]
+            )
 
         measured("quiet", "", "", 0)  # the same measurement without a flood, for comparison
         measured("big", _ep(port2), KEYS["action"], 1_000_000)
