@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.what == "sim":
         bench_sim(args.seconds)
     elif args.what == "deploy":
-        from services.bench_deploy import bench_deploy, print_bench_deploy
+        from deploy.bench import bench_deploy, print_bench_deploy
 
         print_bench_deploy(bench_deploy(args.duration))
     else:

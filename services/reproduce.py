@@ -245,32 +245,6 @@ def _record_time(out: Path, stage: str, start: float, end: float, rc: int) -> No
     os.replace(tmp, path)
 
 
-def print_estimates(seconds: float) -> None:
-    """Estimated wall time of every scale on this machine and on 16 cores, from a short
-    `training.bench.bench_train` measurement here."""
-    import os
-
-    from training.bench import bench_train, estimate_wall_time, rates_from_bench
-
-    print(f"measuring training rates ({seconds:g} s each) for the estimate ...", file=sys.stderr)
-    rates = rates_from_bench(bench_train(seconds))
-    here = os.cpu_count() or 1
-    print(
-        f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
-        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s):"
-    )
-    for name, scale in SCALES.items():
-        cells = []
-        for cpus in (here, 16):
-            est = estimate_wall_time(scale, rates, cpus)
-            cells.append(
-                f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
-                f"{est['train_s'] / 3600:.1f} h, pre-training {est['pretrain_s'] / 3600:.1f} h, "
-                f"{est['parallel_learners']:.0f} learners at once)"
-            )
-        print(f"  {name:<6} " + "; ".join(cells))
-
-
 def run(args: argparse.Namespace) -> int:
     from services import cli
 
@@ -284,7 +258,9 @@ def run(args: argparse.Namespace) -> int:
             state = "done, skipped" if st.done else "to run"
             print(f"{i}. {st.name} ({state}): {st.command}")
         if args.estimate_seconds > 0:
-            print_estimates(args.estimate_seconds)
+            from training.bench import print_estimates
+
+            print_estimates(args.estimate_seconds, SCALES)
         return 0
     out.mkdir(parents=True, exist_ok=True)
     commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"

@@ -15,6 +15,8 @@ The lowest rate of a row names the bottleneck.
 
 from __future__ import annotations
 
+import os
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -202,3 +204,25 @@ def estimate_wall_time(
         "total_s": offline_s + pre_s + train_s + eval_s,
         "parallel_learners": float(parallel),
     }
+
+
+def print_estimates(seconds: float, scales: dict[str, dict[str, Any]]) -> None:
+    """Estimated wall time of every scale on this machine and on 16 cores, from a short
+    `training.bench.bench_train` measurement here."""
+    print(f"measuring training rates ({seconds:g} s each) for the estimate ...", file=sys.stderr)
+    rates = rates_from_bench(bench_train(seconds))
+    here = os.cpu_count() or 1
+    print(
+        f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
+        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s):"
+    )
+    for name, scale in scales.items():
+        cells = []
+        for cpus in (here, 16):
+            est = estimate_wall_time(scale, rates, cpus)
+            cells.append(
+                f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
+                f"{est['train_s'] / 3600:.1f} h, pre-training {est['pretrain_s'] / 3600:.1f} h, "
+                f"{est['parallel_learners']:.0f} learners at once)"
+            )
+        print(f"  {name:<6} " + "; ".join(cells))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from services.subprocesses import PythonProcess, free_port
+from deploy.subprocesses import PythonProcess, free_port
 
 
 def cli_module() -> str:
@@ -20,7 +20,7 @@ def cli_module() -> str:
 
 class Proc(PythonProcess):
     """``python -m services.cli ARGS`` (``python ARGS`` with ``raw``; see
-    services.subprocesses); waits raise AssertionError."""
+    deploy.subprocesses); waits raise AssertionError."""
 
     def __init__(self, args: list[str], out_dir: Path, name: str, raw: bool = False) -> None:
         super().__init__(args if raw else ["-m", cli_module(), *args], out_dir, name)
@@ -67,7 +67,7 @@ def deploy_key(tmp_path_factory) -> Path:
     import subprocess
     import sys
 
-    from services.subprocesses import REPO
+    from deploy.subprocesses import REPO
 
     path = tmp_path_factory.mktemp("deploy_key") / "deploy.key"
     res = subprocess.run(

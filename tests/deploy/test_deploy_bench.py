@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.bench_deploy import GOALS, bench_deploy, print_bench_deploy
+from deploy.bench import GOALS, bench_deploy, print_bench_deploy
 
 STATS = {"n", "p50", "p99", "max"}
 

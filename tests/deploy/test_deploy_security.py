@@ -235,7 +235,7 @@ def _flood(
     proc = procs(
         [
             "-m",
-            "services.bench_deploy",
+            "deploy.bench",
             "--flood",
             endpoint,
             "--flood-key",

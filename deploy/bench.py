@@ -19,7 +19,7 @@ ping-pong with the protocol's payload sizes (68 bytes out, 80 back) and request/
 Goals printed next to the figures: missed deadlines < 1 %, p99 period error < 0.5 ms,
 observation-to-action p99 within 2 policy periods.
 
-Stand-alone: ``python -m services.bench_deploy --duration 10``.
+Stand-alone: ``python -m deploy.bench --duration 10``.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from deploy.auth import write_key
-from services.subprocesses import PythonProcess, free_port
+from deploy.subprocesses import PythonProcess, free_port
 
 ECHO_PREFIX = "passive_rl/bench"
 
@@ -258,7 +258,7 @@ def bench_deploy(
         procs.append(server)
         server.wait_for('"event": "ready"', start_timeout)
         # The bare round trip while the server idles (its start-up would load the CPUs).
-        echo_p = PythonProcess(["-m", "services.bench_deploy", "--echo", ep_echo], out, "echo")
+        echo_p = PythonProcess(["-m", "deploy.bench", "--echo", ep_echo], out, "echo")
         procs.append(echo_p)
         echo_p.wait_for('"event": "ready"', start_timeout)
         zenoh_rt = zenoh_round_trip(ep_echo, ping_count)
@@ -408,7 +408,7 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.bench_deploy")
+    p = argparse.ArgumentParser(prog="python -m deploy.bench")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--policy-rate", type=float, default=10.0)
     p.add_argument("--layer", choices=["on", "off"], default="on")
