@@ -9,15 +9,23 @@ the controller's raw timing arrays (``control --timing``):
   missed 1 ms deadlines;
 * observation-to-action latency (observation published -> its action applied, controller
   clock, so quantised to the 1 ms tick) p50/p99/max and the age of the action in force
-  (every tick that does not hold) p50/p99/max; the server's inference time;
+  (every tick that does not hold) p50/p99/max;
+* the server's time per answer, two ways: ``inference_ms``, the actions' ``t_send_ns -
+  t_recv_ns`` (the observation's MAC check and decoding, then the policy), and
+  ``policy_inference_ms``, the policy alone (the server's own record, from its ``stopped``
+  line);
 
 next to a bare Zenoh round trip measured in the same run, before the control loop starts,
-with the same session configuration (:func:`deploy.transport.session_config`): pub/sub
-ping-pong with the protocol's payload sizes (68 bytes out, 80 back) and request/reply
-(``session.get`` against a queryable), both against an echo subprocess.
+with the same session configuration (:func:`deploy.transport.session_config`) and the same
+publisher settings as the deployment's (express, real-time priority): pub/sub ping-pong with
+the protocol's payload sizes (68 bytes out, 80 back) and request/reply (``session.get``
+against a queryable), both against an echo subprocess.
 
 Goals printed next to the figures: missed deadlines < 1 %, p99 period error < 0.5 ms,
-observation-to-action p99 within 2 policy periods.
+observation-to-action p99 within 2 policy periods, policy inference p99 <= 0.5 ms, and
+observation-to-action p99 <= 2 x (bare pub/sub round trip p99 + ``t_send - t_recv`` p99): what
+the network and the server take at worst, with as much again for the tick the action waits for
+and the wake-ups of the two processes.
 
 Stand-alone: ``python -m deploy.bench --duration 10``.
 """
@@ -47,7 +55,12 @@ GOALS = {
     "missed_share_lt_1pct": "missed deadlines < 1 %",
     "period_error_p99_lt_0p5ms": "p99 period error < 0.5 ms",
     "obs_to_action_p99_within_2_periods": "observation-to-action p99 <= 2 policy periods",
+    "policy_inference_p99_le_0p5ms": "policy inference p99 <= 0.5 ms",
+    "obs_to_action_p99_le_2x_rtt_plus_server": "observation-to-action p99 <= 2 x (bare "
+    "round trip p99 + server p99)",
 }
+#: Policy inference p99 goal (ms), CPU.
+POLICY_INFERENCE_P99_MS = 0.5
 
 
 def _percentiles(x) -> dict[str, Any]:
@@ -62,12 +75,12 @@ def echo(endpoint: str, prefix: str = ECHO_PREFIX, duration: float | None = None
     import zenoh
 
     from deploy.protocol import ACTION_SIZE
-    from deploy.transport import session_config, stop_on_signals
+    from deploy.transport import publisher_qos, session_config, stop_on_signals
 
     stop = threading.Event()
     reply = bytes(ACTION_SIZE)
     with stop_on_signals(stop), zenoh.open(session_config(listen=[endpoint])) as session:
-        pub = session.declare_publisher(f"{prefix}/pong")
+        pub = session.declare_publisher(f"{prefix}/pong", **publisher_qos())
 
         def on_ping(sample) -> None:
             pub.put(sample.payload.to_bytes()[:8] + reply[8:])
@@ -128,7 +141,7 @@ def zenoh_round_trip(
     import zenoh
 
     from deploy.protocol import OBS_SIZE
-    from deploy.transport import session_config
+    from deploy.transport import publisher_qos, session_config
 
     got = threading.Event()
     want = [-1]
@@ -140,7 +153,7 @@ def zenoh_round_trip(
     pub_rtt, query_rtt, lost = [], [], 0
     with zenoh.open(session_config(connect=[endpoint])) as session:
         sub = session.declare_subscriber(f"{prefix}/pong", on_pong)
-        pub = session.declare_publisher(f"{prefix}/ping")
+        pub = session.declare_publisher(f"{prefix}/ping", **publisher_qos())
         body = bytes(OBS_SIZE - 8)
         # Wait for the route (the connect retries in the background).
         end, i = time.monotonic() + timeout, 0
@@ -207,8 +220,10 @@ def bench_deploy(
     timing .npz go (default: a temporary directory, removed). Returns a dict with
     ``duration_s``, ``policy_rate_hz``, ``layer``, ``ticks``, ``ticks_per_s``,
     ``missed_deadlines``, ``missed_share``, ``tick_period_ms``, ``period_error_ms``,
-    ``obs_to_action_ms``, ``action_age_ms``, ``inference_ms`` (each ``n``/``p50``/``p99``/
-    ``max``), ``zenoh`` (``pubsub_rtt_ms``, ``query_rtt_ms``, ``lost``), ``actions_applied``,
+    ``obs_to_action_ms``, ``action_age_ms``, ``inference_ms`` (``t_send - t_recv``),
+    ``policy_inference_ms`` (the policy alone; each ``n``/``p50``/``p99``/``max``),
+    ``inference_engine`` (the server's ``inference``: ``numpy`` or why torch), ``zenoh``
+    (``pubsub_rtt_ms``, ``query_rtt_ms``, ``lost``), ``actions_applied``,
     ``observations_published``, ``hold_ticks``, ``dropped``, ``goals`` (name -> bool or None),
     ``goal_text``, ``machine`` (CPU count, 1-min load average before and after: the figures
     depend on what else runs) and ``control_summary`` (the controller's whole summary).
@@ -295,13 +310,29 @@ def bench_deploy(
             raise RuntimeError(f"control failed (rc={rc}):\n{ctl.text()}")
         summary = json.loads(summary_path.read_text())
         raw = dict(np.load(timing_path))
+        # The server's own record of the policy's time, printed when it stops.
+        server.stop()
+        stopped = _event(server.out.read_text(), "stopped")
     res = _result(duration, policy_rate, layer, summary, raw, zenoh_rt)
+    res["policy_inference_ms"] = stopped.get("inference_ms", _percentiles([]))
+    res["inference_engine"] = stopped.get("inference")
+    _goals(res)
     res["machine"] = {
         "cpus": os.cpu_count(),
         "loadavg_1min_before": load_before,
         "loadavg_1min_after": _loadavg(),
     }
     return res
+
+
+def _event(text: str, name: str) -> dict[str, Any]:
+    """The last JSON line of ``text`` with ``"event": name`` ({} if none)."""
+    found: dict[str, Any] = {}
+    for line in text.splitlines():
+        if line.startswith("{") and f'"event": "{name}"' in line:
+            with contextlib.suppress(ValueError):
+                found = json.loads(line)
+    return found
 
 
 def _loadavg() -> float | None:
@@ -335,6 +366,7 @@ def _result(
         "obs_to_action_ms": _percentiles(o2a),
         "action_age_ms": _percentiles(raw["action_age_us"] / 1e3),
         "inference_ms": _percentiles(raw["inference_ns"] / 1e6),
+        **_breakdown(raw),
         "zenoh": zenoh_rt,
         "actions_applied": summary["actions_applied"],
         "observations_published": summary["observations_published"],
@@ -342,22 +374,55 @@ def _result(
         "dropped": summary["dropped"],
         "control_summary": summary,
     }
-    policy_period_ms = 1000.0 / policy_rate
+    res["policy_inference_ms"] = _percentiles([])  # the server's figure, when there is one
+    res["inference_engine"] = None
+    _goals(res)
+    return res
 
-    def check(value, limit) -> bool | None:
-        return None if value is None else bool(value < limit)
+
+def _breakdown(raw: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Where observation-to-action goes, per applied action (both processes on this machine
+    read one clock): ``obs_to_server_ms`` (published -> taken up by the server's serving
+    thread) and ``server_to_applied_ms`` (sent by the server -> applied at a tick start: the
+    way back and the wait for the tick). With ``inference_ms`` in between they add up to
+    ``obs_to_action_ms``."""
+    if "obs_to_server_ns" not in raw:
+        return {"obs_to_server_ms": _percentiles([]), "server_to_applied_ms": _percentiles([])}
+    to_server = raw["obs_to_server_ns"]
+    back = raw["obs_to_action_ns"] - to_server - raw["inference_ns"]
+    return {
+        "obs_to_server_ms": _percentiles(to_server / 1e6),
+        "server_to_applied_ms": _percentiles(back / 1e6),
+    }
+
+
+def _goals(res: dict[str, Any]) -> None:
+    """(Re)compute ``res["goals"]`` and ``res["goal_text"]`` from the figures in ``res``."""
+    policy_period_ms = 1000.0 / res["policy_rate_hz"]
+    o2a = res["obs_to_action_ms"]["p99"]
+    rtt = res["zenoh"]["pubsub_rtt_ms"]["p99"]
+    server = res["inference_ms"]["p99"]
+    policy = res["policy_inference_ms"]["p99"]
+
+    def at_most(value: float | None, limit: float | None) -> bool | None:
+        return None if value is None or limit is None else bool(value <= limit)
 
     res["goals"] = {
-        "missed_share_lt_1pct": check(res["missed_share"], 0.01),
-        "period_error_p99_lt_0p5ms": check(res["period_error_ms"]["p99"], 0.5),
-        "obs_to_action_p99_within_2_periods": (
+        "missed_share_lt_1pct": (
+            None if res["missed_share"] is None else bool(res["missed_share"] < 0.01)
+        ),
+        "period_error_p99_lt_0p5ms": (
             None
-            if res["obs_to_action_ms"]["p99"] is None
-            else bool(res["obs_to_action_ms"]["p99"] <= 2 * policy_period_ms)
+            if res["period_error_ms"]["p99"] is None
+            else bool(res["period_error_ms"]["p99"] < 0.5)
+        ),
+        "obs_to_action_p99_within_2_periods": at_most(o2a, 2 * policy_period_ms),
+        "policy_inference_p99_le_0p5ms": at_most(policy, POLICY_INFERENCE_P99_MS),
+        "obs_to_action_p99_le_2x_rtt_plus_server": at_most(
+            o2a, None if rtt is None or server is None else 2 * (rtt + server)
         ),
     }
     res["goal_text"] = dict(GOALS)
-    return res
 
 
 def _fmt(stats: dict[str, Any], keys=("p50", "p99", "max")) -> str:
@@ -370,6 +435,10 @@ def _num(x) -> str:
     return "n/a" if x is None else f"{x:.1f}"
 
 
+def _num3(x) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
 def print_bench_deploy(result: dict[str, Any]) -> None:
     """A table of :func:`bench_deploy`'s result, the goals next to the figures."""
     g = result["goals"]
@@ -379,6 +448,8 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
         return f"[{'n/a' if ok is None else ('ok' if ok else 'MISSED')}: {GOALS[name]}]"
 
     period_ms = 1000.0 / result["policy_rate_hz"]
+    rtt, server = result["zenoh"]["pubsub_rtt_ms"]["p99"], result["inference_ms"]["p99"]
+    budget = None if rtt is None or server is None else 2 * (rtt + server)
     m = result.get("machine", {})
     cs = result.get("control_summary", {})
     ms = result["missed_share"]
@@ -398,10 +469,18 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
         f"({100 * (ms or 0):.2f} %)  {mark('missed_share_lt_1pct')}",
         f"  obs -> action [ms]        {_fmt(result['obs_to_action_ms'])}  "
         f"{mark('obs_to_action_p99_within_2_periods')}",
+        f"  obs -> action p99 budget  2 x (round trip p99 + server p99) = "
+        f"{_num3(budget)} ms  {mark('obs_to_action_p99_le_2x_rtt_plus_server')}",
+        f"    obs -> server [ms]      {_fmt(result['obs_to_server_ms'])}  (published -> taken up)",
+        f"    server -> applied [ms]  {_fmt(result['server_to_applied_ms'])}  (sent -> applied "
+        "at a tick)",
         f"  action age [ms]           {_fmt(result['action_age_ms'])}",
-        f"  inference (server) [ms]   {_fmt(result['inference_ms'])}",
+        f"  server t_send-t_recv [ms] {_fmt(result['inference_ms'])}  (MAC check, decoding, "
+        "policy)",
+        f"  policy inference [ms]     {_fmt(result['policy_inference_ms'])}  "
+        f"{mark('policy_inference_p99_le_0p5ms')} ({result.get('inference_engine')})",
         f"  zenoh pub/sub RTT [ms]    {_fmt(result['zenoh']['pubsub_rtt_ms'])}  (bare, same "
-        "session config)",
+        "session and publisher config)",
         f"  zenoh query RTT [ms]      {_fmt(result['zenoh']['query_rtt_ms'])}",
     ]
     print("\n".join(lines), flush=True)

@@ -21,6 +21,9 @@ Scheduling (``--realtime``, default ``auto``): where the process may (root, CAP_
 RLIMIT_RTPRIO), the loop thread runs under SCHED_FIFO, so ordinary threads and processes --
 Zenoh's own receive threads working through a flood among them -- cannot delay its ticks; see
 :func:`realtime_scheduling` for the guards. The summary says what was obtained (``realtime``).
+The garbage collector does not run on its own during the loop (:func:`paused_gc`): the heap is
+frozen when the loop starts, and a collection that falls due runs in the slack before a
+deadline, never inside a tick.
 
 Action semantics (those of ``PassiveMazeEnv.step``): when a fresh action arrives, the setpoint
 becomes the *measured* tool tip plus ``(dp_x, dp_y, 0)`` (z on the maze plane, orientation
@@ -56,9 +59,11 @@ Timing (``timing`` in the final summary; ``--timing PATH`` also writes the raw a
 around an episode reset is left out, it re-anchors the clock), ``action_tick``,
 ``obs_to_action_ns`` (observation published -> its action applied, on the controller's
 clock, so quantised to the tick: this is what the robot sees), ``inference_ns`` (the
-server's ``t_send - t_recv``) per applied action, and ``action_age_us`` (age of the action
-in force, every tick that does not hold). The summary reports p50/p99/max of the period, of its
-error ``|period - 1 ms|``, of observation-to-action and of the action age. At most
+server's ``t_send - t_recv``) and ``obs_to_server_ns`` (the server's ``t_recv`` minus
+``t_obs``: the observation's way to the server, meaningful only where both processes read
+the same clock, i.e. run on one machine) per applied action, and ``action_age_us`` (age of
+the action in force, every tick that does not hold). The summary reports p50/p99/max of the
+period, of its error ``|period - 1 ms|``, of observation-to-action and of the action age. At most
 ``TIMING_CAP`` ticks are kept (about 33 min); later ticks are counted, not stored.
 
 The summary is written even when the run fails (``exit`` is then ``error`` and ``error`` says
@@ -98,7 +103,8 @@ if TYPE_CHECKING:  # the env is imported where it is built, to keep this module 
 TICK_NS = 1_000_000
 #: Behind the schedule by more than this, the deadline clock is re-anchored (a "slip").
 MAX_LAG_NS = 20 * TICK_NS
-#: The recorder may use the slack before a deadline only when this much is left.
+#: The recorder, an info reply or the garbage collector may use the slack before a deadline
+#: only when this much is left.
 PUMP_SLACK_NS = 400_000
 #: Capacity of the action subscriber's ring; Zenoh keeps the newest when it is full.
 ACTION_RING = 64
@@ -174,6 +180,41 @@ def _tight_timer_slack(slack_ns: int = 10_000) -> bool:
         return ctypes.CDLL(None).prctl(29, slack_ns, 0, 0, 0) == 0  # PR_SET_TIMERSLACK
     except (OSError, AttributeError):
         return False
+
+
+@contextlib.contextmanager
+def paused_gc() -> Iterator[None]:
+    """Inside the block the garbage collector runs only where :func:`collect_if_due` is called.
+
+    What exists on entry is collected once and frozen (``gc.freeze``), so later collections
+    walk only what is new; automatic collection is off, so none can start in the middle of a
+    tick or an answer (a collection after a burst of allocations takes from tens of
+    microseconds to milliseconds). Process-wide: the caller picks the moments for all threads.
+    """
+    was_enabled = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+        gc.unfreeze()
+
+
+def collect_if_due() -> int | None:
+    """Run the collection the automatic collector would have run by now (by ``gc``'s counts
+    and thresholds), if any; its generation, else None."""
+    c0, c1, c2 = gc.get_count()
+    t0, t1, t2 = gc.get_threshold()
+    if t0 <= 0 or c0 <= t0:
+        return None
+    gen = 0
+    if c1 > t1:
+        gen = 2 if c2 > t2 else 1
+    gc.collect(gen)
+    return gen
 
 
 @contextlib.contextmanager
@@ -390,6 +431,7 @@ class Controller:
         self.action_tick = array("q")
         self.obs_to_action = array("q")
         self.inference = array("q")
+        self.obs_to_server = array("q")
 
     def run(self) -> dict[str, Any]:
         """Run until ``--duration``, ``--episodes``, ``stop`` or SIGINT/SIGTERM; the summary."""
@@ -402,7 +444,7 @@ class Controller:
         import zenoh
 
         from deploy.recording import EnergyRecorder
-        from deploy.transport import check_port_free, session_config
+        from deploy.transport import check_port_free, publisher_qos, session_config
         from maze.config import VIOLATION_TYPES
 
         s = self.s
@@ -448,7 +490,7 @@ class Controller:
                 f"{listen}): {str(e).splitlines()[0][:200]}"
             ) from None
         with session_cm as session, contextlib.ExitStack() as loop_scope:
-            pub = session.declare_publisher(self.keys["obs"])
+            pub = session.declare_publisher(self.keys["obs"], **publisher_qos())
             sub = session.declare_subscriber(
                 self.keys["action"], zenoh.handlers.RingChannel(ACTION_RING)
             )
@@ -459,8 +501,7 @@ class Controller:
                 recorder.marker(0, "episode 0 start", episode=0)
             _tight_timer_slack()
             self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
-            gc.collect()
-            gc.freeze()
+            loop_scope.enter_context(paused_gc())
             t_start = self.t_start_ns = time.monotonic_ns()
             t_end = None if s.duration is None else t_start + int(s.duration * 1e9)
             release = t_start  # when the current tick may start; it must end by + TICK_NS
@@ -504,6 +545,7 @@ class Controller:
                         self.action_tick.append(tick)
                         self.obs_to_action.append(age_ns)
                         self.inference.append(newest.t_send_ns - newest.t_recv_ns)
+                        self.obs_to_server.append(newest.t_recv_ns - newest.t_obs_ns)
                 # 2. Hold on a stale or missing action.
                 if current is None or now - current.t_obs_ns > gate.max_age_ns:
                     if not holding:
@@ -607,11 +649,12 @@ class Controller:
                             )
                     elif recorder is not None:
                         recorder.pump()
+                    if release - time.monotonic_ns() > PUMP_SLACK_NS:
+                        collect_if_due()  # the collector runs here, never inside a tick
                 remaining = release - time.monotonic_ns()
                 if remaining > 0:
                     time.sleep(remaining / 1e9)
             self.loop_s = (time.monotonic_ns() - t_start) / 1e9
-            gc.unfreeze()
         self.wall_s = time.monotonic() - t_wall0
         if recorder is not None:
             recorder.close()
@@ -695,6 +738,7 @@ class Controller:
             "action_tick": np.frombuffer(self.action_tick, np.int64).copy(),
             "obs_to_action_ns": np.frombuffer(self.obs_to_action, np.int64).copy(),
             "inference_ns": np.frombuffer(self.inference, np.int64).copy(),
+            "obs_to_server_ns": np.frombuffer(self.obs_to_server, np.int64).copy(),
         }
 
     def timing_stats(self) -> dict[str, Any]:

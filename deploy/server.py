@@ -17,11 +17,30 @@ The server listens on its endpoint; the controller connects. An info query on
 ``PREFIX/policy/info`` answers JSON: checkpoint, config, policy version, counters (read-only,
 not authenticated).
 
+Inference: the agent's acting networks are compiled into ``deploy.inference.CompiledPolicy``
+(NumPy, buffers allocated once, checked against ``Agent.act`` when it is built), which answers
+one observation in some tens of microseconds where torch takes some hundreds; a checkpoint whose
+networks it cannot reproduce is served through torch instead (``inference`` in
+``policy/info`` and the ``ready`` line says which, and why).
+
+Serving thread: it blocks in the subscriber's receive, so an observation is taken up as soon as
+Zenoh hands it over (no polling interval), and where the process may (``realtime``, as
+``control --realtime``) it runs under SCHED_FIFO ``SERVE_RT_PRIORITY``, below the control
+loop, so that other work on the machine does not preempt an answer half-way (on the 2-core
+test machine this took the policy's p99 from about 1.6 ms to 0.3-0.5 ms). After a pass that met
+``OBS_DRAIN`` (a flood) it sleeps ``FLOOD_PAUSE_S``, so that it leaves the core to the others.
+The info queryable has a thread of its own, answering at most one query per
+``INFO_MIN_INTERVAL_S``; the main thread only waits for the end (SIGINT/SIGTERM, ``duration``,
+``stop``) and then wakes the two with a message of the session to itself. While serving, the
+garbage collector runs only in the serving thread right after an answer has gone out, and only
+on what was allocated since the start (``deploy.controller.paused_gc``).
+
 Hot switching: a background thread polls the checkpoint directory (``reload_s``, default 0.5 s;
 ``save_checkpoint`` replaces it atomically). When ``meta.json`` names other weights (SHA-256),
-the new agent is loaded and warmed up in that thread and swapped in by the serving loop between
-two observations; actions then carry the new ``Agent.version``. A checkpoint that fails to load
-is counted (``reload_errors``) and the old policy keeps serving.
+the new agent is loaded, compiled and warmed up in that thread and then swapped in as a whole;
+an observation is answered entirely by the policy before or entirely by the one after the swap,
+and actions then carry the new ``Agent.version``. A checkpoint that fails to load is counted
+(``reload_errors``) and the old policy keeps serving.
 """
 
 from __future__ import annotations
@@ -30,12 +49,21 @@ import json
 import os
 import threading
 import time
+from array import array
 from collections import Counter, OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from deploy import protocol
-from deploy.transport import check_endpoint, check_port_free, session_config, stop_on_signals
+from deploy.transport import (
+    check_endpoint,
+    check_port_free,
+    publisher_qos,
+    session_config,
+    stop_on_signals,
+)
 
 #: Capacity of the observation subscriber's ring; Zenoh keeps the newest when it is full.
 OBS_RING = 128
@@ -43,6 +71,36 @@ OBS_RING = 128
 OBS_DRAIN = 64
 #: Streams (control runs) whose last ``(episode, seq)`` is remembered for replay checks.
 STREAM_MEMORY = 64
+#: Shortest time between two info replies: a flood of queries costs the serving thread at most
+#: this share of the interpreter (the queryable's ring keeps the newest few, the rest are lost).
+INFO_MIN_INTERVAL_S = 0.002
+#: Policy inference times kept (8 bytes each; about 28 h at 10 Hz); later ones are counted only.
+INFERENCE_CAP = 1_000_000
+#: ``policy/info`` reports percentiles over this many of the latest inference times.
+INFO_WINDOW = 1024
+#: SCHED_FIFO priority of the serving thread where permitted: below the control loop's
+#: (``deploy.controller.RT_PRIORITY``), so that on a shared machine the loop still comes first.
+SERVE_RT_PRIORITY = 9
+#: Pause of the serving thread after a pass that met ``OBS_DRAIN`` (seconds).
+FLOOD_PAUSE_S = 0.0002
+#: How long the end of ``serve`` waits for each of its threads.
+JOIN_TIMEOUT_S = 30.0
+
+
+@dataclass(frozen=True)
+class Served:
+    """What answers observations: the agent, its checkpoint's meta, and its compiled acting
+    path (None: served through torch, ``engine`` says why). Swapped as one object, so an
+    answer never mixes two checkpoints."""
+
+    agent: Any
+    meta: dict[str, Any]
+    policy: Any  # deploy.inference.CompiledPolicy | None
+    engine: str
+
+    @property
+    def version(self) -> int:
+        return int(self.agent.version)
 
 
 class PolicyServer:
@@ -58,10 +116,14 @@ class PolicyServer:
     ) -> None:
         import torch
 
+        from deploy.inference import single_thread_blas
+
         torch.set_num_threads(1)  # share the cores with the 1 kHz process
+        # The same for NumPy's BLAS, which the compiled policy runs on.
+        single_thread_blas()
         self.checkpoint = str(Path(checkpoint).resolve())
-        self.agent, self.meta = self._load()
-        self._pending: tuple[Any, dict[str, Any]] | None = None
+        self.served = self._load()
+        self._pending: Served | None = None
         self.reloads = 0
         self.reload_errors = 0
         self.last_reload_error: str | None = None
@@ -72,12 +134,28 @@ class PolicyServer:
         self.started = time.time()
         self.counters: Counter[str] = Counter()
         self.dropped: Counter[str] = Counter()
-        self.infer_s_total = 0.0
-        self.infer_s_max = 0.0
+        self.infer_ns_total = 0
+        self.infer_ns_max = 0
+        self.infer_ns = array("q")  # per answer: the policy alone, without the message checks
+        self.realtime: str | None = None  # the serving thread's scheduling, once it runs
 
-    def _load(self):
+    @property
+    def agent(self) -> Any:
+        return self.served.agent
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        return self.served.meta
+
+    @property
+    def policy(self) -> Any:
+        """The compiled acting path in use (None when the agent is served through torch)."""
+        return self.served.policy
+
+    def _load(self) -> Served:
         import numpy as np
 
+        from deploy.inference import CompiledPolicy, InferenceMismatch
         from learner import CheckpointError, load_checkpoint
 
         agent, meta = load_checkpoint(self.checkpoint, device="cpu")
@@ -88,16 +166,29 @@ class PolicyServer:
                 f"{self.checkpoint}: agent for obs_dim, act_dim = {dims}; the maze protocol "
                 f"carries {protocol.OBS_DIM} observations and {protocol.ACT_DIM} actions"
             )
-        # Warm up torch so the first real observation is not slow.
-        agent.act(np.zeros(protocol.OBS_DIM, np.float32), deterministic=True)
-        return agent, meta
+        zero = np.zeros(protocol.OBS_DIM, np.float32)
+        try:
+            policy = CompiledPolicy.from_agent(agent)
+        except Exception as e:  # InferenceMismatch, or a layout that breaks the compiler
+            # Slower but right: the agent's own code serves what this module cannot reproduce.
+            reason = str(e) if isinstance(e, InferenceMismatch) else f"{type(e).__name__}: {e}"
+            policy, engine = None, f"torch ({reason})"
+            agent.act(zero, deterministic=True)  # warm-up: the first real answer is not slow
+        else:
+            engine = "numpy"
+            for _ in range(8):  # warm-up of the buffers and the BLAS code paths
+                policy.act(zero)
+        return Served(agent, meta, policy, engine)
 
     def _fingerprint(self) -> tuple[int, int, int]:
         st = os.stat(Path(self.checkpoint) / "meta.json")
         return (st.st_ino, st.st_mtime_ns, st.st_size)
 
-    def watch(self, stop: threading.Event, period_s: float) -> None:
-        """Poll the checkpoint; load changed weights for :meth:`swap` (runs in a thread)."""
+    def watch(
+        self, stop: threading.Event, period_s: float, on_loaded: Callable[[], None] | None = None
+    ) -> None:
+        """Poll the checkpoint; load changed weights for :meth:`swap` (runs in a thread).
+        ``on_loaded`` is called after each successful load (the serving loop swaps there)."""
         try:
             last = self._fingerprint()
         except OSError:
@@ -111,7 +202,7 @@ class PolicyServer:
             except (OSError, ValueError):
                 continue  # mid-replace or being written: look again next time
             last = fp
-            current = (self._pending or (None, self.meta))[1]
+            current = (self._pending or self.served).meta
             if meta.get("weights_sha256") == current.get("weights_sha256"):
                 continue
             try:
@@ -119,19 +210,23 @@ class PolicyServer:
             except (ValueError, OSError, RuntimeError) as e:  # CheckpointError is a ValueError
                 self.reload_errors += 1
                 self.last_reload_error = str(e)
+                continue
+            if on_loaded is not None:
+                on_loaded()
 
     def swap(self) -> bool:
-        """Serve the agent the watcher loaded, if any (called between two observations)."""
+        """Serve the agent the watcher loaded, if any. One assignment: an answer that is under
+        way finishes with the policy it started with."""
         pending, self._pending = self._pending, None
         if pending is None:
             return False
-        self.agent, self.meta = pending
+        self.served = pending
         self.reloads += 1
         return True
 
     @property
     def policy_version(self) -> int:
-        return int(self.agent.version)
+        return self.served.version
 
     def accept(self, payload: bytes | Any) -> protocol.Observation | None:
         """The observation in ``payload`` (bytes or Zenoh bytes) if it may be answered; else
@@ -167,15 +262,22 @@ class PolicyServer:
 
     def answer(self, obs: protocol.Observation, t_recv: int) -> bytes | None:
         """The signed action for an accepted observation (None if the agent refuses it)."""
-        t0 = time.perf_counter()
+        served = self.served  # once: a swap meanwhile does not mix two policies
+        t0 = time.perf_counter_ns()
         try:
-            action, info = self.agent.act(obs.obs, deterministic=True)
+            if served.policy is not None:
+                action, info = served.policy.act(obs.obs)
+            else:
+                action, info = served.agent.act(obs.obs, deterministic=True)
         except ValueError:  # the agent refuses e.g. a non-finite observation
             self.dropped["agent_refused"] += 1
             return None
-        dt = time.perf_counter() - t0
-        self.infer_s_total += dt
-        self.infer_s_max = max(self.infer_s_max, dt)
+        dt = time.perf_counter_ns() - t0
+        self.infer_ns_total += dt
+        if dt > self.infer_ns_max:
+            self.infer_ns_max = dt
+        if len(self.infer_ns) < INFERENCE_CAP:
+            self.infer_ns.append(dt)
         self.counters["actions"] += 1
         self.counters["recoveries"] += bool(info["recovery"])
         return protocol.encode_action(
@@ -183,7 +285,7 @@ class PolicyServer:
             action,
             t_recv_ns=t_recv,
             t_send_ns=time.monotonic_ns(),
-            policy_version=self.policy_version,
+            policy_version=served.version,
             risk=info["risk"],
             recovery=info["recovery"],
             auth=self.auth,
@@ -191,13 +293,16 @@ class PolicyServer:
 
     def info(self) -> dict[str, Any]:
         n = self.counters["actions"]
+        served = self.served
         return {
             "protocol_version": protocol.PROTOCOL_VERSION,
             "checkpoint": self.checkpoint,
-            "config": self.meta.get("config"),
-            "checkpoint_counters": self.meta.get("counters"),
-            "weights_sha256": self.meta.get("weights_sha256"),
-            "policy_version": self.policy_version,
+            "config": served.meta.get("config"),
+            "checkpoint_counters": served.meta.get("counters"),
+            "weights_sha256": served.meta.get("weights_sha256"),
+            "policy_version": served.version,
+            "inference": served.engine,
+            "realtime": self.realtime,
             "reloads": self.reloads,
             "reload_errors": self.reload_errors,
             "last_reload_error": self.last_reload_error,
@@ -218,10 +323,28 @@ class PolicyServer:
                 "dropped_total": sum(self.dropped.values()),
             },
             "inference_ms": {
-                "mean": 1e3 * self.infer_s_total / n if n else None,
-                "max": 1e3 * self.infer_s_max if n else None,
+                "mean": self.infer_ns_total / 1e6 / n if n else None,
+                "max": self.infer_ns_max / 1e6 if n else None,
+                **{
+                    k: v
+                    for k, v in self.inference_stats(INFO_WINDOW).items()
+                    if k in ("p50", "p99")
+                },
             },
         }
+
+    def inference_stats(self, last: int | None = None) -> dict[str, Any]:
+        """``n``, ``p50``, ``p99``, ``max`` (ms) of the policy's time per answer (the agent
+        alone: not the message checks, which the action's ``t_send_ns - t_recv_ns`` also
+        counts), over the ``last`` answers or all kept."""
+        import numpy as np
+
+        from deploy.controller import percentiles
+
+        # A copy first (one step under the interpreter lock): an array that exports its buffer
+        # cannot grow, and the serving thread appends to it meanwhile.
+        kept = self.infer_ns[-last:] if last is not None else self.infer_ns[:]
+        return percentiles(np.frombuffer(kept, np.int64) / 1e6)
 
 
 def serve(
@@ -231,16 +354,18 @@ def serve(
     prefix: str = protocol.DEFAULT_PREFIX,
     duration: float | None = None,
     stop: threading.Event | None = None,
-    poll_s: float = 0.0005,
     reload_s: float | None = 0.5,
     auth: protocol.MessageAuth | None = None,
     allow_remote: bool = False,
+    realtime: str = "auto",
 ) -> dict[str, Any]:
     """Run the server until ``stop`` is set, SIGINT/SIGTERM, or ``duration`` seconds.
 
     ``reload_s``: checkpoint polling period for hot switching (None: no switching). ``auth``:
     the deployment's :class:`protocol.MessageAuth` (required; ``MessageAuth(None)`` is the
-    insecure mode). Raises ValueError, with no thread or Zenoh session left behind, when the
+    insecure mode). ``realtime``: the serving thread under SCHED_FIFO ``SERVE_RT_PRIORITY``,
+    as ``control --realtime`` does for its loop: ``auto`` where permitted, ``on`` (ValueError
+    if not), ``off``. Raises ValueError, with no thread or Zenoh session left behind, when the
     endpoint is refused or busy or the checkpoint cannot be loaded."""
     import zenoh
 
@@ -258,7 +383,66 @@ def serve(
         # The checkpoint loads with the endpoint already held: no other process can take it
         # meanwhile, and a failing load still closes the session on the way out.
         server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint, auth=auth)
-        return _serve(server, session, stop, duration, poll_s, reload_s)
+        return _serve(server, session, stop, duration, reload_s, realtime)
+
+
+def _answer_loop(
+    server: PolicyServer,
+    sub: Any,
+    pub: Any,
+    stop: threading.Event,
+    realtime: str = "off",
+    started: threading.Event | None = None,
+) -> None:
+    """The serving thread: wait for observations, answer the newest valid one of each pass.
+    ``realtime``: this thread's scheduling (``deploy.controller.realtime_scheduling``)."""
+    from deploy.controller import collect_if_due, realtime_scheduling
+
+    counters = server.counters
+    with realtime_scheduling(realtime, SERVE_RT_PRIORITY) as obtained:
+        server.realtime = obtained
+        if started is not None:
+            started.set()
+        while not stop.is_set():
+            sample = sub.recv()  # blocks, without the interpreter lock, until one arrives
+            newest, t_recv, taken = None, 0, 0
+            while sample is not None:
+                if stop.is_set():  # the wake-up at the end is not an observation
+                    return
+                t = time.monotonic_ns()
+                obs = server.accept(sample.payload)
+                if obs is not None:
+                    if newest is not None:
+                        counters["superseded"] += 1
+                    newest, t_recv = obs, t
+                taken += 1
+                if taken == OBS_DRAIN:
+                    break
+                sample = sub.try_recv()
+            if newest is not None:
+                out = server.answer(newest, t_recv)
+                if out is not None:
+                    pub.put(out)
+            # The collector's turn, for every thread of the process: the answer is out, and
+            # the next observation is a policy period away.
+            collect_if_due()
+            if taken == OBS_DRAIN:
+                # A flood: sleep a moment, so that a real-time thread leaves the core to the
+                # others (Zenoh's receive threads among them) and never nears its CPU limit.
+                time.sleep(FLOOD_PAUSE_S)
+
+
+def _info_loop(server: PolicyServer, queryable: Any, stop: threading.Event) -> None:
+    """The info thread: answer ``policy/info`` queries, at most one per ``INFO_MIN_INTERVAL_S``."""
+    key = server.keys["info"]
+    while not stop.is_set():
+        query = queryable.recv()
+        if stop.is_set():
+            return
+        server.counters["queries"] += 1
+        with query:
+            query.reply(key, json.dumps(server.info()))
+        time.sleep(INFO_MIN_INTERVAL_S)
 
 
 def _serve(
@@ -266,8 +450,8 @@ def _serve(
     session,
     stop: threading.Event,
     duration: float | None,
-    poll_s: float,
     reload_s: float | None,
+    realtime: str = "off",
 ) -> dict[str, Any]:
     import zenoh
 
@@ -275,62 +459,118 @@ def _serve(
     keys = server.keys
     sub = session.declare_subscriber(keys["obs"], zenoh.handlers.RingChannel(OBS_RING))
     queryable = session.declare_queryable(keys["info"], zenoh.handlers.RingChannel(8))
-    pub = session.declare_publisher(keys["action"])
-    watcher = None
+    pub = session.declare_publisher(keys["action"], **publisher_qos())
+    failures: list[BaseException] = []
+
+    def run(target: Callable[..., None], *args: Any) -> Callable[[], None]:
+        def body() -> None:
+            try:
+                target(*args)
+            except BaseException as e:  # ends the server; re-raised by the main thread
+                failures.append(e)
+                stop.set()
+
+        return body
+
+    def reloaded() -> None:
+        if server.swap():
+            print(
+                json.dumps(
+                    {
+                        "event": "reloaded",
+                        "policy_version": server.policy_version,
+                        "inference": server.served.engine,
+                    }
+                ),
+                flush=True,
+            )
+
+    serving = threading.Event()
+    threads = [
+        threading.Thread(
+            target=run(_answer_loop, server, sub, pub, stop, realtime, serving),
+            daemon=True,
+            name="policy-serve",
+        ),
+        threading.Thread(
+            target=run(_info_loop, server, queryable, stop), daemon=True, name="policy-info"
+        ),
+    ]
     if reload_s is not None:
-        watcher = threading.Thread(
-            target=server.watch, args=(stop, reload_s), daemon=True, name="checkpoint-watch"
+        threads.append(
+            threading.Thread(
+                target=run(server.watch, stop, reload_s, reloaded),
+                daemon=True,
+                name="checkpoint-watch",
+            )
         )
-        watcher.start()
-    try:
-        print(
-            json.dumps(
-                {
-                    "event": "ready",
-                    "endpoint": server.endpoint,
-                    "keys": keys,
-                    "policy_version": server.policy_version,
-                    "auth": server.info()["auth"],
-                }
-            ),
-            flush=True,
-        )
-        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            busy = False
-            if server._pending is not None and server.swap():
-                print(
-                    json.dumps({"event": "reloaded", "policy_version": server.policy_version}),
-                    flush=True,
-                )
-            newest, t_recv = None, 0
-            for _ in range(OBS_DRAIN):
-                sample = sub.try_recv()
-                if sample is None:
+    from deploy.controller import paused_gc
+
+    # What exists now (torch, the agent, Zenoh's objects) lives for the whole run: frozen, a
+    # collection while serving only walks what is new; and collections run only where the
+    # serving thread calls for them, after an answer has gone out.
+    with paused_gc():
+        try:
+            for t in threads:
+                t.start()
+            while not (serving.wait(0.1) or stop.is_set()):
+                pass  # the ready line says how the serving thread is scheduled
+            if failures:
+                raise failures[0]
+            print(
+                json.dumps(
+                    {
+                        "event": "ready",
+                        "endpoint": server.endpoint,
+                        "keys": keys,
+                        "policy_version": server.policy_version,
+                        "inference": server.served.engine,
+                        "realtime": server.realtime,
+                        "auth": server.info()["auth"],
+                    }
+                ),
+                flush=True,
+            )
+            # The main thread only waits: it must stay free to run the signal handlers.
+            while not stop.is_set():
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
                     break
-                busy = True
-                t = time.monotonic_ns()
-                obs = server.accept(sample.payload)
-                if obs is not None:
-                    if newest is not None:
-                        server.counters["superseded"] += 1
-                    newest, t_recv = obs, t
-            if newest is not None:
-                out = server.answer(newest, t_recv)
-                if out is not None:
-                    pub.put(out)
-            query = queryable.try_recv()
-            if query is not None:
-                busy = True
-                server.counters["queries"] += 1
-                with query:
-                    query.reply(keys["info"], json.dumps(server.info()))
-            if not busy:
-                time.sleep(poll_s)
-    finally:
-        # No thread outlives the session: one left running into interpreter exit can abort it.
-        stop.set()
-        if watcher is not None:
-            watcher.join(timeout=30)
+                stop.wait(0.5 if left is None else min(left, 0.5))
+        finally:
+            # No thread outlives the session: one left running into interpreter exit can
+            # abort it.
+            stop.set()
+            _wake(session, keys, threads)
+    if failures:
+        raise failures[0]
     info = server.info()
-    print(json.dumps({"event": "stopped", **info["counters"]}), flush=True)
+    print(
+        json.dumps(
+            {
+                "event": "stopped",
+                **info["counters"],
+                "inference": info["inference"],
+                "inference_ms": server.inference_stats(),
+            }
+        ),
+        flush=True,
+    )
     return info
+
+
+def _wake(session, keys: dict[str, str], threads: list[threading.Thread]) -> None:
+    """End the serving and info threads, which block in their receives: a put and a query of
+    the session to itself (to no other peer) reach them, they see ``stop`` set and return;
+    then join all."""
+    import zenoh
+
+    local = zenoh.Locality.SESSION_LOCAL
+    end = time.monotonic() + JOIN_TIMEOUT_S
+    for t in threads:
+        while t.is_alive() and time.monotonic() < end:
+            if t.name == "policy-serve":
+                session.put(keys["obs"], b"", allowed_destination=local)
+            elif t.name == "policy-info":
+                session.get(keys["info"], timeout=0.1, allowed_destination=local)
+            t.join(timeout=0.1)

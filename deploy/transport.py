@@ -180,6 +180,14 @@ def session_config(
     return conf
 
 
+def publisher_qos() -> dict:
+    """Keyword arguments of ``declare_publisher`` for observations and actions: express (sent at
+    once rather than kept to share a batch) and real-time priority (ahead of info replies)."""
+    import zenoh
+
+    return {"express": True, "priority": zenoh.Priority.REAL_TIME}
+
+
 @contextlib.contextmanager
 def stop_on_signals(stop: threading.Event) -> Iterator[None]:
     """SIGINT/SIGTERM set ``stop`` instead of raising (main thread only); restored on exit."""

@@ -51,3 +51,26 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key
     assert rows["/episode/index"] == 2  # episodes 0 and 1 started
     assert rows["/events"] == 5  # started; episode 0 start, end; episode 1 start, end
     assert read_entities(rrd, static=True)["/maze/walls"] == 1
+
+
+def test_paused_gc_collects_only_when_asked():
+    import gc
+
+    from deploy.controller import collect_if_due, paused_gc
+
+    class Cycle:
+        def __init__(self) -> None:
+            self.me = self
+
+    enabled = gc.isenabled()
+    with paused_gc():
+        assert not gc.isenabled()
+        threshold = gc.get_threshold()[0]
+        assert collect_if_due() is None  # everything was collected and frozen on entry
+        cycles = [Cycle() for _ in range(threshold + 10)]
+        del cycles  # cyclic garbage the automatic collector would have taken by now
+        assert gc.get_count()[0] > threshold
+        assert collect_if_due() == 0
+        assert gc.get_count()[0] < threshold
+        assert collect_if_due() is None
+    assert gc.isenabled() == enabled

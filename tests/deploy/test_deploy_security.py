@@ -312,9 +312,13 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
             if size:
                 flooder = _flood(procs, tmp_path, endpoint, key_expr, size, 6.0, name, magic)
             time.sleep(0.5)  # let the flood reach full rate
-            before, sent_before = _control_info(monitor), server_actions()
+            # The server's window nests in the controller's (controller first at the start,
+            # last at the end), so how long a query takes under load does not matter.
+            before = _control_info(monitor)
+            sent_before = server_actions()
             time.sleep(4.0)
-            after, sent_after = _control_info(monitor), server_actions()
+            sent_after = server_actions()
+            after = _control_info(monitor)
             if flooder is not None:
                 assert flooder.wait(60) == 0, flooder.text()
             assert before and after, "no live counters during the flood"

@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from deploy import protocol as P
 from deploy.server import PolicyServer
@@ -72,3 +73,106 @@ def test_serves_any_maze_agent_and_refuses_other_shapes(tmp_path):
     save_checkpoint(tmp_path / "other", Agent(AgentConfig(obs_dim=10, hidden=16)))
     with pytest.raises(CheckpointError, match="obs_dim"):
         PolicyServer(tmp_path / "other")
+
+
+def test_hot_switch_rebuilds_the_compiled_policy(tmp_path, checkpoint):
+    """A swapped-in checkpoint is answered by a policy compiled from its own weights."""
+    from actors.agents import maze_agent_config
+    from learner import Agent, save_checkpoint
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, ckpt)
+    server = PolicyServer(ckpt)
+    assert server.info()["inference"] == "numpy"
+    old = server.policy
+    obs = np.zeros(9, np.float32)
+    obs[6:] = (0.52, 0.01, 0.2)
+    first = P.decode_action(server.handle(P.encode_observation(1, 1, 0, obs)))
+    np.testing.assert_allclose(
+        first.action, server.agent.act(obs, deterministic=True)[0], atol=1e-5
+    )
+
+    stop = threading.Event()
+    loaded = threading.Event()
+    watcher = threading.Thread(target=server.watch, args=(stop, 0.05, loaded.set), daemon=True)
+    watcher.start()
+    try:
+        time.sleep(0.3)  # the watcher has read the current checkpoint's fingerprint
+        newer = Agent(maze_agent_config(seed=7))
+        newer.version = 5
+        save_checkpoint(ckpt, newer)
+        assert loaded.wait(30), "the watcher did not load the new checkpoint"
+    finally:
+        stop.set()
+        watcher.join(timeout=5)
+    assert server.policy is old  # loaded and compiled aside; not yet serving
+    assert server.swap()
+    assert server.policy is not old and server.policy.version == 5
+    act = P.decode_action(server.handle(P.encode_observation(2, 2, 0, obs)))
+    want, info = newer.act(obs, deterministic=True)
+    assert act.policy_version == 5
+    np.testing.assert_allclose(act.action, want, atol=1e-5)
+    assert act.risk == pytest.approx(info["risk"], abs=1e-5)
+    assert not np.allclose(act.action, first.action)  # another policy answered
+
+
+def test_torch_serves_what_cannot_be_compiled(tmp_path, checkpoint, monkeypatch):
+    from deploy import inference
+
+    def refuse(cls, agent, check=True):
+        raise inference.InferenceMismatch("a layout this module does not know")
+
+    monkeypatch.setattr(inference.CompiledPolicy, "from_agent", classmethod(refuse))
+    server = PolicyServer(checkpoint)
+    assert server.policy is None
+    assert server.info()["inference"].startswith("torch (a layout")
+    obs = np.zeros(9, np.float32)
+    act = P.decode_action(server.handle(P.encode_observation(1, 1, 0, obs)))
+    np.testing.assert_allclose(act.action, server.agent.act(obs, deterministic=True)[0], atol=1e-6)
+    assert server.inference_stats()["n"] == 1
+
+
+def test_serve_answers_at_once_and_stops_promptly(checkpoint, auth):
+    """In-process: the serving thread wakes on an observation (no polling) and ``serve``
+    returns soon after ``stop``, its threads ended."""
+    import zenoh
+
+    from deploy.server import serve
+    from deploy.subprocesses import free_port
+    from deploy.transport import session_config
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    stop = threading.Event()
+    result: dict = {}
+    server = threading.Thread(
+        target=lambda: result.update(
+            serve(str(checkpoint), endpoint=ep, stop=stop, reload_s=None, auth=auth, realtime="off")
+        ),
+        daemon=True,
+    )
+    server.start()
+    keys = P.keys()
+    obs = np.zeros(9, np.float32)
+    try:
+        with zenoh.open(session_config(connect=[ep])) as session:
+            sub = session.declare_subscriber(keys["action"], zenoh.handlers.RingChannel(8))
+            pub = session.declare_publisher(keys["obs"])
+            got, seq, end = None, 0, time.monotonic() + 60
+            while got is None and time.monotonic() < end:
+                seq += 1  # until the route is up; each one a new observation
+                pub.put(P.encode_observation(seq, time.monotonic_ns(), 0, obs, stream=3, auth=auth))
+                time.sleep(0.2)
+                got = sub.try_recv()
+            assert got is not None, "no action from the server"
+            act = P.decode_action(got.payload.to_bytes(), auth)
+            assert act.stream == 3 and act.t_send_ns >= act.t_recv_ns
+    finally:
+        t0 = time.monotonic()
+        stop.set()
+        server.join(timeout=30)
+    assert not server.is_alive()
+    assert time.monotonic() - t0 < 5
+    assert result["counters"]["actions"] >= 1 and result["inference"] == "numpy"
+    assert result["realtime"] == "off"
+    names = {t.name for t in threading.enumerate()}
+    assert not names & {"policy-serve", "policy-info", "checkpoint-watch"}, names

@@ -53,6 +53,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     },
     "no-warmup-switch": {"no_warmup_switch": True},
     "recovery-sample": {"recovery_sample": True},
+    # An override costs the task policy what a collision would have (-250, the collision penalty).
+    "penalty": {"recovery_penalty": -250.0},
+    "penalty-eps0.76": {"recovery_penalty": -250.0, "eps_risk": 0.76},
 }
 
 #: Columns of ablation.csv.
