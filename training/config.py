@@ -72,6 +72,8 @@ class TrainConfig:
     """risk above which the recovery policy acts"""
     violation_fraction: float = field(default=0.3, metadata=TRAIN)
     """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
+    gamma_safe: float = field(default=0.85, metadata=TRAIN)
+    """discount of the safety critic: its horizon, about 1 / (1 - gamma_safe) env steps"""
     setpoint: Literal["measured", "integrated"] = field(default="measured", metadata=TRAIN)
     """setpoint per action: measured tip + dp, or previous setpoint + dp (bounded by windup)"""
     windup: float = field(default=0.06, metadata=TRAIN)
@@ -158,6 +160,8 @@ class TrainConfig:
             raise ValueError(f"--eps-risk={self.eps_risk} must be in (0, 1)")
         if not 0 <= self.violation_fraction < 1:
             raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
+        if not 0 <= self.gamma_safe < 1:
+            raise ValueError(f"--gamma-safe={self.gamma_safe} must be in [0, 1)")
         if self.pretrain_data not in (None, "none"):
             if self.resume is not None:
                 raise ValueError(

@@ -457,6 +457,7 @@ class _Run:
             risk_state=cfg.risk_state,
             eps_risk=cfg.eps_risk,
             violation_fraction=cfg.violation_fraction,
+            gamma_safe=cfg.gamma_safe,
             use_recovery=not cfg.no_recovery,
         )
 

@@ -56,6 +56,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # An override costs the task policy what a collision would have (-250, the collision penalty).
     "penalty": {"recovery_penalty": -250.0},
     "penalty-eps0.76": {"recovery_penalty": -250.0, "eps_risk": 0.76},
+    # A one- to two-step risk horizon: violations here are impacts of the very next action.
+    "gs0.5": {"gamma_safe": 0.5},
+    "gs0.5-penalty": {"gamma_safe": 0.5, "recovery_penalty": -250.0},
 }
 
 #: Columns of ablation.csv.
