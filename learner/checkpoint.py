@@ -48,9 +48,16 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(
-    path_dir: str | os.PathLike[str], agent: Agent, extra_meta: dict[str, Any] | None = None
+    path_dir: str | os.PathLike[str],
+    agent: Agent,
+    extra_meta: dict[str, Any] | None = None,
+    arrays: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> Path:
-    """Write agent's full state to `path_dir` atomically (replacing what was there)."""
+    """Write agent's full state to `path_dir` atomically (replacing what was there).
+
+    ``arrays`` are further files of the same checkpoint, each a ``.npz`` of plain arrays
+    (``{file name: {array name: array}}``, e.g. the replays of a training run), written inside
+    the same atomic replacement: a reader sees all of them with the weights or none."""
     final = Path(path_dir)
     # Serialise everything first, so a bad extra_meta fails before touching the disk.
     tensors = {k: v.detach().cpu().contiguous() for k, v in agent.state_dict().items()}
@@ -85,6 +92,11 @@ def save_checkpoint(
         tmp.chmod(0o755)  # mkdtemp makes it owner-only; a checkpoint is meant to be shared
         _write_synced(tmp / WEIGHTS_FILE, blob)
         _write_synced(tmp / META_FILE, meta_text.encode())
+        for name, data in (arrays or {}).items():
+            with open(tmp / name, "wb") as f:
+                np.savez(f, **data)
+                f.flush()
+                os.fsync(f.fileno())
         _fsync_dir(tmp)
         if final.exists():
             # os.replace cannot swap a non-empty directory: move the old one aside first.

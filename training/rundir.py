@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,31 +141,12 @@ class RunDir:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a CUDA learner's RNG state cannot move to CPU
             agent.load_state_dict(state["agent"])
-        self.path.mkdir(parents=True, exist_ok=True)
-        final = self.checkpoint
-        staging = Path(tempfile.mkdtemp(prefix=f".{CHECKPOINT_DIR}.tmp-", dir=self.path))
-        try:
-            ckpt = save_checkpoint(staging / "ckpt", agent, extra_meta=extra)
-            arrays = {name: state[key] for key, name in REPLAY_FILES.items()}
-            if actor_states and all(a is not None for a in actor_states):
-                arrays[ACTORS_FILE] = {
-                    f"{i}.{k}": v for i, a in enumerate(actor_states) for k, v in a.items()
-                }
-            for name, data in arrays.items():
-                with open(ckpt / name, "wb") as f:
-                    np.savez(f, **data)
-                    f.flush()
-                    os.fsync(f.fileno())
-            if final.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{CHECKPOINT_DIR}.old-", dir=self.path))
-                os.replace(final, old / "ckpt")
-                os.replace(ckpt, final)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(ckpt, final)
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
-        return final
+        arrays = {name: state[key] for key, name in REPLAY_FILES.items()}
+        if actor_states and all(a is not None for a in actor_states):
+            arrays[ACTORS_FILE] = {
+                f"{i}.{k}": v for i, a in enumerate(actor_states) for k, v in a.items()
+            }
+        return save_checkpoint(self.checkpoint, agent, extra_meta=extra, arrays=arrays)
 
     def write_marker(self, record: dict[str, Any]) -> None:
         write_json_atomic(self.marker, record)
