@@ -126,6 +126,36 @@ class RunDir:
 
     # -- writing ---------------------------------------------------------------------------
 
+    def trim_metrics(self, counters: dict[str, Any]) -> int:
+        """Drop the metrics rows written after the checkpoint whose ``counters`` a resume
+        continues from (a run killed without its final checkpoint wrote them; kept, they would
+        repeat episode numbers). Episode rows beyond ``counters["episodes"]``, evaluation rows
+        beyond ``counters["updates"]`` and a torn last line go; rewritten atomically. Returns
+        how many rows were dropped."""
+        if not self.metrics.exists():
+            return 0
+        episodes, updates = int(counters["episodes"]), int(counters["updates"])
+        kept, dropped = [], 0
+        with open(self.metrics, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    dropped += 1  # a line cut by the kill
+                    continue
+                late = (row.get("kind") == "episode" and int(row["episode"]) > episodes) or (
+                    row.get("kind") == "eval" and int(row["updates"]) > updates
+                )
+                if late:
+                    dropped += 1
+                else:
+                    kept.append(line if line.endswith("\n") else line + "\n")
+        if dropped:
+            tmp = self.metrics.with_name(self.metrics.name + ".tmp")
+            tmp.write_text("".join(kept), encoding="utf-8")
+            os.replace(tmp, self.metrics)
+        return dropped
+
     def save_checkpoint(
         self,
         state: dict[str, Any],

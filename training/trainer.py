@@ -301,6 +301,8 @@ class _Run:
         self.pretrain_meta: dict[str, Any] | None = None
         if resume:
             self._restore_learner(learner, resume, agent_cfg, self.start_steps)
+            if resume.dir.parent.resolve() == self.plan.run_dir.path.resolve():
+                self.plan.run_dir.trim_metrics(self.counters)
 
     def build(self, learner: Any, agent_cfg: Any, rollout_cpus: float = 1.0) -> Driver:
         """The rollout actors and the driver of this run, with its checkpoint and recording."""
