@@ -29,7 +29,7 @@ import platform
 import re
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -684,40 +684,50 @@ def plot_deploy(out: Path) -> None:
     fig.savefig(out / "deploy_outcomes.png", dpi=100)
     plt.close(fig)
 
-    prog = read_csv(out / "energy_progress.csv")
-    fig, axes = plt.subplots(1, len(modes), figsize=(5.5 * len(modes), 4), squeeze=False)
-    for ax, mode in zip(axes[0], modes, strict=True):
-        for c in configs:
-            rows = [r for r in prog if r["config"] == c and r["mode"] == mode]
-            if not rows:
-                continue
-            t = np.array([float(r["time_s"]) for r in rows])
-            m = np.array([float(r["energy_mean"]) for r in rows])
-            s = np.array([float(r["energy_sd"]) for r in rows])
-            ax.plot(t, m, label=c)
-            ax.fill_between(t, m - s, m + s, alpha=0.2)
-        ax.set_title(f"tank energy, {mode}")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("E_T [J]")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "energy_progress.png", dpi=100)
-    plt.close(fig)
+    def energy(ax, rows: list[dict[str, str]], config: str) -> None:
+        t = np.array([float(r["time_s"]) for r in rows])
+        m = np.array([float(r["energy_mean"]) for r in rows])
+        s = np.array([float(r["energy_sd"]) for r in rows])
+        ax.plot(t, m, label=config)
+        ax.fill_between(t, m - s, m + s, alpha=0.2)
 
-    hist = read_csv(out / "durations.csv")
+    def durations(ax, rows: list[dict[str, str]], config: str) -> None:
+        edges = [float(r["bin_lo"]) for r in rows] + [float(rows[-1]["bin_hi"])]
+        ax.stairs([float(r["count"]) for r in rows], edges, label=config)
+
+    _per_mode_figure(
+        out, "energy_progress", configs, modes, energy, "tank energy", "time [s]", "E_T [J]"
+    )
+    _per_mode_figure(
+        out, "durations", configs, modes, durations, "episode durations", "duration [s]", "episodes"
+    )
+
+
+def _per_mode_figure(
+    out: Path,
+    name: str,
+    configs: list[str],
+    modes: list[str],
+    draw: Callable[[Any, list[dict[str, str]], str], None],
+    title: str,
+    xlabel: str,
+    ylabel: str,
+) -> None:
+    """``NAME.png`` from ``NAME.csv`` in `out`: one subplot per mode, titled "TITLE, MODE", in
+    which ``draw(ax, rows, config)`` draws each config's rows of that mode."""
+    import matplotlib.pyplot as plt
+
+    rows = read_csv(out / f"{name}.csv")
     fig, axes = plt.subplots(1, len(modes), figsize=(5.5 * len(modes), 4), squeeze=False)
     for ax, mode in zip(axes[0], modes, strict=True):
         for c in configs:
-            rows = [r for r in hist if r["config"] == c and r["mode"] == mode]
-            if not rows:
-                continue
-            edges = [float(r["bin_lo"]) for r in rows] + [float(rows[-1]["bin_hi"])]
-            counts = [float(r["count"]) for r in rows]
-            ax.stairs(counts, edges, label=c)
-        ax.set_title(f"episode durations, {mode}")
-        ax.set_xlabel("duration [s]")
-        ax.set_ylabel("episodes")
+            mine = [r for r in rows if r["config"] == c and r["mode"] == mode]
+            if mine:
+                draw(ax, mine, c)
+        ax.set_title(f"{title}, {mode}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "durations.png", dpi=100)
+    fig.savefig(out / f"{name}.png", dpi=100)
     plt.close(fig)

@@ -1,9 +1,10 @@
 """Helpers of the deploy tests: free ports, an untrained checkpoint, a deployment key, bounded
-subprocesses."""
+subprocesses and the command lines they run."""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -30,6 +31,50 @@ class Proc(PythonProcess):
             super().wait_for(needle, timeout)
         except RuntimeError as e:
             raise AssertionError(str(e)) from None
+
+
+def control_args(
+    endpoint: str,
+    *,
+    summary: Path | None = None,
+    duration: float | None = None,
+    max_action_age_ms: float | None = None,
+    listen: str | None = None,
+    layer: str | None = None,
+    key: Path | None = None,
+    insecure: bool = False,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """The arguments of ``passive-rl control`` (for ``procs``): each option given, then `extra`,
+    then ``--key KEY`` or ``--insecure-no-auth``."""
+    opts = {
+        "--layer": layer,
+        "--endpoint": endpoint,
+        "--listen": listen,
+        "--duration": duration,
+        "--max-action-age-ms": max_action_age_ms,
+        "--summary": summary,
+    }
+    tail = ["--insecure-no-auth"] if insecure else []
+    return ["control", *_options(opts), *extra, *_options({"--key": key}), *tail]
+
+
+def serve_args(
+    endpoint: str, *, checkpoint: Path, reload_s: float | None = None, key: Path | None = None
+) -> list[str]:
+    """The arguments of ``passive-rl serve`` (for ``procs``)."""
+    opts = {
+        "--checkpoint": checkpoint,
+        "--endpoint": endpoint,
+        "--reload-s": reload_s,
+        "--key": key,
+    }
+    return ["serve", *_options(opts)]
+
+
+def _options(opts: dict[str, object]) -> list[str]:
+    """``NAME VALUE`` for each option with a value (None: left out)."""
+    return [a for name, v in opts.items() if v is not None for a in (name, str(v))]
 
 
 @pytest.fixture
@@ -111,3 +156,15 @@ def port2(port) -> int:
 @pytest.fixture
 def summary_of():
     return read_summary
+
+
+@pytest.fixture(name="control_args")
+def control_args_fixture():
+    """:func:`control_args` (test modules do not import the conftest)."""
+    return control_args
+
+
+@pytest.fixture(name="serve_args")
+def serve_args_fixture():
+    """:func:`serve_args`."""
+    return serve_args

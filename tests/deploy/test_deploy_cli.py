@@ -38,23 +38,24 @@ def test_keygen_makes_a_private_key_and_never_overwrites_it(tmp_path, procs):
     assert key.read_text() == text
 
 
-def test_serve_and_control_require_a_private_key(tmp_path, procs, port, deploy_key):
-    missing = procs(["control", "--endpoint", _ep(port), "--duration", "30"], tmp_path, "nokey")
+def test_serve_and_control_require_a_private_key(
+    tmp_path, procs, serve_args, control_args, port, deploy_key
+):
+    missing = procs(control_args(_ep(port), duration=30), tmp_path, "nokey")
     _refused(missing, "--key FILE is required", "keygen", "--insecure-no-auth")
     shared = tmp_path / "shared.key"
     shared.write_bytes(deploy_key.read_bytes())
     shared.chmod(0o644)
-    for name in ("serve", "control"):
-        extra = ["--checkpoint", str(tmp_path / "none")] if name == "serve" else []
-        proc = procs(
-            [name, "--endpoint", _ep(port), *extra, "--key", str(shared)],
-            tmp_path,
-            f"{name}-open-key",
-        )
-        _refused(proc, "group or others", "chmod 600")
+    for name, args in (
+        ("serve", serve_args(_ep(port), checkpoint=tmp_path / "none", key=shared)),
+        ("control", control_args(_ep(port), key=shared)),
+    ):
+        _refused(procs(args, tmp_path, f"{name}-open-key"), "group or others", "chmod 600")
 
 
-def test_serve_on_a_busy_port_exits_2_before_loading_anything(tmp_path, procs, deploy_key):
+def test_serve_on_a_busy_port_exits_2_before_loading_anything(
+    tmp_path, procs, serve_args, deploy_key
+):
     """The port is checked before Zenoh is started and before the checkpoint is read (here it
     does not even exist), so the process ends at once and cleanly, every time."""
     with socket.socket() as busy:
@@ -62,110 +63,51 @@ def test_serve_on_a_busy_port_exits_2_before_loading_anything(tmp_path, procs, d
         busy.listen()
         port = busy.getsockname()[1]
         for i in range(4):
-            proc = procs(
-                [
-                    "serve",
-                    "--checkpoint",
-                    str(tmp_path / "not-there"),
-                    "--endpoint",
-                    _ep(port),
-                    "--key",
-                    str(deploy_key),
-                ],
-                tmp_path,
-                f"serve{i}",
-            )
+            args = serve_args(_ep(port), checkpoint=tmp_path / "not-there", key=deploy_key)
+            proc = procs(args, tmp_path, f"serve{i}")
             _refused(proc, f"cannot listen on {_ep(port)}", "in use")
             assert "ready" not in proc.out.read_text()
 
 
-def test_endpoints_off_loopback_need_allow_remote(tmp_path, procs, port, deploy_key):
-    key = ["--key", str(deploy_key)]
+def test_endpoints_off_loopback_need_allow_remote(
+    tmp_path, procs, serve_args, control_args, port, deploy_key
+):
+    none = tmp_path / "none"
     cases = {
-        "serve-any4": [
-            "serve",
-            "--checkpoint",
-            str(tmp_path / "none"),
-            "--endpoint",
-            f"tcp/0.0.0.0:{port}",
-            *key,
-        ],
-        "serve-any6": [
-            "serve",
-            "--checkpoint",
-            str(tmp_path / "none"),
-            "--endpoint",
-            f"tcp/[::]:{port}",
-            *key,
-        ],
-        "serve-lan": [
-            "serve",
-            "--checkpoint",
-            str(tmp_path / "none"),
-            "--endpoint",
-            f"tcp/192.168.7.7:{port}",
-            *key,
-        ],
-        "control-host": ["control", "--endpoint", f"tcp/policy-server:{port}", *key],
-        "control-listen": [
-            "control",
-            "--endpoint",
-            _ep(port),
-            "--listen",
-            f"tcp/0.0.0.0:{port}",
-            *key,
-        ],
+        "serve-any4": serve_args(f"tcp/0.0.0.0:{port}", checkpoint=none, key=deploy_key),
+        "serve-any6": serve_args(f"tcp/[::]:{port}", checkpoint=none, key=deploy_key),
+        "serve-lan": serve_args(f"tcp/192.168.7.7:{port}", checkpoint=none, key=deploy_key),
+        "control-host": control_args(f"tcp/policy-server:{port}", key=deploy_key),
+        "control-listen": control_args(_ep(port), listen=f"tcp/0.0.0.0:{port}", key=deploy_key),
     }
     for name, args in cases.items():
         _refused(procs(args, tmp_path, name), "--allow-remote")
 
 
-def test_control_refuses_an_unwritable_summary_before_running(tmp_path, procs, port, deploy_key):
+def test_control_refuses_an_unwritable_summary_before_running(
+    tmp_path, procs, control_args, port, deploy_key
+):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder\n")
     for option in ("--summary", "--timing"):
-        proc = procs(
-            [
-                "control",
-                "--endpoint",
-                _ep(port),
-                "--duration",
-                "120",
-                option,
-                str(blocker / "out"),
-                "--key",
-                str(deploy_key),
-            ],
-            tmp_path,
-            f"control{option}",
+        args = control_args(
+            _ep(port), duration=120, extra=[option, str(blocker / "out")], key=deploy_key
         )
+        proc = procs(args, tmp_path, f"control{option}")
         _refused(proc, option, "not writable", timeout=60)  # not after a 120 s run
         assert '"ticks"' not in proc.out.read_text()  # it never ran
 
 
-def test_a_failing_run_still_writes_its_summary(tmp_path, procs, port, deploy_key):
+def test_a_failing_run_still_writes_its_summary(tmp_path, procs, control_args, port, deploy_key):
     summary = tmp_path / "summary.json"
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         taken = busy.getsockname()[1]
-        proc = procs(
-            [
-                "control",
-                "--endpoint",
-                _ep(port),
-                "--listen",
-                _ep(taken),
-                "--duration",
-                "60",
-                "--summary",
-                str(summary),
-                "--key",
-                str(deploy_key),
-            ],
-            tmp_path,
-            "control",
+        args = control_args(
+            _ep(port), listen=_ep(taken), duration=60, summary=summary, key=deploy_key
         )
+        proc = procs(args, tmp_path, "control")
         _refused(proc, f"cannot listen on {_ep(taken)}")
     s = json.loads(summary.read_text())
     assert s["exit"] == "error" and "cannot listen" in s["error"] and s["ticks"] == 0

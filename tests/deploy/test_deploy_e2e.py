@@ -40,32 +40,21 @@ def _server_info(session, timeout: float = 2.0) -> dict | None:
 
 
 def test_serve_and_control_end_to_end(
-    tmp_path, procs, port, checkpoint, summary_of, deploy_key, auth
+    tmp_path, procs, serve_args, control_args, port, checkpoint, summary_of, deploy_key, auth
 ):
-    key = ["--key", str(deploy_key)]
-    server = procs(
-        ["serve", "--checkpoint", str(checkpoint), "--endpoint", _ep(port), *key], tmp_path, "serve"
-    )
+    args = serve_args(_ep(port), checkpoint=checkpoint, key=deploy_key)
+    server = procs(args, tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
     rrd, summary = tmp_path / "run.rrd", tmp_path / "summary.json"
-    ctl = procs(
-        [
-            "control",
-            "--endpoint",
-            _ep(port),
-            "--duration",
-            "3",
-            "--layer",
-            "on",
-            "--rerun",
-            f"save:{rrd}",
-            "--summary",
-            str(summary),
-            *key,
-        ],
-        tmp_path,
-        "control",
+    args = control_args(
+        _ep(port),
+        duration=3,
+        layer="on",
+        extra=["--rerun", f"save:{rrd}"],
+        summary=summary,
+        key=deploy_key,
     )
+    ctl = procs(args, tmp_path, "control")
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
     s = summary_of(summary, ctl)
     assert s["tank_mode"] == "filter" and s["config"]["name"] == "eb6-ef5"
@@ -123,7 +112,7 @@ def test_serve_and_control_end_to_end(
 
 
 def test_hot_switch_then_server_dies(
-    tmp_path, procs, port, port2, checkpoint, summary_of, deploy_key
+    tmp_path, procs, serve_args, control_args, port, port2, checkpoint, summary_of, deploy_key
 ):
     """The server switches checkpoints under load; killed, the controller holds and goes on."""
     from actors.agents import maze_agent_config
@@ -131,33 +120,20 @@ def test_hot_switch_then_server_dies(
 
     ckpt = tmp_path / "ckpt"
     shutil.copytree(checkpoint, ckpt)
-    key = ["--key", str(deploy_key)]
-    server = procs(
-        ["serve", "--checkpoint", str(ckpt), "--endpoint", _ep(port), "--reload-s", "0.2", *key],
-        tmp_path,
-        "serve",
-    )
+    args = serve_args(_ep(port), checkpoint=ckpt, reload_s=0.2, key=deploy_key)
+    server = procs(args, tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
     summary = tmp_path / "summary.json"
     ctl_port = port2
-    ctl = procs(
-        [
-            "control",
-            "--endpoint",
-            _ep(port),
-            "--listen",
-            _ep(ctl_port),
-            "--duration",
-            "60",
-            "--max-action-age-ms",
-            "300",
-            "--summary",
-            str(summary),
-            *key,
-        ],
-        tmp_path,
-        "control",
+    args = control_args(
+        _ep(port),
+        listen=_ep(ctl_port),
+        duration=60,
+        max_action_age_ms=300,
+        summary=summary,
+        key=deploy_key,
     )
+    ctl = procs(args, tmp_path, "control")
 
     def wait_for(session, key: str, ok, what: str) -> dict:
         end = time.monotonic() + RUN_TIMEOUT
@@ -203,7 +179,7 @@ def test_hot_switch_then_server_dies(
 
 
 def test_bad_payloads_are_counted_and_never_applied(
-    tmp_path, procs, port, summary_of, deploy_key, auth
+    tmp_path, procs, control_args, port, summary_of, deploy_key, auth
 ):
     """Malformed payloads, even signed with the deployment key (a buggy key holder), are each
     dropped with their reason; one well-formed, fresh action is the only one applied."""
@@ -212,25 +188,15 @@ def test_bad_payloads_are_counted_and_never_applied(
     with zenoh.open(session_config(listen=[_ep(port)])) as session:
         obs_sub = session.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         pub = session.declare_publisher(KEYS["action"])
-        ctl = procs(
-            [
-                "control",
-                "--layer",
-                "off",
-                "--endpoint",
-                _ep(port),
-                "--duration",
-                "60",
-                "--max-action-age-ms",
-                "2000",
-                "--summary",
-                str(summary),
-                "--key",
-                str(deploy_key),
-            ],
-            tmp_path,
-            "control",
+        args = control_args(
+            _ep(port),
+            layer="off",
+            duration=60,
+            max_action_age_ms=2000,
+            summary=summary,
+            key=deploy_key,
         )
+        ctl = procs(args, tmp_path, "control")
 
         def latest_obs(timeout: float) -> P.Observation:
             end = time.monotonic() + timeout

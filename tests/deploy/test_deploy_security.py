@@ -7,6 +7,7 @@ can answer them with the right ids; only a holder of the deployment key gets an 
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import os
@@ -84,8 +85,34 @@ def _forgeries(o: P.Observation, auth: P.MessageAuth) -> dict[str, bytes]:
     }
 
 
+@pytest.fixture
+def attack(tmp_path, procs, control_args, port, port2):
+    """``with attack(summary, **auth) as (ctl, attacker, seen, forged_pub)``: ``control``
+    started (`auth`: ``control_args``'s ``key=`` or ``insecure=``, ``layer=``), connecting to
+    ``port``; and an attacker's Zenoh session on the controller's own --listen endpoint
+    (``port2``) with a subscriber of the newest observation and an action publisher. The end
+    of the block closes the session; the controller goes on running."""
+
+    @contextlib.contextmanager
+    def start(summary, **auth):
+        args = control_args(
+            _ep(port),
+            listen=_ep(port2),
+            duration=90,
+            max_action_age_ms=3000,
+            summary=summary,
+            **auth,
+        )
+        ctl = procs(args, tmp_path, "control")
+        with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
+            seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
+            yield ctl, attacker, seen, attacker.declare_publisher(KEYS["action"])
+
+    return start
+
+
 def test_forged_and_replayed_actions_are_never_applied(
-    tmp_path, procs, port, port2, deploy_key, auth, summary_of
+    tmp_path, attack, port, deploy_key, auth, summary_of
 ):
     summary = tmp_path / "summary.json"
     # The test's key holder listens where the controller connects (the server's place); the
@@ -93,31 +120,7 @@ def test_forged_and_replayed_actions_are_never_applied(
     with zenoh.open(session_config(listen=[_ep(port)])) as holder:
         holder_obs = holder.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
         holder_pub = holder.declare_publisher(KEYS["action"])
-        ctl = procs(
-            [
-                "control",
-                "--layer",
-                "on",
-                "--endpoint",
-                _ep(port),
-                "--listen",
-                _ep(port2),
-                "--duration",
-                "90",
-                "--max-action-age-ms",
-                "3000",
-                "--summary",
-                str(summary),
-                "--key",
-                str(deploy_key),
-            ],
-            tmp_path,
-            "control",
-        )
-        with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
-            seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
-            forged_pub = attacker.declare_publisher(KEYS["action"])
-
+        with attack(summary, layer="on", key=deploy_key) as (ctl, attacker, seen, forged_pub):
             kinds = itertools.cycle(P.AUTH_REASONS)
 
             def forge() -> None:
@@ -178,33 +181,11 @@ def test_forged_and_replayed_actions_are_never_applied(
     assert s["payloads_received"] == s["dropped_total"] + s["actions_applied"]
 
 
-def test_insecure_mode_says_so_and_applies_anyones_actions(
-    tmp_path, procs, port, port2, summary_of
-):
+def test_insecure_mode_says_so_and_applies_anyones_actions(tmp_path, attack, summary_of):
     """The attack of the test above works against ``--insecure-no-auth``: that is the mode's
     point, and it says so at start."""
     summary = tmp_path / "summary.json"
-    ctl = procs(
-        [
-            "control",
-            "--endpoint",
-            _ep(port),
-            "--listen",
-            _ep(port2),
-            "--duration",
-            "90",
-            "--max-action-age-ms",
-            "3000",
-            "--summary",
-            str(summary),
-            "--insecure-no-auth",
-        ],
-        tmp_path,
-        "control",
-    )
-    with zenoh.open(session_config(connect=[_ep(port2)])) as attacker:
-        seen = attacker.declare_subscriber(KEYS["obs"], zenoh.handlers.RingChannel(1))
-        forged_pub = attacker.declare_publisher(KEYS["action"])
+    with attack(summary, insecure=True) as (ctl, attacker, seen, forged_pub):
 
         def forge() -> None:
             if (o := _latest(seen)) is not None:
@@ -256,46 +237,24 @@ def _flood(
 
 
 def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
-    tmp_path, procs, port, port2, checkpoint, deploy_key, summary_of
+    tmp_path, procs, control_args, serve_args, port, port2, checkpoint, deploy_key, summary_of
 ):
     """1 MB payloads, then forged 128-byte actions as fast as a peer can put them, on the
     controller's own endpoint; then forged observations at the server. Real actions keep being
     applied and the 1 kHz loop keeps most of its deadlines."""
-    key = ["--key", str(deploy_key)]
-    server = procs(
-        [
-            "serve",
-            "--checkpoint",
-            str(checkpoint),
-            "--endpoint",
-            _ep(port),
-            "--reload-s",
-            "0",
-            *key,
-        ],
-        tmp_path,
-        "serve",
-    )
+    args = serve_args(_ep(port), checkpoint=checkpoint, reload_s=0, key=deploy_key)
+    server = procs(args, tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
     summary = tmp_path / "summary.json"
-    ctl = procs(
-        [
-            "control",
-            "--endpoint",
-            _ep(port),
-            "--listen",
-            _ep(port2),
-            "--duration",
-            "120",
-            "--max-action-age-ms",
-            "1000",
-            "--summary",
-            str(summary),
-            *key,
-        ],
-        tmp_path,
-        "control",
+    args = control_args(
+        _ep(port),
+        listen=_ep(port2),
+        duration=120,
+        max_action_age_ms=1000,
+        summary=summary,
+        key=deploy_key,
     )
+    ctl = procs(args, tmp_path, "control")
     phases = {}
     with zenoh.open(session_config(connect=[_ep(port2), _ep(port)])) as monitor:
         _wait_info(monitor, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
