@@ -40,6 +40,14 @@ the reward and the episode bookkeeping. A real-time controller drives the same t
 tick, with :meth:`PassiveMazeEnv.hold` on a stale action and
 :meth:`PassiveMazeEnv.observation` at the policy rate; ``gains``, ``commanded_gains`` and
 ``setpoint`` read the controller's state.
+
+Self-adaptive tank (configs ``ad<B>``, ``ad<B>-ef<F>``; docs/design/ADAPTIVE_TANK.md): at every
+:meth:`PassiveMazeEnv.command` the tank's level and flow limit adapt to the largest contact force
+measured since the previous command, inside the outer budget and flow bound of the config; the
+ticks then run against the adapted values. ``info["tank_energy"]`` is always the energy left of
+the budget (``config.tank.e_up``): tank plus reserve; ``info`` adds ``tank_level``,
+``tank_flow_limit`` (in force during the step), ``tank_working`` and ``tank_reserve`` (the two
+parts of ``tank_energy``), for every config (a fixed tank: its own bounds and no reserve).
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ from maze import native
 from maze.config import CONSTRAINTS, ExperimentConfig
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
 from passivity import (
+    AdaptiveEnergyTank,
     EnergyTank,
     ImpedanceController,
     ImpedanceGains,
@@ -114,8 +123,9 @@ class StepStats:
     flow: bool = False
     """A tank-flow violation happened (enforced or not)."""
     trace: dict[str, np.ndarray] | None = None
-    """Per-tick arrays (``qvel``, ``tau``, ``tank_energy``, ``spring_power``, ``alpha``), one
-    row per tick run, when the env was built with ``trace=True``; else None."""
+    """Per-tick arrays (``qvel``, ``tau``, ``tank_energy`` (the working tank, after the tick),
+    ``spring_power``, ``alpha``, ``tank_level`` and ``tank_flow_limit`` (the bounds in force)),
+    one row per tick run, when the env was built with ``trace=True``; else None."""
 
 
 class PassiveMazeEnv(gym.Env):
@@ -167,7 +177,12 @@ class PassiveMazeEnv(gym.Env):
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         self.dt = float(self.model.opt.timestep)
-        self.tank = EnergyTank(self.config.tank, self.tank_mode)
+        if self.config.adaptive is None:
+            self.tank = EnergyTank(self.config.tank, self.tank_mode)
+        else:
+            self.tank = AdaptiveEnergyTank(self.config.tank, self.config.adaptive, self.tank_mode)
+        # Largest contact force [N] measured since the last command (adaptive tank only).
+        self._force_peak = 0.0
         self.controller = ImpedanceController()
 
         self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
@@ -257,7 +272,11 @@ class PassiveMazeEnv(gym.Env):
         self._frame = motion_frame(np.array([1.0, 0.0]))
         self._gains = impedance_gains(K_MIN, K_MIN, self._frame)
         self._commanded = self._gains  # until the first command: hold the reset gains
-        self.tank.reset()
+        self._force_peak = 0.0
+        if isinstance(self.tank, AdaptiveEnergyTank):
+            self.tank.reset(self._contact_force())
+        else:
+            self.tank.reset()
         self._steps = 0
         self._energy_used = 0.0
         self._last_distance = self._distance()
@@ -265,10 +284,21 @@ class PassiveMazeEnv(gym.Env):
         info = {
             "tool_pos": obs[6:].copy(),
             "wrench": obs[:6].copy(),
-            "tank_energy": self.tank.energy,
+            "tank_energy": self.tank.total,
             "distance": self._distance(),
+            **self._tank_info(),
         }
         return obs, info
+
+    def _tank_info(self) -> dict[str, float]:
+        """The tank's bounds in force and its parts, for ``info``."""
+        t = self.tank
+        return {
+            "tank_level": t.params.e_up,
+            "tank_flow_limit": t.params.edot_low,
+            "tank_working": t.energy,
+            "tank_reserve": t.reserve,
+        }
 
     # ------------------------------------------------------------------ sensing
     def external_wrench(self, out: np.ndarray | None = None) -> np.ndarray:
@@ -293,6 +323,11 @@ class PassiveMazeEnv(gym.Env):
         w[3:] = (ly * iz - lz * iy, lz * ix - lx * iz, lx * iy - ly * ix)
         w[3:] -= rot @ d.sensordata[s.torque_adr : s.torque_adr + 3]
         return w
+
+    def _contact_force(self) -> float:
+        """Magnitude of the measured external force on the tool [N]."""
+        f = self.external_wrench()[:3]
+        return float(np.sqrt(f @ f))
 
     def observation(self) -> np.ndarray:
         """The observation of the present state, as ``step`` and ``reset`` return it, without
@@ -329,7 +364,7 @@ class PassiveMazeEnv(gym.Env):
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._require_reset("step")
         self.command(action)
-        e_start = self.tank.energy
+        e_start = self.tank.total
         stats = self.run_ticks(self.ticks_per_step)
         self._steps += 1
 
@@ -347,11 +382,11 @@ class PassiveMazeEnv(gym.Env):
         reward += (R_COL if stats.force else 0.0) + (R_GOAL if success else 0.0)
         terminated = bool(success or fired)
         truncated = bool(not terminated and self._steps >= self.max_steps)
-        self._energy_used += max(e_start - self.tank.energy, 0.0)
+        self._energy_used += max(e_start - self.tank.total, 0.0)
         info: dict[str, Any] = {
             "wrench": obs[:6].copy(),
             "tool_pos": obs[6:].copy(),
-            "tank_energy": self.tank.energy,
+            "tank_energy": self.tank.total,
             "tank_flow_min": stats.flow_min,
             "alpha_min": stats.alpha_min,
             "stiffness": np.array(self._gains.k_action[:2]),
@@ -363,6 +398,7 @@ class PassiveMazeEnv(gym.Env):
             "success": success,
             "distance": dist,
             "ticks": stats.ticks,
+            **self._tank_info(),
         }
         if stats.trace is not None:
             info["trace"] = stats.trace
@@ -406,9 +442,11 @@ class PassiveMazeEnv(gym.Env):
         "measured"``) or from the previous setpoint, kept within ``windup`` of the measured tip
         (``"integrated"``), with z on the maze plane; the motion frame turns to the
         displacement (kept when it is near zero), and the commanded stiffness becomes ``k1``
-        along it and ``k2`` across it. Finite values outside the action space are clipped to
-        it; a wrong size or a NaN / infinite entry raises ValueError naming the action, and
-        nothing changes. Returns the commanded gains.
+        along it and ``k2`` across it. With a self-adaptive tank the tank adapts its level and
+        flow limit to the largest contact force measured since the last command (the decision's
+        adaptation, docs/design/ADAPTIVE_TANK.md). Finite values outside the action space are
+        clipped to it; a wrong size or a NaN / infinite entry raises ValueError naming the
+        action, and nothing changes. Returns the commanded gains.
         """
         self._require_reset("command")
         a = self._validate_action(action)
@@ -426,6 +464,9 @@ class PassiveMazeEnv(gym.Env):
         self._x_des = np.array([x, y, self.layout.tip_z])
         self._frame = motion_frame(a[:2], self._frame)
         self._commanded = impedance_gains(float(a[2]), float(a[3]), self._frame)
+        if isinstance(self.tank, AdaptiveEnergyTank):
+            self.tank.adapt(max(self._contact_force(), self._force_peak))
+            self._force_peak = 0.0
         return self._commanded
 
     def hold(self) -> ImpedanceGains:
@@ -462,8 +503,18 @@ class PassiveMazeEnv(gym.Env):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n={n!r} ticks must be an int >= 1")
         if self._kernel is not None:
-            return self._run_ticks_native(self._commanded, int(n))
-        return self._run_ticks_python(self._commanded, int(n))
+            stats = self._run_ticks_native(self._commanded, int(n))
+        else:
+            stats = self._run_ticks_python(self._commanded, int(n))
+        tank = self.tank
+        if stats.trace is not None:
+            stats.trace["tank_level"] = np.full(stats.ticks, tank.params.e_up)
+            stats.trace["tank_flow_limit"] = np.full(stats.ticks, tank.params.edot_low)
+        # Energy the spring returned above the level: discarded, or banked by an adaptive tank.
+        tank.settle()
+        if stats.force_max > self._force_peak:
+            self._force_peak = stats.force_max
+        return stats
 
     def _require_reset(self, what: str) -> None:
         if self._gains is None:
@@ -474,7 +525,7 @@ class PassiveMazeEnv(gym.Env):
         m, d, s, k = self.model, self.data, self.scene, self._kstruct
         filt = self.tank_mode is TankMode.FILTER
         held = self._gains
-        p = self.config.tank
+        p = self.tank.params  # the bounds in force (adapted by an adaptive tank)
         k.energy, k.e_up, k.e_low, k.edot_low = self.tank.energy, p.e_up, p.e_low, p.edot_low
         k.filter = filt
         k6c, d6c = _block(commanded)
@@ -500,6 +551,7 @@ class PassiveMazeEnv(gym.Env):
         if self._kernel.run_ticks(m._address, d._address, ctypes.byref(k), n_ticks) != 0:
             raise MemoryError("native tick loop could not allocate its Jacobian")
         self.tank.energy = k.energy
+        self.tank.overflow += k.overflow
         if k.ticks:
             last = self.tank.last
             last.alpha, last.alpha_flow, last.flow = k.last_alpha, k.last_alpha_flow, k.last_flow

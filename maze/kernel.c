@@ -30,6 +30,9 @@ typedef struct {
   int last_hold, last_budget, last_flowv, last_intervened;
   /* per-tick trace (NULL: none) */
   double *tr_qvel, *tr_tau, *tr_energy, *tr_power, *tr_alpha;
+  /* output: energy the spring returned above e_up (EnergyTank.overflow); appended last so that
+     the fields before it keep their offsets */
+  double overflow;
 } Kernel;
 
 static void matvec6(const double* a, const double* x, double* y) {
@@ -55,6 +58,7 @@ int run_ticks(const mjModel* m, mjData* d, Kernel* k, int n) {
   k->flow_min = INFINITY;
   k->alpha_min = 1.0;
   k->work = 0.0;
+  k->overflow = 0.0;
   k->interventions = 0;
   k->ticks = 0;
   k->viol_f = k->viol_t = k->viol_q = 0;
@@ -94,7 +98,12 @@ int run_ticks(const mjModel* m, mjData* d, Kernel* k, int n) {
     double alpha = 1.0, alpha_flow = 1.0, flow_app;
     if (!k->filter) {
       flow_app = flow_cmd;
-      k->energy = fmin(e + flow_cmd * dt, k->e_up);
+      double e_next = e + flow_cmd * dt;
+      if (e_next > k->e_up) {
+        k->overflow += e_next - k->e_up;
+        e_next = k->e_up;
+      }
+      k->energy = e_next;
     } else {
       double flow = flow_cmd;
       if (budget && p_hold < p_cmd) {
@@ -116,7 +125,11 @@ int run_ticks(const mjModel* m, mjData* d, Kernel* k, int n) {
       intervened = hold || alpha < 1.0;
       budget = e_next < k->e_low;
       flowv = flow_app < k->edot_low - 1e-9 * (1.0 - k->edot_low);
-      k->energy = fmin(e_next, k->e_up);
+      if (e_next > k->e_up) {
+        k->overflow += e_next - k->e_up;
+        e_next = k->e_up;
+      }
+      k->energy = e_next;
     }
     const double* wsel = wc;
     const double* dsel = k->d6c;

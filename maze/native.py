@@ -77,6 +77,7 @@ class Kernel(ctypes.Structure):
         ("tr_energy", _P),
         ("tr_power", _P),
         ("tr_alpha", _P),
+        ("overflow", _D),
     ]
 
 

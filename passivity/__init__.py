@@ -1,5 +1,6 @@
 """Per-tick control math: variable impedance law, energy tank, passivity layer (NumPy only)."""
 
+from passivity.adaptive import AdaptiveEnergyTank, AdaptiveTankParams
 from passivity.impedance import (
     K_ROT,
     KZ,
@@ -16,6 +17,8 @@ __all__ = [
     "KZ",
     "K_ROT",
     "XI",
+    "AdaptiveEnergyTank",
+    "AdaptiveTankParams",
     "EnergyTank",
     "ImpedanceController",
     "ImpedanceGains",

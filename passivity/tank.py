@@ -11,6 +11,10 @@ Three modes:
   ``E_T + dE <= E_low`` and the flow constraint ``Edot_T < Edot_low`` are reported per tick.
 * ``filter``  -- the passivity layer: stiffness hold, flow scaling and the empty-tank rule.
 
+Energy the spring returns above ``E_up`` is not stored; the tank counts it in ``overflow`` until
+:meth:`EnergyTank.settle` (which discards it here; the self-adaptive tank of
+``passivity/adaptive.py`` banks it in its reserve).
+
 Pure Python floats on purpose: this runs once per control tick, where NumPy scalars cost more.
 """
 
@@ -93,11 +97,26 @@ class EnergyTank:
         self.params = params
         self.mode = TankMode.parse(mode)
         self.energy = params.e_up
+        self.reserve = 0.0
+        """Energy of the budget held outside the tank [J]: always 0 here (the adaptive tank of
+        ``passivity/adaptive.py`` keeps one)."""
+        self.overflow = 0.0
+        """Energy the spring returned above ``E_up`` since the last :meth:`settle` [J]."""
         self.last = TankTick()
 
     def reset(self) -> None:
         self.energy = self.params.e_up
+        self.overflow = 0.0
         self.last = TankTick()
+
+    @property
+    def total(self) -> float:
+        """Energy left of the budget [J]: the tank plus its reserve (here the tank alone)."""
+        return self.energy + self.reserve
+
+    def settle(self) -> None:
+        """End of a batch of ticks: the energy returned above ``E_up`` is discarded."""
+        self.overflow = 0.0
 
     def tick(self, p_cmd: float, p_hold: float, dt: float) -> TankTick:
         """Advance the tank by one control tick.
@@ -120,7 +139,11 @@ class EnergyTank:
             t.hold = t.intervened = False
             t.alpha = t.alpha_flow = 1.0
             t.flow = flow_cmd
-            self.energy = min(e + flow_cmd * dt, p.e_up)
+            e_next = e + flow_cmd * dt
+            if e_next > p.e_up:
+                self.overflow += e_next - p.e_up
+                e_next = p.e_up
+            self.energy = e_next
             return t
 
         # 1. Stiffness hold: on a tank the new stiffness would empty, keep whichever of the new
@@ -150,5 +173,8 @@ class EnergyTank:
         t.budget_violation = e_next < p.e_low
         t.flow_violation = t.flow < p.edot_low - 1e-9 * (1.0 - p.edot_low)
         # 4. Energy above the bound is not stored.
-        self.energy = min(e_next, p.e_up)
+        if e_next > p.e_up:
+            self.overflow += e_next - p.e_up
+            e_next = p.e_up
+        self.energy = e_next
         return t

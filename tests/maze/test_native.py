@@ -25,6 +25,10 @@ ACTIONS = [
         ("eb6-ef5", "filter"),
         ({"e_up": 0.3, "enforce": []}, "filter"),
         ("eb8-ef7", "monitor"),
+        # the self-adaptive tank: bounds set per decision, returned energy banked
+        ("ad6-ef5", "filter"),
+        ({"e_up": 0.3, "enforce": [], "adaptive": {"level_free": 0.01}}, "filter"),
+        ("ad8-ef7", "monitor"),
     ],
 )
 def test_native_equals_python(config, mode):
@@ -45,7 +49,9 @@ def test_native_equals_python(config, mode):
         np.testing.assert_allclose(i0["stiffness"], i1["stiffness"])
         for key in i0["trace"]:
             np.testing.assert_allclose(i0["trace"][key], i1["trace"][key], atol=1e-6, rtol=1e-6)
-        assert i0["tank_energy"] == pytest.approx(i1["tank_energy"], abs=1e-9)
+        for key in ("tank_energy", "tank_working", "tank_reserve", "tank_level"):
+            assert i0[key] == pytest.approx(i1[key], abs=1e-9), key
+        assert i0["tank_flow_limit"] == pytest.approx(i1["tank_flow_limit"], abs=1e-9)
         t0, t1 = envs[0].tank.last, envs[1].tank.last
         assert (t0.hold, t0.budget_violation, t0.flow_violation, t0.intervened) == (
             t1.hold,
