@@ -11,7 +11,9 @@ in free space and in contact, and the mean risk it predicts for them.
 
 ``calibration``: the switch's operating point on the held-out offline transitions of
 pre-trained checkpoints. ``warmup``: the random warm-up through their switches. ``switch``: a
-trained checkpoint's deterministic episodes with and without its switch.
+trained checkpoint's deterministic episodes with and without its switch. ``lane``: at the
+point in lane B where the trained policies stall, the risk a checkpoint's safety critic gives
+straight moves towards the exit, next to what executing them does (largest force, success).
 
     python docs/results/recovery_rl/diagnostics.py violations --steps 3000
     python docs/results/recovery_rl/diagnostics.py pretrain --data /work/runs/offline \\
@@ -243,6 +245,54 @@ def switch(checkpoint: str, episodes: int, first_seed: int = 10_000) -> list[dic
     return rows
 
 
+#: Where trained Recovery RL policies stall (maze frame, m): just past the centre wall's end, in
+#: the exit lane (diagnostics.py switch: final distance to the exit 0.23 m).
+STALL_XY = (0.057, 0.027)
+
+
+def lane(checkpoint: str, episodes: int = 5, first_seed: int = 10_000) -> list[dict]:
+    """From the stall point, straight moves towards the exit (dp_x = -3 cm, dp_y = 0) at three
+    stiffnesses, repeated for 12 steps: the risk the checkpoint's critic gives the first move
+    (and whether its switch would override it), against the largest contact force and the
+    successes when they are executed, over `episodes` sphere placements."""
+    from learner import load_checkpoint
+    from maze.env import PassiveMazeEnv
+    from maze.wrappers import NormalizedActions, to_normalised
+
+    agent, _ = load_checkpoint(checkpoint)
+    env = NormalizedActions(PassiveMazeEnv("agnostic"))
+    lay = env.unwrapped.layout
+    start = np.array([*lay.to_world(np.array(STALL_XY)), lay.tip_z])
+    rows = []
+    for k in (300.0, 650.0, 1000.0):
+        phys = np.array([-0.03, 0.0, k, k])
+        act = to_normalised(phys).astype(np.float32)
+        risks, fmax, succ, viol = [], 0.0, 0, 0
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=first_seed + ep, options={"start": start})
+            risks.append(float(agent.risk(obs[None], act[None])[0]))
+            for _ in range(12):
+                obs, _, term, trunc, info = env.step(act)
+                fmax = max(fmax, float(info.get("force_max", 0.0)))
+                if term or trunc:
+                    break
+            succ += int(info["success"])
+            viol += int(info["cost"] > 0)
+        rows.append(
+            {
+                "move": f"dp_x -3 cm, k1 = k2 = {k:.0f} N/m",
+                "risk": round(float(np.mean(risks)), 3),
+                "flagged": bool(np.mean(risks) > agent.config.eps_risk),
+                "episodes": episodes,
+                "successes": succ,
+                "violations": viol,
+                "largest_force_N": round(fmax, 1),
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="what", required=True)
@@ -262,8 +312,13 @@ def main(argv: list[str] | None = None) -> int:
     s = sub.add_parser("switch", help="a trained checkpoint with and without its switch")
     s.add_argument("checkpoint")
     s.add_argument("--episodes", type=int, default=10)
+    ln = sub.add_parser("lane", help="the critic's risk of fast moves from the stall point")
+    ln.add_argument("checkpoint")
+    ln.add_argument("--episodes", type=int, default=5)
     args = p.parse_args(argv)
-    if args.what == "switch":
+    if args.what == "lane":
+        lane(args.checkpoint, args.episodes)
+    elif args.what == "switch":
         switch(args.checkpoint, args.episodes)
     elif args.what == "calibration":
         calibration(args.data, args.checkpoints)
