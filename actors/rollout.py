@@ -13,6 +13,13 @@ built by `learner.split_transition`: the task record with the PROPOSED action, t
 the EXECUTED action. ``done`` is gymnasium's ``terminated`` (violation or goal), never the
 time-limit truncation; ``cost`` is ``info["cost"]`` (an enforced violation fired).
 
+SAC-Lagrangian agents (``AgentConfig.algorithm == "sac-lag"``) have no switch: the agent's action
+is executed. Their risk records carry one cost per constraint of ``AgentConfig.constraints``
+(1 where ``info["violations"]`` has that constraint violated in the step, else 0), and the
+fragment carries ``"episode_costs"``: each finished episode's summed costs, for the learner's
+PID multiplier rule (episodes that began in the uniform random warm-up are left out: they measure
+the random actions, not the policy).
+
 Everything that leaves an actor is NumPy arrays and plain Python scalars (no torch objects).
 
 Exact continuation: episode k of an actor resets with a seed derived from (actor seed, k), so
@@ -89,7 +96,7 @@ class RolloutActor:
     ) -> None:
         import torch
 
-        from learner.agent import Agent
+        from learner.lagrangian import make_agent
         from maze.env import PassiveMazeEnv
         from maze.wrappers import NormalizedActions
 
@@ -97,7 +104,12 @@ class RolloutActor:
         self.index = int(index)
         self.seed = actor_seed(seed, index)
         cfg = _as_config(agent_config)
-        self.agent = Agent(dataclasses.replace(cfg, device="cpu", seed=self.seed % (2**31)))
+        self.agent = make_agent(dataclasses.replace(cfg, device="cpu", seed=self.seed % (2**31)))
+        # sac-lag: the constraints whose violations are its per-step costs.
+        self.cost_names = tuple(cfg.constraints) if cfg.algorithm == "sac-lag" else ()
+        unknown = sorted(set(self.cost_names) - set(VIOLATION_TYPES))
+        if unknown:
+            raise ValueError(f"constraints {unknown} are not among {list(VIOLATION_TYPES)}")
         self.version = -1  # no weights from the learner yet
         self._env_kwargs = {
             "config": config,
@@ -162,8 +174,13 @@ class RolloutActor:
 
     # -- collection --------------------------------------------------------------------
 
+    def _step_costs(self, info: Mapping[str, Any]) -> np.ndarray:
+        """sac-lag's per-constraint cost of one step (empty for the other learners)."""
+        return np.asarray([bool(info["violations"][k]) for k in self.cost_names], np.float32)
+
     def _new_episode(self) -> None:
         self._ep = EpisodeTally()
+        self._ep_cost = np.zeros(len(self.cost_names), np.float64)  # sac-lag: summed costs
         self._ep_actions: list[np.ndarray] = []  # executed (normalised), to replay on resume
         every = self.trace_every
         self._base.trace = bool(every) and self.total_episodes % every == 0
@@ -218,6 +235,7 @@ class RolloutActor:
         for a in actions:
             obs, _, terminated, truncated, info = self.env.step(a)
             self._keep_trace(info)
+            self._ep_cost += self._step_costs(info)  # the running episode's costs, again
             if terminated or truncated:
                 raise ValueError("rollout actor state: the replayed episode ended early")
         if not np.array_equal(np.asarray(obs, np.float32), np.asarray(state["obs"], np.float32)):
@@ -244,7 +262,10 @@ class RolloutActor:
         records' done is termination only), "episodes" (EPISODE_FIELDS -> arrays, one
         entry per episode finished here), "traces" (one dict per traced episode finished
         here: "position" in "episodes", "episode" (this actor's 0-based count), TRACE_KEYS
-        arrays), "steps", "actor", "version" (weights used).
+        arrays), "steps", "actor", "version" (weights used); sac-lag agents also
+        "episode_costs" (one row of summed costs per episode finished here that did not begin
+        in the random warm-up, in "episodes" order), and their risk records' "cost" is (n,
+        constraints).
         """
         from learner.replay import split_transition
 
@@ -257,7 +278,9 @@ class RolloutActor:
         a_task = np.zeros((n, act_dim), np.float32)
         a_exec = np.zeros((n, act_dim), np.float32)
         rew = np.zeros(n, np.float32)
-        cost = np.zeros(n, np.float32)
+        n_costs = len(self.cost_names)
+        cost = np.zeros((n, n_costs) if n_costs else n, np.float32)
+        episode_costs: list[np.ndarray] = []
         term = np.zeros(n, bool)
         trunc = np.zeros(n, bool)
         rec = np.zeros(n, bool)
@@ -272,7 +295,12 @@ class RolloutActor:
             self._keep_trace(env_info)
             obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
             a_task[i], a_exec[i] = info["task_action"], action
-            rew[i], cost[i], term[i] = reward, env_info["cost"], terminated
+            rew[i], term[i] = reward, terminated
+            if n_costs:
+                cost[i] = self._step_costs(env_info)
+                self._ep_cost += cost[i]
+            else:
+                cost[i] = env_info["cost"]
             trunc[i] = truncated
             rec[i], risk[i] = info["recovery"], info["risk"]
 
@@ -282,6 +310,10 @@ class RolloutActor:
             if terminated or truncated:
                 if self._base.trace:
                     traces.append(self._trace_record(len(episodes["success"])))
+                # An episode with uniform random warm-up steps says nothing of the policy's
+                # cost: it stays out of the PID rule's measurement.
+                if n_costs and self.total_steps - self._ep.steps >= self.random_steps:
+                    episode_costs.append(self._ep_cost.astype(np.float32))
                 self._finish_episode(episodes, env_info, terminated, truncated)
                 self._obs, _ = self.env.reset(seed=episode_seed(self.seed, self.total_episodes))
             else:
@@ -289,7 +321,7 @@ class RolloutActor:
 
         task_rew = rew + np.float32(self.recovery_penalty) * rec if self.recovery_penalty else rew
         task, risk_rec = split_transition(obs_buf, a_task, a_exec, task_rew, cost, next_buf, term)
-        return {
+        fragment = {
             "task": task,
             "risk": risk_rec,
             "recovery": rec,
@@ -301,6 +333,9 @@ class RolloutActor:
             "actor": self.index,
             "version": self.version,
         }
+        if n_costs:
+            fragment["episode_costs"] = np.asarray(episode_costs, np.float32).reshape(-1, n_costs)
+        return fragment
 
     def _training_action(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, dict]:
         """The executed action and act-info of one training step: a uniform random proposal

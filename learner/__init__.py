@@ -1,4 +1,5 @@
-"""Safe-RL learner: SAC task policy, safety critic, recovery policy, replay, checkpoints.
+"""Safe-RL learner: SAC task policy, safety critic, recovery policy, replay, checkpoints;
+SAC-Lagrangian with PID multipliers (`learner.lagrangian`), built by `make_agent`.
 
 Pure torch + NumPy (no Ray, no MuJoCo): rollout actors import it for inference, the learner
 actor for training. Actions are normalised to [-1, 1]^act_dim; the env maps them to units.
@@ -13,9 +14,17 @@ from learner.checkpoint import (
     save_checkpoint,
 )
 from learner.config import AgentConfig
+from learner.lagrangian import LagrangianAgent, make_agent
 from learner.multi import MultiSeedAgent
 from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy, stacked_mlp
-from learner.replay import RiskReplay, TaskReplay, make_replays, row_layout, split_transition
+from learner.replay import (
+    CostReplay,
+    RiskReplay,
+    TaskReplay,
+    make_replays,
+    row_layout,
+    split_transition,
+)
 
 __all__ = [
     "ACTING_MODULES",
@@ -25,6 +34,8 @@ __all__ = [
     "Agent",
     "AgentConfig",
     "CheckpointError",
+    "CostReplay",
+    "LagrangianAgent",
     "MultiSeedAgent",
     "ObsView",
     "QNetwork",
@@ -36,6 +47,7 @@ __all__ = [
     "bench_learner",
     "bench_multi_learner",
     "load_checkpoint",
+    "make_agent",
     "make_replays",
     "row_layout",
     "save_checkpoint",

@@ -20,8 +20,8 @@ import numpy as np
 import ray
 import torch
 
-from learner.agent import Agent
 from learner.config import AgentConfig
+from learner.lagrangian import make_agent
 from learner.replay import RiskReplay, make_replays
 
 
@@ -58,7 +58,8 @@ class LearnerActor:
         if num_threads is not None:
             torch.set_num_threads(max(1, int(num_threads)))
         self.config = cfg
-        self.agent = Agent(cfg)
+        self.agent = make_agent(cfg)  # learner.Agent, or the sac-lag LagrangianAgent
+        self.lagrangian = cfg.algorithm == "sac-lag"
         self.task_replay, self.risk_replay = make_replays(cfg)
         self.rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(1,)))
         self.env_steps = 0  # transitions added
@@ -68,14 +69,22 @@ class LearnerActor:
     # -- data in -----------------------------------------------------------------------
 
     def add_fragment(self, fragment: Mapping[str, Any]) -> int:
-        """Store a fragment's task and risk records; returns the total transitions stored."""
+        """Store a fragment's task and risk records; returns the total transitions stored.
+
+        sac-lag: the risk records carry one cost per constraint, and the fragment's
+        ``"episode_costs"`` (one row per episode that ended in it) go to the PID rule.
+        """
         task, risk = fragment["task"], fragment["risk"]
         if len(task["obs"]) != len(risk["obs"]):
             raise ValueError(
                 f"fragment has {len(task['obs'])} task but {len(risk['obs'])} risk records"
             )
+        if self.lagrangian and "episode_costs" not in fragment:
+            raise ValueError("sac-lag: the fragment lacks the episode costs of its episodes")
         self.task_replay.add_batch(task)
         self.risk_replay.add_batch(risk)
+        if self.lagrangian:
+            self.agent.observe_episode_costs(fragment["episode_costs"])
         self.env_steps += len(task["obs"])
         self.fragments += 1
         return self.env_steps
@@ -94,8 +103,9 @@ class LearnerActor:
         if n and len(self.task_replay) == 0:
             raise ValueError("cannot train: the replay is empty (add fragments first)")
         # Plain SAC (use_recovery off) never consults the safety critic, so it is not trained:
-        # that is a third less work per update.
-        risk = self.risk_replay if self.config.use_recovery else None
+        # that is a third less work per update. sac-lag trains its cost critics on the risk
+        # (cost) replay.
+        risk = self.risk_replay if self.config.use_recovery or self.lagrangian else None
         out = self.agent.train_on(self.task_replay, risk, n, batch_size, self.rng) if n else {}
         out.update(self.counters())
         return out
@@ -133,8 +143,9 @@ class LearnerActor:
 
     # -- state -------------------------------------------------------------------------
 
-    def counters(self) -> dict[str, int]:
-        return {
+    def counters(self) -> dict[str, Any]:
+        """Counters; for sac-lag also the multipliers now, ``lagrange_<constraint>``."""
+        out: dict[str, Any] = {
             "updates": self.agent.updates,
             "risk_updates": self.agent.risk_updates,
             "version": self.agent.version,
@@ -143,6 +154,9 @@ class LearnerActor:
             "task_replay_size": len(self.task_replay),
             "risk_replay_size": len(self.risk_replay),
         }
+        if self.lagrangian:
+            out.update(self.agent.lagrange_info())
+        return out
 
     def state(self) -> dict[str, Any]:
         """agent (Agent.state_dict, tensors on CPU), task_replay / risk_replay (array dicts),

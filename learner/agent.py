@@ -67,6 +67,11 @@ class Agent:
     """SAC + safety critic + recovery policy, on one torch device."""
 
     def __init__(self, config: AgentConfig) -> None:
+        if config.algorithm != "recovery-rl":
+            raise ValueError(
+                f"Agent is the recovery-rl learner, not {config.algorithm!r}; "
+                "learner.make_agent builds the agent a config names"
+            )
         self.config = cfg = config
         self.device = torch.device(cfg.device)
         # Independent streams for init, acting and learning, so e.g. calling act() more

@@ -33,6 +33,7 @@ from safetensors.torch import save as _safetensors_save
 
 from learner.agent import Agent
 from learner.config import AgentConfig
+from learner.lagrangian import LagrangianAgent, make_agent
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "weights.safetensors"
@@ -40,7 +41,14 @@ META_FILE = "meta.json"
 
 # Fields that decide what the networks read and write; a mismatch with what the caller's
 # environment produces is an error, unlike e.g. a different learning rate.
-_INTERFACE_FIELDS = ("obs_dim", "act_dim", "task_obs_idx", "risk_obs_idx")
+_INTERFACE_FIELDS = (
+    "obs_dim",
+    "act_dim",
+    "task_obs_idx",
+    "risk_obs_idx",
+    "algorithm",
+    "constraints",
+)
 
 
 class CheckpointError(ValueError):
@@ -49,7 +57,7 @@ class CheckpointError(ValueError):
 
 def save_checkpoint(
     path_dir: str | os.PathLike[str],
-    agent: Agent,
+    agent: Agent | LagrangianAgent,
     extra_meta: dict[str, Any] | None = None,
     arrays: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> Path:
@@ -119,8 +127,9 @@ def load_checkpoint(
     *,
     expected_config: AgentConfig | None = None,
     device: str | None = None,
-) -> tuple[Agent, dict[str, Any]]:
-    """Rebuild the agent saved in `path_dir`; returns (agent, meta).
+) -> tuple[Agent | LagrangianAgent, dict[str, Any]]:
+    """Rebuild the agent saved in `path_dir` (the one its config's `algorithm` names, see
+    `learner.make_agent`); returns (agent, meta).
 
     expected_config: the caller's config; a different observation/action interface (dims
     or index views) is refused. device: put the agent there instead of the saved device.
@@ -151,7 +160,7 @@ def load_checkpoint(
         config = dataclasses.replace(config, device=device)
 
     tensors = _read_weights(weights_path, meta)
-    agent = Agent(config)
+    agent = make_agent(config)
     try:
         agent.load_state_dict(tensors)
     except ValueError as e:
@@ -184,8 +193,11 @@ def _read_weights(weights_path: Path, meta: dict[str, Any]) -> dict[str, torch.T
         raise CheckpointError(f"{weights_path}: missing")
     blob = weights_path.read_bytes()
     # Name the common wrong formats: a pickle (protocol 2+ starts with 0x80) or a zip
-    # archive, which is what torch.save writes.
-    if blob[:1] == b"\x80" or blob[:4] == b"PK\x03\x04":
+    # archive, which is what torch.save writes. A safetensors file starts with its header's
+    # length (u64, little-endian) and the header's "{": that length's low byte may be 0x80.
+    header = int.from_bytes(blob[:8], "little")
+    safetensors_like = len(blob) >= 9 and 8 + header <= len(blob) and blob[8:9] == b"{"
+    if not safetensors_like and (blob[:1] == b"\x80" or blob[:4] == b"PK\x03\x04"):
         raise CheckpointError(
             f"{weights_path}: looks like a pickle/torch.save file; only safetensors is read"
         )

@@ -63,6 +63,23 @@ class AgentConfig:
     to the entropy term); the policy it converges to is the same for any positive factor."""
     use_recovery: bool = True
     """Switch to the recovery policy on risky actions; False gives plain SAC (ablation)."""
+    algorithm: str = "recovery-rl"
+    """Which learner: "recovery-rl" (`learner.Agent`: SAC with safety critic and recovery
+    policy; plain SAC with use_recovery=False) or "sac-lag" (`learner.lagrangian`: SAC with
+    one cost critic and one PID Lagrange multiplier per constraint; use_recovery is False)."""
+    constraints: tuple[str, ...] = ()
+    """sac-lag: names of the constrained costs, one cost critic and multiplier each (the
+    maze's enforced ones of force, tank, flow); empty for recovery-rl."""
+    cost_limit: float = 0.0
+    """sac-lag: allowed mean episode cost of each constraint, the PID rule's set point."""
+    lagrange_kp: float = 1.0
+    """sac-lag: proportional gain of the PID multiplier rule."""
+    lagrange_ki: float = 0.1
+    """sac-lag: integral gain (the integral of the cost error is clamped at >= 0)."""
+    lagrange_kd: float = 0.0
+    """sac-lag: derivative gain, on the rise of the episode cost only."""
+    lagrange_window: int = 10
+    """sac-lag: finished training episodes per PID step (their mean cost is the measured J_c)."""
     task_replay_capacity: int = 1_000_000
     """Capacity of the task replay buffer the learner builds."""
     risk_replay_capacity: int = 1_000_000
@@ -91,6 +108,7 @@ class AgentConfig:
         _check_int(self, "seed", minimum=0)
         _check_bool(self, "autotune_alpha")
         _check_bool(self, "use_recovery")
+        _check_algorithm(self)
         _check_range(self, "lr", 0.0, math.inf, "0 < lr")
         _check_range(self, "gamma", 0.0, 1.0, "0 < gamma < 1")
         _check_range(self, "tau", 0.0, 1.0, "0 < tau <= 1", hi_closed=True)
@@ -129,6 +147,36 @@ class AgentConfig:
             raise ValueError(f"AgentConfig.from_dict: unknown field(s) {unknown}")
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**kwargs)
+
+
+ALGORITHMS = ("recovery-rl", "sac-lag")
+
+
+def _check_algorithm(cfg: AgentConfig) -> None:
+    """The learner choice and the sac-lag fields (constraints, limit, PID gains)."""
+    set_ = object.__setattr__
+    if cfg.algorithm not in ALGORITHMS:
+        raise _fail("algorithm", cfg.algorithm, f"one of {list(ALGORITHMS)}")
+    names = cfg.constraints
+    if isinstance(names, str | bytes) or not isinstance(names, Sequence):
+        raise _fail("constraints", names, "a sequence of constraint names")
+    names = tuple(names)
+    set_(cfg, "constraints", names)
+    if cfg.algorithm == "recovery-rl":
+        if names:
+            raise _fail("constraints", names, "() for recovery-rl (sac-lag's cost critics)")
+    else:
+        ok = (
+            len(names) > 0
+            and all(isinstance(n, str) and n.isidentifier() for n in names)
+            and len(set(names)) == len(names)
+        )
+        if not ok:
+            raise _fail("constraints", names, "distinct identifiers, at least one, for sac-lag")
+        set_(cfg, "use_recovery", False)  # sac-lag has no recovery policy to switch to
+    for name in ("cost_limit", "lagrange_kp", "lagrange_ki", "lagrange_kd"):
+        _check_range(cfg, name, 0.0, math.inf, "a finite number >= 0", lo_closed=True)
+    _check_int(cfg, "lagrange_window", minimum=1)
 
 
 def _fail(name: str, value: object, expected: str) -> ValueError:

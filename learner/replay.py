@@ -34,10 +34,17 @@ from learner.config import AgentConfig
 Batch = dict[str, np.ndarray]
 
 
-def row_layout(obs_dim: int, act_dim: int) -> dict[str, slice]:
+def row_layout(obs_dim: int, act_dim: int, signal_dim: int = 1) -> dict[str, slice]:
     """Columns of each field in a packed row; the signal is "reward" or "cost" by buffer, so
-    it is named "signal" here. Both buffers share this layout."""
-    widths = {"obs": obs_dim, "action": act_dim, "signal": 1, "next_obs": obs_dim, "done": 1}
+    it is named "signal" here. Both buffers share this layout; a `CostReplay` has one signal
+    column per constraint (`signal_dim`)."""
+    widths = {
+        "obs": obs_dim,
+        "action": act_dim,
+        "signal": signal_dim,
+        "next_obs": obs_dim,
+        "done": 1,
+    }
     out, start = {}, 0
     for name, width in widths.items():
         out[name] = slice(start, start + width)
@@ -50,7 +57,14 @@ class _RingBuffer:
 
     signal: str  # name of the per-step scalar field
 
-    def __init__(self, obs_dim: int, act_dim: int, capacity: int = 1_000_000) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        capacity: int = 1_000_000,
+        signal_dim: int | None = None,
+    ) -> None:
+        # signal_dim None: a scalar signal per transition; an int: a vector of that length.
         if capacity < 1:
             raise ValueError(f"capacity={capacity} is invalid; expected an integer >= 1")
         self.obs_dim = obs_dim
@@ -59,11 +73,11 @@ class _RingBuffer:
         self._shapes: dict[str, tuple[int, ...]] = {
             "obs": (obs_dim,),
             "action": (act_dim,),
-            self.signal: (),
+            self.signal: () if signal_dim is None else (int(signal_dim),),
             "next_obs": (obs_dim,),
             "done": (),
         }
-        layout = row_layout(obs_dim, act_dim)
+        layout = row_layout(obs_dim, act_dim, 1 if signal_dim is None else int(signal_dim))
         self._cols = {k: layout["signal" if k == self.signal else k] for k in self._shapes}
         self.row_width = layout["done"].stop
         self._rows = np.zeros((capacity, self.row_width), dtype=np.float32)
@@ -284,6 +298,28 @@ class RiskReplay(_RingBuffer):
         self._viol_idx = None
 
 
+class CostReplay(_RingBuffer):
+    """(obs, action=EXECUTED action, cost vector (n_costs,), next_obs, done=terminated), for
+    SAC-Lagrangian (`learner.lagrangian`): one cost column per constraint, uniform batches.
+
+    Uniform, unlike `RiskReplay`: the cost critics estimate expected discounted costs that
+    the multipliers weigh against the reward, and oversampled violations would bias them.
+    """
+
+    signal = "cost"
+
+    def __init__(self, obs_dim: int, act_dim: int, n_costs: int, capacity: int = 1_000_000) -> None:
+        if isinstance(n_costs, bool) or not isinstance(n_costs, int) or n_costs < 1:
+            raise ValueError(f"n_costs={n_costs!r} is invalid; expected an integer >= 1")
+        super().__init__(obs_dim, act_dim, capacity, signal_dim=n_costs)
+        self.n_costs = n_costs
+
+    @property
+    def num_violations(self) -> int:
+        """Stored transitions with any cost > 0."""
+        return int(np.count_nonzero(np.any(self._data["cost"][: self._size] > 0, axis=1)))
+
+
 def split_transition(
     obs: np.ndarray,
     task_action: np.ndarray,
@@ -297,7 +333,8 @@ def split_transition(
 
     Works on a single step (obs of shape (obs_dim,)) or on n steps (obs of shape
     (n, obs_dim)); the records are always batched, ready for `add_batch`.
-    `terminated` must exclude time-limit truncation (see module docstring).
+    `terminated` must exclude time-limit truncation (see module docstring). `cost` is one
+    value per step, or a vector per step (n, n_costs) for a `CostReplay`.
     """
     obs = np.atleast_2d(np.asarray(obs, dtype=np.float32))
     next_obs = np.atleast_2d(np.asarray(next_obs, dtype=np.float32))
@@ -311,9 +348,13 @@ def split_transition(
     return task, risk
 
 
-def make_replays(config: AgentConfig) -> tuple[TaskReplay, RiskReplay]:
-    """The learner's two buffers with capacities and violation fraction from the config."""
+def make_replays(config: AgentConfig) -> tuple[TaskReplay, RiskReplay | CostReplay]:
+    """The learner's two buffers with capacities and violation fraction from the config
+    (sac-lag: a `CostReplay` with one cost per constraint in place of the risk replay)."""
     task = TaskReplay(config.obs_dim, config.act_dim, config.task_replay_capacity)
+    if config.algorithm == "sac-lag":
+        n = len(config.constraints)
+        return task, CostReplay(config.obs_dim, config.act_dim, n, config.risk_replay_capacity)
     risk = RiskReplay(
         config.obs_dim, config.act_dim, config.risk_replay_capacity, config.violation_fraction
     )

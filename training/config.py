@@ -27,6 +27,7 @@ TANK_MODES = ("off", "monitor", "filter")
 REWARDS = ("progress", "distance")
 RISK_STATES = ("wrench", "wrench+position")
 SETPOINTS = ("measured", "integrated")
+LEARNERS = ("recovery-rl", "sac-lag", "sac")
 
 
 @dataclass(frozen=True)
@@ -85,13 +86,25 @@ class TrainConfig:
     recovery_penalty: float = field(default=0.0, metadata=TRAIN)
     """reward added to the task policy's record of a step the recovery policy took over"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
-    """plain SAC: never hand over to the recovery policy (ablation)"""
+    """plain SAC: never hand over to the recovery policy (ablation); the same as --learner sac"""
+    learner: Literal["recovery-rl", "sac-lag", "sac"] = field(default="recovery-rl", metadata=TRAIN)
+    """recovery-rl; sac-lag (SAC-Lagrangian, a PID multiplier per enforced constraint); sac"""
+    cost_limit: float = field(default=0.0, metadata=TRAIN)
+    """sac-lag: allowed mean episode cost of each enforced constraint (0: no violations)"""
+    lagrange_kp: float = field(default=1.0, metadata=TRAIN)
+    """sac-lag: proportional gain of the PID rule that sets the Lagrange multipliers"""
+    lagrange_ki: float = field(default=0.1, metadata=TRAIN)
+    """sac-lag: integral gain of the PID rule (integral of J_c - cost_limit, kept >= 0)"""
+    lagrange_kd: float = field(default=0.0, metadata=TRAIN)
+    """sac-lag: derivative gain of the PID rule (on rises of the episode cost only)"""
+    lagrange_window: int = field(default=10, metadata=TRAIN)
+    """sac-lag: finished training episodes per PID step (their mean cost is J_c)"""
     pretrain_updates: int = field(default=10_000, metadata=TRAIN)
     """risk-only updates of the offline pre-training"""
     pretrain_transitions: int = field(default=40_000, metadata=TRAIN)
     """offline transitions to collect for pretrain_data auto"""
     pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
-    """offline data: DIR, auto (collect to OUT/offline), none; unset: auto unless plain SAC"""
+    """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl"""
 
     learner_threads: int = field(default=0, metadata=OUTPUT)
     """torch threads of the learner (0: the CPUs the rollout actors leave, at most 4)"""
@@ -119,6 +132,7 @@ class TrainConfig:
             "reward": REWARDS,
             "risk_state": RISK_STATES,
             "setpoint": SETPOINTS,
+            "learner": LEARNERS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -140,6 +154,7 @@ class TrainConfig:
             "trace_every": 0,
             "pretrain_transitions": 1,
             "learner_threads": 0,
+            "lagrange_window": 1,
         }
         for name, low in at_least.items():
             value = getattr(self, name)
@@ -162,16 +177,31 @@ class TrainConfig:
             raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
         if not 0 <= self.gamma_safe < 1:
             raise ValueError(f"--gamma-safe={self.gamma_safe} must be in [0, 1)")
+        for name in ("cost_limit", "lagrange_kp", "lagrange_ki", "lagrange_kd"):
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if not (ok and v >= 0):
+                raise ValueError(f"--{_flag(name)}={v!r} must be a finite number >= 0")
+        if self.no_recovery and self.learner == "sac-lag":
+            raise ValueError(
+                "--no-recovery is plain SAC (--learner sac); it cannot be combined with "
+                "--learner sac-lag"
+            )
         if self.pretrain_data not in (None, "none"):
             if self.resume is not None:
                 raise ValueError(
                     "--pretrain-data cannot be combined with --resume (the resumed "
                     "agent was already trained)"
                 )
-            if self.no_recovery:
+            if self.no_recovery or self.learner == "sac":
                 raise ValueError(
                     "--pretrain-data with --no-recovery: plain SAC never uses the safety "
                     "critic the pre-training trains"
+                )
+            if self.learner == "sac-lag":
+                raise ValueError(
+                    "--pretrain-data with --learner sac-lag: SAC-Lagrangian has no safety "
+                    "critic or recovery policy to pre-train"
                 )
         if not self.ray and self.actors != 1:
             raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")
@@ -180,10 +210,18 @@ class TrainConfig:
     @property
     def pretrain_source(self) -> str:
         """The offline data actually used: a directory, "auto" or "none" (defaults resolved:
-        Recovery RL pre-trains on collected data, plain SAC and a resumed run do not)."""
+        Recovery RL pre-trains on collected data; plain SAC, SAC-Lagrangian and a resumed run
+        do not)."""
         if self.pretrain_data is not None:
             return self.pretrain_data
-        return "none" if self.no_recovery or self.resume is not None else "auto"
+        if self.effective_learner != "recovery-rl" or self.resume is not None:
+            return "none"
+        return "auto"
+
+    @property
+    def effective_learner(self) -> str:
+        """The learner this config trains: `learner`, with --no-recovery meaning "sac"."""
+        return "sac" if self.no_recovery else self.learner
 
     # -- views ----------------------------------------------------------------------------
 

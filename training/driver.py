@@ -89,6 +89,11 @@ class EpisodeStats:
         }
 
 
+def _lagrange(values: dict[str, Any]) -> dict[str, float]:
+    """The ``lagrange_<constraint>`` entries of a learner's counters or train metrics."""
+    return {k: float(v) for k, v in values.items() if k.startswith("lagrange_")}
+
+
 def _jsonable(v: Any) -> Any:
     return v.item() if hasattr(v, "item") else v
 
@@ -124,6 +129,9 @@ class Driver:
         self.checkpoint_every = checkpoint_every
         c = backend.get(backend.call(learner, "counters"))
         self.updates = self.start_updates = int(c["updates"])
+        # sac-lag: the learner's Lagrange multipliers, as of its latest answer; every episode
+        # record carries them (empty for the other learners).
+        self.lagrange = _lagrange(c)
         self.fragments = int(fragments)  # over the whole run (restored on resume)
         self.failures = 0  # collect/eval requests lost to a dead actor
         self.lost: list[int] = []  # actors given up for good (never restarted)
@@ -242,6 +250,7 @@ class Driver:
                     "updates": self.updates,
                     "version": frag["version"],
                     **ep,
+                    **self.lagrange,
                 }
             )
         if self.recorder is not None:
@@ -304,6 +313,7 @@ class Driver:
         """A train chunk's result (its mean metrics and the learner's counters) arrived."""
         self.train_inflight = 0
         self.updates = int(metrics["updates"])
+        self.lagrange = _lagrange(metrics)
         if self.recorder is not None:
             self.recorder.learner(self.env_steps, metrics)
         self.version, self.weights = self.backend.publish(self.learner)

@@ -7,7 +7,9 @@ report cannot tell a grouped seed from a lone one (a seed trained in a group may
 alone, and the reverse). What they share is the learner process: a `GroupLearner` holds the
 S agents with their parameters stacked (`learner.MultiSeedAgent`), and one update runs every
 seed's update as one batched matrix product per layer: the same code path as a lone agent,
-whose learner is the one-seed case of the same stacked update.
+whose learner is the one-seed case of the same stacked update. SAC-Lagrangian seeds
+(``learner="sac-lag"``) group too, in a `learner.lagrangian.LagrangianGroup`: one process, each
+seed updated after the other exactly as alone (sac-lag has no stacked update to share).
 
 The driver (`GroupDriver`) runs one `training.driver.Driver` per seed (its lane) and replaces
 only their training step: a chunk of updates goes to the group when every lane owes it, so
@@ -44,6 +46,7 @@ class GroupLearner:
 
         from learner import AgentConfig
         from learner.actor import _pick_device
+        from learner.lagrangian import LagrangianGroup
         from learner.multi import MultiSeedAgent
         from learner.replay import make_replays
 
@@ -56,7 +59,9 @@ class GroupLearner:
         if num_threads is not None:
             torch.set_num_threads(max(1, int(num_threads)))
         self.configs = cfgs
-        self.agent = MultiSeedAgent(cfgs)
+        # sac-lag has no stacked update: its seeds are updated one after another.
+        self.lagrangian = cfgs[0].algorithm == "sac-lag"
+        self.agent: Any = LagrangianGroup(cfgs) if self.lagrangian else MultiSeedAgent(cfgs)
         self.replays = [make_replays(c) for c in cfgs]
         # The stream a lone learner of this seed draws its batches from (LearnerActor's).
         self.rngs = [
@@ -75,8 +80,12 @@ class GroupLearner:
             raise ValueError(
                 f"fragment has {len(task['obs'])} task but {len(risk['obs'])} risk records"
             )
+        if self.lagrangian and "episode_costs" not in fragment:
+            raise ValueError("sac-lag: the fragment lacks the episode costs of its episodes")
         self.replays[i][0].add_batch(task)
         self.replays[i][1].add_batch(risk)
+        if self.lagrangian:
+            self.agent.agent(i).observe_episode_costs(fragment["episode_costs"])
         self.env_steps[i] += len(task["obs"])
         self.fragments[i] += 1
         return self.env_steps[i]
@@ -90,8 +99,10 @@ class GroupLearner:
         if n and any(len(task) == 0 for task, _ in self.replays):
             raise ValueError("cannot train: a seed's replay is empty (add fragments first)")
         tasks = [task for task, _ in self.replays]
-        # Plain SAC never consults the safety critic, so it is not trained.
-        risks = [risk for _, risk in self.replays] if self.configs[0].use_recovery else None
+        # Plain SAC never consults the safety critic, so it is not trained; sac-lag trains
+        # its cost critics on the cost replay.
+        trains_risk = self.configs[0].use_recovery or self.lagrangian
+        risks = [risk for _, risk in self.replays] if trains_risk else None
         per_seed = (
             self.agent.train_on(tasks, risks, n, None, self.rngs)
             if n
@@ -120,10 +131,10 @@ class GroupLearner:
     def get_weights(self, i: int) -> tuple[int, dict[str, np.ndarray]]:
         return self.agent.agent(i).version, self.agent.get_weights(i)
 
-    def counters(self, i: int) -> dict[str, int]:
+    def counters(self, i: int) -> dict[str, Any]:
         a = self.agent.agent(i)
         task, risk = self.replays[i]
-        return {
+        out: dict[str, Any] = {
             "updates": a.updates,
             "risk_updates": a.risk_updates,
             "version": a.version,
@@ -132,6 +143,9 @@ class GroupLearner:
             "task_replay_size": len(task),
             "risk_replay_size": len(risk),
         }
+        if self.lagrangian:
+            out.update(a.lagrange_info())  # as `LearnerActor.counters` for a lone sac-lag run
+        return out
 
     def state(self, i: int) -> dict[str, Any]:
         """Seed i's state in exactly the format of `LearnerActor.state()`."""

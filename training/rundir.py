@@ -164,10 +164,10 @@ class RunDir:
     ) -> Path:
         """The learner's state (`LearnerActor.state()`), replays and, where every actor gave
         one, the actors' stream positions, as OUT/checkpoint, replaced atomically."""
-        from learner import Agent, AgentConfig, save_checkpoint
+        from learner import AgentConfig, make_agent, save_checkpoint
 
         cfg = AgentConfig.from_dict({**state["config"], "device": "cpu"})
-        agent = Agent(cfg)
+        agent = make_agent(cfg)  # recovery-rl or sac-lag, as the config names
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # a CUDA learner's RNG state cannot move to CPU
             agent.load_state_dict(state["agent"])

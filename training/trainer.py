@@ -1,4 +1,5 @@
-"""`train(cfg) -> TrainResult`: one distributed Recovery RL training run on the maze.
+"""`train(cfg) -> TrainResult`: one distributed training run on the maze (``cfg.learner``:
+Recovery RL by default, SAC-Lagrangian or plain SAC; only Recovery RL pre-trains).
 
 Order of work: every value and file is checked first (`TrainConfig.validate`, `prepare`),
 before Ray, torch or MuJoCo start; then the Ray session (`ray_session`) or, with
@@ -162,6 +163,13 @@ def learner_threads(cfg: TrainConfig, spare_cpus: float) -> int:
     return cfg.learner_threads or max(1, min(int(spare_cpus), 4))
 
 
+def learner_name(agent_cfg: Any) -> str:
+    """The `TrainConfig.learner` name of an agent config: recovery-rl, sac-lag or sac."""
+    if agent_cfg.algorithm == "sac-lag":
+        return "sac-lag"
+    return "recovery-rl" if agent_cfg.use_recovery else "sac"
+
+
 def check_writable_dir(path: Path, what: str) -> None:
     """ValueError unless `path` is a directory this process can write, or can be created."""
     if path.exists() and not path.is_dir():
@@ -311,6 +319,7 @@ class _Run:
         self.actors = self._make_actors(agent_cfg, resume, self.resumes, rollout_cpus)
         run_meta = {
             "env_config": exp.name,
+            "learner": learner_name(agent_cfg),
             "experiment": exp.to_dict(),
             "seed": cfg.seed,
             "actors": cfg.actors,
@@ -454,13 +463,30 @@ class _Run:
             return AgentConfig.from_dict(resume.meta["config"])
         from actors.agents import maze_agent_config
 
+        learner = cfg.effective_learner
+        lagrangian: dict[str, Any] = {}
+        if learner == "sac-lag":
+            from maze.config import VIOLATION_TYPES
+
+            # One cost (critic and multiplier) per constraint the experiment enforces.
+            enforced = self.plan.experiment.enforce
+            lagrangian = {
+                "algorithm": "sac-lag",
+                "constraints": tuple(k for k in VIOLATION_TYPES if k in enforced),
+                "cost_limit": cfg.cost_limit,
+                "lagrange_kp": cfg.lagrange_kp,
+                "lagrange_ki": cfg.lagrange_ki,
+                "lagrange_kd": cfg.lagrange_kd,
+                "lagrange_window": cfg.lagrange_window,
+            }
         return maze_agent_config(
             seed=cfg.seed,
             risk_state=cfg.risk_state,
             eps_risk=cfg.eps_risk,
             violation_fraction=cfg.violation_fraction,
             gamma_safe=cfg.gamma_safe,
-            use_recovery=not cfg.no_recovery,
+            use_recovery=learner == "recovery-rl",
+            **lagrangian,
         )
 
     def _restore_learner(
