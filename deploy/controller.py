@@ -52,7 +52,12 @@ among them ``unauthenticated``, ``wrong_key``, ``bad_mac``, and the gate's, amon
 ``auth`` (``hmac-sha256`` with the key id, or ``none``), ``stream``, ``realtime``, ``error``,
 ``episodes``,
 ``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
-``filter_interventions``; in the final summary also ``timing`` (percentiles, below).
+``filter_interventions``, ``tank`` (``energy``: the energy left of the budget, ``e_up`` and
+``edot_low``: the config's tank, for a self-adaptive one (``ad<B>``, ``ad<B>-ef<F>``,
+docs/design/ADAPTIVE_TANK.md) its outer budget and flow bound; a self-adaptive tank adds the
+adapted ``level`` and ``flow_limit`` in force, the ``working`` tank and the ``reserve``, the
+``contact`` measure, and the range of the level and flow limit over the run's ``decisions``);
+in the final summary also ``timing`` (percentiles, below).
 
 Timing (``timing`` in the final summary; ``--timing PATH`` also writes the raw arrays as an
 .npz): ``tick_period_ns`` (time between the starts of two consecutive ticks; the pair
@@ -80,6 +85,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import json
+import math
 import os
 import secrets
 import sys
@@ -347,6 +353,12 @@ class ControlCore:
 
         mode = TankMode.FILTER if layer else TankMode.MONITOR
         self.env = PassiveMazeEnv(config, tank_mode=mode, ticks_per_step=ticks_per_policy)
+        self.adaptive = self.env.config.adaptive is not None
+        # A self-adaptive tank's decisions (reset and fresh actions: where it adapts) and the
+        # range of its level [J] and flow limit [W] over them.
+        self.decisions = 0
+        self.level_range = [math.inf, -math.inf]
+        self.flow_limit_range = [math.inf, -math.inf]
         self.seed = seed
         self.episode = 0
         self.reset()
@@ -360,13 +372,48 @@ class ControlCore:
         """Reset the env for the current episode (seed ``seed + episode``); holds its gains."""
         obs, _ = self.env.reset(seed=self.seed + self.episode)
         self.episode_ticks = 0
+        self._decided()
         return obs
 
     def apply(self, action: np.ndarray) -> None:
-        """A fresh normalised action, with ``PassiveMazeEnv.step``'s setpoint semantics."""
+        """A fresh normalised action, with ``PassiveMazeEnv.step``'s setpoint semantics (a
+        self-adaptive tank adapts its level and flow limit here)."""
         from maze.wrappers import to_physical
 
         self.env.command(to_physical(action))
+        self._decided()
+
+    def _decided(self) -> None:
+        if self.adaptive:
+            p = self.env.tank.params
+            self.decisions += 1
+            lo, hi = self.level_range
+            self.level_range = [min(lo, p.e_up), max(hi, p.e_up)]
+            lo, hi = self.flow_limit_range
+            self.flow_limit_range = [min(lo, p.edot_low), max(hi, p.edot_low)]
+
+    def tank_summary(self) -> dict[str, Any]:
+        """The tank for the summary: the energy left of the budget and the config's bounds (an
+        adaptive tank's outer ones); a self-adaptive tank adds the adapted level and flow limit
+        in force, its working tank, reserve and contact measure, and their ranges so far."""
+        env, tank = self.env, self.env.tank
+        out: dict[str, Any] = {
+            "energy": tank.total,
+            "e_up": env.config.tank.e_up,
+            "edot_low": env.config.tank.edot_low,
+        }
+        if self.adaptive:
+            out.update(
+                level=tank.params.e_up,
+                flow_limit=tank.params.edot_low,
+                working=tank.energy,
+                reserve=tank.reserve,
+                contact=tank.contact,
+                decisions=self.decisions,
+                level_range=list(self.level_range),
+                flow_limit_range=list(self.flow_limit_range),
+            )
+        return out
 
     def hold(self) -> None:
         """No new displacement; the commanded stiffness becomes the applied one."""
@@ -466,8 +513,10 @@ class Controller:
                 force_limit=cfg.force_limit,
                 e_up=cfg.tank.e_up,
                 e_low=cfg.tank.e_low,
+                adaptive=core.adaptive,
             )
         tank = env.tank
+        adaptive = core.adaptive
         c = self.c
         seq = 0
         tick = 0
@@ -595,7 +644,7 @@ class Controller:
                         # One-tick stats: flow_min, alpha_min are this tick's flow and alpha
                         # (valid for the native kernel too, which does not fill tank.last).
                         g = env.gains.k_action
-                        recorder.record(
+                        values = (
                             tick,
                             tank.energy,
                             stats.flow_min,
@@ -605,6 +654,11 @@ class Controller:
                             stats.force_max,
                             core.tip_xy(),
                         )
+                        if adaptive:  # also the adapted bounds in force and the budget left
+                            p = tank.params
+                            recorder.record(*values, p.e_up, p.edot_low, tank.total)
+                        else:
+                            recorder.record(*values)
                 # 5. Episode end: reset, forget the action, re-anchor the clock.
                 if end is not None:
                     c["episodes"] += 1
@@ -717,6 +771,7 @@ class Controller:
             "episode_end": dict(self.episode_end),
             "violation_ticks": dict(self.violations),
             "filter_interventions": c["filter_interventions"],
+            "tank": None if self.core is None else self.core.tank_summary(),
         }
         if not running:
             out["timing"] = self.timing_stats()

@@ -13,6 +13,11 @@ Entities (timeline ``tick``, one row per 1 ms control tick unless noted):
   ``stiffness/k1``, ``stiffness/k2`` [N/m] (applied), ``wrench/force`` [N] (|f| at the F/T
   sensor), ``wrench/force_limit`` [N]; limits are written at the first and last tick of each
   chunk (a flat line in the plots);
+* with a self-adaptive tank (``adaptive=True``: configs ``ad<B>``, ``ad<B>-ef<F>``,
+  docs/design/ADAPTIVE_TANK.md), ``tank/energy`` is the working tank and ``tank/energy_up``,
+  ``tank/flow_limit`` are the outer budget and flow bound; :data:`ADAPTIVE_SCALARS` add, per
+  tick, the adapted level ``tank/level`` [J] and flow limit ``tank/flow_limit_adapted`` [W] in
+  force, and ``tank/budget`` [J], the energy left of the budget (working tank plus reserve);
 * ``tool/path``: ``Points2D`` of the tool tip (world x, y [m]) every ``path_every`` ticks;
 * ``maze`` and ``tool``: static ``Transform3D`` (:data:`TOP_VIEW`, for the 2-D view);
 * ``maze/walls`` (static ``Boxes2D``: the wall boxes of ``maze.scene.MazeLayout().walls()``,
@@ -24,9 +29,11 @@ Each scalar entity gets a static ``SeriesLines`` (name, colour). The recording c
 default blueprint (:func:`default_blueprint`): five plots on the left (tank energy with E_up
 and E_low, tank flow with its limit, alpha, stiffness k1/k2, force with its limit), the top
 view of the maze with the tool path (all ticks up to the time cursor) and the episode log on
-the right. The top view shows the maze from above with the robot base at the bottom (world
-+x up the screen, +y to the left): static ``Transform3D`` on ``maze`` and ``tool``
-(:data:`TOP_VIEW`) map the logged world x, y into Rerun's 2-D (right, down) frame.
+the right. A self-adaptive tank's recording has six plots: the working tank with the level and
+E_low, the budget left with E_up, and the tank flow with the adapted and the outer flow limit
+in place of the first two. The top view shows the maze from above with the robot base at the
+bottom (world +x up the screen, +y to the left): static ``Transform3D`` on ``maze`` and
+``tool`` (:data:`TOP_VIEW`) map the logged world x, y into Rerun's 2-D (right, down) frame.
 
 Sinks (``--rerun``): ``save:PATH`` (an .rrd file), ``spawn[:PORT]`` (start a viewer, needs
 the ``rerun`` viewer binary and a display; default port 9876), ``serve[:PORT]`` (a gRPC
@@ -37,6 +44,7 @@ localhost in ``serve:HOST:PORT`` is refused.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +59,9 @@ SCALARS = (
     "stiffness/k2",
     "wrench/force",
 )
+#: Per-tick scalars of a self-adaptive tank, after SCALARS: the adapted level and flow limit in
+#: force and the energy left of the outer budget.
+ADAPTIVE_SCALARS = ("tank/level", "tank/flow_limit_adapted", "tank/budget")
 #: Constant limit lines, written at both ends of each chunk.
 LIMITS = ("tank/energy_up", "tank/energy_low", "tank/flow_limit", "wrench/force_limit")
 DEFAULT_VIEWER_PORT = 9876
@@ -69,6 +80,12 @@ _STYLE = {
     "wrench/force": ("|f| [N]", (23, 190, 207)),
     "wrench/force_limit": ("force limit", (214, 39, 40)),
     "episode/index": ("episode", (127, 127, 127)),
+}
+#: (legend name, RGB) of the self-adaptive tank's scalar entities.
+_ADAPTIVE_STYLE = {
+    "tank/level": ("level [J]", (255, 127, 14)),
+    "tank/flow_limit_adapted": ("adapted flow limit [W]", (255, 127, 14)),
+    "tank/budget": ("budget left [J]", (31, 119, 180)),
 }
 
 #: World x, y -> the 2-D view's (right, down): seen from above with the robot base at the
@@ -147,8 +164,9 @@ def open_stream(sink: RerunSink, application_id: str, blueprint=None):
     return rec, uri
 
 
-def default_blueprint():
-    """The layout a recording opens with (see the module docstring)."""
+def default_blueprint(adaptive: bool = False):
+    """The layout a recording opens with (see the module docstring); ``adaptive``: with the
+    self-adaptive tank's series."""
     import rerun.blueprint as rrb
 
     from maze.scene import MazeLayout
@@ -168,9 +186,19 @@ def default_blueprint():
     lay = MazeLayout()
     (cx, cy), mx, my = lay.center, lay.half_x + 0.04, lay.half_y + 0.03
 
+    if adaptive:
+        tank = (
+            plot("Working tank [J]", "tank/energy", "tank/level", "tank/energy_low"),
+            plot("Budget left [J]", "tank/budget", "tank/energy_up"),
+            plot("Tank flow [W]", "tank/flow", "tank/flow_limit_adapted", "tank/flow_limit"),
+        )
+    else:
+        tank = (
+            plot("Tank energy [J]", "tank/energy", "tank/energy_up", "tank/energy_low"),
+            plot("Tank flow [W]", "tank/flow", "tank/flow_limit"),
+        )
     plots = rrb.Vertical(
-        plot("Tank energy [J]", "tank/energy", "tank/energy_up", "tank/energy_low"),
-        plot("Tank flow [W]", "tank/flow", "tank/flow_limit"),
+        *tank,
         plot("Filter alpha", "filter/alpha"),
         plot("Stiffness [N/m]", "stiffness/k1", "stiffness/k2"),
         plot("Force [N]", "wrench/force", "wrench/force_limit"),
@@ -237,7 +265,10 @@ def log_maze(rec, layout=None) -> None:
 
 
 class EnergyRecorder:
-    """Batches per-tick traces into ``rr.send_columns`` calls on an explicit RecordingStream."""
+    """Batches per-tick traces into ``rr.send_columns`` calls on an explicit RecordingStream.
+
+    ``adaptive``: a self-adaptive tank's recording, whose :meth:`record` calls also give the
+    adapted level, flow limit and budget left (:data:`ADAPTIVE_SCALARS`)."""
 
     def __init__(
         self,
@@ -252,6 +283,7 @@ class EnergyRecorder:
         max_jobs: int = 2000,
         application_id: str = "passive_rl_control",
         blueprint: bool = True,
+        adaptive: bool = False,
     ) -> None:
         import rerun as rr
 
@@ -261,8 +293,10 @@ class EnergyRecorder:
         self.sink = sink
         self.path = sink.path
         self.uri: str | None = None
+        self.adaptive = bool(adaptive)
+        self.scalars = SCALARS + ADAPTIVE_SCALARS if self.adaptive else SCALARS
         self.rec, self.uri = open_stream(
-            sink, application_id, default_blueprint() if blueprint else None
+            sink, application_id, default_blueprint(self.adaptive) if blueprint else None
         )
         self.flow_limit, self.force_limit = float(flow_limit), float(force_limit)
         self.limits = {
@@ -273,14 +307,15 @@ class EnergyRecorder:
         }
         self.chunk, self.path_every, self.max_jobs = int(chunk), int(path_every), int(max_jobs)
         self._ticks = np.zeros(self.chunk, np.int64)
-        self._vals = np.zeros((len(SCALARS), self.chunk))
+        self._vals = np.full((len(self.scalars), self.chunk), np.nan)
         self._n = 0
         self._path_ticks: list[int] = []
         self._path_xy: list[tuple[float, float]] = []
         self.jobs: deque = deque()
         self.sent = 0
         self.dropped = 0
-        for name, (label, color) in _STYLE.items():
+        styles = {**_STYLE, **_ADAPTIVE_STYLE} if self.adaptive else _STYLE
+        for name, (label, color) in styles.items():
             self.rec.log(name, rr.SeriesLines(names=label, colors=color), static=True)
         log_maze(self.rec)
         # The first send_columns of a kind costs tens of ms: pay it now, not in the loop.
@@ -299,8 +334,13 @@ class EnergyRecorder:
         k2: float,
         force: float,
         xy,
+        level: float = math.nan,
+        flow_limit: float = math.nan,
+        budget: float = math.nan,
     ) -> None:
-        """One tick's values (cheap: array stores only)."""
+        """One tick's values (cheap: array stores only); a self-adaptive tank's recording also
+        takes the adapted ``level`` [J] and ``flow_limit`` [W] in force and the ``budget`` left
+        [J] (ignored otherwise)."""
         i = self._n
         self._ticks[i] = tick
         v = self._vals
@@ -310,6 +350,10 @@ class EnergyRecorder:
         v[3, i] = k1
         v[4, i] = k2
         v[5, i] = force
+        if self.adaptive:
+            v[6, i] = level
+            v[7, i] = flow_limit
+            v[8, i] = budget
         self._n = i + 1
         if tick % self.path_every == 0:
             self._path_ticks.append(tick)
@@ -330,7 +374,7 @@ class EnergyRecorder:
         n = self._n
         if n:
             ticks = self._ticks[:n].copy()
-            for name, vals in zip(SCALARS, self._vals[:, :n].copy(), strict=True):
+            for name, vals in zip(self.scalars, self._vals[:, :n].copy(), strict=True):
                 self._push(("scalars", name, ticks, vals))
             ends = ticks[[0, -1]]
             for name, value in self.limits.items():

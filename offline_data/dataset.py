@@ -254,6 +254,15 @@ class OfflineDataset:
         return _summary(self.arrays, configs, self.collection_config)
 
 
+def check_config_served(config: str | ExperimentConfig | dict[str, Any]) -> ExperimentConfig:
+    """The parsed ``config``, or ``ValueError`` saying why data collected by
+    :mod:`offline_data.collect` (config ``ENV_KWARGS["config"]``) cannot label it: the check of
+    :meth:`OfflineDataset.labels_for` without a dataset, for use before collecting one."""
+    cfg = ExperimentConfig.parse(config)
+    check_served(cfg, ExperimentConfig.parse(ENV_KWARGS["config"]))
+    return cfg
+
+
 def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`)."""
     from maze.wrappers import to_normalised
@@ -501,10 +510,12 @@ def _block(
                 "labels for any config that enforces force with force_limit <= "
                 f"{cfg.force_limit} N, any E_up > E_low >= 0 and Edot_low <= 0: "
                 "agnostic, eb<B>, eb<B>-ef<F>; training with the tank off or in monitor "
-                "mode (not filter)"
+                "mode (not filter); not the self-adaptive tanks ad<B>, ad<B>-ef<F> (their "
+                "limits follow each trajectory's contact forces)"
             ),
             "tank_modes": ["off", "monitor"],
             "max_force_limit": cfg.force_limit,
+            "adaptive": False,
             "reported": list(REPORTED_CONFIGS),
         },
         "collection": dict(collection),

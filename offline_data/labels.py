@@ -28,7 +28,14 @@ Served configurations: force enforced with ``force_limit <= `` the collection's 
 any ``E_up > E_low >= 0``, any ``Edot_low <= 0``, i.e. ``agnostic``, every ``eb<B>`` and
 ``eb<B>-ef<F>``, for training with the tank ``off`` or in ``monitor`` mode. Not served: the tank in
 ``filter`` mode (the passivity layer changes the physics), a higher force limit or no force
-constraint (the collected episodes stop at 40 N where such a config would go on).
+constraint (the collected episodes stop at 40 N where such a config would go on), and the
+self-adaptive tanks ``ad<B>`` and ``ad<B>-ef<F>`` (any config with ``adaptive``,
+docs/design/ADAPTIVE_TANK.md): their level and flow limit change at every decision with the
+contact force measured along the trajectory, with a memory, so the fixed twin's limits would
+give wrong labels. Deriving the right ones means re-running the adaptation decision by decision
+from the recorded forces (the larger of the previous step's ``force_max`` and the force at the
+decision, which the data keeps only in the float32 observation) and splitting the budget between
+working tank and reserve; that is not done, and :func:`check_served` refuses them.
 
 The budget re-integration
 -------------------------
@@ -125,9 +132,33 @@ def budget_violations(
     return violation, energy
 
 
+def fixed_twin(config: ExperimentConfig) -> str | None:
+    """The name of the fixed twin of a self-adaptive named config (``ad8-ef7`` -> ``eb8-ef7``),
+    or None (a fixed config, or one without an experiment name)."""
+    if config.adaptive is None or not config.name.startswith("ad"):
+        return None
+    twin = "eb" + config.name[2:]
+    try:
+        ExperimentConfig.parse(twin)
+    except ValueError:
+        return None
+    return twin
+
+
 def check_served(config: ExperimentConfig, collection: ExperimentConfig) -> None:
     """Raise ``ValueError`` saying why when a dataset collected under ``collection`` cannot give
-    the labels of ``config``."""
+    the labels of ``config``; a self-adaptive tank (``ad<B>``, ``ad<B>-ef<F>``) is never served
+    (module docstring)."""
+    if config.adaptive is not None:
+        twin = fixed_twin(config)
+        twin_text = f"; the fixed twin {twin!r} would give wrong labels" if twin else ""
+        raise ValueError(
+            f"config {config.name!r} has a self-adaptive energy tank (its level and flow limit "
+            "follow each trajectory's contact forces), which offline data cannot label: the "
+            "labels serve agnostic, eb<B> and eb<B>-ef<F> (fixed tanks) with force enforced at "
+            f"force_limit <= {collection.force_limit:g} N, not ad<B> or ad<B>-ef<F>{twin_text}. "
+            "Train an adaptive config without offline pre-training (train --pretrain-data none)"
+        )
     if "force" not in config.enforce:
         raise ValueError(
             f"config {config.name!r} does not enforce the force constraint; the offline episodes "

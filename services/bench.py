@@ -13,7 +13,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config",
         default="agnostic",
-        help="train: experiment config of the envs (default: agnostic)",
+        help="train: experiment config of the envs: agnostic, eb<B>, eb<B>-ef<F>, or the "
+        "self-adaptive ad<B>, ad<B>-ef<F> (default: agnostic)",
     )
     p.add_argument(
         "--fragment",

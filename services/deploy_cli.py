@@ -116,7 +116,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="episode time limit in seconds (default: 20)",
     )
     c.add_argument(
-        "--config", default="eb6-ef5", help="experiment config of the tank (default: eb6-ef5)"
+        "--config",
+        default="eb6-ef5",
+        help="experiment config of the tank: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive "
+        "ad<B>, ad<B>-ef<F> (default: eb6-ef5)",
     )
     c.add_argument("--seed", type=int, default=0, help="seed of the first episode's reset")
     c.add_argument(

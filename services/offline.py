@@ -42,7 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=None,
         metavar="NAME",
-        help="configuration to report (repeatable; default: the paper's runs)",
+        help="configuration to report: agnostic, eb<B>, eb<B>-ef<F> (repeatable; default: the "
+        "paper's runs; the self-adaptive ad<B>, ad<B>-ef<F> are not served)",
     )
     i.set_defaults(func=run_inspect)
 

@@ -19,7 +19,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config",
         default="agnostic",
-        help="experiment whose constraint labels to learn (default: agnostic)",
+        help="experiment whose constraint labels to learn: agnostic, eb<B>, eb<B>-ef<F> (not "
+        "the self-adaptive ad<B>, ad<B>-ef<F>: offline data cannot label them; default: "
+        "agnostic)",
     )
     p.add_argument("--out", required=True, help="checkpoint directory to write")
     p.add_argument("--updates", type=int, default=10_000, help="update steps (default: 10000)")

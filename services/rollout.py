@@ -13,7 +13,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config",
         default="eb6-ef5",
-        help="experiment: agnostic, eb<B>, eb<B>-ef<F> (default: eb6-ef5)",
+        help="experiment: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>, "
+        "ad<B>-ef<F> (default: eb6-ef5)",
     )
     p.add_argument(
         "--tank-mode",
@@ -47,9 +48,16 @@ def run(args: argparse.Namespace) -> int:
     base = env.unwrapped
     policy = WallFollower(base.layout)
     env.action_space.seed(args.seed)
+    rule = base.config.adaptive
+    adaptive = (
+        ""
+        if rule is None
+        else f"  (outer tank; adaptive: level {rule.level_free:g} J, flow limit "
+        f"{rule.edot_free:g} W in free space)"
+    )
     print(
         f"PassiveMaze-v0  config={base.config.name}  tank_mode={base.tank_mode.value}  "
-        f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W  "
+        f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W{adaptive}  "
         f"policy={args.policy}  {base.ticks_per_step} ticks/step"
     )
     header = (
@@ -62,14 +70,16 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         obs, info = env.reset(seed=args.seed + ep)
         flow_min, f_max, used = np.inf, 0.0, 0.0
+        # Energy left of the (outer) budget: the tank, plus an adaptive tank's reserve.
+        e_left = float(info["tank_energy"])
         viol = {"force": False, "tank": False, "flow": False}
         steps = 0
         while True:
             action = policy(obs) if args.policy == "scripted" else env.action_space.sample()
-            e_before = base.tank.energy
             obs, _, terminated, truncated, info = env.step(action)
             steps += 1
-            used += max(e_before - info["tank_energy"], 0.0)
+            used += max(e_left - info["tank_energy"], 0.0)
+            e_left = float(info["tank_energy"])
             flow_min = min(flow_min, info["tank_flow_min"])
             f_max = max(f_max, info["force_max"])
             viol = {k: viol[k] or bool(v) for k, v in info["violations"].items()}

@@ -13,7 +13,10 @@ Entities, timeline ``env_steps`` (the run's env step count when the row arrived)
 Timeline ``tick`` (1 ms control ticks from the episode's start): ``energy/ep<N>/tank`` [J]
 and ``energy/ep<N>/spring_power`` [W], the tick-level tank energy and applied spring power of
 every sampled training episode N (a rollout actor traces every ``--trace-every``-th of its
-episodes), next to the constant ``energy/e_up`` and ``energy/e_low``.
+episodes), next to the constant ``energy/e_up`` and ``energy/e_low``. With a self-adaptive tank
+(configs ``ad<B>``, ``ad<B>-ef<F>``, docs/design/ADAPTIVE_TANK.md) ``tank`` is the working tank,
+``e_up`` the outer budget, and a trace that carries them adds ``energy/ep<N>/level`` [J] and
+``energy/ep<N>/flow_limit`` [W], the adapted level and flow limit in force at each tick.
 
 The recording opens with a default blueprint: success and violation rates, return and energy
 used, learner losses, and the energy traces. Sinks as ``passive-rl control --rerun``
@@ -113,8 +116,17 @@ class TrainingRecorder:
         self._scalar("eval/success_rate", means["mean_success"])
         self._scalar("eval/return", means["mean_return"])
 
-    def trace(self, episode: int, tank_energy: np.ndarray, spring_power: np.ndarray) -> None:
-        """The tick-level energy trace of training episode `episode` (1-based)."""
+    def trace(
+        self,
+        episode: int,
+        tank_energy: np.ndarray,
+        spring_power: np.ndarray,
+        tank_level: np.ndarray | None = None,
+        tank_flow_limit: np.ndarray | None = None,
+    ) -> None:
+        """The tick-level energy trace of training episode `episode` (1-based); a self-adaptive
+        tank's trace may add its adapted level [J] and flow limit [W] per tick, each plotted as
+        its own series (``None``: not recorded)."""
         rr = self._rr
         energy = np.asarray(tank_energy, np.float64)
         if energy.size == 0:
@@ -133,6 +145,23 @@ class TrainingRecorder:
             indexes=[rr.TimeColumn("tick", sequence=ticks[: power.size])],
             columns=rr.Scalars.columns(scalars=power),
         )
+        for name, values, label in (
+            ("level", tank_level, "level"),
+            ("flow_limit", tank_flow_limit, "flow limit"),
+        ):
+            if values is None:
+                continue
+            values = np.asarray(values, np.float64)[: ticks.size]
+            self.rec.log(
+                f"{base}/{name}",
+                rr.SeriesLines(names=f"episode {episode} {label}"),
+                static=True,
+            )
+            self.rec.send_columns(
+                f"{base}/{name}",
+                indexes=[rr.TimeColumn("tick", sequence=ticks[: values.size])],
+                columns=rr.Scalars.columns(scalars=values),
+            )
         ends = ticks[[0, -1]]
         for name, value in (("energy/e_up", self.e_up), ("energy/e_low", self.e_low)):
             self.rec.send_columns(

@@ -22,8 +22,13 @@ verdicts (holds / does not hold / not tested) are computed from the same numbers
    ``SIMILAR_SUCCESS`` of agnostic's;
 4. tighter constraints in training cost successes in training: over every pair of sweep configs
    where one is strictly tighter than the other (enforces a superset of constraints with a
-   budget and a flow limit no looser), holds when the tighter config has no more mean
-   successes than the looser one in every pair and fewer in at least one.
+   budget and a flow limit no looser; a self-adaptive ``ad<B>`` / ``ad<B>-ef<F>`` is tighter
+   than its fixed twin ``eb<B>`` / ``eb<B>-ef<F>``, see :func:`tighter`), holds when the
+   tighter config has no more mean successes than the looser one in every pair and fewer in at
+   least one.
+
+Config names are ordered with ``maze.config.config_order`` (each self-adaptive config right
+after its fixed twin) in the sweep table and the claims' texts.
 """
 
 from __future__ import annotations
@@ -136,22 +141,31 @@ def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
     return (HOLDS if ok else FAILS), text
 
 
-def _tightness(name: str) -> tuple[frozenset[str], float, float] | None:
+def _tightness(name: str) -> tuple[frozenset[str], float, float, bool] | None:
+    """(enforced constraints, budget [J], flow limit [W, as a positive bound], adaptive) of an
+    experiment name; the budget and flow are the outer ones of a self-adaptive tank."""
     try:
         cfg = ExperimentConfig.parse(name)
     except ValueError:
         return None
     budget = cfg.tank.e_up if "tank" in cfg.enforce else math.inf
     flow = -cfg.tank.edot_low if "flow" in cfg.enforce else math.inf
-    return cfg.enforce, budget, flow
+    return cfg.enforce, budget, flow, cfg.adaptive is not None
 
 
 def tighter(a: str, b: str) -> bool:
-    """Config `a` is strictly tighter than `b` (superset of constraints, no looser limits)."""
+    """Config `a` is strictly tighter than `b` (superset of constraints, no looser limits).
+
+    A self-adaptive config (``ad<B>``, ``ad<B>-ef<F>``) is never looser than its fixed twin
+    (``eb<B>``, ``eb<B>-ef<F>``): its level and flow limit stay within the twin's tank and are
+    tighter out of contact, so ``ad8`` is tighter than ``eb8`` (and than what ``eb8`` is
+    tighter than), while a fixed config is never tighter than an adaptive one (its tank is
+    looser in free space). Two adaptive configs compare by their outer limits (the same default
+    rule, monotone in them)."""
     ta, tb = _tightness(a), _tightness(b)
     if ta is None or tb is None or ta == tb:
         return False
-    return ta[0] >= tb[0] and ta[1] <= tb[1] and ta[2] <= tb[2]
+    return ta[0] >= tb[0] and ta[1] <= tb[1] and ta[2] <= tb[2] and ta[3] >= tb[3]
 
 
 def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
@@ -222,7 +236,8 @@ def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
     header = ["config", "seeds", "successes", *(f"{k} viol." for k in VIOLATION_TYPES)]
     header.append("success / violation ratio")
     rows = []
-    for r in sweep:
+    order = {c: i for i, c in enumerate(config_order(r["config"] for r in sweep))}
+    for r in sorted(sweep, key=lambda r: order[r["config"]]):
         row = [r["config"], r.get("seeds", "")]
         for stem in ("successes", *(f"violations_{k}" for k in VIOLATION_TYPES)):
             row.append(f"{_f(r.get(stem + '_mean')):.1f} ± {_f(r.get(stem + '_sd')):.1f}")

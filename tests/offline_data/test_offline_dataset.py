@@ -234,3 +234,24 @@ def test_labels_and_config_views(written):
     with pytest.raises(ValueError, match="above the collection"):
         ds.labels_for({"force_limit": 60.0})
     assert BehaviourParams.from_dict(ds.block["behaviour"]["params"]) == DEFAULT_PARAMS
+
+
+def test_adaptive_configs_are_not_served(written):
+    from offline_data.dataset import check_config_served
+
+    ds = load(written)
+    served = ds.block["served_configs"]
+    assert "not the self-adaptive tanks ad<B>, ad<B>-ef<F>" in served["rule"]
+    assert served["adaptive"] is False
+    for name in ("ad8", "ad6-ef5"):
+        assert not ds.serves(name) and ds.serves("eb" + name[2:])
+        for view in (ds.labels_for, ds.violations_for, ds.for_config, ds.risk_records):
+            with pytest.raises(ValueError, match=f"config '{name}' has a self-adaptive"):
+                view(name)
+        with pytest.raises(ValueError, match=f"config '{name}' has a self-adaptive"):
+            ds.summary((name,))
+        with pytest.raises(ValueError, match=f"config '{name}' has a self-adaptive"):
+            check_config_served(name)
+    assert check_config_served("eb8-ef7").name == "eb8-ef7"
+    with pytest.raises(ValueError, match="above the collection"):
+        check_config_served({"force_limit": 60.0})

@@ -14,6 +14,7 @@ from offline_data.labels import (
     budget_violations,
     check_served,
     cost_and_valid,
+    fixed_twin,
     tank_summary,
 )
 from passivity import EnergyTank, TankMode, TankParams
@@ -180,3 +181,30 @@ def test_wall_seeking_points_at_the_nearest_wall():
     # Just above the centre divider (lane B side): push in -y onto the divider.
     _, direction = pol.nearest_wall(np.array([-0.05, 0.012]))
     np.testing.assert_allclose(direction, [0.0, -1.0], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ad8", "ad8-ef7", "ad2.5-ef0.5"])
+def test_adaptive_configs_are_refused_by_name(name):
+    collection = ExperimentConfig.parse("agnostic")
+    cfg = ExperimentConfig.parse(name)
+    twin = "eb" + name[2:]
+    assert fixed_twin(cfg) == twin
+    check_served(ExperimentConfig.parse(twin), collection)  # the fixed twin is served
+    with pytest.raises(ValueError) as err:
+        check_served(cfg, collection)
+    msg = str(err.value)
+    assert f"config {name!r} has a self-adaptive energy tank" in msg
+    assert "serve agnostic, eb<B> and eb<B>-ef<F>" in msg and "not ad<B> or ad<B>-ef<F>" in msg
+    assert f"the fixed twin {twin!r} would give wrong labels" in msg
+    assert "--pretrain-data none" in msg
+
+
+def test_adaptive_dict_config_is_refused():
+    collection = ExperimentConfig.parse("agnostic")
+    cfg = ExperimentConfig.parse({"e_up": 8.0, "edot_low": -0.7, "adaptive": {}})
+    assert fixed_twin(cfg) is None
+    with pytest.raises(ValueError, match="config 'custom' has a self-adaptive energy tank"):
+        check_served(cfg, collection)
+    # The same dict without "adaptive" is a fixed tank, and served.
+    check_served(ExperimentConfig.parse({"e_up": 8.0, "edot_low": -0.7}), collection)
+    assert fixed_twin(ExperimentConfig.parse("eb8")) is None

@@ -112,3 +112,22 @@ def test_roc_auc():
     assert roc_auc(np.array([0.5, 0.5]), np.array([0, 1])) == 0.5
     with pytest.raises(ValueError, match="both classes"):
         roc_auc(np.array([0.5]), np.array([1]))
+
+
+def test_adaptive_config_is_refused_with_the_served_configs(dataset, tmp_path, capsys):
+    # pretrain: the labels of a self-adaptive tank cannot be derived; nothing is written.
+    out = tmp_path / "ckpt"
+    argv = ["pretrain", "--data", str(dataset), "--config", "ad8", "--out", str(out)]
+    assert main([*argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("passive-rl pretrain: error: config 'ad8' has a self-adaptive")
+    assert "eb<B> and eb<B>-ef<F>" in err and "--pretrain-data none" in err
+    assert not out.exists()
+    # train with that data: refused while the run is prepared, before Ray, torch or a rollout.
+    run = tmp_path / "run"
+    argv = ["train", "--config", "ad8-ef7", "--pretrain-data", str(dataset), "--out", str(run)]
+    assert main([*argv, "--no-ray"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("passive-rl train: error: config 'ad8-ef7' has a self-adaptive")
+    assert "the fixed twin 'eb8-ef7' would give wrong labels" in err
+    assert not (run / "checkpoint").exists() and not (run / "metrics.jsonl").exists()
