@@ -57,6 +57,8 @@ def episode_seed(actor_seed_: int, episode: int) -> int:
 
 #: Tick-level arrays of a traced episode (``info["trace"]`` of every step, concatenated).
 TRACE_KEYS = ("tank_energy", "spring_power")
+#: Also traced where the tank adapts (ad* configs): its level and flow limit per tick.
+ADAPTIVE_TRACE_KEYS = ("tank_level", "tank_flow_limit")
 
 #: Arrays of `RolloutActor.get_state` (all NumPy, so a checkpoint stores them without pickle).
 STATE_KEYS = ("counters", "ep_return", "ep_violations", "ep_actions", "obs", "act_rng", "warm_rng")
@@ -124,6 +126,8 @@ class RolloutActor:
         self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
         self._base = self.env.unwrapped
         self._e_up = float(self._base.config.tank.e_up)
+        adaptive = self._base.config.adaptive is not None
+        self._trace_keys = TRACE_KEYS + (ADAPTIVE_TRACE_KEYS if adaptive else ())
         self._eval_env: Any = None
         self.total_steps = 0
         self.total_episodes = 0
@@ -189,7 +193,7 @@ class RolloutActor:
     def _keep_trace(self, info: Mapping[str, Any]) -> None:
         if self._base.trace and "trace" in info:
             t = info["trace"]
-            self._ep_trace.append({k: t[k].astype(np.float32) for k in TRACE_KEYS})
+            self._ep_trace.append({k: t[k].astype(np.float32) for k in self._trace_keys})
 
     # -- state (exact resume) ----------------------------------------------------------
 
@@ -373,7 +377,7 @@ class RolloutActor:
     def _trace_record(self, position: int) -> dict[str, Any]:
         """The finished episode's trace; `position`: its index in the fragment's episodes."""
         record: dict[str, Any] = {"position": position, "episode": self.total_episodes}
-        for k in TRACE_KEYS:
+        for k in self._trace_keys:
             record[k] = (
                 np.concatenate([t[k] for t in self._ep_trace])
                 if self._ep_trace

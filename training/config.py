@@ -35,7 +35,8 @@ class TrainConfig:
     """One distributed Recovery RL training run on the maze (`training.train`)."""
 
     config: str = field(default="agnostic", metadata=RUN)
-    """experiment: agnostic, eb<B> or eb<B>-ef<F>"""
+    """experiment: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>, ad<B>-ef<F> (no
+    offline pre-training for these: --pretrain-data none)"""
     seed: int = field(default=0, metadata=RUN)
     """seed of agent and rollout actors"""
     actors: int = field(default=1, metadata=RUN)

@@ -255,7 +255,13 @@ class Driver:
             )
         if self.recorder is not None:
             for tr in frag.get("traces", []):
-                self.recorder.trace(numbers[tr["position"]], tr["tank_energy"], tr["spring_power"])
+                self.recorder.trace(
+                    numbers[tr["position"]],
+                    tr["tank_energy"],
+                    tr["spring_power"],
+                    tank_level=tr.get("tank_level"),
+                    tank_flow_limit=tr.get("tank_flow_limit"),
+                )
         if self.bar is not None:
             self.bar.update(frag["steps"])
 

@@ -107,6 +107,10 @@ def prepare(cfg: TrainConfig) -> Plan:
 
     cfg.validate()
     exp = ExperimentConfig.parse(cfg.config)
+    if cfg.pretrain_source != "none":
+        from offline_data.dataset import check_config_served
+
+        check_config_served(exp)  # ad* configs: refused before data is collected or read
     resume = None
     if cfg.resume is not None:
         resume = RunDir(cfg.resume).resume_point(exp.name)
