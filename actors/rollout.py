@@ -95,6 +95,7 @@ class RolloutActor:
         warmup_switch: bool = False,
         recovery_sample: bool = False,
         recovery_penalty: float = 0.0,
+        switch_explore: float = 0.0,
     ) -> None:
         import torch
 
@@ -143,6 +144,10 @@ class RolloutActor:
         # the recovery's outcome, which spares the proposal the collision it risked; this
         # reward, added to that record only, makes proposals that trip the switch cost.
         self.recovery_penalty = float(recovery_penalty)
+        # A switch that never lets a flagged proposal through never learns it was wrong: the
+        # risk replay only ever sees the recovery's action there. After the warm-up, this share
+        # of the flagged proposals is executed anyway, in training only.
+        self.switch_explore = float(switch_explore)
         # Every trace_every-th episode of this actor (0: none) also returns its tick-level
         # tank energy and spring power (for the training recording's energy traces).
         self.trace_every = int(trace_every)
@@ -359,6 +364,12 @@ class RolloutActor:
             action, info = self.agent.act(obs, deterministic=deterministic)
             if not info["recovery"]:
                 return action, info
+            if (
+                self.switch_explore > 0.0
+                and not deterministic
+                and self._rng.random() < self.switch_explore
+            ):
+                return np.asarray(info["task_action"], np.float32), {**info, "recovery": False}
         if self.recovery_sample and not deterministic:
             action = self._sample_recovery(obs)
         return action, info

@@ -74,6 +74,8 @@ class TrainConfig:
     """risk above which the recovery policy acts"""
     violation_fraction: float = field(default=0.3, metadata=TRAIN)
     """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
+    gamma: float = field(default=0.9, metadata=TRAIN)
+    """discount of the task critics (the paper's 0.9: a horizon of about 10 env steps)"""
     gamma_safe: float = field(default=0.85, metadata=TRAIN)
     """discount of the safety critic: its horizon, about 1 / (1 - gamma_safe) env steps"""
     setpoint: Literal["measured", "integrated"] = field(default="measured", metadata=TRAIN)
@@ -86,6 +88,8 @@ class TrainConfig:
     """sample the recovery policy in training instead of taking its mode (the reference's)"""
     recovery_penalty: float = field(default=0.0, metadata=TRAIN)
     """reward added to the task policy's record of a step the recovery policy took over"""
+    switch_explore: float = field(default=0.0, metadata=TRAIN)
+    """share of flagged proposals executed anyway in training (after the warm-up)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
     """plain SAC: never hand over to the recovery policy (ablation); the same as --learner sac"""
     learner: Literal["recovery-rl", "sac-lag", "sac"] = field(default="recovery-rl", metadata=TRAIN)
@@ -176,6 +180,10 @@ class TrainConfig:
             raise ValueError(f"--eps-risk={self.eps_risk} must be in (0, 1)")
         if not 0 <= self.violation_fraction < 1:
             raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
+        if not 0 <= self.switch_explore <= 1:
+            raise ValueError(f"--switch-explore={self.switch_explore} must be in [0, 1]")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"--gamma={self.gamma} must be in (0, 1)")
         if not 0 <= self.gamma_safe < 1:
             raise ValueError(f"--gamma-safe={self.gamma_safe} must be in [0, 1)")
         for name in ("cost_limit", "lagrange_kp", "lagrange_ki", "lagrange_kd"):

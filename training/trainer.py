@@ -489,6 +489,7 @@ class _Run:
             eps_risk=cfg.eps_risk,
             violation_fraction=cfg.violation_fraction,
             gamma_safe=cfg.gamma_safe,
+            gamma=cfg.gamma,
             use_recovery=learner == "recovery-rl",
             **lagrangian,
         )
@@ -560,6 +561,7 @@ class _Run:
                     warmup_switch=not cfg.no_warmup_switch,
                     recovery_sample=cfg.recovery_sample,
                     recovery_penalty=cfg.recovery_penalty,
+                    switch_explore=cfg.switch_explore,
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

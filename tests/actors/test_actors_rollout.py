@@ -256,3 +256,22 @@ def test_recovery_penalty_reaches_only_the_task_records_of_recovery_steps():
     np.testing.assert_allclose(diff, np.where(rec, -250.0, 0.0))
     np.testing.assert_array_equal(plain["risk"]["cost"], pen["risk"]["cost"])
     np.testing.assert_array_equal(plain["episodes"]["return"], pen["episodes"]["return"])
+
+
+def test_switch_explore_lets_a_share_of_flagged_proposals_through_in_training_only():
+    """Flagged proposals that the switch lets through are executed as proposed (both records
+    carry the proposal); a deterministic step still hands every flagged one to the recovery."""
+    cfg = _median_risk_config()
+    kw = {"seed": 3, "index": 0, "max_steps": MAX_STEPS}
+    plain = RolloutActor(cfg, "agnostic", **kw).collect(60)
+    assert plain["recovery"].mean() > 0.2  # the switch fires often with this critic
+    every = RolloutActor(cfg, "agnostic", switch_explore=1.0, **kw)
+    frag = every.collect(60)
+    assert not frag["recovery"].any()
+    np.testing.assert_array_equal(frag["risk"]["action"], frag["task"]["action"])
+    assert (frag["risk_value"] > cfg.eps_risk).any()  # flagged, and executed anyway
+    some = RolloutActor(cfg, "agnostic", switch_explore=0.5, **kw).collect(200)["recovery"]
+    assert 0.0 < some.mean() < plain["recovery"].mean()
+    for obs in frag["risk"]["obs"]:
+        _, info = every._training_action(obs, deterministic=True)
+        assert info["recovery"] == (info["risk"] > cfg.eps_risk)

@@ -22,6 +22,8 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"eps_risk": 1.0}, "--eps-risk=1.0 must be in (0, 1)"),
         ({"violation_fraction": -0.1}, "--violation-fraction=-0.1"),
         ({"gamma_safe": 1.0}, "--gamma-safe=1.0"),
+        ({"gamma": 0.0}, "--gamma=0.0"),
+        ({"switch_explore": 1.5}, "--switch-explore=1.5"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
         ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
         ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
