@@ -96,6 +96,7 @@ class RolloutActor:
         recovery_sample: bool = False,
         recovery_penalty: float = 0.0,
         switch_explore: float = 0.0,
+        task_record: str = "proposed",
     ) -> None:
         import torch
 
@@ -148,6 +149,10 @@ class RolloutActor:
         # risk replay only ever sees the recovery's action there. After the warm-up, this share
         # of the flagged proposals is executed anyway, in training only.
         self.switch_explore = float(switch_explore)
+        # "executed": the task record of an overridden step holds the recovery's action (what
+        # was done), not the proposal, so the task critic is never told a flagged proposal
+        # went well or badly; it learns about them from the explored ones only.
+        self.task_record = task_record
         # Every trace_every-th episode of this actor (0: none) also returns its tick-level
         # tank energy and spring power (for the training recording's energy traces).
         self.trace_every = int(trace_every)
@@ -303,7 +308,8 @@ class RolloutActor:
             next_obs, reward, terminated, truncated, env_info = self.env.step(action)
             self._keep_trace(env_info)
             obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
-            a_task[i], a_exec[i] = info["task_action"], action
+            a_task[i] = action if self.task_record == "executed" else info["task_action"]
+            a_exec[i] = action
             rew[i], term[i] = reward, terminated
             if n_costs:
                 cost[i] = self._step_costs(env_info)

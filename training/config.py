@@ -28,6 +28,7 @@ REWARDS = ("progress", "distance")
 RISK_STATES = ("wrench", "wrench+position")
 SETPOINTS = ("measured", "integrated")
 LEARNERS = ("recovery-rl", "sac-lag", "sac")
+TASK_RECORDS = ("proposed", "executed")
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,9 @@ class TrainConfig:
     """sample the recovery policy in training instead of taking its mode (the reference's)"""
     recovery_penalty: float = field(default=0.0, metadata=TRAIN)
     """reward added to the task policy's record of a step the recovery policy took over"""
+    task_record: Literal["proposed", "executed"] = field(default="proposed", metadata=TRAIN)
+    """action in the task record of an overridden step: the proposal (Recovery RL's) or the
+    recovery's"""
     switch_explore: float = field(default=0.0, metadata=TRAIN)
     """share of flagged proposals executed anyway in training (after the warm-up)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
@@ -138,6 +142,7 @@ class TrainConfig:
             "risk_state": RISK_STATES,
             "setpoint": SETPOINTS,
             "learner": LEARNERS,
+            "task_record": TASK_RECORDS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:

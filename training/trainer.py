@@ -562,6 +562,7 @@ class _Run:
                     recovery_sample=cfg.recovery_sample,
                     recovery_penalty=cfg.recovery_penalty,
                     switch_explore=cfg.switch_explore,
+                    task_record=cfg.task_record,
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

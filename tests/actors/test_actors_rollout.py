@@ -275,3 +275,15 @@ def test_switch_explore_lets_a_share_of_flagged_proposals_through_in_training_on
     for obs in frag["risk"]["obs"]:
         _, info = every._training_action(obs, deterministic=True)
         assert info["recovery"] == (info["risk"] > cfg.eps_risk)
+
+
+def test_task_record_executed_stores_the_recovery_action_for_overridden_steps():
+    cfg = _median_risk_config()
+    kw = {"seed": 3, "index": 0, "max_steps": MAX_STEPS}
+    proposed = RolloutActor(cfg, "agnostic", **kw).collect(40)
+    executed = RolloutActor(cfg, "agnostic", task_record="executed", **kw).collect(40)
+    rec = executed["recovery"]
+    assert rec.any()
+    np.testing.assert_array_equal(executed["task"]["action"], executed["risk"]["action"])
+    np.testing.assert_array_equal(proposed["risk"]["action"], executed["risk"]["action"])
+    assert not np.allclose(proposed["task"]["action"][rec], executed["task"]["action"][rec])

@@ -24,6 +24,7 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"gamma_safe": 1.0}, "--gamma-safe=1.0"),
         ({"gamma": 0.0}, "--gamma=0.0"),
         ({"switch_explore": 1.5}, "--switch-explore=1.5"),
+        ({"task_record": "both"}, "--task-record"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
         ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
         ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
