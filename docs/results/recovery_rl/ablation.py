@@ -59,6 +59,17 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # A one- to two-step risk horizon: violations here are impacts of the very next action.
     "gs0.5": {"gamma_safe": 0.5},
     "gs0.5-penalty": {"gamma_safe": 0.5, "recovery_penalty": -250.0},
+    # A longer task horizon: the exit's +1000 seen from 20 steps away (0.9: 12 %, 0.99: 82 %).
+    "sac-g0.99": {"no_recovery": True, "gamma": 0.99},
+    "penalty-eps0.76-g0.99": {"recovery_penalty": -250.0, "eps_risk": 0.76, "gamma": 0.99},
+    # Let a share of the flagged proposals through, so that the critic's false alarms (fast
+    # moves along a free lane, which it never saw executed) get corrected.
+    "explore0.2": {"switch_explore": 0.2},
+    "explore0.5": {"switch_explore": 0.5},
+    "exec-explore0.2": {"switch_explore": 0.2, "task_record": "executed"},
+    # Fixed against self-adaptive tank in training (plain SAC: offline data cannot label ad*).
+    "sac-eb8": {"no_recovery": True, "config": "eb8"},
+    "sac-ad8": {"no_recovery": True, "config": "ad8"},
 }
 
 #: Columns of ablation.csv.
