@@ -11,20 +11,24 @@
 * Runs: every directory under ``--runs`` with a ``checkpoint/meta.json`` (the ``train`` /
   ``sweep`` layout). Its config and seed are the checkpoint's ``extra.run.env_config`` /
   ``extra.run.seed`` (what ``train`` stores), else parsed from the path (``<config>/seed<k>``
-  as ``sweep`` writes, or ``<config>-s<k>`` as ``train`` does by default).
+  as ``sweep`` writes, or ``<config>-s<k>`` as ``train`` does by default); its learner is
+  ``extra.run.learner`` (else read from the agent config).
 * Episodes: deterministic Recovery RL action selection (`actors.evaluation.EvaluationActor`),
   env reset seeds ``EPISODE_SEED_BASE + i`` for episode i, the same for every model and mode
   (`training.evaluation`, which does the work; `training.report` builds the report).
   Episodes run in parallel on Ray actors (an initialised Ray is used as is; else
   ``RAY_ADDRESS`` joins a cluster; else a local Ray on all cores starts and stops);
   ``--local`` runs them in this process instead.
-* ``model-test``: up to ``--seeds`` runs per config (lowest seeds first), each under its own
-  training constraint settings (its config, tank monitor mode). ``OUT/model_test.csv`` /
-  ``.md`` (per config, as the paper's Table 3: episodes with a force / tank / flow violation,
-  summed over seeds, ``-`` where the config does not enforce that constraint; successes mean
-  ± sample sd over seeds), ``OUT/model_test_runs.csv`` (per run), ``OUT/episodes.csv``.
-* ``deploy``: every selected run without the passivity layer (tank ``monitor``) and with it
-  (tank ``filter``), both under the deployment constraints ``{e_up: --budget, edot_low:
+* ``model-test``: up to ``--seeds`` runs per config and learner (lowest seeds first), each
+  under its own training constraint settings (its config, tank monitor mode).
+  ``OUT/model_test.csv`` / ``.md`` (per config and learner, as the paper's Table 3: episodes
+  with a force / tank / flow violation, summed over seeds, ``-`` where the config does not
+  enforce that constraint; successes mean ± sample sd over seeds; a ``learner`` column, shown
+  in the Markdown where the runs are of several learners, a sweep of ``--learners``),
+  ``OUT/model_test_runs.csv`` (per run), ``OUT/episodes.csv``.
+* ``deploy``: runs of one learner (of a sweep of ``--learners``: give ``--runs
+  OUT/<learner>``), every selected run without the passivity layer (tank ``monitor``) and
+  with it (tank ``filter``), both under the deployment constraints ``{e_up: --budget, edot_low:
   --flow, enforce: force, tank, flow}``. Files: ``deploy_summary.csv`` / ``.md`` and
   ``deploy_runs.csv`` (successes, violations, energy, drain rate per config / run and mode),
   ``deploy_outcomes.png`` (grouped bars), ``energy_progress.csv`` / ``.png`` (tank energy over
@@ -59,7 +63,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         c.add_argument("--runs", required=True, help="directory holding run dirs (e.g. a sweep)")
         c.add_argument("--episodes", type=int, default=100, help="episodes per model (default 100)")
         c.add_argument(
-            "--seeds", type=int, default=3, help="at most this many runs per config (default 3)"
+            "--seeds",
+            type=int,
+            default=3,
+            help="at most this many runs per config and learner (default 3)",
         )
         c.add_argument(
             "--out", default=None, help=f"output directory (default: RUNS/{out_default})"
@@ -158,7 +165,14 @@ def run_model_test(args: argparse.Namespace) -> int:
 
 
 def run_deploy(args: argparse.Namespace) -> int:
-    from training.evaluation import MODES, deploy, deploy_config, find_runs, select_runs
+    from training.evaluation import (
+        MODES,
+        deploy,
+        deploy_config,
+        find_runs,
+        learners_of,
+        select_runs,
+    )
 
     _validate(args)
     if not (math.isfinite(args.budget) and args.budget > 0):
@@ -169,6 +183,13 @@ def run_deploy(args: argparse.Namespace) -> int:
         raise ValueError(f"--bins={args.bins} must be >= 1")
     t0 = time.perf_counter()
     runs = select_runs(find_runs(args.runs), args.seeds, args.configs)
+    learners = learners_of(runs)
+    if len(learners) > 1:
+        raise ValueError(
+            f"--runs {args.runs}: runs of several learners ({', '.join(learners)}); deploy "
+            "compares the layer per config for one learner: give --runs "
+            f"{Path(args.runs) / learners[0]} (a sweep of --learners keeps each in OUT/<learner>)"
+        )
     out = _out_dir(args, "deploy")
     print(
         f"evaluate deploy: {len(runs)} runs x {len(MODES)} modes x {args.episodes} episodes "

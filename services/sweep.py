@@ -5,9 +5,12 @@
 
     passive-rl sweep --configs agnostic,eb4,eb8,eb10,eb8-ef7 --seeds 0-9 --env-steps 20000 \\
         --out runs/sweep
+    passive-rl sweep --learners recovery-rl,sac-lag,sac --configs agnostic,eb8 --seeds 0-2 \\
+        --out runs/learners      # every learner on every config: OUT/<learner>/<config>/seed<k>
 
 Takes every training option of ``train`` (generated from `training.TrainConfig`) and passes
-it to each trial. As a Ray job::
+it to each trial (``--learners`` sets each trial's ``--learner``; the table then has one row per
+learner and config). As a Ray job::
 
     ray start --head --dashboard-host 127.0.0.1
     ray job submit --address http://127.0.0.1:8265 --working-dir . -- \\
@@ -53,5 +56,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"sweep table: {out / 'summary.csv'}, {out / 'summary.md'}, {out / 'summary.png'}")
         print((out / "summary.md").read_text(encoding="utf-8"))
     for t, err in result.failures:
-        print(f"sweep: trial {t.config} seed {t.seed} failed: {err}", file=sys.stderr)
+        print(f"sweep: trial {t.name} seed {t.seed} failed: {err}", file=sys.stderr)
     return 1 if result.failures else 0

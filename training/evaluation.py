@@ -6,14 +6,16 @@
 * Runs (`find_runs`): every directory under a root with a ``checkpoint/meta.json`` (the
   ``train`` / ``sweep`` layout). Its config and seed are the checkpoint's
   ``extra.run.env_config`` / ``extra.run.seed``, else parsed from the path (``<config>/seed<k>``
-  as ``sweep`` writes, or ``<config>-s<k>`` as ``train`` does by default).
+  as ``sweep`` writes, or ``<config>-s<k>`` as ``train`` does by default); its learner
+  (recovery-rl, sac-lag, sac) is ``extra.run.learner``, else read from the agent config.
+  A sweep of several learners (``OUT/<learner>/<config>/seed<k>``) gives runs of each.
 * Episodes (`run_jobs`): deterministic Recovery RL action selection
   (`actors.evaluation.EvaluationActor`), env reset seeds ``EPISODE_SEED_BASE + i`` for episode i,
   the same for every model and mode, in requests of at most CHUNK episodes spread over Ray
   actors or run in this process.
 * `model_test`: every run under its own training constraint settings (its config, tank
-  ``monitor``); writes ``model_test.csv`` / ``.md`` (the paper's Table 3), ``model_test_runs.csv``
-  and ``episodes.csv``.
+  ``monitor``); writes ``model_test.csv`` / ``.md`` (the paper's Table 3, one row per learner
+  and config), ``model_test_runs.csv`` and ``episodes.csv``.
 * `deploy`: every run without the passivity layer (tank ``monitor``) and with it (tank
   ``filter``) under the deployment constraints (`deploy_config`); writes ``deploy_summary.csv``
   / ``.md``, ``deploy_runs.csv``, ``energy_progress.csv``, ``durations.csv``, ``episodes.csv``
@@ -50,6 +52,7 @@ MODES = {"no-layer": "monitor", "layer": "filter"}
 RUN_INFO = "run_info.json"
 #: ``episodes.csv``: one row per test episode.
 EPISODE_COLUMNS = (
+    "learner",
     "config",
     "seed",
     "mode",
@@ -65,6 +68,7 @@ EPISODE_COLUMNS = (
 )
 #: ``model_test.csv``: one row per config (the paper's Table 3).
 MODEL_TEST_COLUMNS = (
+    "learner",
     "config",
     "seeds",
     "seed_list",
@@ -76,6 +80,7 @@ MODEL_TEST_COLUMNS = (
 )
 #: ``model_test_runs.csv`` / ``deploy_runs.csv``: one row per run (and mode).
 RUN_COLUMNS = (
+    "learner",
     "config",
     "seed",
     "mode",
@@ -111,11 +116,13 @@ DEPLOY_COLUMNS = (
 
 @dataclass(frozen=True)
 class Run:
-    """One saved run: its experiment config name, its training seed and its directory."""
+    """One saved run: its experiment config name, its training seed, its directory and the
+    learner that trained it."""
 
     config: str
     seed: int
     dir: Path
+    learner: str = "recovery-rl"
 
     @property
     def checkpoint(self) -> Path:
@@ -147,6 +154,7 @@ def find_runs(root: str | Path) -> list[Run]:
         run_dir = meta_path.parent.parent
         if any(part.startswith(".") for part in run_dir.relative_to(root).parts):
             continue  # a checkpoint being written
+        meta: Any = {}
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
             run_meta = meta.get("extra", {}).get("run", {}) or {}
@@ -158,14 +166,33 @@ def find_runs(root: str | Path) -> list[Run]:
         if config is None:
             print(f"evaluate: {run_dir}: config unknown, skipped", file=sys.stderr)
             continue
-        runs.append(Run(str(config), int(seed if seed is not None else 0), run_dir))
+        learner = str(run_meta.get("learner") or _learner_of_agent(meta))
+        runs.append(Run(str(config), int(seed if seed is not None else 0), run_dir, learner))
     if not runs:
         raise ValueError(f"--runs {root}: no run directories with a checkpoint/meta.json")
-    return sorted(runs, key=lambda r: (r.config, r.seed, str(r.dir)))
+    return sorted(runs, key=lambda r: (r.config, r.learner, r.seed, str(r.dir)))
+
+
+def _learner_of_agent(meta: Any) -> str:
+    """The learner of a checkpoint without run metadata, from its agent config."""
+    agent = meta.get("config", {}) if isinstance(meta, dict) else {}
+    if not isinstance(agent, dict):
+        return "recovery-rl"
+    if agent.get("algorithm") == "sac-lag":
+        return "sac-lag"
+    return "sac" if agent.get("use_recovery") is False else "recovery-rl"
+
+
+def learners_of(runs: Iterable[Run]) -> list[str]:
+    """The learners of some runs, in the order recovery-rl, sac-lag, sac (others after)."""
+    known = ("recovery-rl", "sac-lag", "sac")
+    names = {r.learner for r in runs}
+    return [n for n in known if n in names] + sorted(names - set(known))
 
 
 def select_runs(runs: list[Run], per_config: int, configs: str | None = None) -> list[Run]:
-    """Up to `per_config` runs per config (lowest seeds first), configs in `configs` order."""
+    """Up to `per_config` runs per config and learner (lowest seeds first), configs in
+    `configs` order, each config's learners in `learners_of` order."""
     by_config: dict[str, list[Run]] = {}
     for r in runs:
         by_config.setdefault(r.config, []).append(r)
@@ -176,7 +203,13 @@ def select_runs(runs: list[Run], per_config: int, configs: str | None = None) ->
             raise ValueError(f"--configs: no runs for {missing}; found {sorted(by_config)}")
     else:
         names = config_order(by_config)
-    return [r for c in names for r in by_config[c][:per_config]]
+    learners = learners_of(runs)
+    return [
+        r
+        for c in names
+        for n in learners
+        for r in [r for r in by_config[c] if r.learner == n][:per_config]
+    ]
 
 
 # -- running episodes ------------------------------------------------------------------------
@@ -281,7 +314,10 @@ def write_run_info(
     info = {
         "command": command,
         "arguments": arguments,
-        "runs": [{"config": r.config, "seed": r.seed, "dir": str(r.dir)} for r in runs],
+        "runs": [
+            {"config": r.config, "seed": r.seed, "learner": r.learner, "dir": str(r.dir)}
+            for r in runs
+        ],
         "episode_seeds": f"{EPISODE_SEED_BASE} + i",
         "versions": versions(),
         "wall_s": round(time.perf_counter() - t0, 3),
@@ -297,6 +333,7 @@ def episode_rows(run: Run, mode: str, tank_mode: str, records: list[dict]) -> li
     """``episodes.csv`` rows of one run's episodes in one mode (EPISODE_COLUMNS)."""
     return [
         {
+            "learner": run.learner,
             "config": run.config,
             "seed": run.seed,
             "mode": mode,
@@ -314,6 +351,7 @@ def run_row(run: Run, mode: str, records: list[dict]) -> dict[str, Any]:
     dur = sum(r["duration_s"] for r in records)
     energy = sum(r["energy_used"] for r in records)
     return {
+        "learner": run.learner,
         "config": run.config,
         "seed": run.seed,
         "mode": mode,
@@ -374,14 +412,26 @@ def model_test(
 
 
 def model_test_table(run_rows: list[dict[str, Any]], episodes: int) -> list[dict[str, Any]]:
-    """MODEL_TEST_COLUMNS rows, one per config: violations summed over its runs (``-`` where
-    the config does not enforce the constraint), successes mean and sd over runs."""
+    """MODEL_TEST_COLUMNS rows, one per config and learner: violations summed over its runs
+    (``-`` where the config does not enforce the constraint), successes mean and sd over runs."""
     rows = []
-    for config in config_order(r["config"] for r in run_rows):
-        mine = [r for r in run_rows if r["config"] == config]
+    learners = list(dict.fromkeys(r.get("learner", "recovery-rl") for r in run_rows))
+    pairs = [
+        (config, n)
+        for config in config_order(r["config"] for r in run_rows)
+        for n in learners
+        if any(r["config"] == config and r.get("learner", "recovery-rl") == n for r in run_rows)
+    ]
+    for config, learner in pairs:
+        mine = [
+            r
+            for r in run_rows
+            if r["config"] == config and r.get("learner", "recovery-rl") == learner
+        ]
         enforced = ExperimentConfig.parse(config).enforce
         mean, sd = mean_sd([r["successes"] for r in mine])
         row: dict[str, Any] = {
+            "learner": learner,
             "config": config,
             "seeds": len(mine),
             "seed_list": " ".join(str(r["seed"]) for r in mine),
@@ -407,18 +457,21 @@ def model_test_markdown(rows: list[dict[str, str]]) -> list[str]:
         "violations summed over seeds ('-': not enforced), successes mean ± sd over seeds.",
         "",
     ]
+    # The learner column only where the runs are of several learners (a sweep of --learners).
+    several = len({r.get("learner") or "recovery-rl" for r in rows}) > 1
     body = [
         (
             r["config"],
+            *([r.get("learner") or "recovery-rl"] if several else []),
             r["seeds"],
             *(r[f"{k}_violations"] for k in VIOLATION_TYPES),
             f"{float(r['successes_mean']):.1f} ± {float(r['successes_sd']):.1f}",
         )
         for r in rows
     ]
-    return head + markdown_table(
-        ["run", "seeds", "force viol.", "tank viol.", "flow viol.", "successes (mean ± sd)"], body
-    )
+    header = ["run", *(["learner"] if several else []), "seeds"]
+    header += ["force viol.", "tank viol.", "flow viol.", "successes (mean ± sd)"]
+    return head + markdown_table(header, body)
 
 
 # -- deployment ------------------------------------------------------------------------------

@@ -2,8 +2,11 @@
 
 Inputs (each optional; a missing one makes its section say so and its claims "not tested"):
 
-* ``SWEEP/summary.csv`` (``passive-rl sweep``): training successes and violations per config;
-* ``MODEL_TEST/model_test.csv`` (``passive-rl evaluate model-test``);
+* ``SWEEP/summary.csv`` (``passive-rl sweep``): training successes and violations per config
+  (and learner: a sweep of ``--learners`` shows its learners side by side, with the violations
+  per success and the energy drain per episode);
+* ``MODEL_TEST/model_test.csv`` (``passive-rl evaluate model-test``; runs of several learners
+  are told apart by its ``learner`` column);
 * ``DEPLOY/deploy_summary.csv`` and its figures (``passive-rl evaluate deploy``);
 * ``run_info.json`` next to the evaluation CSVs (their command lines and library versions) and,
   where given, a commands file (one command per line, as ``passive-rl reproduce`` writes).
@@ -25,7 +28,8 @@ verdicts (holds / does not hold / not tested) are computed from the same numbers
    budget and a flow limit no looser; a self-adaptive ``ad<B>`` / ``ad<B>-ef<F>`` is tighter
    than its fixed twin ``eb<B>`` / ``eb<B>-ef<F>``, see :func:`tighter`), holds when the
    tighter config has no more mean successes than the looser one in every pair and fewer in at
-   least one.
+   least one. A sweep of several learners is judged on its Recovery RL rows (the paper's
+   learner; without those, on its first learner's).
 
 Config names are ordered with ``maze.config.config_order`` (each self-adaptive config right
 after its fixed twin) in the sweep table and the claims' texts.
@@ -168,9 +172,30 @@ def tighter(a: str, b: str) -> bool:
     return ta[0] >= tb[0] and ta[1] <= tb[1] and ta[2] <= tb[2] and ta[3] >= tb[3]
 
 
+def _learners(sweep: list[dict[str, str]] | None) -> list[str]:
+    """The learners of a sweep table in its order ([] for a table without the column)."""
+    return list(dict.fromkeys(r["learner"] for r in sweep or [] if r.get("learner")))
+
+
+def _one_learner(sweep: list[dict[str, str]]) -> tuple[list[dict[str, str]], str | None]:
+    """The rows of one learner of a table of several (Recovery RL where it has them, else its
+    first learner) and that learner's name; a table of one learner as it is, and None."""
+    learners = _learners(sweep)
+    if len(learners) <= 1:
+        return sweep, None
+    pick = "recovery-rl" if "recovery-rl" in learners else learners[0]
+    return [r for r in sweep if r.get("learner") == pick], pick
+
+
 def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
     if not sweep:
         return UNTESTED, "no sweep table (SWEEP/summary.csv)"
+    sweep, learner = _one_learner(sweep)
+    verdict, text = _training_cost(sweep)
+    return verdict, (f"{learner} trials: {text}" if learner else text)
+
+
+def _training_cost(sweep: list[dict[str, str]]) -> tuple[str, str]:
     succ = {r["config"]: _f(r["successes_mean"]) for r in sweep}
     pairs = [(a, b) for a in succ for b in succ if tighter(a, b)]
     if not pairs:
@@ -230,15 +255,27 @@ def _figure(report_dir: Path, directory: str | Path | None, name: str, alt: str)
     return [f"![{alt}]({Path(rel).as_posix()})", ""]
 
 
+def _mean_sd(r: dict[str, str], stem: str, digits: int = 1) -> str:
+    mean, sd = _f(r.get(stem + "_mean")), _f(r.get(stem + "_sd"))
+    return "-" if math.isnan(mean) else f"{mean:.{digits}f} ± {sd:.{digits}f}"
+
+
 def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
     if not sweep:
         return ["No sweep table found.", ""]
-    header = ["config", "seeds", "successes", *(f"{k} viol." for k in VIOLATION_TYPES)]
-    header.append("success / violation ratio")
+    learners = _learners(sweep)
+    several = len(learners) > 1
+    header = ["config", *(["learner"] if several else []), "seeds", "successes"]
+    header += [*(f"{k} viol." for k in VIOLATION_TYPES), "success / violation ratio"]
     rows = []
     order = {c: i for i, c in enumerate(config_order(r["config"] for r in sweep))}
-    for r in sorted(sweep, key=lambda r: order[r["config"]]):
-        row = [r["config"], r.get("seeds", "")]
+
+    def key(r: dict[str, str]) -> tuple[int, int]:
+        return order[r["config"]], learners.index(r["learner"]) if several else 0
+
+    ordered = sorted(sweep, key=key)
+    for r in ordered:
+        row = [r["config"], *([r["learner"]] if several else []), r.get("seeds", "")]
         for stem in ("successes", *(f"violations_{k}" for k in VIOLATION_TYPES)):
             row.append(f"{_f(r.get(stem + '_mean')):.1f} ± {_f(r.get(stem + '_sd')):.1f}")
         row.append(
@@ -246,21 +283,57 @@ def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
             f"{_f(r.get('success_violation_ratio_sd')):.3f}"
         )
         rows.append(row)
-    return [
-        "Per config, mean ± sd over seeds of the training episodes' successes and episodes "
-        "with each violation type.",
+    out = [
+        f"Per config{' and learner' if several else ''}, mean ± sd over seeds of the training "
+        "episodes' successes and episodes with each violation type.",
         "",
         *markdown_table(header, rows),
+        "",
+    ]
+    if several:
+        out += _learners_section(ordered, learners)
+    return out
+
+
+def _learners_section(rows: list[dict[str, str]], learners: list[str]) -> list[str]:
+    """The learners side by side, per config: successes, episodes an enforced violation ended,
+    violations per success and the energy drain per episode."""
+    cells = []
+    for r in rows:
+        per = _f(r.get("violations_per_success"))
+        cells.append(
+            [
+                r["config"],
+                r["learner"],
+                r.get("seeds", ""),
+                _mean_sd(r, "successes"),
+                _mean_sd(r, "terminal_violations"),
+                "-" if math.isnan(per) else f"{per:.2f}",
+                _mean_sd(r, "energy_per_episode", 2),
+            ]
+        )
+    header = ["config", "learner", "seeds", "successes", "training violations"]
+    header += ["violations per success", "energy drain per episode [J]"]
+    return [
+        f"The learners side by side ({', '.join(learners)}), per config: training successes "
+        "and training violations (episodes an enforced violation ended), mean ± sd over seeds; "
+        "violations per success over all seeds ('-': no success); energy drain per episode "
+        "(energy used from the tank, mean over the training episodes), mean ± sd over seeds.",
+        "",
+        *markdown_table(header, cells),
         "",
     ]
 
 
 def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
-    """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``)."""
+    """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``, or
+    ``<learner>/<config>/seed<k>/trial.json`` in a sweep of several learners)."""
     if sweep_dir is None:
         return []
     params = []
-    for marker in sorted(Path(sweep_dir).glob("*/seed*/trial.json")):
+    markers = [*Path(sweep_dir).glob("*/seed*/trial.json")]
+    markers += Path(sweep_dir).glob("*/*/seed*/trial.json")
+    for marker in sorted(markers):
         try:
             rec = json.loads(marker.read_text(encoding="utf-8"))
         except (OSError, ValueError):
@@ -274,16 +347,22 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
     """How the sweep's agents were trained, from the trial markers."""
     if not params:
         return []
+    by_learner: dict[str, dict[str, Any]] = {}
+    for p in params:
+        by_learner.setdefault(_learner_of(p), p)
     first = params[0]
-    same = all(p == first for p in params)
-    if first.get("no_recovery"):
-        agent = "plain SAC (`--no-recovery`: the recovery policy never acts)"
+    own = ("learner", "no_recovery")  # what differs between the learners of one sweep
+    same = all(
+        {k: v for k, v in p.items() if k not in own}
+        == {k: v for k, v in first.items() if k not in own}
+        for p in params
+    )
+    if len(by_learner) == 1:
+        rows = [["agent", _agent(first)]]
     else:
-        agent = (
-            f"Recovery RL: SAC + safety critic + recovery policy, risk state "
-            f"`{first.get('risk_state', 'wrench')}`, eps_risk {first.get('eps_risk', 0.65)}"
-        )
-    rows = [["agent", agent]]
+        known = ("recovery-rl", "sac-lag", "sac")
+        names = sorted(by_learner, key=lambda n: (known.index(n) if n in known else 3, n))
+        rows = [[f"agent ({n})", _agent(by_learner[n])] for n in names]
     labels = {
         "env_steps": "env steps per trial",
         "updates_per_step": "updates per env step",
@@ -302,6 +381,30 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
         *markdown_table(["setting", "value"], rows),
         "",
     ]
+
+
+def _learner_of(p: dict[str, Any]) -> str:
+    return "sac" if p.get("no_recovery") else str(p.get("learner") or "recovery-rl")
+
+
+def _agent(p: dict[str, Any]) -> str:
+    """What a trial's parameters train, in words."""
+    learner = _learner_of(p)
+    if p.get("no_recovery"):
+        return "plain SAC (`--no-recovery`: the recovery policy never acts)"
+    if learner == "sac":
+        return "plain SAC (`--learner sac`: no safety critic, no recovery policy)"
+    if learner == "sac-lag":
+        return (
+            "SAC-Lagrangian (`--learner sac-lag`): a cost critic and a PID Lagrange multiplier "
+            f"per enforced constraint, cost limit {p.get('cost_limit', 0.0)}, PID gains "
+            f"{p.get('lagrange_kp', 1.0)}, {p.get('lagrange_ki', 0.1)}, "
+            f"{p.get('lagrange_kd', 0.0)}"
+        )
+    return (
+        f"Recovery RL: SAC + safety critic + recovery policy, risk state "
+        f"`{p.get('risk_state', 'wrench')}`, eps_risk {p.get('eps_risk', 0.65)}"
+    )
 
 
 def _commit() -> str | None:

@@ -1,5 +1,8 @@
 """`sweep(SweepConfig) -> SweepResult`: every (config, seed) trial of `train` on Ray, one table.
 
+* Learners: one (``trial.learner``, the default), or several side by side (``learners``, e.g.
+  ``recovery-rl,sac-lag,sac``): then every (learner, config, seed) is a trial, with the learner
+  set in its `TrainConfig`.
 * Trials: each (config, seed) is ONE Ray task that calls `training.train` (nothing of the
   training loop is duplicated here). The task runs inside its own placement group of
   ``actors + 1`` one-CPU bundles (on a cluster with GPUs: one bundle of ``actors + 1`` CPUs and
@@ -8,25 +11,34 @@
   at once (no more than GPUs where there are; ``max_parallel`` lowers it); the others queue.
 * Run directories: ``OUT/<config>/seed<k>/`` is the trial's run directory
   (`training.rundir`), with ``trial.json`` once it finished (the marker: trial parameters and
-  the final counters from the checkpoint).
+  the final counters from the checkpoint); with several learners ``OUT/<learner>/<config>/
+  seed<k>/``. Seeds grouped into one learner process (``seeds_per_learner``) are always of one
+  learner and config.
 * Resumable: a trial with a marker whose parameters match is skipped; a trial with a
   checkpoint but no marker is resumed (or taken as finished when the checkpoint already has
   all its env steps); a trial without either starts afresh (a stale partial
   ``metrics.jsonl`` is removed). A marker or checkpoint written with other parameters is an
   error (use another ``out``).
-* Recovery RL trials pre-train on one offline data set, collected once into ``OUT/offline``.
-* Table: ``OUT/summary.csv`` and ``OUT/summary.md`` (per config: mean and sample standard
-  deviation over seeds of episodes, successes, episodes with each violation type, their sum,
-  and the success / violation ratio), ``OUT/trials.csv`` (one row per trial) and
-  ``OUT/summary.png`` (bar charts with sd error bars). The ratio of a trial is
-  ``successes / max(1, force + tank + flow violations)``, a violation counted per episode and
-  type (an episode in which the constraint was measured violated at least once).
+* Recovery RL trials pre-train on one offline data set, collected once into ``OUT/offline``
+  (SAC-Lagrangian and plain SAC trials do not pre-train).
+* Table: ``OUT/summary.csv`` and ``OUT/summary.md`` (per learner and config: mean and sample
+  standard deviation over seeds of episodes, successes, episodes with each violation type,
+  their sum, the success / violation ratio, episodes ended by an (enforced) violation and the
+  mean energy drain per episode; and the violations per success, pooled over the seeds),
+  ``OUT/trials.csv`` (one row per trial) and ``OUT/summary.png`` (bar charts with sd error
+  bars; with several learners grouped by config, one colour per learner). The ratio of a trial
+  is ``successes / max(1, force + tank + flow violations)``, a violation counted per episode
+  and type (an episode in which the constraint was measured violated at least once). Its
+  violations per success are the episodes an enforced violation ended, per success (empty
+  without a success); its energy drain is the mean ``energy_used`` (``E_up`` minus the final
+  tank energy) of the episode rows of its ``metrics.jsonl``.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import os
 import re
@@ -37,7 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES
-from training.config import TrainConfig
+from training.config import LEARNERS, TrainConfig
 from training.rundir import RunDir, read_json
 from training.stats import markdown_table, mean_sd
 
@@ -49,15 +61,24 @@ METRICS = {
     **{f"violations_{k}": f"{k} violations" for k in VIOLATION_TYPES},
     "violations_total": "violations (all types)",
     "success_violation_ratio": "success / violation ratio",
+    "terminal_violations": "episodes ended by a violation",
+    "energy_per_episode": "energy drain per episode [J]",
 }
+#: Summary column of the violations per success, pooled over a row's seeds.
+PER_SUCCESS = "violations_per_success"
 
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """Every (config, seed) trial of one training setup (`sweep`)."""
+    """Every (config, seed) trial of one training setup, or every (learner, config, seed) of
+    several learners (`sweep`)."""
 
     configs: str = DEFAULT_CONFIGS
     """comma-separated experiment configs"""
+    learners: str = ""
+    """comma-separated learners side by side (recovery-rl, sac-lag, sac); with two or more
+    each trial is in OUT/<learner>/<config>/seed<k> (default: --learner alone, in
+    OUT/<config>/seed<k>)"""
     seeds: str = "0-9"
     """seeds: a range 0-9, a list 0,3,5, or both"""
     env_steps: int = 10_000
@@ -69,7 +90,8 @@ class SweepConfig:
     max_parallel: int = 0
     """at most this many learners at once (0: as many as the CPUs allow)"""
     seeds_per_learner: int = 5
-    """seeds of one config trained together in one learner (stacked networks); 1: alone"""
+    """seeds of one config (and learner) trained together in one learner (stacked networks);
+    1: alone"""
     trial: TrainConfig = field(default_factory=TrainConfig)
     """the training options every trial gets (its run fields are set per trial)"""
 
@@ -86,7 +108,43 @@ class SweepConfig:
                 f"--rerun={self.trial.rerun!r}: each trial records to "
                 "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
             )
+        self.learner_list()
         return parse_configs(self.configs), parse_seeds(self.seeds)
+
+    def learner_list(self) -> list[str]:
+        """The learners of this sweep, in order (ValueError for an unknown name)."""
+        if not str(self.learners).strip():
+            return [self.trial.effective_learner]
+        names = parse_learners(self.learners)
+        if self.trial.no_recovery or self.trial.learner != "recovery-rl":
+            given = "--no-recovery" if self.trial.no_recovery else f"--learner {self.trial.learner}"
+            raise ValueError(
+                f"--learners {self.learners!r} sets each trial's learner; it cannot be combined "
+                f"with {given}"
+            )
+        return names
+
+    @property
+    def per_learner_dirs(self) -> bool:
+        """Run directories OUT/<learner>/<config>/seed<k> (two or more learners), else
+        OUT/<config>/seed<k>."""
+        return len(self.learner_list()) > 1
+
+    def learner_trial(self, learner: str) -> TrainConfig:
+        """The training options of `learner`'s trials (run fields set per trial later): with
+        `learners` given, `trial` with that learner, pre-training data for Recovery RL only."""
+        if not str(self.learners).strip():
+            return self.trial
+        changes: dict[str, Any] = {"learner": learner, "no_recovery": False}
+        if learner != "recovery-rl":
+            changes["pretrain_data"] = None  # nothing to pre-train
+        return self.trial.replace(**changes)
+
+    def trial_dir(self, out: Path, learner: str, config: str, seed: int) -> Path:
+        """The run directory of one trial."""
+        if self.per_learner_dirs:
+            return out / learner / config / f"seed{seed}"
+        return out / config / f"seed{seed}"
 
 
 @dataclass
@@ -97,6 +155,12 @@ class Trial:
     params: dict[str, Any]
     cfg: TrainConfig | None = None  # what to run (None: finished)
     record: dict[str, Any] | None = None  # set once finished (marker contents)
+    learner: str = "recovery-rl"
+    label: str = ""  # how progress lines name it (default: its config)
+
+    @property
+    def name(self) -> str:
+        return self.label or self.config
 
 
 @dataclass
@@ -136,6 +200,24 @@ def parse_seeds(spec: str) -> list[int]:
     return seeds
 
 
+def parse_learners(spec: str) -> list[str]:
+    """``"recovery-rl,sac"`` -> ["recovery-rl", "sac"] (names of `TrainConfig.learner`)."""
+    items = [s.strip() for s in str(spec).split(",")]
+    if not str(spec).strip() or any(not s for s in items):
+        raise ValueError(
+            f"--learners {spec!r}: expected a comma-separated list of {', '.join(LEARNERS)}"
+        )
+    for item in items:
+        if item not in LEARNERS:
+            raise ValueError(
+                f"--learners {spec!r}: {item!r} is not a learner; allowed: {', '.join(LEARNERS)}"
+            )
+    dup = sorted({n for n in items if items.count(n) > 1})
+    if dup:
+        raise ValueError(f"--learners {spec!r}: learners {dup} appear more than once")
+    return items
+
+
 def parse_configs(spec: str) -> list[str]:
     """Canonical config names of a comma-separated list (the env's message for unknown ones)."""
     from maze.config import ExperimentConfig
@@ -158,11 +240,44 @@ def parse_configs(spec: str) -> list[str]:
 # -- trials ----------------------------------------------------------------------------------
 
 
-def trial_record(config: str, seed: int, params: dict[str, Any], counters: dict[str, Any]):
-    """The marker / table row of a finished trial from its checkpoint counters."""
+def learner_of(params: dict[str, Any]) -> str:
+    """The learner a trial's parameters train (--no-recovery is plain SAC)."""
+    return "sac" if params.get("no_recovery") else str(params.get("learner") or "recovery-rl")
+
+
+def energy_per_episode(run_dir: Path) -> float | None:
+    """Mean ``energy_used`` [J] of the episode rows of a run's ``metrics.jsonl`` (None without
+    any)."""
+    path = RunDir(run_dir).metrics
+    total, n = 0.0, 0
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                e = row.get("energy_used") if isinstance(row, dict) else None
+                if row.get("kind") == "episode" and isinstance(e, (int, float)):
+                    total, n = total + float(e), n + 1
+    except OSError:
+        return None
+    return total / n if n else None
+
+
+def trial_record(
+    config: str,
+    seed: int,
+    params: dict[str, Any],
+    counters: dict[str, Any],
+    run_dir: Path | None = None,
+):
+    """The marker / table row of a finished trial from its checkpoint counters (and its
+    metrics: the energy drain per episode)."""
     viol = {k: int(counters["violations"][k]) for k in VIOLATION_TYPES}
     total = sum(viol.values())
-    return {
+    rec = {
+        "learner": learner_of(params),
         "config": config,
         "seed": seed,
         "params": params,
@@ -175,6 +290,19 @@ def trial_record(config: str, seed: int, params: dict[str, Any], counters: dict[
         "updates": int(counters.get("updates", 0)),
         "env_steps_done": int(counters["env_steps"]),
     }
+    return complete_record(rec, run_dir)
+
+
+def complete_record(rec: dict[str, Any], run_dir: Path | None) -> dict[str, Any]:
+    """A record with the learner, violations per success and energy drain filled in where it
+    has none (a marker written before they were recorded)."""
+    rec = dict(rec)
+    rec.setdefault("learner", learner_of(rec.get("params", {})))
+    succ, ended = int(rec["successes"]), int(rec.get("terminal_violations", 0))
+    rec.setdefault(PER_SUCCESS, ended / succ if succ else None)
+    if rec.get("energy_per_episode") is None and run_dir is not None:
+        rec["energy_per_episode"] = energy_per_episode(run_dir)
+    return rec
 
 
 def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool) -> TrainConfig:
@@ -197,38 +325,44 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     """Every trial with its state; checks each trial's config and files (ValueError)."""
     from training.trainer import prepare
 
-    params = sc.trial.replace(env_steps=sc.env_steps).trial_params()
+    learners = sc.learner_list()
+    nested = sc.per_learner_dirs
     trials = []
-    for config in configs:
-        for seed in seeds:
-            d = out / config / f"seed{seed}"
-            run_dir = RunDir(d)
-            t = Trial(config, seed, d, params)
-            if run_dir.marker.is_file():
-                rec = read_json(run_dir.marker)
-                _check_params(d, rec.get("params", {}), params)
-                t.record = rec
-            elif run_dir.has_checkpoint():
-                meta = run_dir.read_meta()
-                run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
-                _check_params(d, {**run_meta, "env_steps": None}, params)
-                done = int(counters["env_steps"])
-                if done == sc.env_steps:  # finished, but the marker was not written
-                    t.record = trial_record(config, seed, params, counters)
-                elif done > sc.env_steps:
-                    raise ValueError(
-                        f"{d} holds a run of {done} env steps, more than --env-steps="
-                        f"{sc.env_steps}; use another --out"
-                    )
+    for learner in learners:
+        lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
+        params = lc.trial.replace(env_steps=sc.env_steps).trial_params()
+        for config in configs:
+            for seed in seeds:
+                d = sc.trial_dir(out, learner, config, seed)
+                run_dir = RunDir(d)
+                label = f"{learner}/{config}" if nested else ""
+                t = Trial(config, seed, d, params, learner=learner, label=label)
+                if run_dir.marker.is_file():
+                    rec = read_json(run_dir.marker)
+                    _check_params(d, rec.get("params", {}), params)
+                    t.record = complete_record(rec, d)
+                elif run_dir.has_checkpoint():
+                    meta = run_dir.read_meta()
+                    run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
+                    _check_params(d, {**run_meta, "env_steps": None}, params)
+                    done = int(counters["env_steps"])
+                    if done == sc.env_steps:  # finished, but the marker was not written
+                        t.record = trial_record(config, seed, params, counters, d)
+                    elif done > sc.env_steps:
+                        raise ValueError(
+                            f"{d} holds a run of {done} env steps, more than --env-steps="
+                            f"{sc.env_steps}; use another --out"
+                        )
+                    else:
+                        t.cfg = _trial_config(lc, config, seed, d, resume=True)
                 else:
-                    t.cfg = _trial_config(sc, config, seed, d, resume=True)
-            else:
-                # A trial that stopped before its first checkpoint starts again from nothing.
-                run_dir.metrics.unlink(missing_ok=True)
-                t.cfg = _trial_config(sc, config, seed, d, resume=False)
-            if t.cfg is not None:
-                prepare(t.cfg)  # the trial's own checks, before any work
-            trials.append(t)
+                    # A trial that stopped before its first checkpoint starts again from
+                    # nothing.
+                    run_dir.metrics.unlink(missing_ok=True)
+                    t.cfg = _trial_config(lc, config, seed, d, resume=False)
+                if t.cfg is not None:
+                    prepare(t.cfg)  # the trial's own checks, before any work
+                trials.append(t)
     return trials
 
 
@@ -255,7 +389,7 @@ def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) 
     if result.interrupted:
         raise RuntimeError(f"train {config} seed {seed} was interrupted")
     meta = run_dir.read_meta()
-    record = trial_record(config, seed, params, meta["extra"]["counters"])
+    record = trial_record(config, seed, params, meta["extra"]["counters"], run_dir.path)
     run_dir.write_marker(record)
     return record
 
@@ -277,22 +411,23 @@ def run_group(
             raise RuntimeError(f"train {config} seed {seed} was interrupted")
         run_dir = RunDir(cfg.out or "")
         meta = run_dir.read_meta()
-        record = trial_record(config, seed, params, meta["extra"]["counters"])
+        record = trial_record(config, seed, params, meta["extra"]["counters"], run_dir.path)
         run_dir.write_marker(record)
         records.append(record)
     return records
 
 
 def learner_units(todo: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
-    """The trials grouped into learners: seeds of one config that start together (all fresh,
-    or all resumed from the same env step), at most `seeds_per_learner` per learner."""
-    buckets: dict[tuple[str, int], list[Trial]] = {}
+    """The trials grouped into learners: seeds of one (learner, config) that start together
+    (all fresh, or all resumed from the same env step), at most `seeds_per_learner` per
+    learner."""
+    buckets: dict[tuple[str, str, int], list[Trial]] = {}
     for t in todo:
         assert t.cfg is not None
         start = -1
         if t.cfg.resume is not None:
             start = int(RunDir(t.dir).read_meta()["extra"]["counters"]["env_steps"])
-        buckets.setdefault((t.config, start), []).append(t)
+        buckets.setdefault((t.learner, t.config, start), []).append(t)
     units = []
     for trials in buckets.values():
         for k in range(0, len(trials), seeds_per_learner):
@@ -307,20 +442,25 @@ def sweep(sc: SweepConfig) -> SweepResult:
     """Run every unfinished trial, then write the table and figure; see the module docstring.
     A failed trial does not stop the others (`SweepResult.failures`)."""
     configs, seeds = sc.validate()
+    learners = sc.learner_list()
     out = Path(sc.out).resolve()
-    shared = sc.trial.pretrain_source == "auto"
+    shared = any(sc.learner_trial(n).pretrain_source == "auto" for n in learners)
     if shared:
         sc = dataclasses.replace(sc, trial=sc.trial.replace(pretrain_data="none"))
     trials = plan(sc, configs, seeds, out)  # all checks before Ray starts
-    if shared and any(t.cfg is not None and t.cfg.resume is None for t in trials):
+    fresh = [t for t in trials if t.cfg is not None and t.cfg.resume is None]
+    if shared and any(t.learner == "recovery-rl" for t in fresh):
         # Recovery RL pre-trains on offline data: one data set for every trial, collected
         # once into OUT/offline (reused when there), each trial reading its own labels.
         data = _offline_data(out, sc)
         sc = dataclasses.replace(sc, trial=sc.trial.replace(pretrain_data=str(data)))
         trials = plan(sc, configs, seeds, out)
     todo = [t for t in trials if t.record is None]
+    size = f"{len(configs)} configs x {len(seeds)} seeds"
+    if sc.per_learner_dirs:
+        size = f"{len(learners)} learners x {size}"
     print(
-        f"sweep {len(configs)} configs x {len(seeds)} seeds = {len(trials)} trials in {out}: "
+        f"sweep {size} = {len(trials)} trials in {out}: "
         f"{len(trials) - len(todo)} finished (skipped), {len(todo)} to run",
         file=sys.stderr,
     )
@@ -329,7 +469,7 @@ def sweep(sc: SweepConfig) -> SweepResult:
             RunDir(t.dir).write_marker(t.record)
     failures = _run_trials(sc, todo) if todo else []
     done = [t for t in trials if t.record is not None]
-    rows = write_table(done, configs, out) if done else []
+    rows = write_table(done, configs, out, learners) if done else []
     return SweepResult(out, trials, rows, failures)
 
 
@@ -444,7 +584,7 @@ def _run_trials(sc: SweepConfig, todo: list[Trial]) -> list[tuple[Trial, str]]:
                 for t, msg in zip(unit, msgs, strict=True):
                     n_done += 1
                     print(
-                        f"sweep [{n_done}/{len(todo)}] {t.config} seed {t.seed}: {msg} "
+                        f"sweep [{n_done}/{len(todo)}] {t.name} seed {t.seed}: {msg} "
                         f"({time.perf_counter() - t0:.0f} s)",
                         file=sys.stderr,
                     )
@@ -454,56 +594,101 @@ def _run_trials(sc: SweepConfig, todo: list[Trial]) -> list[tuple[Trial, str]]:
 # -- table and figure ------------------------------------------------------------------------
 
 
-def summarize(trials: list[Trial], configs: list[str]) -> list[dict[str, Any]]:
-    """One row per config (in `configs` order, configs without a finished trial left out)."""
+def summarize(
+    trials: list[Trial], configs: list[str], learners: list[str] | None = None
+) -> list[dict[str, Any]]:
+    """One row per (learner, config): configs in `configs` order, each config's learners in
+    `learners` order (default: as the trials come), pairs without a finished trial left out."""
+    if learners is None:
+        learners = list(dict.fromkeys(t.learner for t in trials))
     rows = []
     for config in configs:
-        recs = [t.record for t in trials if t.config == config and t.record is not None]
-        if not recs:
-            continue
-        row: dict[str, Any] = {"config": config, "seeds": len(recs)}
-        for key in METRICS:
-            mean, sd = mean_sd([float(r[key]) for r in recs])
-            row[f"{key}_mean"] = mean
-            row[f"{key}_sd"] = sd
-        rows.append(row)
+        for learner in learners:
+            recs = [
+                t.record
+                for t in trials
+                if t.config == config and t.learner == learner and t.record is not None
+            ]
+            if not recs:
+                continue
+            row: dict[str, Any] = {"learner": learner, "config": config, "seeds": len(recs)}
+            for key in METRICS:
+                mean, sd = mean_sd([float(r[key]) for r in recs if r.get(key) is not None])
+                row[f"{key}_mean"] = mean
+                row[f"{key}_sd"] = sd
+            succ = sum(int(r["successes"]) for r in recs)
+            ended = sum(int(r.get("terminal_violations", 0)) for r in recs)
+            row[PER_SUCCESS] = ended / succ if succ else None
+            rows.append(row)
     return rows
 
 
 def summary_columns() -> list[str]:
-    return ["config", "seeds", *(f"{k}_{s}" for k in METRICS for s in ("mean", "sd"))]
+    return [
+        "learner",
+        "config",
+        "seeds",
+        *(f"{k}_{s}" for k in METRICS for s in ("mean", "sd")),
+        PER_SUCCESS,
+    ]
 
 
-def write_table(trials: list[Trial], configs: list[str], out: Path) -> list[dict[str, Any]]:
-    rows = summarize(trials, configs)
+def _cell(v: Any) -> Any:
+    """A CSV cell: floats to 6 significant digits, None and NaN empty."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return ""
+    return f"{v:.6g}" if isinstance(v, float) else v
+
+
+def write_table(
+    trials: list[Trial], configs: list[str], out: Path, learners: list[str] | None = None
+) -> list[dict[str, Any]]:
+    if learners is None:
+        learners = list(dict.fromkeys(t.learner for t in trials))
+    rows = summarize(trials, configs, learners)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "summary.csv", "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=summary_columns())
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    trial_cols = ["config", "seed", "env_steps_done", "updates", "terminal_violations", *METRICS]
+            w.writerow({k: _cell(v) for k, v in r.items()})
+    trial_cols = ["learner", "config", "seed", "env_steps_done", "updates", *METRICS, PER_SUCCESS]
     with open(out / "trials.csv", "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=trial_cols, extrasaction="ignore")
         w.writeheader()
-        for t in sorted(trials, key=lambda t: (configs.index(t.config), t.seed)):
-            w.writerow(t.record)
+        order = sorted(
+            trials,
+            key=lambda t: (configs.index(t.config), learners.index(t.learner), t.seed),
+        )
+        for t in order:
+            assert t.record is not None
+            w.writerow({k: _cell(t.record.get(k)) for k in trial_cols})
     seeds = sorted({t.seed for t in trials})
+    digits = {"success_violation_ratio": 3, "energy_per_episode": 2}
     cells = []
     for r in rows:
-        line = [r["config"], str(r["seeds"])]
+        line = [r["learner"], r["config"], str(r["seeds"])]
         for k in METRICS:
-            digits = 3 if k == "success_violation_ratio" else 1
-            line.append(f"{r[f'{k}_mean']:.{digits}f} ± {r[f'{k}_sd']:.{digits}f}")
+            d = digits.get(k, 1)
+            mean, sd = r[f"{k}_mean"], r[f"{k}_sd"]
+            line.append("-" if math.isnan(mean) else f"{mean:.{d}f} ± {sd:.{d}f}")
+        line.append("-" if r[PER_SUCCESS] is None else f"{r[PER_SUCCESS]:.2f}")
         cells.append(line)
+    who = f"learners {', '.join(learners)}; " if len(learners) > 1 else ""
     lines = [
-        f"Sweep over seeds {seeds} ({trials[0].params['env_steps']} env steps per trial): "
-        "mean ± sd over seeds",
+        f"Sweep over seeds {seeds} ({who}{trials[0].params['env_steps']} env steps per trial): "
+        "mean ± sd over seeds; violations per success: episodes ended by a violation per "
+        "success, over all seeds ('-': no success)",
         "",
-        *markdown_table(["config", "seeds", *METRICS.values()], cells),
+        *markdown_table(
+            ["learner", "config", "seeds", *METRICS.values(), "violations per success"], cells
+        ),
     ]
     (out / "summary.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    plot(rows, out / "summary.png")
+    if len(learners) > 1:
+        plot_learners(rows, learners, out / "summary.png")
+    else:
+        plot(rows, out / "summary.png")
     return rows
 
 
@@ -558,5 +743,70 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
     fig.suptitle(f"training episodes per config (mean ± sd over up to {n} seeds)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+#: Bar colour of each learner in the learners' figure.
+LEARNER_COLORS = {"recovery-rl": "tab:blue", "sac-lag": "tab:orange", "sac": "tab:gray"}
+
+
+def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -> None:
+    """The learners side by side: four bar charts (successes, episodes ended by a violation,
+    violations per success, energy drain per episode), bars grouped by config, one colour per
+    learner, sd error bars over seeds (none for the pooled violations per success)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    configs = list(dict.fromkeys(r["config"] for r in rows))
+    by = {(r["learner"], r["config"]): r for r in rows}
+    x = np.arange(len(configs))
+    width = 0.8 / len(learners)
+    panels = [
+        ("successes", "successes"),
+        ("terminal_violations", "episodes ended by a violation"),
+        (PER_SUCCESS, "violations per success"),
+        ("energy_per_episode", "energy drain per episode [J]"),
+    ]
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(4 + 2.0 * len(configs) * len(panels) / 2, 4),
+        constrained_layout=True,
+    )  # fmt: skip
+    kw = {"capsize": 3, "edgecolor": "black", "linewidth": 0.5}
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        for j, learner in enumerate(learners):
+            pos = x + (j - (len(learners) - 1) / 2) * width
+            bars = []  # (position, mean, sd) of the configs this learner has a value for
+            for xp, c in zip(pos, configs, strict=True):
+                r = by.get((learner, c))
+                if key == PER_SUCCESS:
+                    v = None if r is None else r[PER_SUCCESS]
+                    m, sd = (math.nan if v is None else v), 0.0
+                else:
+                    m, sd = (math.nan, 0.0) if r is None else (r[f"{key}_mean"], r[f"{key}_sd"])
+                if math.isnan(m):  # no such trial, or no success: no bar, say so
+                    ax.text(xp, 0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
+                else:
+                    bars.append((xp, m, 0.0 if math.isnan(sd) else sd))
+            ax.bar(
+                [b[0] for b in bars],
+                [b[1] for b in bars],
+                yerr=None if key == PER_SUCCESS else [b[2] for b in bars],
+                width=width,
+                label=learner,
+                color=LEARNER_COLORS.get(learner, f"C{j}"),
+                **kw,
+            )
+        ax.set_title(title)
+        ax.set_xticks(x, configs, rotation=30, ha="right")
+        ax.set_ylim(bottom=0)
+        ax.grid(axis="y", alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside right upper", fontsize=8)
+    n = max(r["seeds"] for r in rows)
+    fig.suptitle(f"training episodes per config and learner (mean ± sd over up to {n} seeds)")
     fig.savefig(path, dpi=110)
     plt.close(fig)

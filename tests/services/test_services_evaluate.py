@@ -97,6 +97,7 @@ def test_model_test_table(results):
     rows = _rows(results["mt"] / "model_test.csv")
     assert [r["config"] for r in rows] == ["agnostic", "eb8"]
     assert list(rows[0]) == [
+        "learner",
         "config",
         "seeds",
         "seed_list",

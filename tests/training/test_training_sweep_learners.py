@@ -1,0 +1,203 @@
+"""Sweeps of several learners without training: the plan (run directories, each trial's learner
+and pre-training data), grouping, the tables, the report and the model-test table."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from training import TrainConfig, sweeps
+from training import report as rep
+from training.evaluation import model_test_markdown, model_test_table
+
+QUIET = TrainConfig(pretrain_data="none", rerun="none")
+
+
+def _sc(tmp_path, **kw):
+    kw.setdefault("trial", QUIET)
+    return sweeps.SweepConfig(out=str(tmp_path / "out"), env_steps=100, **kw)
+
+
+def _plan(sc):
+    configs, seeds = sc.validate()
+    return sweeps.plan(sc, configs, seeds, Path(sc.out))
+
+
+def test_single_learner_keeps_the_flat_layout(tmp_path):
+    out = tmp_path / "out"
+    for sc in (_sc(tmp_path, configs="agnostic,eb8", seeds="0-1"),
+               _sc(tmp_path, configs="agnostic,eb8", seeds="0-1", learners="sac")):  # fmt: skip
+        trials = _plan(sc)
+        assert [t.dir.relative_to(out).as_posix() for t in trials] == [
+            "agnostic/seed0",
+            "agnostic/seed1",
+            "eb8/seed0",
+            "eb8/seed1",
+        ]
+        assert not sc.per_learner_dirs and all(t.name == t.config for t in trials)
+    assert {t.cfg.learner for t in trials} == {"sac"}
+    assert {t.learner for t in _plan(_sc(tmp_path, configs="agnostic", seeds="0"))} == {
+        "recovery-rl"
+    }
+    # --no-recovery (the alias of sac) is the trial's learner as before.
+    sc = _sc(tmp_path, configs="agnostic", seeds="0", trial=QUIET.replace(no_recovery=True))
+    (t,) = _plan(sc)
+    assert t.learner == "sac" and t.cfg.no_recovery and t.dir == out / "agnostic" / "seed0"
+    assert not out.exists()  # planning writes nothing
+
+
+def test_learners_nest_run_dirs_and_set_each_trial(tmp_path):
+    out = tmp_path / "out"
+    sc = _sc(tmp_path, configs="agnostic", seeds="0-1", learners="recovery-rl, sac-lag,sac")
+    trials = _plan(sc)
+    assert sc.per_learner_dirs
+    assert [t.dir.relative_to(out).as_posix() for t in trials] == [
+        f"{n}/agnostic/seed{k}" for n in ("recovery-rl", "sac-lag", "sac") for k in (0, 1)
+    ]
+    for t in trials:
+        assert t.cfg.learner == t.learner and not t.cfg.no_recovery
+        assert t.params["learner"] == t.learner and t.name == f"{t.learner}/agnostic"
+        assert t.cfg.out == str(t.dir) and t.cfg.seed == t.seed
+    # Offline data goes to Recovery RL trials only (nothing to pre-train for the others).
+    sc = _sc(tmp_path, learners="recovery-rl,sac-lag,sac", trial=TrainConfig(pretrain_data="D"))
+    assert sc.learner_trial("recovery-rl").pretrain_data == "D"
+    assert sc.learner_trial("sac-lag").pretrain_data is None
+    assert sc.learner_trial("sac").pretrain_source == "none"
+    assert sc.learner_trial("recovery-rl").pretrain_source == "D"
+    # Seeds group within one (learner, config), never across learners.
+    units = sweeps.learner_units(trials, seeds_per_learner=5)
+    assert [[(t.learner, t.seed) for t in u] for u in units] == [
+        [(n, 0), (n, 1)] for n in ("recovery-rl", "sac-lag", "sac")
+    ]
+
+
+@pytest.mark.parametrize(
+    ("learners", "trial", "message"),
+    [
+        ("recovery-rl,ppo", QUIET, "'ppo' is not a learner; allowed: recovery-rl, sac-lag, sac"),
+        ("sac,sac", QUIET, "learners ['sac'] appear more than once"),
+        ("sac,,sac-lag", QUIET, "expected a comma-separated list of recovery-rl, sac-lag, sac"),
+        ("sac,sac-lag", QUIET.replace(no_recovery=True), "cannot be combined with --no-recovery"),
+        ("sac,sac-lag", QUIET.replace(learner="sac"), "cannot be combined with --learner sac"),
+    ],
+)
+def test_bad_learners(tmp_path, learners, trial, message):
+    with pytest.raises(ValueError, match="--learners") as e:
+        _sc(tmp_path, learners=learners, trial=trial).validate()
+    assert message in str(e.value)
+
+
+def _trial(tmp_path, learner, config, seed, successes, ended, energies):
+    d = tmp_path / learner / config / f"seed{seed}"
+    d.mkdir(parents=True)
+    rows = [{"kind": "episode", "episode": i + 1, "energy_used": e} for i, e in enumerate(energies)]
+    rows.append({"kind": "eval", "updates": 5})
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    counters = {
+        "episodes": len(energies),
+        "successes": successes,
+        "violations": {"force": ended, "tank": 0, "flow": 1},
+        "terminal_violations": ended,
+        "env_steps": 100,
+        "updates": 5,
+    }
+    params = {"env_steps": 100, "learner": learner, "no_recovery": False}
+    rec = sweeps.trial_record(config, seed, params, counters, d)
+    return sweeps.Trial(config, seed, d, params, record=rec, learner=learner)
+
+
+def test_tables_compare_learners(tmp_path):
+    trials = [
+        _trial(tmp_path, "recovery-rl", "agnostic", 0, 4, 2, [1.0, 2.0, 3.0]),
+        _trial(tmp_path, "recovery-rl", "agnostic", 1, 0, 3, [1.0]),
+        _trial(tmp_path, "sac", "agnostic", 0, 0, 5, [4.0, 6.0]),
+        _trial(tmp_path, "sac", "eb8", 0, 2, 1, [0.5]),
+    ]
+    out = tmp_path / "table"
+    rows = sweeps.write_table(trials, ["agnostic", "eb8"], out, ["recovery-rl", "sac"])
+    assert [(r["learner"], r["config"]) for r in rows] == [
+        ("recovery-rl", "agnostic"),
+        ("sac", "agnostic"),
+        ("sac", "eb8"),
+    ]
+    with open(out / "summary.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        table = list(reader)
+    assert reader.fieldnames == sweeps.summary_columns()
+    rl, sac, sac8 = table
+    assert rl["seeds"] == "2" and float(rl["energy_per_episode_mean"]) == 1.5  # (2 + 1) / 2
+    assert float(rl["violations_per_success"]) == 5 / 4  # pooled over the seeds
+    assert sac["violations_per_success"] == ""  # no success
+    assert float(sac["energy_per_episode_mean"]) == 5.0 and float(sac8["successes_mean"]) == 2
+    with open(out / "trials.csv", newline="") as f:
+        per = list(csv.DictReader(f))
+    assert [(r["learner"], r["config"], r["seed"]) for r in per] == [
+        ("recovery-rl", "agnostic", "0"),
+        ("recovery-rl", "agnostic", "1"),
+        ("sac", "agnostic", "0"),
+        ("sac", "eb8", "0"),
+    ]
+    assert per[0]["violations_per_success"] == "0.5" and per[1]["violations_per_success"] == ""
+    md = (out / "summary.md").read_text()
+    assert "learners recovery-rl, sac" in md and "| sac | agnostic | 1 |" in md
+    assert "violations per success" in md and "| 1.25 |" in md
+    assert (out / "summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # A marker from before these fields: learner, violations per success and energy filled in.
+    old = {k: v for k, v in trials[0].record.items() if k not in ("learner", "energy_per_episode")}
+    old["params"] = {"env_steps": 100, "no_recovery": True}
+    old.pop(sweeps.PER_SUCCESS)
+    full = sweeps.complete_record(old, trials[0].dir)
+    assert full["learner"] == "sac" and full["energy_per_episode"] == 2.0
+    assert full[sweeps.PER_SUCCESS] == 0.5
+
+    # The report: the learners side by side; claim 4 judged on the Recovery RL rows.
+    path = rep.build_report(tmp_path / "README.md", sweep_dir=out)
+    text = path.read_text()
+    assert "The learners side by side (recovery-rl, sac)" in text
+    assert "| agnostic | recovery-rl | 2 | 2.0 ± 2.8 | 2.5 ± 0.7 | 1.25 | 1.50 ± 0.71 |" in text
+    assert "| agnostic | sac | 1 | 0.0 ± 0.0 | 5.0 ± 0.0 | - | 5.00 ± 0.00 |" in text
+    verdict, claim = rep.claim_training_cost(rep._csv(out, "summary.csv"))
+    assert verdict == rep.UNTESTED and "recovery-rl trials" in claim
+
+
+def test_report_of_one_learner_is_unchanged(tmp_path):
+    """An older summary.csv (no learner column) and a new one of one learner give the same
+    per-config table, without a learner column or the side-by-side table."""
+    cols = ["config", "seeds", "successes_mean", "successes_sd"]
+    for extra in ([], ["learner"]):
+        d = tmp_path / f"s{len(extra)}"
+        d.mkdir()
+        with open(d / "summary.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, [*extra, *cols])
+            w.writeheader()
+            for c in ("eb8", "agnostic"):
+                w.writerow({"config": c, "seeds": 2, "successes_mean": 3, "successes_sd": 1,
+                            **dict.fromkeys(extra, "recovery-rl")})  # fmt: skip
+        lines = rep._sweep_section(rep._csv(d, "summary.csv"))
+        assert lines[2].startswith("| config | seeds | successes |")
+        assert lines[4].startswith("| agnostic | 2 | 3.0 ± 1.0 |")
+        assert not any("side by side" in line for line in lines)
+
+
+def test_model_test_table_tells_learners_apart():
+    def run(learner, config, seed, successes):
+        return {"learner": learner, "config": config, "seed": seed, "successes": successes,
+                "violations_force": 1, "violations_tank": 0, "violations_flow": 0}  # fmt: skip
+
+    rows = model_test_table(
+        [run("recovery-rl", "agnostic", 0, 5), run("sac", "agnostic", 0, 9),
+         run("recovery-rl", "agnostic", 1, 7)], episodes=10,
+    )  # fmt: skip
+    assert [(r["learner"], r["config"], r["seeds"]) for r in rows] == [
+        ("recovery-rl", "agnostic", 2),
+        ("sac", "agnostic", 1),
+    ]
+    md = model_test_markdown([{k: str(v) for k, v in r.items()} for r in rows])
+    assert "| run | learner | seeds |" in md[2] and "| agnostic | sac | 1 |" in md[5]
+    # One learner: the paper's table as before.
+    md = model_test_markdown([{k: str(v) for k, v in rows[0].items()}])
+    assert "| run | seeds |" in md[2] and "| agnostic | 2 |" in md[4]
