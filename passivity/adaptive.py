@@ -29,8 +29,11 @@ from dataclasses import dataclass
 from passivity.tank import EnergyTank, TankMode, TankParams, TankTick
 
 #: Default free-space level above E_low [J]: the most one decision may take from the tank in free
-#: space.
-LEVEL_FREE = 0.02
+#: space. A trained maze policy draws 0.17 J per decision at the median and 0.35 J at most, uniform
+#: random actions 0.08 J at the median (docs/design/ADAPTIVE_TANK.md, "Defaults"): at 0.2 J an
+#: ordinary move fits and the largest ones are cut. (At 0.02 J nearly every step of a training
+#: run with the budget enforced broke it: 1,029 of 1,029 episodes ended in 1,346 steps.)
+LEVEL_FREE = 0.2
 #: Default free-space flow limit as a fraction of the outer flow bound.
 FLOW_RATIO = 0.5
 #: Default contact force [N] at or below which the tool counts as in free space (c = 0), and at

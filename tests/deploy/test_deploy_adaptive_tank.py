@@ -47,7 +47,7 @@ def test_core_reports_the_adapted_tank_of_every_decision():
     assert core.tank_summary()["decisions"] == 13
     assert s["level_range"] == [min(levels), max(levels)]
     assert s["flow_limit_range"] == [min(flows), max(flows)]
-    assert 0.02 <= min(levels) <= max(levels) <= 6.0 and -0.5 <= min(flows) <= max(flows) <= -0.25
+    assert 0.2 <= min(levels) <= max(levels) <= 6.0 and -0.5 <= min(flows) <= max(flows) <= -0.25
     assert s["energy"] < 6.0  # the actions drew on the outer budget
 
 
@@ -88,7 +88,7 @@ def test_control_summary_and_recording(config, tmp_path, deploy_key):
     assert set(e_up) == {6.0}  # the outer budget, adaptive or not
     if config.startswith("ad"):
         # No action came: the tank holds the reset's free-space bounds throughout.
-        assert tank["level"] == pytest.approx(0.02) and tank["flow_limit"] == -0.25
+        assert tank["level"] == pytest.approx(0.2) and tank["flow_limit"] == -0.25
         assert tank["decisions"] == 1 and tank["level_range"] == [tank["level"]] * 2
         for name in ADAPTIVE_SCALARS:
             assert rows[f"/{name}"] == 200, rows

@@ -154,7 +154,7 @@ def test_level_follows_contact_and_hold_keeps_it():
     for _ in range(7):  # away from the wall, into free space: the memory decays
         *_, info = env.step(np.array([0.0, 0.02, 300, 300]))
         assert info["force_max"] < rule.force_free
-    assert info["tank_level"] < 0.15 and info["tank_flow_limit"] > -0.26
+    assert info["tank_level"] < rule.level_free + 0.15 and info["tank_flow_limit"] > -0.26
 
 
 def test_fixed_configs_report_their_own_bounds():

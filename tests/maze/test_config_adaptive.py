@@ -19,7 +19,7 @@ def test_adaptive_names_are_the_fixed_twins_with_a_rule():
     ad = ExperimentConfig.parse("AD8-EF7 ")
     assert ad.name == "ad8-ef7" and ad.tank == TankParams(8.0, 0.0, -0.7)
     assert ad.enforce == frozenset(CONSTRAINTS)
-    assert ad.adaptive.level_free == 0.02 and ad.adaptive.edot_free == pytest.approx(-0.35)
+    assert ad.adaptive.level_free == 0.2 and ad.adaptive.edot_free == pytest.approx(-0.35)
     ad = ExperimentConfig.parse("ad8")
     assert ad.enforce == {"force", "tank"} and ad.adaptive.edot_free == pytest.approx(-0.25)
 
@@ -57,7 +57,7 @@ def test_round_trip_through_to_dict(config):
 
 def test_dict_defaults_follow_the_outer_tank():
     cfg = ExperimentConfig.parse({"e_up": 1.0, "e_low": 0.1, "edot_low": -0.4, "adaptive": {}})
-    assert cfg.name == "custom" and cfg.adaptive.level_free == pytest.approx(0.12)
+    assert cfg.name == "custom" and cfg.adaptive.level_free == pytest.approx(0.3)
     assert cfg.adaptive.edot_free == pytest.approx(-0.2)
     assert ExperimentConfig.parse("ad0.01").adaptive.level_free == 0.01  # capped at B
 

@@ -185,7 +185,7 @@ def test_rule_outside_the_outer_tank_is_refused(outer, kwargs, match):
 
 def test_defaults_for_an_outer_tank():
     rule = AdaptiveTankParams.for_outer(TankParams(8.0, 0.0, -0.7))
-    assert rule.level_free == 0.02 and rule.edot_free == pytest.approx(-0.35)
+    assert rule.level_free == 0.2 and rule.edot_free == pytest.approx(-0.35)
     assert AdaptiveTankParams.for_outer(TankParams(0.01, 0.0, -0.5)).level_free == 0.01
     with pytest.raises(ValueError, match=r"level_free=3\.0"):
         AdaptiveEnergyTank(TankParams(1.0), AdaptiveTankParams(3.0, -0.2))

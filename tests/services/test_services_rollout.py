@@ -52,7 +52,7 @@ def test_energy_used_is_drawn_from_the_outer_budget(config, capsys):
     if config.startswith("ad"):
         # The working tank holds only the decision's level (20 mJ in free space): measured
         # from it, the energy used would come out about zero.
-        assert "adaptive: level 0.02 J" in out
+        assert "adaptive: level 0.2 J" in out
         assert abs(used_working - used) > 0.05
     else:
         assert used_working == pytest.approx(used, abs=1e-12)  # unchanged for a fixed tank
