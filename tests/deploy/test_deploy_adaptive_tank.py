@@ -36,9 +36,9 @@ def test_core_reports_the_adapted_tank_of_every_decision():
         for _ in range(100):
             core.tick()
         s = core.tank_summary()
-        info = env._tank_info()
-        assert s["level"] == info["tank_level"] and s["flow_limit"] == info["tank_flow_limit"]
-        assert s["working"] == info["tank_working"] and s["reserve"] == info["tank_reserve"]
+        tank = env.tank  # the env's public tank: its adapted bounds and both parts
+        assert s["level"] == tank.params.e_up and s["flow_limit"] == tank.params.edot_low
+        assert s["working"] == tank.energy and s["reserve"] == tank.reserve
         assert s["energy"] == pytest.approx(s["working"] + s["reserve"])
         assert 0.0 <= s["contact"] <= 1.0 and s["decisions"] == k + 2
         levels.append(s["level"])
