@@ -767,14 +767,13 @@ def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -
     width = 0.8 / len(learners)
     panels = [
         ("successes", "successes"),
-        ("terminal_violations", "episodes ended by a violation"),
-        (PER_SUCCESS, "violations per success"),
-        ("energy_per_episode", "energy drain per episode [J]"),
+        ("terminal_violations", "episodes ended\nby a violation"),
+        (PER_SUCCESS, "violations\nper success"),
+        ("energy_per_episode", "energy drain\nper episode [J]"),
     ]
-    fig, axes = plt.subplots(
-        1, len(panels), figsize=(4 + 2.0 * len(configs) * len(panels) / 2, 4),
-        constrained_layout=True,
-    )  # fmt: skip
+    # At least 3.2 in per panel, so that the titles do not run into each other.
+    width_in = max(3.2, 0.9 + 0.5 * len(configs) * len(learners)) * len(panels) + 1.5
+    fig, axes = plt.subplots(1, len(panels), figsize=(width_in, 4), constrained_layout=True)
     kw = {"capsize": 3, "edgecolor": "black", "linewidth": 0.5}
     for ax, (key, title) in zip(axes, panels, strict=True):
         for j, learner in enumerate(learners):
