@@ -272,11 +272,13 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
                 flooder = _flood(procs, tmp_path, endpoint, key_expr, size, 6.0, name, magic)
             time.sleep(0.5)  # let the flood reach full rate
             # The server's window nests in the controller's (controller first at the start,
-            # last at the end), so how long a query takes under load does not matter.
+            # last at the end, a second later), so how long a query or a delivery takes under
+            # load does not matter; an action lost in the flood still shows.
             before = _control_info(monitor)
             sent_before = server_actions()
             time.sleep(4.0)
             sent_after = server_actions()
+            time.sleep(1.0)  # what the server sent by now has had time to arrive, even slowly
             after = _control_info(monitor)
             if flooder is not None:
                 assert flooder.wait(60) == 0, flooder.text()
