@@ -20,7 +20,9 @@ loop has seen it; and every dropped payload is seen and counted.
 Scheduling (``--realtime``, default ``auto``): where the process may (root, CAP_SYS_NICE or an
 RLIMIT_RTPRIO), the loop thread runs under SCHED_FIFO, so ordinary threads and processes --
 Zenoh's own receive threads working through a flood among them -- cannot delay its ticks; see
-:func:`realtime_scheduling` for the guards. The summary says what was obtained (``realtime``).
+:func:`realtime_scheduling` for the guards; the process's memory is locked (:func:`locked_memory`),
+so that no tick waits for a page. The summary says what was obtained (``realtime``,
+``memory_lock``), and a line on stderr at start says when either was not.
 The garbage collector does not run on its own during the loop (:func:`paused_gc`): the heap is
 frozen when the loop starts, and a collection that falls due runs in the slack before a
 deadline, never inside a tick.
@@ -49,7 +51,8 @@ deadline), ``late_over_1ms``, ``slips`` (more than 20 ms behind: clock re-anchor
 ``hold_ticks_trailing`` (the current hold streak), ``dropped`` (by reason: the protocol's,
 among them ``unauthenticated``, ``wrong_key``, ``bad_mac``, and the gate's, among them
 ``replay``), ``dropped_total``, ``drain_limit_ticks`` (ticks that met ``DRAIN_PER_TICK``),
-``auth`` (``hmac-sha256`` with the key id, or ``none``), ``stream``, ``realtime``, ``error``,
+``auth`` (``hmac-sha256`` with the key id, or ``none``), ``stream``, ``realtime``,
+``memory_lock``, ``error``,
 ``episodes``,
 ``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
 ``filter_interventions``, ``tank`` (``energy``: the energy left of the budget, ``e_up`` and
@@ -221,6 +224,37 @@ def collect_if_due() -> int | None:
         gen = 2 if c2 > t2 else 1
     gc.collect(gen)
     return gen
+
+
+@contextlib.contextmanager
+def locked_memory(mode: str = "auto") -> Iterator[str]:
+    """Keep the process's pages in RAM inside the block (``mlockall``, Linux), so that no tick
+    waits for a page to come back from swap or for a first touch of a lazily mapped page.
+    ``MCL_FUTURE`` (later allocations too) only where ``RLIMIT_MEMLOCK`` is unlimited, since
+    with a finite limit it would make allocations past it fail; else ``MCL_CURRENT``. "off"
+    does not try; "auto" and "on" report what they got (a failure here is not fatal: the loop
+    still runs, and the summary says so). Yields the outcome for the summary."""
+    if mode == "off":
+        yield "off"
+        return
+    try:
+        import ctypes
+        import resource
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        soft, _ = resource.getrlimit(resource.RLIMIT_MEMLOCK)
+    except (ImportError, AttributeError, OSError) as e:
+        yield f"not locked ({e})"
+        return
+    mcl_current, mcl_future = 1, 2  # <sys/mman.h> on Linux
+    flags = mcl_current | (mcl_future if soft == resource.RLIM_INFINITY else 0)
+    if libc.mlockall(flags) != 0:
+        yield f"not locked ({os.strerror(ctypes.get_errno())})"
+        return
+    try:
+        yield "locked" if flags & mcl_future else "locked (current pages)"
+    finally:
+        libc.munlockall()
 
 
 @contextlib.contextmanager
@@ -468,6 +502,7 @@ class Controller:
         self.t_start_ns = 0
         self.error: str | None = None
         self.realtime: str | None = None
+        self.memory_lock: str | None = None  # locked_memory's outcome
         self.core: ControlCore | None = None
         self.gate = ActionGate(
             int(settings.max_action_age_ms * 1e6), auth=self.auth, stream=self.stream
@@ -550,6 +585,17 @@ class Controller:
                 recorder.marker(0, "episode 0 start", episode=0)
             _tight_timer_slack()
             self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
+            self.memory_lock = loop_scope.enter_context(locked_memory(s.realtime))
+            if not self.realtime.startswith("SCHED_FIFO") or not self.memory_lock.startswith(
+                "locked"
+            ):
+                # Said at start, not only in the summary: the loop's timing is not guarded.
+                print(
+                    f"passive-rl control: note: loop scheduling {self.realtime}, memory "
+                    f"{self.memory_lock}; deadlines may be missed under load",
+                    file=sys.stderr,
+                    flush=True,
+                )
             loop_scope.enter_context(paused_gc())
             t_start = self.t_start_ns = time.monotonic_ns()
             t_end = None if s.duration is None else t_start + int(s.duration * 1e9)
@@ -734,6 +780,7 @@ class Controller:
             },
             "stream": f"{self.stream:016x}",
             "realtime": self.realtime,
+            "memory_lock": self.memory_lock,
             "running": running,
             "exit": None if running else self.exit_reason,
             "error": self.error,

@@ -74,3 +74,21 @@ def test_paused_gc_collects_only_when_asked():
         assert gc.get_count()[0] < threshold
         assert collect_if_due() is None
     assert gc.isenabled() == enabled
+
+
+def test_locked_memory_locks_or_says_why_and_unlocks_after():
+    """mlockall where permitted (as root here); otherwise the reason, never an exception."""
+    from deploy.controller import locked_memory
+
+    def locked_kb() -> int:
+        with open("/proc/self/status", encoding="ascii") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmLck:"))
+
+    with locked_memory("off") as got:
+        assert got == "off"
+    with locked_memory("auto") as got:
+        inside = locked_kb()
+        assert got.startswith(("locked", "not locked ("))
+        if got.startswith("locked"):
+            assert inside > 0  # the pages really are locked
+    assert locked_kb() == 0  # and released with the block
