@@ -584,8 +584,10 @@ class Controller:
             if recorder is not None:
                 recorder.marker(0, "episode 0 start", episode=0)
             _tight_timer_slack()
-            self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
+            # Memory first: mlockall faults every page in, which takes long enough to trip the
+            # real-time CPU limit (RLIMIT_RTTIME, SIGXCPU) if it ran under SCHED_FIFO.
             self.memory_lock = loop_scope.enter_context(locked_memory(s.realtime))
+            self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
             if not self.realtime.startswith("SCHED_FIFO") or not self.memory_lock.startswith(
                 "locked"
             ):
