@@ -52,6 +52,43 @@ ACTING_MODULES = ("actor", "safety_critic", "recovery")
 _TARGET_MODULES = ("qf1_target", "qf2_target", "safety_critic_target")
 _ADAM_KEYS = ("step", "exp_avg", "exp_avg_sq")
 
+
+def adam_state_tensors(
+    optimizers: Mapping[str, Any], optim_params: Mapping[str, Any]
+) -> dict[str, torch.Tensor]:
+    """Every Adam moment and step of `optimizers` (``{group: optimiser}``, each with a
+    ``state`` keyed by parameter) as ``optim.<group>.<param>.<key>`` tensors. An untouched
+    state equals step 0 with zero moments, so all keys are always emitted: the key set then
+    depends on the config alone."""
+    out: dict[str, torch.Tensor] = {}
+    for group, params in optim_params.items():
+        state = optimizers[group].state
+        for pname, p in params:
+            st = state.get(p, {})
+            defaults = {
+                "step": torch.zeros((), dtype=torch.float32),
+                "exp_avg": torch.zeros_like(p),
+                "exp_avg_sq": torch.zeros_like(p),
+            }
+            for key in _ADAM_KEYS:
+                out[f"optim.{group}.{pname}.{key}"] = st.get(key, defaults[key]).detach().clone()
+    return out
+
+
+def restore_rng(
+    state: Mapping[str, torch.Tensor], gens: Mapping[str, torch.Generator], reseed: int
+) -> None:
+    """Set each generator (``{state key: generator}``) from `state`; a state saved on another
+    device type cannot carry over, so that stream is reseeded with `reseed` (and a warning)
+    while everything else is still restored exactly."""
+    for key, gen in gens.items():
+        try:
+            gen.set_state(state[key].cpu())
+        except RuntimeError:
+            gen.manual_seed(reseed)
+            warnings.warn(f"{key}: RNG state from another device type; reseeded", stacklevel=3)
+
+
 TASK_KEYS = ("obs", "action", "reward", "next_obs", "done")
 RISK_KEYS = ("obs", "action", "cost", "next_obs", "done")
 
@@ -301,19 +338,7 @@ class Agent:
             for k, v in getattr(self, name).state_dict().items():
                 out[f"{name}.{k}"] = v.detach().clone()
         out["log_alpha"] = self.log_alpha.detach().clone()
-        for opt_name, params in self._optim_params.items():
-            state = self.optimizers[opt_name].state
-            for pname, p in params:
-                st = state.get(p, {})
-                # An untouched Adam state equals step 0 with zero moments, so always emit
-                # all keys: the key set then depends on the config alone.
-                defaults = {
-                    "step": torch.zeros((), dtype=torch.float32),
-                    "exp_avg": torch.zeros_like(p),
-                    "exp_avg_sq": torch.zeros_like(p),
-                }
-                for key in _ADAM_KEYS:
-                    out[f"optim.{opt_name}.{pname}.{key}"] = st.get(key, defaults[key]).clone()
+        out.update(adam_state_tensors(self.optimizers, self._optim_params))
         out["counters.updates"] = torch.tensor(self.updates, dtype=torch.int64)
         out["counters.risk_updates"] = torch.tensor(self.risk_updates, dtype=torch.int64)
         out["counters.version"] = torch.tensor(self.version, dtype=torch.int64)
@@ -359,14 +384,11 @@ class Agent:
         self.updates = int(state["counters.updates"])
         self.risk_updates = int(state["counters.risk_updates"])
         self.version = int(state["counters.version"])
-        for key, gen in (("rng.act", self._act_gen), ("rng.learn", self._learn_gen)):
-            try:
-                gen.set_state(state[key].cpu())
-            except RuntimeError:
-                # Saved on another device type: the stream cannot carry over, so reseed
-                # deterministically; everything else is still restored exactly.
-                gen.manual_seed(self.config.seed + self.updates + self.risk_updates)
-                warnings.warn(f"{key}: RNG state from another device type; reseeded", stacklevel=2)
+        restore_rng(
+            state,
+            {"rng.act": self._act_gen, "rng.learn": self._learn_gen},
+            self.config.seed + self.updates + self.risk_updates,
+        )
 
     # -- helpers -----------------------------------------------------------------------
 

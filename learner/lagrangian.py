@@ -40,7 +40,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import warnings
 from collections.abc import Mapping
 from typing import Any
 
@@ -48,7 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.agent import Agent, _check_tensors
+from learner.agent import Agent, _check_tensors, adam_state_tensors, restore_rng
 from learner.config import AgentConfig
 from learner.networks import ObsView, QNetwork, TanhGaussianPolicy
 from learner.replay import CostReplay, TaskReplay, row_layout
@@ -56,7 +55,6 @@ from learner.replay import CostReplay, TaskReplay, row_layout
 #: Networks in state_dict order, and those a rollout actor needs to act and report its risk.
 MODULES = ("actor", "qf1", "qf2", "cost_critics", "qf1_target", "qf2_target", "cost_critics_target")
 ACTING_MODULES = ("actor", "cost_critics")
-_ADAM_KEYS = ("step", "exp_avg", "exp_avg_sq")
 #: PID state (float64 vectors, one entry per constraint) and its counters.
 _PID_VECTORS = ("multiplier", "integral", "prev_cost", "window_sum")
 _PID_COUNTS = ("window_count", "steps")
@@ -404,18 +402,7 @@ class LagrangianAgent:
             for k, v in getattr(self, name).state_dict().items():
                 out[f"{name}.{k}"] = v.detach().clone()
         out["log_alpha"] = self.log_alpha.detach().clone()
-        for group, params in self._optim_params.items():
-            state = self.optimizers[group].state
-            for pname, p in params:
-                st = state.get(p, {})
-                defaults = {
-                    "step": torch.zeros((), dtype=torch.float32),
-                    "exp_avg": torch.zeros_like(p),
-                    "exp_avg_sq": torch.zeros_like(p),
-                }
-                for key in _ADAM_KEYS:
-                    value = st.get(key, defaults[key]).detach()
-                    out[f"optim.{group}.{pname}.{key}"] = value.clone()
+        out.update(adam_state_tensors(self.optimizers, self._optim_params))
         out["counters.updates"] = torch.tensor(self.updates, dtype=torch.int64)
         out["counters.risk_updates"] = torch.tensor(self.risk_updates, dtype=torch.int64)
         out["counters.version"] = torch.tensor(self.version, dtype=torch.int64)
@@ -467,12 +454,11 @@ class LagrangianAgent:
             self._pid[name] = state[f"lagrange.{name}"].detach().cpu().clone()
         for name in _PID_COUNTS:
             self._pid_counts[name] = int(state[f"lagrange.{name}"])
-        for key, gen in (("rng.act", self._act_gen), ("rng.learn", self._learn_gen)):
-            try:
-                gen.set_state(state[key].cpu())
-            except RuntimeError:
-                gen.manual_seed(self.config.seed + self.updates)
-                warnings.warn(f"{key}: RNG state from another device type; reseeded", stacklevel=2)
+        restore_rng(
+            state,
+            {"rng.act": self._act_gen, "rng.learn": self._learn_gen},
+            self.config.seed + self.updates,
+        )
 
     # -- helpers -----------------------------------------------------------------------
 
