@@ -206,3 +206,35 @@ class BehaviourPolicy:
             k1 = k2 = K_MAX if self._k_high else K_MIN
         action = np.array([dp[0], dp[1], k1, k2], dtype=np.float32)
         return np.clip(action, ACTION_LOW, ACTION_HIGH)
+
+
+#: Lateral spread [m] of a path start around the corridor centre line (the lanes are 12.5 cm
+#: wide; 3 cm keeps the tool clear of the walls).
+PATH_JITTER = 0.03
+#: Last start along the exit lane, maze-frame x [m]: short of the exit line (``exit_x``), so an
+#: episode never begins as a success.
+PATH_LAST_X = -0.12
+
+
+def path_start(layout: MazeLayout, rng: np.random.Generator) -> np.ndarray:
+    """A tool-tip start (world xyz) drawn uniformly along the corridor from the start region to
+    the exit, with a lateral jitter of up to :data:`PATH_JITTER`.
+
+    Why: the task's own starts cover only the start lane, and the behaviour policy's episodes
+    end at their first force violation (about 30 steps), so a dataset of them never shows the
+    turnaround or the exit lane. A safety critic that sees the tool position then has no data
+    there and extrapolates "fast move means violation" to the whole maze, which is what locks a
+    Recovery RL policy out of the safe way to the exit (docs/results/recovery_rl).
+    """
+    pts = layout.waypoints.copy()
+    pts[-1, 0] = PATH_LAST_X
+    seg = np.diff(pts, axis=0)
+    lengths = np.hypot(seg[:, 0], seg[:, 1])
+    s = rng.uniform(0.0, float(lengths.sum()))
+    i = int(np.searchsorted(np.cumsum(lengths), s, side="right"))
+    i = min(i, len(lengths) - 1)
+    u = (s - float(lengths[:i].sum())) / lengths[i]
+    along = seg[i] / lengths[i]
+    normal = np.array([-along[1], along[0]])
+    xy = pts[i] + u * seg[i] + rng.uniform(-PATH_JITTER, PATH_JITTER) * normal
+    return np.array([*layout.to_world(xy), layout.tip_z])

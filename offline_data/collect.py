@@ -32,13 +32,30 @@ import numpy as np
 import ray
 from tqdm import tqdm
 
-from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams, BehaviourPolicy
+from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams, BehaviourPolicy, path_start
 from offline_data.dataset import ENV_KWARGS, DatasetError, save
 from offline_data.labels import tank_summary
 
 #: Transitions per request to an actor (about 1 s of work) and requests outstanding per actor.
 FRAGMENT = 250
 IN_FLIGHT = 2
+
+#: Path starts: draws per episode before falling back to the task's start region, and the
+#: clearance [m] between tool and sphere surfaces a start needs.
+PATH_TRIES = 20
+SPHERE_MARGIN = 0.005
+#: Default share of episodes started along the corridor (:func:`path_start`), measured in
+#: docs/results/recovery_rl.
+PATH_STARTS = 0.0
+
+
+def check_path_starts(value: float) -> float:
+    """``value`` as a float in [0, 1], else a ValueError naming it."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (ok and 0.0 <= float(value) <= 1.0):
+        raise ValueError(f"path_starts={value!r} must be a share in [0, 1]")
+    return float(value)
+
 
 #: Per-step columns a worker returns besides the transition itself (documented in dataset.py).
 STEP_COLUMNS = (
@@ -67,13 +84,17 @@ class WorkerStream:
         seed: int,
         behaviour: dict[str, Any] | None = None,
         setpoint: str = "measured",
+        path_starts: float = 0.0,
     ) -> None:
         from maze.env import PassiveMazeEnv  # MuJoCo only where it runs
 
         self.worker = int(worker)
+        self.path_starts = check_path_starts(path_starts)
         ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(self.worker,))
-        policy_ss, reset_ss = ss.spawn(2)
+        # A third child for the starts: the first two streams stay those of path_starts=0.
+        policy_ss, reset_ss, start_ss = ss.spawn(3)
         self.reset_rng = np.random.default_rng(reset_ss)
+        self.start_rng = np.random.default_rng(start_ss)
         params = BehaviourParams.from_dict(behaviour) if behaviour else DEFAULT_PARAMS
         # ENV_KWARGS: config agnostic (only force enforced), tank in monitor mode (measures
         # budget and flow at the deployment values, changes nothing). The trace gives the tick
@@ -89,7 +110,29 @@ class WorkerStream:
         self.episode += 1
         self.episode_seed = int(self.reset_rng.integers(2**31 - 1))
         self.obs, _ = self.env.reset(seed=self.episode_seed)
+        if self.path_starts > 0 and self.start_rng.random() < self.path_starts:
+            # Same seed, same spheres: redraw the start until the tool is clear of them (a
+            # start inside a sphere would begin with a collision).
+            for _ in range(PATH_TRIES):
+                start = path_start(self.env.layout, self.start_rng)
+                obs, _ = self.env.reset(seed=self.episode_seed, options={"start": start})
+                if self._clear_of_spheres(obs):
+                    self.obs = obs
+                    break
+            else:
+                self.obs, _ = self.env.reset(seed=self.episode_seed)
         self.policy.reset()
+
+    def _clear_of_spheres(self, obs: np.ndarray) -> bool:
+        from maze.scene import TOOL_RADIUS
+
+        env = self.env
+        gap = env.layout.sphere_radius + TOOL_RADIUS + SPHERE_MARGIN
+        tip = obs[6:8]
+        for adr in env.scene.sphere_qpos:
+            if np.hypot(*(env.data.qpos[adr : adr + 2] - tip)) < gap:
+                return False
+        return bool(np.linalg.norm(obs[:3]) < 1.0)
 
     def collect(self, n: int) -> dict[str, np.ndarray]:
         """The next ``n`` transitions of the stream as a dict of NumPy arrays."""
@@ -182,8 +225,9 @@ class CollectorActor:
         seed: int,
         behaviour: dict[str, Any] | None = None,
         setpoint: str = "measured",
+        path_starts: float = 0.0,
     ) -> None:
-        self.stream = WorkerStream(worker, seed, behaviour, setpoint)
+        self.stream = WorkerStream(worker, seed, behaviour, setpoint, path_starts)
 
     def collect(self, n: int) -> dict[str, np.ndarray]:
         return self.stream.collect(n)
@@ -230,13 +274,17 @@ def collect_arrays(
     fragment: int = FRAGMENT,
     in_process: bool = False,
     setpoint: str = "measured",
+    path_starts: float = PATH_STARTS,
 ) -> dict[str, np.ndarray]:
     """Collect ``transitions`` transitions on ``workers`` Ray actors of the Ray this process
     is connected to (``training.ray_session``); returns the table. ``in_process`` runs the
     workers' streams one after another in this process instead (same data, no Ray);
-    ``setpoint`` is the env's setpoint semantics (``maze.env.SETPOINTS``)."""
+    ``setpoint`` is the env's setpoint semantics (``maze.env.SETPOINTS``); ``path_starts`` the
+    share of episodes that start along the corridor instead of in the start region
+    (:func:`~offline_data.behaviour.path_start`)."""
     from maze.env import SETPOINTS
 
+    check_path_starts(path_starts)
     if setpoint not in SETPOINTS:
         raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
     if not isinstance(transitions, (int, np.integer)) or transitions < 1:
@@ -247,7 +295,8 @@ def collect_arrays(
         raise ValueError(f"fragment={fragment!r} must be an int >= 1")
     if in_process:
         return _collect_in_process(
-            int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint
+            int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint,
+            path_starts,
         )
     if not ray.is_initialized():
         raise RuntimeError(
@@ -262,7 +311,8 @@ def collect_arrays(
             )
         share = shares(int(transitions), int(workers))
         actors = [
-            CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint) for w in range(workers)
+            CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint, path_starts)
+            for w in range(workers)
         ]
         remaining = list(share)
         fragments: list[list[dict[str, np.ndarray] | None]] = [[] for _ in range(workers)]
@@ -303,11 +353,12 @@ def _collect_in_process(
     behaviour: BehaviourParams,
     fragment: int,
     setpoint: str = "measured",
+    path_starts: float = PATH_STARTS,
 ) -> dict[str, np.ndarray]:
     fragments: list[list[dict[str, np.ndarray]]] = []
     with tqdm(total=transitions, unit="tr", desc="collect", disable=not progress) as bar:
         for w, share in enumerate(shares(transitions, workers)):
-            stream = WorkerStream(w, seed, behaviour.to_dict(), setpoint)
+            stream = WorkerStream(w, seed, behaviour.to_dict(), setpoint, path_starts)
             fragments.append([])
             for start in range(0, share, fragment):
                 fragments[-1].append(stream.collect(min(fragment, share - start)))
@@ -325,11 +376,13 @@ def collect(
     overwrite: bool = False,
     in_process: bool = False,
     setpoint: str = "measured",
+    path_starts: float = PATH_STARTS,
 ) -> Path:
     """Collect an offline dataset and write it atomically to ``out``; returns the path.
 
     See :mod:`offline_data.dataset` for the format and :mod:`offline_data.labels` for the labels.
-    ``setpoint`` (the env's setpoint semantics) is recorded in the metadata's ``collection``.
+    ``setpoint`` (the env's setpoint semantics) and ``path_starts`` (the share of episodes
+    started along the corridor) are recorded in the metadata's ``collection``.
     """
     out = Path(out).absolute()
     if out.exists() and not overwrite:
@@ -337,10 +390,18 @@ def collect(
         raise DatasetError(out, "already exists; choose another path or overwrite it")
     t0 = time.perf_counter()
     arrays = collect_arrays(
-        transitions, workers, seed, progress, behaviour, in_process=in_process, setpoint=setpoint
+        transitions,
+        workers,
+        seed,
+        progress,
+        behaviour,
+        in_process=in_process,
+        setpoint=setpoint,
+        path_starts=path_starts,
     )
     info = {
         "setpoint": setpoint,
+        "path_starts": float(path_starts),
         "seed": int(seed),
         "workers": int(workers),
         "fragment": FRAGMENT,

@@ -31,6 +31,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="measured",
         help="setpoint semantics of the env (must match the runs it pre-trains; default: measured)",
     )
+    c.add_argument(
+        "--path-starts",
+        type=float,
+        default=None,
+        metavar="SHARE",
+        help="share of episodes that start along the corridor to the exit instead of in the "
+        "start region, so that the data cover the whole maze (default: 0)",
+    )
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run_collect)
@@ -51,9 +59,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run_collect(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from offline_data.collect import collect
+    from offline_data.collect import PATH_STARTS, check_path_starts, collect
     from offline_data.dataset import DatasetError, load
     from training import ray_session
+
+    path_starts = PATH_STARTS if args.path_starts is None else args.path_starts
+    try:
+        check_path_starts(path_starts)
+    except ValueError as err:
+        raise ValueError(f"--path-starts={args.path_starts}: must be a share in [0, 1]") from err
 
     if Path(args.out).exists() and not args.overwrite:  # before Ray starts
         raise DatasetError(
@@ -69,6 +83,7 @@ def run_collect(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             overwrite=args.overwrite,
             setpoint=args.setpoint,
+            path_starts=path_starts,
         )
     wall = time.perf_counter() - t0
     dataset = load(path)
