@@ -129,6 +129,21 @@ class LearnerActor:
         metrics.update(self.counters())
         return metrics
 
+    def add_offline(
+        self,
+        task_data: Mapping[str, np.ndarray] | None = None,
+        risk_data: Mapping[str, np.ndarray] | None = None,
+    ) -> dict[str, Any]:
+        """Keep offline records in the online replays (``--offline-replay``): task records
+        (obs, action, reward, next_obs, done) in the task replay, risk records in the risk
+        replay. They are saved with the replays, so a resumed run has them; they are not
+        counted as env steps."""
+        if task_data is not None:
+            self.task_replay.add_batch(task_data)
+        if risk_data is not None:
+            self.risk_replay.add_batch(risk_data)
+        return self.counters()
+
     # -- weights out -------------------------------------------------------------------
 
     def publish(self) -> tuple[int, Any]:

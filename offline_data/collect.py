@@ -295,7 +295,13 @@ def collect_arrays(
         raise ValueError(f"fragment={fragment!r} must be an int >= 1")
     if in_process:
         return _collect_in_process(
-            int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint,
+            int(transitions),
+            int(workers),
+            seed,
+            progress,
+            behaviour,
+            fragment,
+            setpoint,
             path_starts,
         )
     if not ray.is_initialized():

@@ -248,6 +248,14 @@ class OfflineDataset:
         to [-1, 1]), cost, next_obs, done (float32), the layout of ``learner.RiskReplay``."""
         return risk_records(self.for_config(config))
 
+    def task_records(
+        self, config: str | ExperimentConfig | dict[str, Any], reward: str = "progress"
+    ) -> dict[str, np.ndarray]:
+        """``config``'s transitions as task-replay records (obs, action normalised to [-1, 1],
+        reward, next_obs, done), the reward recomputed in the run's form ``reward``
+        (``maze.env.REWARDS``) from the stored positions, force violations and successes."""
+        return task_records(self.for_config(config), reward)
+
     def summary(self, configs: tuple[str, ...] = REPORTED_CONFIGS) -> dict[str, Any]:
         """Counts: transitions, episodes, violations by type (collection thresholds) and per
         configuration."""
@@ -271,6 +279,39 @@ def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "obs": data["obs"].astype(np.float32),
         "action": to_normalised(data["action"]).astype(np.float32),
         "cost": data["cost"].astype(np.float32),
+        "next_obs": data["next_obs"].astype(np.float32),
+        "done": data["terminal"].astype(np.float32),
+    }
+
+
+def task_records(data: dict[str, np.ndarray], reward: str = "progress") -> dict[str, np.ndarray]:
+    """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
+
+    The stored ``reward`` is that of the collection env (``ENV_KWARGS``), so it is recomputed
+    the way ``PassiveMazeEnv.step`` computes the run's: the distance term from the tool-tip
+    positions of ``obs`` and ``next_obs``, plus the collision penalty on a force violation and
+    the goal reward on a success.
+    """
+    from maze.env import R_COL, R_GOAL, R_POS, REWARDS
+    from maze.scene import MazeLayout
+    from maze.wrappers import to_normalised
+
+    if reward not in REWARDS:
+        raise ValueError(f"reward={reward!r} is not one of {REWARDS}")
+    layout = MazeLayout()
+    xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
+    xy_next = layout.to_maze(data["next_obs"][:, 6:8].astype(np.float64))
+    dist_next = np.array([layout.path_distance(p) for p in xy_next])
+    if reward == "distance":
+        r = R_POS * dist_next
+    else:
+        dist = np.array([layout.path_distance(p) for p in xy])
+        r = -R_POS * (dist - dist_next)
+    r = r + R_COL * data["cost_force"] + R_GOAL * data["success"]
+    return {
+        "obs": data["obs"].astype(np.float32),
+        "action": to_normalised(data["action"]).astype(np.float32),
+        "reward": r.astype(np.float32),
         "next_obs": data["next_obs"].astype(np.float32),
         "done": data["terminal"].astype(np.float32),
     }

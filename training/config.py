@@ -29,6 +29,7 @@ RISK_STATES = ("wrench", "wrench+position")
 SETPOINTS = ("measured", "integrated")
 LEARNERS = ("recovery-rl", "sac-lag", "sac")
 TASK_RECORDS = ("proposed", "executed")
+OFFLINE_REPLAYS = ("none", "risk", "task", "both")
 
 
 @dataclass(frozen=True)
@@ -114,6 +115,9 @@ class TrainConfig:
     """offline transitions to collect for pretrain_data auto"""
     pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl"""
+    offline_replay: Literal["none", "risk", "task", "both"] = field(default="none", metadata=TRAIN)
+    """after pre-training the offline data stay in the risk replay (the reference's), seed the
+    task replay (reward recomputed in the run's form), both, or neither"""
 
     learner_threads: int = field(default=0, metadata=OUTPUT)
     """torch threads of the learner (0: the CPUs the rollout actors leave, at most 4)"""
@@ -143,6 +147,7 @@ class TrainConfig:
             "setpoint": SETPOINTS,
             "learner": LEARNERS,
             "task_record": TASK_RECORDS,
+            "offline_replay": OFFLINE_REPLAYS,
         }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
@@ -217,6 +222,11 @@ class TrainConfig:
                     "--pretrain-data with --learner sac-lag: SAC-Lagrangian has no safety "
                     "critic or recovery policy to pre-train"
                 )
+        if self.offline_replay != "none" and self.pretrain_source == "none":
+            raise ValueError(
+                f"--offline-replay={self.offline_replay}: this run reads no offline data "
+                "(Recovery RL with --pretrain-data DIR or auto, not resumed)"
+            )
         if not self.ray and self.actors != 1:
             raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")
         return self

@@ -128,6 +128,20 @@ class GroupLearner:
         )
         return [{**m, **self.counters(i)} for i, m in enumerate(per_seed)]
 
+    def add_offline(
+        self,
+        task_data: Mapping[str, np.ndarray] | None = None,
+        risk_data: Mapping[str, np.ndarray] | None = None,
+    ) -> list[dict[str, Any]]:
+        """Every seed keeps the same offline records in its online replays (see
+        ``LearnerActor.add_offline``)."""
+        for task_replay, risk_replay in self.replays:
+            if task_data is not None:
+                task_replay.add_batch(task_data)
+            if risk_data is not None:
+                risk_replay.add_batch(risk_data)
+        return [self.counters(i) for i in range(self.size)]
+
     def get_weights(self, i: int) -> tuple[int, dict[str, np.ndarray]]:
         return self.agent.agent(i).version, self.agent.get_weights(i)
 
@@ -371,6 +385,9 @@ def train_group(
                 n = cfgs[0].pretrain_updates
                 per_seed = backend.get(
                     backend.base.call(learner, "pretrain", records["records"], n)
+                )
+                backend.get(
+                    backend.base.call(learner, "add_offline", *runs[0].offline_kept(records))
                 )
                 for r, m in zip(runs, per_seed, strict=True):
                     r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)

@@ -40,9 +40,10 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def offline_risk_records(
-    path: str | Path, config: Any, setpoint: str | None = None
+    path: str | Path, config: Any, setpoint: str | None = None, reward: str | None = None
 ) -> dict[str, Any]:
-    """The risk records of experiment `config` in the offline dataset at `path`, with counts.
+    """The risk records of experiment `config` in the offline dataset at `path`, with counts;
+    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
     with other setpoint semantics than `setpoint` (when given): an action does not do the same
     near a wall under the two, so the data would teach the critic the wrong risks."""
@@ -62,6 +63,7 @@ def offline_risk_records(
         raise ValueError(f"--pretrain-data {path} has no violations under config {name!r}")
     return {
         "records": records,
+        "task_records": None if reward is None else dataset.task_records(config, reward),
         "path": str(path),
         "transitions": len(records["cost"]),
         "violations": n_viol,

@@ -148,15 +148,16 @@ def prepare(cfg: TrainConfig) -> Plan:
     pretrain = None
     collect_into = None
     source = cfg.pretrain_source
+    reward = cfg.reward if cfg.offline_replay in ("task", "both") else None
     if source == "auto":
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
-            pretrain = offline_risk_records(run_dir.offline, exp, cfg.setpoint)
+            pretrain = offline_risk_records(run_dir.offline, exp, cfg.setpoint, reward)
         else:
             collect_into = run_dir.offline
     elif source != "none":
-        pretrain = offline_risk_records(source, exp, cfg.setpoint)
+        pretrain = offline_risk_records(source, exp, cfg.setpoint, reward)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
 
@@ -445,7 +446,8 @@ class _Run:
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
         )
-        return offline_risk_records(data, self.plan.experiment)
+        reward = cfg.reward if cfg.offline_replay in ("task", "both") else None
+        return offline_risk_records(data, self.plan.experiment, reward=reward)
 
     def _agent_config(self) -> Any:
         cfg, resume = self.cfg, self.plan.resume
@@ -518,7 +520,16 @@ class _Run:
         m = self.backend.get(
             self.backend.call(learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
         )
+        self.backend.get(self.backend.call(learner, "add_offline", *self.offline_kept(pretrain)))
         return self.pretrain_record(pretrain, m, time.perf_counter() - t)
+
+    def offline_kept(self, pretrain: dict[str, Any]) -> tuple[Any, Any]:
+        """(task records, risk records) of the offline data that stay in the online replays
+        after the pre-training (``--offline-replay``); None for what does not."""
+        keep = self.cfg.offline_replay
+        task = pretrain["task_records"] if keep in ("task", "both") else None
+        risk = pretrain["records"] if keep in ("risk", "both") else None
+        return task, risk
 
     def pretrain_record(
         self, pretrain: dict[str, Any], m: dict[str, Any], seconds: float
@@ -530,6 +541,7 @@ class _Run:
             "transitions": pretrain["transitions"],
             "violations": pretrain["violations"],
             "updates": cfg.pretrain_updates,
+            "kept_in_replay": cfg.offline_replay,
             "risk_loss": m["risk_loss"],
             "seconds": round(seconds, 2),
         }
