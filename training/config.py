@@ -222,10 +222,11 @@ class TrainConfig:
                     "--pretrain-data with --learner sac-lag: SAC-Lagrangian has no safety "
                     "critic or recovery policy to pre-train"
                 )
-        if self.offline_replay != "none" and self.pretrain_source == "none":
+        if self.offline_replay != "none" and self.pretrain_source == "none" and not self.resume:
+            # A resumed run has its offline records in the replays of its checkpoint.
             raise ValueError(
                 f"--offline-replay={self.offline_replay}: this run reads no offline data "
-                "(Recovery RL with --pretrain-data DIR or auto, not resumed)"
+                "(it needs Recovery RL with --pretrain-data DIR or auto)"
             )
         if not self.ray and self.actors != 1:
             raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")

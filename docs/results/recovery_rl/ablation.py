@@ -70,6 +70,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # Fixed against self-adaptive tank in training (plain SAC: offline data cannot label ad*).
     "sac-eb8": {"no_recovery": True, "config": "eb8"},
     "sac-ad8": {"no_recovery": True, "config": "ad8"},
+    # Offline data kept in the online replays after pre-training (with path-start data).
+    "offline-both": {"offline_replay": "both"},
+    "offline-risk": {"offline_replay": "risk"},
+    "offline-task": {"offline_replay": "task"},
 }
 
 #: Columns of ablation.csv.

@@ -1,0 +1,56 @@
+"""``--offline-replay``: offline data kept in the online replays after pre-training (in
+process, real MuJoCo and torch)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from offline_data.collect import collect
+from offline_data.dataset import load
+from training import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("offline") / "data"
+    collect(400, path, workers=1, seed=1, progress=False, in_process=True, path_starts=0.5)
+    return path
+
+
+def _replay_rows(run, name):
+    z = np.load(run / "checkpoint" / f"{name}.npz")
+    return int(z["size"]), z
+
+
+@pytest.mark.parametrize(
+    "keep, task_extra, risk_extra", [("none", 0, 0), ("both", 400, 400), ("task", 400, 0)]
+)
+def test_offline_records_stay_in_the_replays(data, tmp_path, keep, task_extra, risk_extra):
+    out = tmp_path / "run"
+    cfg = TrainConfig(
+        ray=False, env_steps=60, warmup=30, random_warmup=30, max_steps=30,
+        pretrain_data=str(data), pretrain_updates=5, offline_replay=keep,
+        progress=False, out=str(out), rerun="none", eval_every=0,
+    )  # fmt: skip
+    result = train(cfg)
+    assert result.env_steps == 60  # offline rows are not env steps
+    task_n, task = _replay_rows(out, "task_replay")
+    risk_n, _ = _replay_rows(out, "risk_replay")
+    assert (task_n, risk_n) == (60 + task_extra, 60 + risk_extra)
+    if task_extra:
+        # The offline rows come first, with the run's (progress) reward recomputed.
+        expected = load(data).task_records("agnostic", "progress")["reward"]
+        np.testing.assert_allclose(task["reward"][:400], expected, rtol=1e-6)
+        resumed = train(cfg.replace(resume=str(out), env_steps=90, pretrain_data=None))
+        assert resumed.env_steps == 90
+        assert _replay_rows(out, "task_replay")[0] == 90 + task_extra
+
+
+def test_offline_replay_needs_offline_data():
+    with pytest.raises(ValueError, match="--offline-replay=both"):
+        TrainConfig(offline_replay="both", pretrain_data="none").validate()
+    with pytest.raises(ValueError, match="--offline-replay=task"):
+        TrainConfig(offline_replay="task", learner="sac").validate()
+    with pytest.raises(ValueError, match="--offline-replay='all'"):
+        TrainConfig(offline_replay="all").validate()
