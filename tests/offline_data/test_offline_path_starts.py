@@ -67,7 +67,7 @@ def test_path_starts_are_deterministic_and_leave_the_other_streams_alone():
 
 
 def test_bad_path_starts_are_refused(tmp_path, capsys):
-    with pytest.raises(ValueError, match="path_starts=1.5"):
+    with pytest.raises(ValueError, match=r"path_starts=1\.5"):
         collect_arrays(10, workers=1, in_process=True, path_starts=1.5)
     assert main(["offline", "collect", "--transitions", "10", "--out", str(tmp_path / "d"),
                  "--path-starts", "-0.1"]) == 2  # fmt: skip
