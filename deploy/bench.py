@@ -367,6 +367,7 @@ def _result(
         "action_age_ms": _percentiles(raw["action_age_us"] / 1e3),
         "inference_ms": _percentiles(raw["inference_ns"] / 1e6),
         **_breakdown(raw),
+        **_tick_parts(raw),
         "zenoh": zenoh_rt,
         "actions_applied": summary["actions_applied"],
         "observations_published": summary["observations_published"],
@@ -394,6 +395,20 @@ def _breakdown(raw: dict[str, np.ndarray]) -> dict[str, Any]:
         "obs_to_server_ms": _percentiles(to_server / 1e6),
         "server_to_applied_ms": _percentiles(back / 1e6),
     }
+
+
+def _tick_parts(raw: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Where a tick's 1 ms goes: ``wake_late_ms``, how long after its release a tick started
+    (the sleep's overshoot), and ``tick_work_ms``, its start to its end; with the 99.9th
+    percentile (``p999``) and the ticks over 0.5 ms, the scale of a missed deadline."""
+    out = {}
+    for name, key in (("wake_late_ms", "wake_late_us"), ("tick_work_ms", "tick_work_us")):
+        x = raw.get(key, np.zeros(0)) / 1e3
+        stats = _percentiles(x)
+        stats["p999"] = float(np.percentile(x, 99.9)) if x.size else None
+        stats["over_0p5ms"] = int(np.count_nonzero(x > 0.5))
+        out[name] = stats
+    return out
 
 
 def _goals(res: dict[str, Any]) -> None:
@@ -468,6 +483,12 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
         f"{mark('period_error_p99_lt_0p5ms')}",
         f"  missed deadlines          {result['missed_deadlines']} "
         f"({100 * (ms or 0):.2f} %)  {mark('missed_share_lt_1pct')}",
+        f"    wake late [ms]          {_fmt(result['wake_late_ms'])}  p99.9 "
+        f"{_num3(result['wake_late_ms']['p999'])}, {result['wake_late_ms']['over_0p5ms']} "
+        "over 0.5 ms (release -> tick start)",
+        f"    tick work [ms]          {_fmt(result['tick_work_ms'])}  p99.9 "
+        f"{_num3(result['tick_work_ms']['p999'])}, {result['tick_work_ms']['over_0p5ms']} "
+        "over 0.5 ms (tick start -> end)",
         f"  obs -> action [ms]        {_fmt(result['obs_to_action_ms'])}  "
         f"{mark('obs_to_action_p99_within_2_periods')}",
         f"  obs -> action p99 budget  2 x (round trip p99 + server p99) = "

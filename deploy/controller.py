@@ -509,6 +509,8 @@ class Controller:
         )
         # Raw timing samples (see the module docstring).
         self.periods = array("q")
+        self.wake_late_us = array("i")  # tick start after its release (sleep overshoot)
+        self.work_us = array("i")  # tick start to tick end
         self.ages_us = array("i")
         self.action_tick = array("q")
         self.obs_to_action = array("q")
@@ -558,6 +560,7 @@ class Controller:
         current: protocol.Action | None = None
         holding = True
         periods, ages_us = self.periods, self.ages_us
+        wake_late, work_us = self.wake_late_us, self.work_us
         prev_start = None  # start of the previous tick (None after a reset)
         t_wall0 = time.monotonic()
         listen = [s.listen] if s.listen else []
@@ -609,6 +612,7 @@ class Controller:
                     break
                 if prev_start is not None and len(periods) < TIMING_CAP:
                     periods.append(now - prev_start)
+                    wake_late.append(min(max(now - release, 0) // 1000, _I32_MAX))
                 prev_start = now
                 # 1. Newest valid action, without waiting; at most DRAIN_PER_TICK checks.
                 newest = None
@@ -729,6 +733,8 @@ class Controller:
                 # 6. Deadline bookkeeping and sleep.
                 done = time.monotonic_ns()
                 work = done - now
+                if len(work_us) < TIMING_CAP:
+                    work_us.append(min(work // 1000, _I32_MAX))
                 self.work_ns_sum += work
                 if work > self.work_ns_max:
                     self.work_ns_max = work
@@ -838,6 +844,8 @@ class Controller:
         """The raw timing samples (see the module docstring)."""
         return {
             "tick_period_ns": np.frombuffer(self.periods, np.int64).copy(),
+            "wake_late_us": np.frombuffer(self.wake_late_us, np.int32).copy(),
+            "tick_work_us": np.frombuffer(self.work_us, np.int32).copy(),
             "action_age_us": np.frombuffer(self.ages_us, np.int32).copy(),
             "action_tick": np.frombuffer(self.action_tick, np.int64).copy(),
             "obs_to_action_ns": np.frombuffer(self.obs_to_action, np.int64).copy(),

@@ -44,6 +44,9 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key
     assert t["period_error_ms"]["p50"] is not None and t["action_age_ms"]["p99"] is None
     raw = np.load(tmp_path / "t.npz")
     assert raw["tick_period_ns"].shape == (598,) and raw["tick_period_ns"].min() > 0
+    # Every tick's work; a wake-up lateness per period (the sleep's overshoot).
+    assert raw["tick_work_us"].shape == (598,) and raw["tick_work_us"].max() > 0
+    assert raw["wake_late_us"].shape == (598,) and raw["wake_late_us"].min() >= 0
     assert raw["obs_to_action_ns"].shape == (0,) and raw["action_age_us"].shape == (0,)
     assert s["rerun"]["sink"] == f"save:{rrd}"
     rows = read_entities(rrd)
