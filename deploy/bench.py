@@ -477,7 +477,7 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
         f"  machine: {m.get('cpus')} CPUs, 1-min load average {_num(m.get('loadavg_1min_before'))}"
         f" before, {_num(m.get('loadavg_1min_after'))} after; messages "
         f"{(cs.get('auth') or {}).get('mode')}, loop {cs.get('realtime')}, memory "
-        f"{cs.get('memory_lock')}",
+        f"{cs.get('memory_lock')}, {cs.get('cpu_affinity')}",
         f"  tick period [ms]          {_fmt(result['tick_period_ms'])}",
         f"  period error [ms]         {_fmt(result['period_error_ms'])}  "
         f"{mark('period_error_p99_lt_0p5ms')}",

@@ -21,8 +21,10 @@ Scheduling (``--realtime``, default ``auto``): where the process may (root, CAP_
 RLIMIT_RTPRIO), the loop thread runs under SCHED_FIFO, so ordinary threads and processes --
 Zenoh's own receive threads working through a flood among them -- cannot delay its ticks; see
 :func:`realtime_scheduling` for the guards; the process's memory is locked (:func:`locked_memory`),
-so that no tick waits for a page. The summary says what was obtained (``realtime``,
-``memory_lock``), and a line on stderr at start says when either was not.
+so that no tick waits for a page; and the loop thread is pinned to one CPU (``--cpu``, default
+the last one the process may use: :func:`pinned_cpu`), so that it is never migrated between
+ticks. The summary says what was obtained (``realtime``, ``memory_lock``, ``cpu_affinity``),
+and a line on stderr at start says when any of them was not.
 The garbage collector does not run on its own during the loop (:func:`paused_gc`): the heap is
 frozen when the loop starts, and a collection that falls due runs in the slack before a
 deadline, never inside a tick.
@@ -52,7 +54,7 @@ deadline), ``late_over_1ms``, ``slips`` (more than 20 ms behind: clock re-anchor
 among them ``unauthenticated``, ``wrong_key``, ``bad_mac``, and the gate's, among them
 ``replay``), ``dropped_total``, ``drain_limit_ticks`` (ticks that met ``DRAIN_PER_TICK``),
 ``auth`` (``hmac-sha256`` with the key id, or ``none``), ``stream``, ``realtime``,
-``memory_lock``, ``error``,
+``memory_lock``, ``cpu_affinity``, ``error``,
 ``episodes``,
 ``successes``, ``episode_end`` (by cause), ``violation_ticks`` (force/tank/flow),
 ``filter_interventions``, ``tank`` (``energy``: the energy left of the budget, ``e_up`` and
@@ -149,6 +151,7 @@ class ControlSettings:
     insecure_no_auth: bool = False  # unsigned observations, actions accepted from anyone
     allow_remote: bool = False  # endpoints off the loopback interface
     realtime: str = "auto"  # SCHED_FIFO for the loop: "auto" (if permitted), "on", "off"
+    cpu: int | None = None  # CPU the loop thread is pinned to (None: the last one allowed)
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
@@ -165,6 +168,16 @@ class ControlSettings:
             raise ValueError(f"--max-episode-s={self.max_episode_s} must be > 0")
         if self.realtime not in ("auto", "on", "off"):
             raise ValueError(f"--realtime={self.realtime!r} must be auto, on or off")
+        if self.cpu is not None and (isinstance(self.cpu, bool) or int(self.cpu) != self.cpu):
+            raise ValueError(f"--cpu={self.cpu!r} must be a CPU number")
+        if self.cpu is not None and self.realtime == "off":
+            raise ValueError(f"--cpu={self.cpu} pins the real-time loop; not with --realtime off")
+        if self.cpu is not None and hasattr(os, "sched_getaffinity"):
+            allowed = sorted(os.sched_getaffinity(0))
+            if self.cpu not in allowed:
+                raise ValueError(
+                    f"--cpu={self.cpu} is not one of the CPUs this process may use: {allowed}"
+                )
 
     @property
     def ticks_per_policy(self) -> int:
@@ -300,6 +313,48 @@ def realtime_scheduling(mode: str = "auto", priority: int = RT_PRIORITY) -> Iter
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         with contextlib.suppress(OSError, ValueError):
             resource.setrlimit(resource.RLIMIT_RTTIME, (soft, hard))
+
+
+@contextlib.contextmanager
+def pinned_cpu(mode: str = "auto", cpu: int | None = None) -> Iterator[str]:
+    """Pin the calling thread to one CPU inside the block (Linux ``sched_setaffinity``).
+
+    A pinned loop thread keeps its caches and is never migrated between two ticks; under
+    SCHED_FIFO it preempts whatever else runs on that CPU. ``cpu`` None takes the last CPU
+    this process may use (the first one takes most device interrupts on a default Linux);
+    with only one allowed there is nothing to choose and nothing is pinned. ``mode`` is the
+    loop's ``--realtime``: "off" does not pin, "on" raises ValueError when pinning fails.
+    Yields what was obtained, for the summary. ValueError for a CPU the process may not use.
+    """
+    if mode == "off":
+        yield "off"
+        return
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError) as e:
+        if mode == "on" or cpu is not None:
+            raise ValueError(f"--cpu: CPU affinity not available here ({e})") from None
+        yield f"unavailable ({e})"
+        return
+    if cpu is not None and cpu not in allowed:
+        raise ValueError(f"--cpu={cpu} is not one of the CPUs this process may use: {allowed}")
+    if cpu is None:
+        if len(allowed) < 2:
+            yield f"not pinned (one CPU allowed: {allowed[0]})"
+            return
+        cpu = allowed[-1]
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as e:
+        if mode == "on":
+            raise ValueError(f"--realtime on: cannot pin the loop to CPU {cpu} ({e})") from None
+        yield f"unavailable ({e.strerror})"
+        return
+    try:
+        yield f"cpu {cpu}"
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, allowed)
 
 
 class ActionGate:
@@ -503,6 +558,7 @@ class Controller:
         self.error: str | None = None
         self.realtime: str | None = None
         self.memory_lock: str | None = None  # locked_memory's outcome
+        self.cpu_affinity: str | None = None  # pinned_cpu's outcome
         self.core: ControlCore | None = None
         self.gate = ActionGate(
             int(settings.max_action_age_ms * 1e6), auth=self.auth, stream=self.stream
@@ -590,14 +646,18 @@ class Controller:
             # Memory first: mlockall faults every page in, which takes long enough to trip the
             # real-time CPU limit (RLIMIT_RTTIME, SIGXCPU) if it ran under SCHED_FIFO.
             self.memory_lock = loop_scope.enter_context(locked_memory(s.realtime))
+            self.cpu_affinity = loop_scope.enter_context(pinned_cpu(s.realtime, s.cpu))
             self.realtime = loop_scope.enter_context(realtime_scheduling(s.realtime))
-            if not self.realtime.startswith("SCHED_FIFO") or not self.memory_lock.startswith(
-                "locked"
+            if (
+                not self.realtime.startswith("SCHED_FIFO")
+                or not self.memory_lock.startswith("locked")
+                or not self.cpu_affinity.startswith("cpu")
             ):
                 # Said at start, not only in the summary: the loop's timing is not guarded.
                 print(
                     f"passive-rl control: note: loop scheduling {self.realtime}, memory "
-                    f"{self.memory_lock}; deadlines may be missed under load",
+                    f"{self.memory_lock}, CPU {self.cpu_affinity}; deadlines may be missed "
+                    "under load",
                     file=sys.stderr,
                     flush=True,
                 )
@@ -789,6 +849,7 @@ class Controller:
             "stream": f"{self.stream:016x}",
             "realtime": self.realtime,
             "memory_lock": self.memory_lock,
+            "cpu_affinity": self.cpu_affinity,
             "running": running,
             "exit": None if running else self.exit_reason,
             "error": self.error,

@@ -167,6 +167,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "processes (a flood's receive work included) cannot delay it: auto = "
         "when permitted (default), on = fail if not, off = never",
     )
+    c.add_argument(
+        "--cpu",
+        type=int,
+        default=None,
+        metavar="N",
+        help="pin the loop thread to CPU N (default: the last CPU this process may use; "
+        "not pinned with --realtime off)",
+    )
     _add_security(c)
     c.set_defaults(func=run_control)
 
@@ -241,6 +249,7 @@ def run_control(args: argparse.Namespace) -> int:
         insecure_no_auth=args.insecure_no_auth,
         allow_remote=args.allow_remote,
         realtime=args.realtime,
+        cpu=args.cpu,
     )
     control(settings)
     return 0

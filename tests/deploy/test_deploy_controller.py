@@ -6,6 +6,7 @@ import signal
 import socket
 
 import numpy as np
+import pytest
 
 from deploy.controller import ControlSettings, control
 from deploy.recording import read_entities
@@ -95,3 +96,27 @@ def test_locked_memory_locks_or_says_why_and_unlocks_after():
         if got.startswith("locked"):
             assert inside > 0  # the pages really are locked
     assert locked_kb() == 0  # and released with the block
+
+
+def test_pinned_cpu_pins_the_thread_and_restores_it():
+    import os
+
+    from deploy.controller import ControlSettings, pinned_cpu
+
+    allowed = sorted(os.sched_getaffinity(0))
+    with pinned_cpu("off") as got:
+        assert got == "off" and sorted(os.sched_getaffinity(0)) == allowed
+    with pinned_cpu("auto") as got:
+        if len(allowed) > 1:
+            assert got == f"cpu {allowed[-1]}" and os.sched_getaffinity(0) == {allowed[-1]}
+        else:
+            assert got.startswith("not pinned")
+    assert sorted(os.sched_getaffinity(0)) == allowed
+    with pinned_cpu("auto", allowed[0]) as got:
+        assert got == f"cpu {allowed[0]}" and os.sched_getaffinity(0) == {allowed[0]}
+    assert sorted(os.sched_getaffinity(0)) == allowed
+    bad = max(allowed) + 1
+    with pytest.raises(ValueError, match=f"--cpu={bad} is not one of"):
+        ControlSettings(cpu=bad)
+    with pytest.raises(ValueError, match="not with --realtime off"):
+        ControlSettings(cpu=allowed[0], realtime="off")
