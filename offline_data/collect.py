@@ -46,7 +46,7 @@ PATH_TRIES = 20
 SPHERE_MARGIN = 0.005
 #: Default share of episodes started along the corridor (:func:`path_start`), measured in
 #: docs/results/recovery_rl.
-PATH_STARTS = 0.0
+PATH_STARTS = 0.5
 
 
 def check_path_starts(value: float) -> float:

@@ -109,7 +109,7 @@ class TrainConfig:
     """sac-lag: derivative gain of the PID rule (on rises of the episode cost only)"""
     lagrange_window: int = field(default=10, metadata=TRAIN)
     """sac-lag: finished training episodes per PID step (their mean cost is J_c)"""
-    pretrain_updates: int = field(default=10_000, metadata=TRAIN)
+    pretrain_updates: int = field(default=3_000, metadata=TRAIN)
     """risk-only updates of the offline pre-training"""
     pretrain_transitions: int = field(default=40_000, metadata=TRAIN)
     """offline transitions to collect for pretrain_data auto"""
