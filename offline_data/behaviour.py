@@ -24,7 +24,10 @@ does). Random moves on their own give about 1.4 % force violations, wall segment
 segments 2.5 % (the jump segments drain about 0.11 J per step, random moves 0.05 J).
 The paper-size run (40,000 transitions, seed 0, 2 workers): 1,378 episodes, 1,375 force
 violations (3.44 %), 3,328 steps over the 6 J budget (8.3 %; 269 / 105 / 56 / 28 episodes reach
-4 / 6 / 8 / 10 J), 22,691 steps beyond -0.5 W (56.7 %). Since nearly every brisk step breaks a
+4 / 6 / 8 / 10 J), 22,691 steps beyond -0.5 W (56.7 %). With half the episodes started along the
+corridor (``path_starts`` 0.5, the default of :mod:`offline_data.collect`; :func:`path_start`),
+the same run gives 1,097 episodes, 1,071 force violations (2.68 %), 6,912 steps over 6 J and 13
+episodes that reach the exit. Since nearly every brisk step breaks a
 flow limit, the ``eb<B>-ef<F>`` views hold only the first two or three steps of each episode
 (about 2,200 to 3,800 transitions of the 40,000).
 
