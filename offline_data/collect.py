@@ -104,12 +104,14 @@ class WorkerStream:
         self.policy = BehaviourPolicy(self.env.layout, params, np.random.default_rng(policy_ss))
         self.episode = -1  # worker-local episode index
         self.episode_seed = 0
+        self.episode_start = np.full(3, np.nan)
         self.obs: np.ndarray | None = None
 
     def _reset(self) -> None:
         self.episode += 1
         self.episode_seed = int(self.reset_rng.integers(2**31 - 1))
         self.obs, _ = self.env.reset(seed=self.episode_seed)
+        self.episode_start = np.full(3, np.nan)  # the task's start region
         if self.path_starts > 0 and self.start_rng.random() < self.path_starts:
             # Same seed, same spheres: redraw the start until the tool is clear of them (a
             # start inside a sphere would begin with a collision).
@@ -117,7 +119,7 @@ class WorkerStream:
                 start = path_start(self.env.layout, self.start_rng)
                 obs, _ = self.env.reset(seed=self.episode_seed, options={"start": start})
                 if self._clear_of_spheres(obs):
-                    self.obs = obs
+                    self.obs, self.episode_start = obs, start
                     break
             else:
                 self.obs, _ = self.env.reset(seed=self.episode_seed)
@@ -148,6 +150,7 @@ class WorkerStream:
                 "truncated",
                 "episode_local",
                 "episode_seed",
+                "episode_start",
                 *STEP_COLUMNS,
             )
         }
@@ -167,6 +170,7 @@ class WorkerStream:
                 ("truncated", truncated),
                 ("episode_local", self.episode),
                 ("episode_seed", self.episode_seed),
+                ("episode_start", self.episode_start),
                 ("cost_force", viol["force"]),
                 ("cost_tank", viol["tank"]),
                 ("cost_flow", viol["flow"]),
@@ -211,6 +215,8 @@ def _stack(rows: dict[str, list]) -> dict[str, np.ndarray]:
             arr = arr.reshape(-1, 9)
         elif key == "action":
             arr = arr.reshape(-1, 4)
+        elif key == "episode_start":
+            arr = arr.reshape(-1, 3)
         out[key] = arr
     return out
 

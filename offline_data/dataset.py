@@ -110,6 +110,12 @@ INFO_COLUMNS: dict[str, tuple[str, tuple[int, ...], str, str]] = {
 EPISODE_COLUMNS: dict[str, tuple[str, tuple[int, ...], str, str]] = {
     "episode_seed": ("int64", (), "", "seed of the episode's env.reset()"),
     "worker": ("int16", (), "", "collector actor that produced the episode"),
+    "episode_start": (
+        "float64",
+        (3,),
+        "m",
+        "tool-tip start given to env.reset() (options 'start'); NaN: the task's start region",
+    ),
 }
 COLUMNS = {**CORE_COLUMNS, **INFO_COLUMNS, **EPISODE_COLUMNS}
 
@@ -377,7 +383,11 @@ def check_table(arrays: dict[str, np.ndarray]) -> int:
         raise ValueError("next_obs[t] must equal obs[t+1] within an episode")
     for name in EPISODE_COLUMNS:
         a = np.asarray(arrays[name])
-        if np.any(a[1:][within] != a[:-1][within]):
+        a = a.reshape(len(a), -1)
+        same = (a[1:] == a[:-1]) | (
+            np.isnan(a[1:]) & np.isnan(a[:-1]) if a.dtype.kind == "f" else False
+        )
+        if not np.all(same[within]):
             raise ValueError(f"column {name!r} must be constant within an episode")
     return n
 
@@ -598,7 +608,14 @@ def _episode_buffers(arrays: dict[str, np.ndarray]) -> tuple[list[Any], list[dic
                 infos=infos,
             )
         )
-        episode_meta.append({"worker": int(arrays["worker"][a])})
+        start = np.asarray(arrays["episode_start"][a], dtype=np.float64)
+        episode_meta.append(
+            {
+                "worker": int(arrays["worker"][a]),
+                # JSON has no NaN: a start in the task's region is stored as no start.
+                "start": None if np.isnan(start).any() else start.tolist(),
+            }
+        )
     return buffers, episode_meta
 
 
@@ -766,6 +783,10 @@ def load(path: str | os.PathLike) -> OfflineDataset:
         cols["episode"].append(np.full(n, e))
         cols["episode_seed"].append(np.full(n, em["seed"]))
         cols["worker"].append(np.full(n, em["worker"]))
+        start = em.get("start")  # absent in data written before path starts
+        cols["episode_start"].append(
+            np.tile(np.asarray(start if start is not None else [np.nan] * 3, dtype=float), (n, 1))
+        )
         for name in INFO_COLUMNS:
             if name not in ep.infos:
                 raise DatasetError(root, f"episode {e} has no info column {name!r}")

@@ -99,7 +99,9 @@ def test_relabelled_cost_matches_running_the_env_with_that_config(dataset, confi
     env = PassiveMazeEnv(config, tank_mode="monitor", max_steps=200)
     for episode, t_cost in cases[:3]:
         rows = np.flatnonzero(dataset.episode == episode)
-        obs, _ = env.reset(seed=int(dataset.arrays["episode_seed"][rows[0]]))
+        start = dataset.arrays["episode_start"][rows[0]]
+        options = None if np.isnan(start).any() else {"start": start}
+        obs, _ = env.reset(seed=int(dataset.arrays["episode_seed"][rows[0]]), options=options)
         np.testing.assert_array_equal(obs, dataset.obs[rows[0]])
         for t in rows:
             obs, _, terminated, _, info = env.step(dataset.action[t])

@@ -36,10 +36,17 @@ def test_path_starts_cover_the_turnaround_and_the_exit_lane(spread):
     assert np.all(starts[:, 0] > lay.exit_x)
     assert np.abs(_episode_starts(spread.arrays)[:, :3]).max() < 1.0
     assert spread.block["collection"]["path_starts"] == 1.0
+    # Each episode's start is stored (so it can be replayed), and the tip began there.
+    first = np.r_[True, spread.arrays["episode"][1:] != spread.arrays["episode"][:-1]]
+    asked = spread.arrays["episode_start"][first]
+    assert not np.isnan(asked).any()
+    # (The reset's IK lands within a few centimetres of a start far from the ready pose.)
+    np.testing.assert_allclose(_episode_starts(spread.arrays)[:, 6:9], asked, atol=0.03)
 
 
-def test_task_starts_stay_in_the_start_region_by_default():
-    arrays = collect_arrays(150, workers=1, seed=3, progress=False, in_process=True)
+def test_task_starts_stay_in_the_start_region_without_path_starts():
+    arrays = collect_arrays(150, workers=1, seed=3, progress=False, in_process=True, path_starts=0)
+    assert np.isnan(arrays["episode_start"]).all()
     x0, x1, y0, y1 = MazeLayout().start_box
     xy = MazeLayout().to_maze(_episode_starts(arrays)[:, 6:8])
     assert np.all((xy[:, 0] > x0 - 0.01) & (xy[:, 0] < x1 + 0.01))
@@ -58,7 +65,8 @@ def test_path_start_samples_lie_inside_the_lanes():
 def test_path_starts_are_deterministic_and_leave_the_other_streams_alone():
     a = WorkerStream(0, 5, path_starts=0.5).collect(80)
     b = WorkerStream(0, 5, path_starts=0.5).collect(80)
-    assert all(np.array_equal(a[k], b[k]) for k in a)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])  # NaN (a start in the region) equals NaN
     # The episode seeds (and the policy's stream) do not depend on the share.
     c = WorkerStream(0, 5, path_starts=0.0).collect(80)
     seeds_a, seeds_c = (list(dict.fromkeys(x["episode_seed"])) for x in (a, c))
