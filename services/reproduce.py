@@ -2,7 +2,7 @@
 
 ::
 
-    passive-rl reproduce --scale small --out runs/reproduce-small   # 2 cores: about two hours
+    passive-rl reproduce --scale small --out runs/reproduce-small   # 2 cores: about three hours
     passive-rl reproduce --scale paper --out runs/reproduce-paper
     passive-rl reproduce --scale small --dry-run                    # print the stages only
 
@@ -13,7 +13,7 @@ Stages, in order, each a ``passive-rl`` command run in this process (``services.
    ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
    Recovery RL, the default learner: every trial pre-trains on the offline data set;
    ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--no-recovery``) on
-   ``agnostic`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations per success;
+   ``agnostic`` and ``eb8`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations per success;
 3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (skipped when
    ``model_test.csv`` exists);
 4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (skipped when ``deploy_summary.csv``
@@ -37,22 +37,24 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-#: Sizes per scale. small: about 2 h on 2 CPU cores (Recovery RL on three configs, plain
-#: SAC on one); paper: the paper's sizes.
+#: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on three configs, plain
+#: SAC on two); paper: the paper's sizes.
 SCALES: dict[str, dict[str, object]] = {
     "small": {
-        "transitions": 20_000,
+        "transitions": 40_000,
         # The three configs of the paper's training comparison that 2 cores train in time:
         # none, a budget, a budget and a flow limit (claims 3 and 4 need nothing more).
         "configs": "agnostic,eb8,eb8-ef7",
         "seeds": 2,
-        "env_steps": 45_000,
+        # Recovery RL with the default offline data learned the maze in 13,000 to 20,000
+        # steps (docs/results/recovery_rl).
+        "env_steps": 25_000,
         "episodes": 20,
         "test_seeds": 2,
         "pretrain_updates": 3_000,
         "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
-        # Plain SAC beside it, on the unconstrained config only: what Recovery RL is for.
-        "comparison_configs": "agnostic",
+        # Plain SAC beside it, without and with a budget: what Recovery RL is for.
+        "comparison_configs": "agnostic,eb8",
         "comparison_args": ["--no-recovery"],
     },
     "paper": {

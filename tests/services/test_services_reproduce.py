@@ -34,7 +34,7 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     lines = _stage_lines(capsys.readouterr().out)
     assert [line.split()[1] for line in lines] == STAGES
     assert all("(to run)" in line for line in lines)
-    assert "passive-rl offline collect --transitions 20000" in lines[0]
+    assert "passive-rl offline collect --transitions 40000" in lines[0]
     # Recovery RL (pre-trained on the offline data), then plain SAC as the comparison.
     assert "passive-rl sweep --configs agnostic,eb8,eb8-ef7 --seeds 0-1" in lines[1]
     assert "--pretrain-data" in lines[1] and "--no-recovery" not in lines[1]
