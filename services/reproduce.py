@@ -13,7 +13,8 @@ Stages, in order, each a ``passive-rl`` command run in this process (``services.
    ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
    Recovery RL, the default learner: every trial pre-trains on the offline data set;
    ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--no-recovery``) on
-   ``agnostic`` and ``eb8`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations per success;
+   ``agnostic`` and ``eb8`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations
+   per success;
 3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (skipped when
    ``model_test.csv`` exists);
 4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (skipped when ``deploy_summary.csv``

@@ -38,7 +38,7 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     # Recovery RL (pre-trained on the offline data), then plain SAC as the comparison.
     assert "passive-rl sweep --configs agnostic,eb8,eb8-ef7 --seeds 0-1" in lines[1]
     assert "--pretrain-data" in lines[1] and "--no-recovery" not in lines[1]
-    assert "passive-rl sweep --configs agnostic --seeds 0-1" in lines[2]
+    assert "passive-rl sweep --configs agnostic,eb8 --seeds 0-1" in lines[2]
     assert "--no-recovery" in lines[2] and "--pretrain-data" not in lines[2]
     assert "passive-rl evaluate model-test" in lines[3] and "--episodes 20" in lines[3]
     assert "passive-rl evaluate deploy" in lines[4]
