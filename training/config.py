@@ -29,7 +29,7 @@ RISK_STATES = ("wrench", "wrench+position")
 SETPOINTS = ("measured", "integrated")
 LEARNERS = ("recovery-rl", "sac-lag", "sac")
 TASK_RECORDS = ("proposed", "executed")
-OFFLINE_REPLAYS = ("none", "risk", "task", "both")
+OFFLINE_REPLAYS = ("auto", "none", "risk", "task", "both")
 
 
 @dataclass(frozen=True)
@@ -115,9 +115,12 @@ class TrainConfig:
     """offline transitions to collect for pretrain_data auto"""
     pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl"""
-    offline_replay: Literal["none", "risk", "task", "both"] = field(default="none", metadata=TRAIN)
+    offline_replay: Literal["auto", "none", "risk", "task", "both"] = field(
+        default="auto", metadata=TRAIN
+    )
     """after pre-training the offline data stay in the risk replay (the reference's), seed the
-    task replay (reward recomputed in the run's form), both, or neither"""
+    task replay (reward recomputed in the run's form), both, or neither; auto: both when the
+    run pre-trains on offline data"""
 
     learner_threads: int = field(default=0, metadata=OUTPUT)
     """torch threads of the learner (0: the CPUs the rollout actors leave, at most 4)"""
@@ -222,7 +225,11 @@ class TrainConfig:
                     "--pretrain-data with --learner sac-lag: SAC-Lagrangian has no safety "
                     "critic or recovery policy to pre-train"
                 )
-        if self.offline_replay != "none" and self.pretrain_source == "none" and not self.resume:
+        if (
+            self.offline_replay not in ("auto", "none")
+            and self.pretrain_source == "none"
+            and not self.resume
+        ):
             # A resumed run has its offline records in the replays of its checkpoint.
             raise ValueError(
                 f"--offline-replay={self.offline_replay}: this run reads no offline data "
@@ -242,6 +249,14 @@ class TrainConfig:
         if self.effective_learner != "recovery-rl" or self.resume is not None:
             return "none"
         return "auto"
+
+    @property
+    def offline_kept(self) -> str:
+        """What of the offline data stays in the online replays: `offline_replay`, with auto
+        resolved (both when the run pre-trains on offline data, else none)."""
+        if self.offline_replay != "auto":
+            return self.offline_replay
+        return "both" if self.pretrain_source != "none" else "none"
 
     @property
     def effective_learner(self) -> str:

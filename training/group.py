@@ -387,7 +387,9 @@ def train_group(
                     backend.base.call(learner, "pretrain", records["records"], n)
                 )
                 backend.get(
-                    backend.base.call(learner, "add_offline", *runs[0].offline_kept(records))
+                    backend.base.call(
+                        learner, "add_offline", *runs[0].offline_records_kept(records)
+                    )
                 )
                 for r, m in zip(runs, per_seed, strict=True):
                     r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)

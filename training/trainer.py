@@ -148,7 +148,7 @@ def prepare(cfg: TrainConfig) -> Plan:
     pretrain = None
     collect_into = None
     source = cfg.pretrain_source
-    reward = cfg.reward if cfg.offline_replay in ("task", "both") else None
+    reward = cfg.reward if cfg.offline_kept in ("task", "both") else None
     if source == "auto":
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
@@ -446,7 +446,7 @@ class _Run:
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
         )
-        reward = cfg.reward if cfg.offline_replay in ("task", "both") else None
+        reward = cfg.reward if cfg.offline_kept in ("task", "both") else None
         return offline_risk_records(data, self.plan.experiment, reward=reward)
 
     def _agent_config(self) -> Any:
@@ -520,13 +520,15 @@ class _Run:
         m = self.backend.get(
             self.backend.call(learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
         )
-        self.backend.get(self.backend.call(learner, "add_offline", *self.offline_kept(pretrain)))
+        self.backend.get(
+            self.backend.call(learner, "add_offline", *self.offline_records_kept(pretrain))
+        )
         return self.pretrain_record(pretrain, m, time.perf_counter() - t)
 
-    def offline_kept(self, pretrain: dict[str, Any]) -> tuple[Any, Any]:
+    def offline_records_kept(self, pretrain: dict[str, Any]) -> tuple[Any, Any]:
         """(task records, risk records) of the offline data that stay in the online replays
         after the pre-training (``--offline-replay``); None for what does not."""
-        keep = self.cfg.offline_replay
+        keep = self.cfg.offline_kept
         task = pretrain["task_records"] if keep in ("task", "both") else None
         risk = pretrain["records"] if keep in ("risk", "both") else None
         return task, risk
@@ -541,7 +543,7 @@ class _Run:
             "transitions": pretrain["transitions"],
             "violations": pretrain["violations"],
             "updates": cfg.pretrain_updates,
-            "kept_in_replay": cfg.offline_replay,
+            "kept_in_replay": cfg.offline_kept,
             "risk_loss": m["risk_loss"],
             "seconds": round(seconds, 2),
         }

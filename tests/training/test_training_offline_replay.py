@@ -24,7 +24,8 @@ def _replay_rows(run, name):
 
 
 @pytest.mark.parametrize(
-    "keep, task_extra, risk_extra", [("none", 0, 0), ("both", 400, 400), ("task", 400, 0)]
+    "keep, task_extra, risk_extra",
+    [("none", 0, 0), ("auto", 400, 400), ("task", 400, 0), ("risk", 0, 400)],
 )
 def test_offline_records_stay_in_the_replays(data, tmp_path, keep, task_extra, risk_extra):
     out = tmp_path / "run"
@@ -48,6 +49,10 @@ def test_offline_records_stay_in_the_replays(data, tmp_path, keep, task_extra, r
 
 
 def test_offline_replay_needs_offline_data():
+    # auto (the default): both with offline data, nothing without.
+    assert TrainConfig().offline_kept == "both"
+    assert TrainConfig(learner="sac").validate().offline_kept == "none"
+    assert TrainConfig(pretrain_data="none").validate().offline_kept == "none"
     with pytest.raises(ValueError, match="--offline-replay=both"):
         TrainConfig(offline_replay="both", pretrain_data="none").validate()
     with pytest.raises(ValueError, match="--offline-replay=task"):
