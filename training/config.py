@@ -43,7 +43,7 @@ class TrainConfig:
     """seed of agent and rollout actors"""
     actors: int = field(default=1, metadata=RUN)
     """rollout actors (one CPU each)"""
-    env_steps: int = field(default=10_000, metadata=RUN)
+    env_steps: int = field(default=15_000, metadata=RUN)
     """total environment steps, over all actors"""
     out: str | None = field(default=None, metadata=RUN)
     """run directory (default: runs/<config>-s<seed>, or the resumed run's directory)"""
