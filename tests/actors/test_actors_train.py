@@ -316,16 +316,16 @@ def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, caps
         "--out",
         str(out),
         "--pretrain-transitions",
-        "400",
+        "600",
         "--pretrain-updates",
         "10",
     ]
     assert cli.main(argv) == 0
     err = capsys.readouterr().err
-    assert "collecting 400 offline transitions" in err and "pretrained safety critic" in err
+    assert "collecting 600 offline transitions" in err and "pretrained safety critic" in err
     from offline_data.dataset import load
 
-    assert len(load(out / "offline")) == 400
+    assert len(load(out / "offline")) == 600
     agent, meta = load_checkpoint(out / CHECKPOINT_DIR)
     assert agent.risk_updates == 10
     assert meta["extra"]["run"]["pretrain"]["data"] == str(out / "offline")

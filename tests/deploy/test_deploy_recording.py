@@ -99,7 +99,8 @@ def test_serve_binds_loopback_only(tmp_path):
         port = s.getsockname()[1]
     rec = EnergyRecorder(parse_sink(f"serve:{port}"), flow_limit=-0.5, force_limit=40.0)
     try:
-        assert rec.uri == f"rerun+http://127.0.0.1:{port}/proxy"
+        # The path after the port is the SDK's (/proxy up to 0.4x, /relay in later ones).
+        assert rec.uri.startswith(f"rerun+http://127.0.0.1:{port}/"), rec.uri
         assert rec.path is None
         listeners = _loopback_listeners(port)
         assert listeners == ["0100007F"], listeners  # 127.0.0.1, not 0.0.0.0 or ::

@@ -190,10 +190,10 @@ def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):
     into OUT/offline."""
     out = tmp_path / "sweep"
     argv = ["sweep", "--configs", "agnostic,eb8", "--seeds", "0", "--env-steps", "60"]
-    argv += ["--warmup", "30", "--max-steps", "30", "--pretrain-transitions", "300"]
+    argv += ["--warmup", "30", "--max-steps", "30", "--pretrain-transitions", "600"]
     argv += ["--pretrain-updates", "5", "--rerun", "none", "--out", str(out)]
     assert cli.main(argv) == 0
-    assert capsys.readouterr().err.count("collecting 300 offline transitions") == 1
+    assert capsys.readouterr().err.count("collecting 600 offline transitions") == 1
     from learner import load_checkpoint
 
     for config in ("agnostic", "eb8"):

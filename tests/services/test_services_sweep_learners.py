@@ -23,7 +23,7 @@ def _no_cluster(monkeypatch):
 def _sweep(out):
     argv = ["sweep", "--learners", ",".join(LEARNERS), "--configs", "agnostic", "--seeds", "0"]
     argv += ["--env-steps", "60", "--warmup", "30", "--max-steps", "30"]
-    argv += ["--pretrain-transitions", "300", "--pretrain-updates", "5", "--eval-every", "0"]
+    argv += ["--pretrain-transitions", "600", "--pretrain-updates", "5", "--eval-every", "0"]
     return cli.main([*argv, "--rerun", "none", "--out", str(out)])
 
 
@@ -42,7 +42,7 @@ def test_two_learners_in_one_sweep_then_resume(tmp_path, capsys):
     assert "sweep 2 learners x 1 configs x 1 seeds = 2 trials" in captured.err
     assert "0 finished (skipped), 2 to run" in captured.err
     # Offline data once, for Recovery RL only.
-    assert captured.err.count("collecting 300 offline transitions") == 1
+    assert captured.err.count("collecting 600 offline transitions") == 1
     assert "recovery-rl/agnostic seed 0" in captured.err
     assert "sac-lag/agnostic seed 0" in captured.err
 
