@@ -148,7 +148,7 @@ def prepare(cfg: TrainConfig) -> Plan:
     pretrain = None
     collect_into = None
     source = cfg.pretrain_source
-    reward = cfg.reward if cfg.offline_kept in ("task", "both") else None
+    reward = task_reward(cfg)
     if source == "auto":
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
@@ -159,6 +159,12 @@ def prepare(cfg: TrainConfig) -> Plan:
     elif source != "none":
         pretrain = offline_risk_records(source, exp, cfg.setpoint, reward)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
+
+
+def task_reward(cfg: TrainConfig) -> str | None:
+    """The reward form the offline task records are computed in, or None when the run keeps
+    no offline data in its task replay (``--offline-replay``)."""
+    return cfg.reward if cfg.offline_kept in ("task", "both") else None
 
 
 def learner_threads(cfg: TrainConfig, spare_cpus: float) -> int:
@@ -446,8 +452,7 @@ class _Run:
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
         )
-        reward = cfg.reward if cfg.offline_kept in ("task", "both") else None
-        return offline_risk_records(data, self.plan.experiment, reward=reward)
+        return offline_risk_records(data, self.plan.experiment, reward=task_reward(cfg))
 
     def _agent_config(self) -> Any:
         cfg, resume = self.cfg, self.plan.resume

@@ -74,6 +74,14 @@ def test_path_starts_are_deterministic_and_leave_the_other_streams_alone():
     assert n >= 2 and seeds_a[:n] == seeds_c[:n]
 
 
+def test_the_cli_help_states_the_collector_default(capsys):
+    from offline_data.collect import PATH_STARTS
+
+    with pytest.raises(SystemExit):
+        main(["offline", "collect", "--help"])
+    assert f"(default: {PATH_STARTS:g})" in " ".join(capsys.readouterr().out.split())
+
+
 def test_bad_path_starts_are_refused(tmp_path, capsys):
     with pytest.raises(ValueError, match=r"path_starts=1\.5"):
         collect_arrays(10, workers=1, in_process=True, path_starts=1.5)
