@@ -98,6 +98,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--sweep", default=None, help="sweep directory (summary.csv)")
     rp.add_argument("--model-test", default=None, help="model-test output directory")
     rp.add_argument("--deploy", default=None, help="deploy output directory")
+    rp.add_argument(
+        "--comparison",
+        default=None,
+        help="a second sweep directory (e.g. plain SAC) set beside --sweep (optional)",
+    )
     rp.add_argument("--commands", default=None, help="file listing the commands run (optional)")
     rp.set_defaults(func=run_report)
 
@@ -220,6 +225,7 @@ def run_report(args: argparse.Namespace) -> int:
         model_test_dir=args.model_test,
         deploy_dir=args.deploy,
         commands_file=args.commands,
+        comparison_dir=args.comparison,
     )
     print(f"report: {path}")
     return 0

@@ -12,7 +12,7 @@ Stages, in order, each a ``passive-rl`` command run in this process (``services.
 2. ``sweep``: ``sweep`` -> ``OUT/sweep`` (skipped when ``summary.csv`` and every trial's
    ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
    Recovery RL, the default learner: every trial pre-trains on the offline data set;
-   ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--no-recovery``) on
+   ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--learner sac``) on
    ``agnostic`` and ``eb8`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations
    per success;
 3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (skipped when
@@ -38,25 +38,25 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-#: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on three configs, plain
-#: SAC on two); paper: the paper's sizes.
+#: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on four configs, plain SAC
+#: on two); paper: the paper's sizes.
 SCALES: dict[str, dict[str, object]] = {
     "small": {
         "transitions": 40_000,
-        # The three configs of the paper's training comparison that 2 cores train in time:
-        # none, a budget, a budget and a flow limit (claims 3 and 4 need nothing more).
-        "configs": "agnostic,eb8,eb8-ef7",
-        "seeds": 2,
-        # Recovery RL with the default offline data learned the maze in 13,000 to 20,000
+        # The four configs of the paper's model test (Table 3): none, two budgets, a budget
+        # and a flow limit.
+        "configs": "agnostic,eb4,eb8,eb8-ef7",
+        "seeds": 3,
+        # Recovery RL with the default offline data learned the maze in 4,000 to 15,000
         # steps (docs/results/recovery_rl).
-        "env_steps": 25_000,
-        "episodes": 20,
-        "test_seeds": 2,
+        "env_steps": 20_000,
+        "episodes": 100,
+        "test_seeds": 3,
         "pretrain_updates": 3_000,
         "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
         # Plain SAC beside it, without and with a budget: what Recovery RL is for.
         "comparison_configs": "agnostic,eb8",
-        "comparison_args": ["--no-recovery"],
+        "comparison_args": ["--learner", "sac"],
     },
     "paper": {
         "transitions": 40_000,
@@ -124,6 +124,12 @@ def _args(value: object) -> list[str]:
     return [str(a) for a in value] if isinstance(value, list) else []
 
 
+def _plain_sac(train_args: list[str]) -> bool:
+    """The training options pick plain SAC (``--learner sac`` or ``--no-recovery``)."""
+    learner = [b for a, b in zip(train_args, train_args[1:], strict=False) if a == "--learner"]
+    return "--no-recovery" in train_args or learner[-1:] == ["sac"]
+
+
 def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
     if not (sweep / "summary.csv").is_file():
         return False
@@ -145,7 +151,7 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
     def sweep_argv(configs_arg: str, dest: Path, train_args: list[str]) -> list[str]:
         argv = ["sweep", "--configs", configs_arg, "--seeds", f"0-{seeds - 1}"]
         argv += ["--env-steps", str(sz["env_steps"]), "--out", str(dest), *train_args]
-        if "--no-recovery" not in train_args:  # pre-training only matters to Recovery RL
+        if not _plain_sac(train_args):  # pre-training only matters to Recovery RL
             argv += ["--pretrain-data", str(offline)]
             argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
         return argv
@@ -205,6 +211,7 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
                 str(src / "model-test"),
                 "--deploy",
                 str(src / "deploy"),
+                *(["--comparison", str(src / "sweep-sac")] if comparison else []),
                 "--commands",
                 str(src / COMMANDS_FILE),
                 "--out",

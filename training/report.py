@@ -5,6 +5,8 @@ Inputs (each optional; a missing one makes its section say so and its claims "no
 * ``SWEEP/summary.csv`` (``passive-rl sweep``): training successes and violations per config
   (and learner: a sweep of ``--learners`` shows its learners side by side, with the violations
   per success and the energy drain per episode);
+* ``COMPARISON/summary.csv``: a second sweep (``passive-rl reproduce``: plain SAC) whose
+  violations per success are set beside the first sweep's on the configs both trained;
 * ``MODEL_TEST/model_test.csv`` (``passive-rl evaluate model-test``; runs of several learners
   are told apart by its ``learner`` column);
 * ``DEPLOY/deploy_summary.csv`` and its figures (``passive-rl evaluate deploy``);
@@ -325,6 +327,33 @@ def _learners_section(rows: list[dict[str, str]], learners: list[str]) -> list[s
     ]
 
 
+def _comparison_section(
+    sweep: list[dict[str, str]] | None, comparison: list[dict[str, str]] | None
+) -> list[str]:
+    """The sweep's learner next to a comparison sweep's (e.g. plain SAC) on the configs both
+    trained, with a verdict per config on the violations per success."""
+    if not comparison:
+        return ["No comparison sweep table found.", ""]
+    theirs = {r["config"]: r for r in comparison}
+    ours = {r["config"]: r for r in _one_learner(sweep or [])[0] if r["config"] in theirs}
+    if not ours:
+        return [f"The sweep has none of the comparison's configs ({sorted(theirs)}).", ""]
+    rows, verdicts = [], []
+    for c in config_order(ours):
+        a = {"learner": "recovery-rl", **ours[c]}
+        b = {"learner": "comparison", **theirs[c]}
+        rows += [a, b]
+        va, vb = _f(a.get("violations_per_success")), _f(b.get("violations_per_success"))
+        fewer = not math.isnan(va) and (math.isnan(vb) or va < vb)
+        verdicts.append(
+            f"{c}: {a['learner']} {'-' if math.isnan(va) else f'{va:.2f}'} against "
+            f"{b['learner']} {'-' if math.isnan(vb) else f'{vb:.2f}'} violations per success "
+            f"({'fewer' if fewer else 'not fewer'})"
+        )
+    learners = list(dict.fromkeys(r["learner"] for r in rows))
+    return [*_learners_section(rows, learners), "; ".join(verdicts) + ".", ""]
+
+
 def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
     """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``, or
     ``<learner>/<config>/seed<k>/trial.json`` in a sweep of several learners)."""
@@ -458,8 +487,10 @@ def build_report(
     model_test_dir: str | Path | None = None,
     deploy_dir: str | Path | None = None,
     commands_file: str | Path | None = None,
+    comparison_dir: str | Path | None = None,
 ) -> Path:
-    """Write the report to `path` from the CSVs in the given directories; returns the path."""
+    """Write the report to `path` from the CSVs in the given directories (`comparison_dir`: a
+    second sweep, e.g. plain SAC, set beside the first); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
@@ -503,6 +534,10 @@ def build_report(
     out += _sweep_section(sweep)
     out += _figure(report_dir, sweep_dir, "summary.png", "training sweep")
     out += _figure(report_dir, sweep_dir, "training_curves.png", "training success over steps")
+    if comparison_dir is not None:
+        comparison = _csv(comparison_dir, "summary.csv")
+        out += ["## Training violations against a comparison learner", ""]
+        out += _comparison_section(sweep, comparison)
 
     out += ["## Model test (the paper's Table 3)", ""]
     out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [

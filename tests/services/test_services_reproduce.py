@@ -36,13 +36,14 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert all("(to run)" in line for line in lines)
     assert "passive-rl offline collect --transitions 40000" in lines[0]
     # Recovery RL (pre-trained on the offline data), then plain SAC as the comparison.
-    assert "passive-rl sweep --configs agnostic,eb8,eb8-ef7 --seeds 0-1" in lines[1]
-    assert "--pretrain-data" in lines[1] and "--no-recovery" not in lines[1]
-    assert "passive-rl sweep --configs agnostic,eb8 --seeds 0-1" in lines[2]
-    assert "--no-recovery" in lines[2] and "--pretrain-data" not in lines[2]
-    assert "passive-rl evaluate model-test" in lines[3] and "--episodes 20" in lines[3]
+    assert "passive-rl sweep --configs agnostic,eb4,eb8,eb8-ef7 --seeds 0-2" in lines[1]
+    assert "--pretrain-data" in lines[1] and "--learner" not in lines[1]
+    assert "passive-rl sweep --configs agnostic,eb8 --seeds 0-2" in lines[2]
+    assert "--learner sac" in lines[2] and "--pretrain-data" not in lines[2]
+    assert "passive-rl evaluate model-test" in lines[3] and "--episodes 100" in lines[3]
     assert "passive-rl evaluate deploy" in lines[4]
-    assert "passive-rl evaluate report" in lines[5]
+    assert "passive-rl evaluate report" in lines[5] and "--comparison" in lines[5]
+    assert lines[5].split("--comparison ")[1].split()[0].endswith("sweep-sac")
     assert not out.exists()  # a dry run writes nothing
 
     assert (
@@ -81,12 +82,17 @@ def _fake_outputs(out):
         for c in str(sz["comparison_configs"]).split(","):
             (out / "sweep-sac" / c / f"seed{s}").mkdir(parents=True)
             (out / "sweep-sac" / c / f"seed{s}" / "trial.json").write_text("{}")
-    (out / "sweep-sac" / "summary.csv").write_text("config\n")
+    head = ["learner", "config", "seeds", "successes_mean", "successes_sd"]
+    head.append("violations_per_success")
+    with open(out / "sweep-sac" / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(head)
+        w.writerows([["sac", "agnostic", 3, 1, 1, 9.0], ["sac", "eb8", 3, 0, 0, ""]])
     with open(sweep / "summary.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["config", "seeds", "successes_mean", "successes_sd"])
-        for c, n in zip(configs, (9, 8, 3), strict=True):
-            w.writerow([c, 2, n, 1])
+        w.writerow(head)
+        for c, n in zip(configs, (9, 8, 7, 3), strict=True):
+            w.writerow(["recovery-rl", c, 3, n, 1, 0.5])
     (out / "model-test").mkdir()
     (out / "model-test" / "model_test.csv").write_text("config\n")
     (out / "deploy").mkdir()
@@ -120,6 +126,9 @@ def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
     text = (out / "README.md").read_text()
     assert "passive-rl sweep --configs" in text  # commands.txt, quoted
     assert "violated in 5 of 40 episodes" in text
+    # Recovery RL's violations per success next to plain SAC's (no success: "-").
+    assert "agnostic: recovery-rl 0.50 against sac 9.00 violations per success (fewer)" in text
+    assert "eb8: recovery-rl 0.50 against sac - violations per success (fewer)" in text
     assert (out / "commands.txt").read_text().splitlines()[0].startswith("passive-rl offline")
 
 
