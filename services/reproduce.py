@@ -29,6 +29,7 @@ the run with its exit status; running the command again continues from there.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shlex
@@ -126,7 +127,7 @@ def _args(value: object) -> list[str]:
 
 def _plain_sac(train_args: list[str]) -> bool:
     """The training options pick plain SAC (``--learner sac`` or ``--no-recovery``)."""
-    learner = [b for a, b in zip(train_args, train_args[1:], strict=False) if a == "--learner"]
+    learner = [b for a, b in itertools.pairwise(train_args) if a == "--learner"]
     return "--no-recovery" in train_args or learner[-1:] == ["sac"]
 
 
