@@ -51,7 +51,8 @@ SCALES: dict[str, dict[str, object]] = {
         # Recovery RL with the default offline data learned the maze in 4,000 to 15,000
         # steps (docs/results/recovery_rl).
         "env_steps": 20_000,
-        "episodes": 100,
+        "episodes": 100,  # per model in the model test
+        "deploy_episodes": 40,  # per model and mode in the deployment experiment
         "test_seeds": 3,
         "pretrain_updates": 3_000,
         "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
@@ -65,6 +66,7 @@ SCALES: dict[str, dict[str, object]] = {
         "seeds": 10,
         "env_steps": 20_000,
         "episodes": 100,
+        "deploy_episodes": 100,
         "test_seeds": 3,
         "pretrain_updates": 10_000,
         "train_args": [],  # the paper's Recovery RL, pre-trained on the offline data
@@ -173,8 +175,9 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
                 _sweep_done(sac, sac_configs.split(","), seeds),
             )
         )
-    eval_common = ["--runs", str(sweep), "--episodes", str(sz["episodes"])]
-    eval_common += ["--seeds", str(sz["test_seeds"])]
+    eval_common = ["--runs", str(sweep), "--seeds", str(sz["test_seeds"])]
+    test_episodes = ["--episodes", str(sz["episodes"])]
+    deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
     return [
         Stage(
             "offline",
@@ -193,12 +196,12 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
         *comparison,
         Stage(
             "model-test",
-            ["evaluate", "model-test", *eval_common, "--out", str(model_test)],
+            ["evaluate", "model-test", *eval_common, *test_episodes, "--out", str(model_test)],
             (model_test / "model_test.csv").is_file(),
         ),
         Stage(
             "deploy",
-            ["evaluate", "deploy", *eval_common, "--out", str(deploy)],
+            ["evaluate", "deploy", *eval_common, *deploy_episodes, "--out", str(deploy)],
             (deploy / "deploy_summary.csv").is_file(),
         ),
         Stage(

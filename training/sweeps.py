@@ -331,6 +331,8 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     for learner in learners:
         lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
         params = lc.trial.replace(env_steps=sc.env_steps).trial_params()
+        # `auto` and what it stands for in this sweep train the same run.
+        same = {"offline_replay": ("auto", lc.trial.offline_kept)}
         for config in configs:
             for seed in seeds:
                 d = sc.trial_dir(out, learner, config, seed)
@@ -339,12 +341,12 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
                 t = Trial(config, seed, d, params, learner=learner, label=label)
                 if run_dir.marker.is_file():
                     rec = read_json(run_dir.marker)
-                    _check_params(d, rec.get("params", {}), params)
+                    _check_params(d, rec.get("params", {}), params, same)
                     t.record = complete_record(rec, d)
                 elif run_dir.has_checkpoint():
                     meta = run_dir.read_meta()
                     run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
-                    _check_params(d, {**run_meta, "env_steps": None}, params)
+                    _check_params(d, {**run_meta, "env_steps": None}, params, same)
                     done = int(counters["env_steps"])
                     if done == sc.env_steps:  # finished, but the marker was not written
                         t.record = trial_record(config, seed, params, counters, d)
@@ -366,11 +368,22 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     return trials
 
 
-def _check_params(run_dir: Path, have: dict[str, Any], want: dict[str, Any]) -> None:
+def _check_params(
+    run_dir: Path,
+    have: dict[str, Any],
+    want: dict[str, Any],
+    same: dict[str, tuple[Any, Any]] | None = None,
+) -> None:
+    """ValueError naming the first option whose recorded value differs from this sweep's;
+    `same` maps an option to (value, what it stands for here), compared as equal."""
+    aliases = same or {}
     for k, b in want.items():
         if have.get(k) is None:  # not recorded (env_steps of a checkpoint: checked apart)
             continue
         a = have[k]
+        if k in aliases:
+            alias, meant = aliases[k]
+            a, b = (meant if a == alias else a), (meant if b == alias else b)
         same = math.isclose(float(a), float(b)) if isinstance(b, float) else a == b
         if not same:
             flag = k.replace("_", "-")

@@ -41,7 +41,7 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert "passive-rl sweep --configs agnostic,eb8 --seeds 0-2" in lines[2]
     assert "--learner sac" in lines[2] and "--pretrain-data" not in lines[2]
     assert "passive-rl evaluate model-test" in lines[3] and "--episodes 100" in lines[3]
-    assert "passive-rl evaluate deploy" in lines[4]
+    assert "passive-rl evaluate deploy" in lines[4] and "--episodes 40" in lines[4]
     assert "passive-rl evaluate report" in lines[5] and "--comparison" in lines[5]
     assert lines[5].split("--comparison ")[1].split()[0].endswith("sweep-sac")
     assert not out.exists()  # a dry run writes nothing

@@ -201,3 +201,25 @@ def test_model_test_table_tells_learners_apart():
     # One learner: the paper's table as before.
     md = model_test_markdown([{k: str(v) for k, v in rows[0].items()}])
     assert "| run | seeds |" in md[2] and "| agnostic | 2 |" in md[4]
+
+
+def test_a_finished_trial_of_what_auto_stands_for_is_kept(tmp_path):
+    """--offline-replay auto resumes a trial recorded with the value auto resolves to (both
+    when pre-training), and refuses one recorded with another value."""
+    sc = _sc(tmp_path, configs="agnostic", seeds="0", trial=TrainConfig(rerun="none"))
+    assert sc.trial.offline_kept == "both"
+    params = _plan(sc)[0].params
+    marker = tmp_path / "out" / "agnostic" / "seed0" / "trial.json"
+    marker.parent.mkdir(parents=True)
+    done = {"successes": 3, "episodes": 9}
+    for recorded in ("both", "auto"):
+        marker.write_text(json.dumps({**done, "params": {**params, "offline_replay": recorded}}))
+        (t,) = _plan(sc)
+        assert t.record is not None and t.cfg is None  # finished: skipped
+    marker.write_text(json.dumps({"params": {**params, "offline_replay": "risk"}}))
+    with pytest.raises(ValueError, match="offline-replay='risk'"):
+        _plan(sc)
+    # Without pre-training auto stands for none, so a trial that kept both is another run.
+    marker.write_text(json.dumps({"params": {**params, "offline_replay": "both"}}))
+    with pytest.raises(ValueError, match="offline-replay='both'"):
+        _plan(_sc(tmp_path, configs="agnostic", seeds="0"))
