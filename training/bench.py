@@ -100,7 +100,7 @@ def bench_train(
             ray.kill(a)
 
         # -- learner only --------------------------------------------------------------------
-        threads = learner_threads(TrainConfig(), cpus - 1)  # as in training, 1 actor
+        threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
         learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict(), "cpu", threads)
         ray.get([learner.add_fragment.remote(f) for f in frags])
         out["learner_updates_per_s"] = _rate(
@@ -108,6 +108,7 @@ def bench_train(
         )
         ray.kill(learner)
         configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
+        threads = learner_threads(TrainConfig(), cpus, 1, group)
         glearner = ray.remote(num_cpus=1)(RemoteGroupLearner).remote(configs, None, threads)
         ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
         out[f"group{group}_learner_seed_updates_per_s"] = _rate(

@@ -123,7 +123,8 @@ class TrainConfig:
     run pre-trains on offline data"""
 
     learner_threads: int = field(default=0, metadata=OUTPUT)
-    """torch threads of the learner (0: the CPUs the rollout actors leave, at most 4)"""
+    """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
+    group of seeds every CPU of the run; at most 4)"""
     eval_every: int = field(default=5000, metadata=OUTPUT)
     """evaluate every N updates and at the end (0: never)"""
     eval_episodes: int = field(default=10, metadata=OUTPUT)

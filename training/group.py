@@ -366,7 +366,7 @@ def train_group(
             for r in runs[1:]:  # one config: every seed pre-trains on the same records
                 r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
             agent_cfgs = [r._agent_config() for r in runs]
-            threads = learner_threads(cfgs[0], cpus - n_actors * share)
+            threads = learner_threads(cfgs[0], cpus, n_actors * share, len(cfgs))
             if use_ray:
                 import ray
 

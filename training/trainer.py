@@ -167,11 +167,18 @@ def task_reward(cfg: TrainConfig) -> str | None:
     return cfg.reward if cfg.offline_kept in ("task", "both") else None
 
 
-def learner_threads(cfg: TrainConfig, spare_cpus: float) -> int:
-    """The learner's torch threads: as configured, else the CPUs the rollout actors leave
-    (at most 4). More threads than that measured slower in a Ray worker on 2 cores (57 against
-    65 updates/s at batch 256): the update's matrices are too small to share well."""
-    return cfg.learner_threads or max(1, min(int(spare_cpus), 4))
+def learner_threads(cfg: TrainConfig, cpus: float, actor_cpus: float, seeds: int = 1) -> int:
+    """The learner's torch threads: as configured, else, for one seed, the CPUs the rollout
+    actors leave, and for a group of seeds every CPU of the run; at most 4.
+
+    Measured on 2 cores (AMD EPYC): a learner of one seed in a Ray worker ran slower on 2
+    threads than on 1 (57 against 65 updates/s at batch 256; its 2-D products are too small
+    to share well), while a group of 3 seeds trained end to end 1.3 times as fast on 2
+    threads as on 1 (64 against 49 seed-env-steps/s): its batched products split across
+    threads, and the rollout actors, which wait on the learner, use a fifth of a core.
+    """
+    usable = cpus if seeds > 1 else cpus - actor_cpus
+    return cfg.learner_threads or max(1, min(int(usable), 4))
 
 
 def learner_name(agent_cfg: Any) -> str:
@@ -274,7 +281,7 @@ class _Run:
                 agent_cfg.to_dict(),
                 min(1, spare),
                 1 if gpus else 0,
-                learner_threads(self.cfg, spare),
+                learner_threads(self.cfg, cpus, self.cfg.actors),
             )
             self.restore(self.learner, agent_cfg)
             if records is not None:
