@@ -97,6 +97,7 @@ class RolloutActor:
         recovery_penalty: float = 0.0,
         switch_explore: float = 0.0,
         task_record: str = "proposed",
+        risk_cost: str = "enforced",
     ) -> None:
         import torch
 
@@ -153,6 +154,13 @@ class RolloutActor:
         # was done), not the proposal, so the task critic is never told a flagged proposal
         # went well or badly; it learns about them from the explored ones only.
         self.task_record = task_record
+        # "force": the risk records' cost is the force violation alone. The safety critic sees
+        # the wrench and the position, not the tank, so budget and flow violations (which
+        # still end the episode) are noise to it.
+        if risk_cost not in ("enforced", "force"):
+            raise ValueError(f"risk_cost={risk_cost!r} is not one of ['enforced', 'force']")
+        self.risk_force_only = risk_cost == "force"
+        self._force_enforced = "force" in self._base.config.enforce
         # Every trace_every-th episode of this actor (0: none) also returns its tick-level
         # tank energy and spring power (for the training recording's energy traces).
         self.trace_every = int(trace_every)
@@ -314,6 +322,8 @@ class RolloutActor:
             if n_costs:
                 cost[i] = self._step_costs(env_info)
                 self._ep_cost += cost[i]
+            elif self.risk_force_only:
+                cost[i] = float(self._force_enforced and bool(env_info["violations"]["force"]))
             else:
                 cost[i] = env_info["cost"]
             trunc[i] = truncated

@@ -248,11 +248,13 @@ class OfflineDataset:
         return out
 
     def risk_records(
-        self, config: str | ExperimentConfig | dict[str, Any]
+        self, config: str | ExperimentConfig | dict[str, Any], cost: str = "enforced"
     ) -> dict[str, np.ndarray]:
         """``config``'s transitions as safety-critic training records: obs, action (normalised
-        to [-1, 1]), cost, next_obs, done (float32), the layout of ``learner.RiskReplay``."""
-        return risk_records(self.for_config(config))
+        to [-1, 1]), cost, next_obs, done (float32), the layout of ``learner.RiskReplay``;
+        the cost is every enforced violation, or with `cost` "force" the force violation
+        alone."""
+        return risk_records(self.for_config(config), cost)
 
     def task_records(
         self, config: str | ExperimentConfig | dict[str, Any], reward: str = "progress"
@@ -277,14 +279,17 @@ def check_config_served(config: str | ExperimentConfig | dict[str, Any]) -> Expe
     return cfg
 
 
-def risk_records(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`)."""
+def risk_records(data: dict[str, np.ndarray], cost: str = "enforced") -> dict[str, np.ndarray]:
+    """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`);
+    `cost`: "enforced" (every enforced violation) or "force" (force violations only)."""
     from maze.wrappers import to_normalised
 
+    if cost not in ("enforced", "force"):
+        raise ValueError(f"cost={cost!r} is not one of ['enforced', 'force']")
     return {
         "obs": data["obs"].astype(np.float32),
         "action": to_normalised(data["action"]).astype(np.float32),
-        "cost": data["cost"].astype(np.float32),
+        "cost": data["cost_force" if cost == "force" else "cost"].astype(np.float32),
         "next_obs": data["next_obs"].astype(np.float32),
         "done": data["terminal"].astype(np.float32),
     }

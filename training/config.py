@@ -29,6 +29,7 @@ RISK_STATES = ("wrench", "wrench+position")
 SETPOINTS = ("measured", "integrated")
 LEARNERS = ("recovery-rl", "sac-lag", "sac")
 TASK_RECORDS = ("proposed", "executed")
+RISK_COSTS = ("enforced", "force")
 OFFLINE_REPLAYS = ("auto", "none", "risk", "task", "both")
 
 
@@ -95,6 +96,9 @@ class TrainConfig:
     recovery's"""
     switch_explore: float = field(default=0.0, metadata=TRAIN)
     """share of flagged proposals executed anyway in training (after the warm-up)"""
+    risk_cost: Literal["enforced", "force"] = field(default="enforced", metadata=TRAIN)
+    """the violations the safety critic learns as its cost: every enforced one (the paper's) or
+    force violations only (budget and flow violations still end the episode)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
     """plain SAC: never hand over to the recovery policy (ablation); the same as --learner sac"""
     learner: Literal["recovery-rl", "sac-lag", "sac"] = field(default="recovery-rl", metadata=TRAIN)
@@ -151,6 +155,7 @@ class TrainConfig:
             "setpoint": SETPOINTS,
             "learner": LEARNERS,
             "task_record": TASK_RECORDS,
+            "risk_cost": RISK_COSTS,
             "offline_replay": OFFLINE_REPLAYS,
         }
         for name, allowed in choices.items():

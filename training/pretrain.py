@@ -40,10 +40,15 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
 
 
 def offline_risk_records(
-    path: str | Path, config: Any, setpoint: str | None = None, reward: str | None = None
+    path: str | Path,
+    config: Any,
+    setpoint: str | None = None,
+    reward: str | None = None,
+    cost: str = "enforced",
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
-    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``).
+    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``);
+    `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
     with other setpoint semantics than `setpoint` (when given): an action does not do the same
     near a wall under the two, so the data would teach the critic the wrong risks."""
@@ -56,7 +61,7 @@ def offline_risk_records(
             f"run uses --setpoint {setpoint}; collect data with `passive-rl offline collect "
             f"--setpoint {setpoint}`"
         )
-    records = dataset.risk_records(config)
+    records = dataset.risk_records(config, cost)
     n_viol = int(np.count_nonzero(records["cost"] > 0))
     if n_viol == 0:
         name = getattr(config, "name", config)

@@ -153,11 +153,13 @@ def prepare(cfg: TrainConfig) -> Plan:
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
-            pretrain = offline_risk_records(run_dir.offline, exp, cfg.setpoint, reward)
+            pretrain = offline_risk_records(
+                run_dir.offline, exp, cfg.setpoint, reward, cfg.risk_cost
+            )
         else:
             collect_into = run_dir.offline
     elif source != "none":
-        pretrain = offline_risk_records(source, exp, cfg.setpoint, reward)
+        pretrain = offline_risk_records(source, exp, cfg.setpoint, reward, cfg.risk_cost)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
 
@@ -589,6 +591,7 @@ class _Run:
                     recovery_penalty=cfg.recovery_penalty,
                     switch_explore=cfg.switch_explore,
                     task_record=cfg.task_record,
+                    risk_cost=cfg.risk_cost,
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

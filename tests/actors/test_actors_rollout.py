@@ -287,3 +287,20 @@ def test_task_record_executed_stores_the_recovery_action_for_overridden_steps():
     np.testing.assert_array_equal(executed["task"]["action"], executed["risk"]["action"])
     np.testing.assert_array_equal(proposed["risk"]["action"], executed["risk"]["action"])
     assert not np.allclose(proposed["task"]["action"][rec], executed["task"]["action"][rec])
+
+
+def test_risk_cost_force_leaves_budget_violations_out_of_the_risk_records():
+    """--risk-cost force: a step that ended on the tank budget still ends the episode, and its
+    risk record's cost is 0; with the default every enforced violation is a cost."""
+    kw = {"seed": 1, "index": 0, "max_steps": 200, "random_steps": 400}
+    cfg = maze_agent_config(0)
+    enforced = RolloutActor(cfg, "eb2", **kw).collect(300)
+    force = RolloutActor(cfg, "eb2", risk_cost="force", **kw).collect(300)
+    np.testing.assert_array_equal(enforced["risk"]["action"], force["risk"]["action"])
+    np.testing.assert_array_equal(enforced["risk"]["done"], force["risk"]["done"])
+    budget = int(np.sum(enforced["episodes"]["violation_tank"]))
+    assert budget >= 2  # 2 J go in a few dozen random steps
+    assert enforced["risk"]["cost"].sum() == budget + force["risk"]["cost"].sum()
+    assert force["risk"]["cost"].sum() == np.sum(force["episodes"]["violation_force"])
+    with pytest.raises(ValueError, match="risk_cost='tank'"):
+        RolloutActor(cfg, "eb2", risk_cost="tank", **kw)

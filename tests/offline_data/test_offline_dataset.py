@@ -234,6 +234,14 @@ def test_labels_and_config_views(written):
     with pytest.raises(ValueError, match="above the collection"):
         ds.labels_for({"force_limit": 60.0})
     assert BehaviourParams.from_dict(ds.block["behaviour"]["params"]) == DEFAULT_PARAMS
+    # --risk-cost force: the same records (budget and flow terminations included), costs of
+    # the force violations only.
+    every, force = ds.risk_records("eb6-ef5"), ds.risk_records("eb6-ef5", "force")
+    np.testing.assert_array_equal(every["done"], force["done"])
+    np.testing.assert_array_equal(force["cost"], view["cost_force"])
+    assert force["cost"].sum() < every["cost"].sum()
+    with pytest.raises(ValueError, match="cost='tank'"):
+        ds.risk_records("eb6-ef5", "tank")
 
 
 def test_adaptive_configs_are_not_served(written):
