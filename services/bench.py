@@ -207,7 +207,9 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
         ("", "5 seeds, pre-training", "group5_pretrain_seed_updates_per_s", "seed-updates/s"),
         ("training", "1 seed", "train_1_seed_env_steps_per_s", "env steps/s"),
         ("", "5 seeds in one learner", "train_group5_seed_env_steps_per_s", "seed-env-steps/s"),
-    ]
+        ("", "5 seeds, learner on 1 thread", "train_group5_1_thread_seed_env_steps_per_s",
+         "seed-env-steps/s"),
+    ]  # fmt: skip
     for part, what, key, unit in rows:
         print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
     print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")

@@ -8,7 +8,8 @@ the wall time of a whole experiment estimated from it (`estimate_wall_time`).
 * learner only: updates/s of one learner in chunks (as in training) and seed-updates/s of a
   group learner of 5 seeds, on replays filled with collected fragments;
 * training end to end: env steps/s of a real `train` run of one seed, and seed-env-steps/s of
-  `train_group` with 5 seeds (one learner, 5 rollout actors sharing a CPU).
+  `train_group` with 5 seeds (one learner, 5 rollout actors sharing a CPU), with the group's
+  learner on every CPU (as training runs it) and on one thread.
 
 The lowest rate of a row names the bottleneck.
 """
@@ -136,13 +137,17 @@ def bench_train(
             steps = warmup + max(
                 fragment, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
             )
-            results = train_group(
-                [base.replace(seed=s, env_steps=steps, out=str(Path(tmp) / f"g{s}"))
-                 for s in range(group)]
-            )  # fmt: skip
-            out[f"train_group{group}_seed_env_steps_per_s"] = float(
-                np.sum([r.new_env_steps for r in results]) / results[0].wall_s
-            )
+            # The group as training runs it (its learner on every CPU), then with its learner
+            # on one thread, as it ran before: what the threads give, side by side.
+            for key, threads in (("", 0), ("_1_thread", 1)):
+                results = train_group(
+                    [base.replace(seed=s, env_steps=steps, learner_threads=threads,
+                                  out=str(Path(tmp) / f"g{key}{s}"))
+                     for s in range(group)]
+                )  # fmt: skip
+                out[f"train_group{group}{key}_seed_env_steps_per_s"] = float(
+                    np.sum([r.new_env_steps for r in results]) / results[0].wall_s
+                )
     out["speedup_group_to_1_seed"] = (
         out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
     )

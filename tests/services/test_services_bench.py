@@ -13,6 +13,7 @@ TRAIN_ROWS = (
     "2 rollout actors",
     "learner only",
     "5 seeds in one learner",
+    "5 seeds, learner on 1 thread",
     "5 seeds, pre-training",
     "training",
 )
@@ -31,7 +32,7 @@ def test_bench_train_prints_every_key(capsys):
     out = capsys.readouterr().out
     assert out.startswith("bench train [agnostic, fragment 10")
     rates = [line for line in out.splitlines()[1:] if "/s" in line]
-    assert len(rates) == 8
+    assert len(rates) == 9
     for label in TRAIN_ROWS:
         assert any(label in line for line in rates), label
     for line in rates:
