@@ -474,7 +474,9 @@ def _times_section(times: list[dict[str, Any]]) -> list[str]:
     rows = [[stage, f"{sec / 60:.1f}"] for stage, sec in per.items()]
     rows.append(["**all stages**", f"**{sum(per.values()) / 60:.1f}**"])
     return [
-        "Wall time of each stage (`stage_times.json`, written by `passive-rl reproduce`):",
+        "Wall time of each stage (`stage_times.json`, written by `passive-rl reproduce`; a stage "
+        "that found trials already finished, from an earlier run of the same command or of a "
+        "`passive-rl sweep` with the same options, counts only the time it ran itself):",
         "",
         *markdown_table(["stage", "minutes"], rows),
         "",
