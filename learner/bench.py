@@ -10,18 +10,25 @@ shape and layout, on the same device and torch threads.
 
 The machine may be shared, so every figure is the best of several interleaved rounds: the
 least disturbed round is the closest to the true cost, and interleaving exposes the update
-and the limit to the same load. Prints nothing; services/ formats the result.
+and the limit to the same load. A profiled chunk of updates then gives the share of the
+update's time spent in matrix products; the ratio over that share is how fast the products run
+inside the update against the same products timed alone (1.0 when nothing evicts their
+operands from the cache). Prints nothing; services/ formats the result.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 import torch
+from torch.profiler import ProfilerActivity, profile
 
 from learner.agent import Agent, StackedLearner
 from learner.config import AgentConfig
@@ -36,6 +43,9 @@ _ROUNDS = 5  # interleaved rounds of (limit, updates); the best of each is repor
 # one update has no device round trip, so that a machine shared with periodic work still
 # yields undisturbed chunks; longer on CUDA, where each chunk ends with one metrics read.
 _CHUNK_S = {"cpu": 0.02, "cuda": 0.05}
+_PROFILED_STEPS = 10  # updates under the profiler for the matrix products' share
+# The profiler's names of the matrix products (plain, batched, with a fused bias add).
+_GEMM_OPS = frozenset({"aten::mm", "aten::bmm", "aten::addmm", "aten::baddbmm"})
 
 # A GEMM of the update: (m, k, n, how), how = "fwd" W @ X, "wgrad" dY @ X^T, "dgrad" W^T @ dY.
 Gemm = tuple[int, int, int, str]
@@ -267,6 +277,7 @@ def _measure(
 
     limit = 1.0 / best_gemm
     best_rate = seeds / best_step
+    share = gemm_time_share(train, _PROFILED_STEPS, cuda=is_cuda)
     return {
         "steps": steps,
         "seconds": elapsed,
@@ -281,7 +292,43 @@ def _measure(
         "ratio_to_limit": best_rate / limit,
         # The same from the overall rate, which also carries whatever load the machine had.
         "ratio_to_limit_overall": seeds * steps / elapsed / limit,
+        "gemm_share": share,
+        # Speed of the products inside the update against the same products timed alone.
+        "gemm_efficiency": best_rate / limit / share if share > 0 else float("nan"),
     }
+
+
+def gemm_time_share(train: Callable[[int], Any], steps: int, cuda: bool = False) -> float:
+    """Share of the self time of `train(steps)` spent in matrix products, from torch's
+    profiler (device time on CUDA, CPU time otherwise); 0.0 when nothing was recorded."""
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    with _quiet_stderr(), profile(activities=activities) as prof:
+        train(steps)
+        if cuda:
+            torch.cuda.synchronize()
+    events = prof.key_averages()
+
+    def self_time(e: Any) -> float:
+        return float(e.self_device_time_total if cuda else e.self_cpu_time_total)
+
+    total = sum(self_time(e) for e in events)
+    gemm = sum(self_time(e) for e in events if e.key in _GEMM_OPS)
+    return gemm / total if total > 0 else 0.0
+
+
+@contextlib.contextmanager
+def _quiet_stderr() -> Iterator[None]:
+    """Silence file descriptor 2: the profiler's native side logs a line on every start and
+    stop there, past Python's sys.stderr."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
 
 
 def _resolve(device: str, who: str) -> torch.device:

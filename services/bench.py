@@ -171,6 +171,7 @@ def bench_learner_cli(seconds: float) -> dict[str, dict]:
             f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
             f"{res['sample_ms_per_update']:.3f} ms/update)"
         )
+        print(_gemm_line(res))
         for seeds in (5, 10):
             m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds)
             out[f"{dev}/seeds{seeds}"] = m
@@ -180,12 +181,21 @@ def bench_learner_cli(seconds: float) -> dict[str, dict]:
                 f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
                 f"limit this run {m['limit_updates_per_s']:,.1f}/s)"
             )
+            print(_gemm_line(m))
     # Offline collection per actor: one collector's stream, in this process (what each Ray
     # collector actor runs).
     stream = WorkerStream(0, seed=0)
     rate = _rate(lambda: stream.collect(50), seconds, 50)
     print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
     return out
+
+
+def _gemm_line(res: dict) -> str:
+    """The matrix products' share of an update and their speed there against alone."""
+    return (
+        f"{'':28}matrix products {res['gemm_share']:.0%} of the update, at "
+        f"{res['gemm_efficiency']:.2f} of their speed alone"
+    )
 
 
 def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) -> dict[str, float]:

@@ -67,3 +67,13 @@ def test_bench_refuses_missing_cuda() -> None:
 def test_bench_runs_on_cuda() -> None:
     result = bench_learner(device="cuda", seconds=0.3, batch_size=32, hidden=32)
     assert result["device"].startswith("cuda") and result["limit_updates_per_s"] > 0
+
+
+def test_bench_reports_the_matrix_products_share_of_an_update() -> None:
+    result = bench_multi_learner(seeds=2, seconds=0.2, batch_size=64, hidden=64)
+    # The update is more than its products (activations, Adam, sampling), and they are a
+    # real part of it.
+    assert 0.05 < result["gemm_share"] < 1.0
+    assert result["gemm_efficiency"] == pytest.approx(
+        result["ratio_to_limit"] / result["gemm_share"]
+    )
