@@ -98,6 +98,7 @@ class RolloutActor:
         switch_explore: float = 0.0,
         task_record: str = "proposed",
         risk_cost: str = "enforced",
+        energy_cost: float = 0.0,
     ) -> None:
         import torch
 
@@ -124,6 +125,8 @@ class RolloutActor:
             "reward": reward,
             "setpoint": setpoint,
         }
+        if energy_cost:
+            self._env_kwargs["energy_cost"] = float(energy_cost)
         if windup is not None:
             self._env_kwargs["windup"] = float(windup)
         self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))

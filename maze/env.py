@@ -31,8 +31,11 @@ violation, ``+1000`` on reaching the exit. With ``reward="progress"`` the distan
 ``400 * (d_prev - d)``, the potential-based form of the same shaping: the paper's per-step penalty,
 together with termination on a violation, makes ending the episode on a wall the best a policy can
 do early in training (an episode that ends pays no more distance penalties), which plain SAC finds
-at once. Constraints are checked at every tick; an enforced violation stops the step at that tick
-and terminates the episode; the time limit truncates.
+at once. ``energy_cost`` (default 0, off) subtracts that many reward units per joule the tank
+gave over the step (its net drop), so each action pays for its own energy: a budget that ends
+the episode is otherwise felt only at the step that empties the tank, which need not be the
+step that spent the most. Constraints are checked at every tick; an enforced violation stops
+the step at that tick and terminates the episode; the time limit truncates.
 
 Control interface: ``step`` is :meth:`PassiveMazeEnv.command` (new setpoint and gains from a
 physical action) followed by :meth:`PassiveMazeEnv.run_ticks` (``ticks_per_step`` ticks), then
@@ -146,6 +149,7 @@ class PassiveMazeEnv(gym.Env):
         native_loop: bool | None = None,
         setpoint: str = "measured",
         windup: float = WINDUP_MAX,
+        energy_cost: float = 0.0,
     ) -> None:
         self.config = ExperimentConfig.parse(config)
         self.tank_mode = TankMode.parse(tank_mode)
@@ -168,6 +172,13 @@ class PassiveMazeEnv(gym.Env):
             or not (np.isfinite(windup) and windup > 0)
         ):
             raise ValueError(f"windup={windup!r} must be a finite distance > 0 [m]")
+        if (
+            isinstance(energy_cost, bool)
+            or not isinstance(energy_cost, (int, float))
+            or not (np.isfinite(energy_cost) and energy_cost >= 0)
+        ):
+            raise ValueError(f"energy_cost={energy_cost!r} must be a finite reward per joule >= 0")
+        self.energy_cost = float(energy_cost)
         self.setpoint_kind = setpoint
         self.windup = float(windup)
         self.trace = bool(trace)
@@ -380,9 +391,11 @@ class PassiveMazeEnv(gym.Env):
             reward = -R_POS * (self._last_distance - dist)
         self._last_distance = dist
         reward += (R_COL if stats.force else 0.0) + (R_GOAL if success else 0.0)
+        drawn = max(e_start - self.tank.total, 0.0)
+        reward -= self.energy_cost * drawn
         terminated = bool(success or fired)
         truncated = bool(not terminated and self._steps >= self.max_steps)
-        self._energy_used += max(e_start - self.tank.total, 0.0)
+        self._energy_used += drawn
         info: dict[str, Any] = {
             "wrench": obs[:6].copy(),
             "tool_pos": obs[6:].copy(),
@@ -392,6 +405,8 @@ class PassiveMazeEnv(gym.Env):
             "stiffness": np.array(self._gains.k_action[:2]),
             "force_max": stats.force_max,
             "spring_work": stats.spring_work,
+            "energy_drawn": drawn,
+            "reward_energy": -self.energy_cost * drawn,
             "filter_interventions": stats.interventions,
             "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
             "cost": 1.0 if fired else 0.0,

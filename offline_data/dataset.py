@@ -257,12 +257,16 @@ class OfflineDataset:
         return risk_records(self.for_config(config), cost)
 
     def task_records(
-        self, config: str | ExperimentConfig | dict[str, Any], reward: str = "progress"
+        self,
+        config: str | ExperimentConfig | dict[str, Any],
+        reward: str = "progress",
+        energy_cost: float = 0.0,
     ) -> dict[str, np.ndarray]:
         """``config``'s transitions as task-replay records (obs, action normalised to [-1, 1],
         reward, next_obs, done), the reward recomputed in the run's form ``reward``
-        (``maze.env.REWARDS``) from the stored positions, force violations and successes."""
-        return task_records(self.for_config(config), reward)
+        (``maze.env.REWARDS``) and ``energy_cost`` from the stored positions, force
+        violations, successes and tank increments."""
+        return task_records(self.for_config(config), reward, energy_cost)
 
     def summary(self, configs: tuple[str, ...] = REPORTED_CONFIGS) -> dict[str, Any]:
         """Counts: transitions, episodes, violations by type (collection thresholds) and per
@@ -295,13 +299,17 @@ def risk_records(data: dict[str, np.ndarray], cost: str = "enforced") -> dict[st
     }
 
 
-def task_records(data: dict[str, np.ndarray], reward: str = "progress") -> dict[str, np.ndarray]:
+def task_records(
+    data: dict[str, np.ndarray], reward: str = "progress", energy_cost: float = 0.0
+) -> dict[str, np.ndarray]:
     """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
 
     The stored ``reward`` is that of the collection env (``ENV_KWARGS``), so it is recomputed
     the way ``PassiveMazeEnv.step`` computes the run's: the distance term from the tool-tip
     positions of ``obs`` and ``next_obs``, plus the collision penalty on a force violation and
-    the goal reward on a success.
+    the goal reward on a success, less ``energy_cost`` per joule the step drew from the tank
+    (``-tank_net`` where positive: the uncapped increments, which is the env's net drop while
+    the tank stays below its bound).
     """
     from maze.env import R_COL, R_GOAL, R_POS, REWARDS
     from maze.scene import MazeLayout
@@ -319,6 +327,8 @@ def task_records(data: dict[str, np.ndarray], reward: str = "progress") -> dict[
         dist = np.array([layout.path_distance(p) for p in xy])
         r = -R_POS * (dist - dist_next)
     r = r + R_COL * data["cost_force"] + R_GOAL * data["success"]
+    if energy_cost:
+        r = r - energy_cost * np.maximum(-data["tank_net"], 0.0)
     return {
         "obs": data["obs"].astype(np.float32),
         "action": to_normalised(data["action"]).astype(np.float32),

@@ -96,6 +96,9 @@ class TrainConfig:
     recovery's"""
     switch_explore: float = field(default=0.0, metadata=TRAIN)
     """share of flagged proposals executed anyway in training (after the warm-up)"""
+    energy_cost: float = field(default=0.0, metadata=TRAIN)
+    """reward subtracted per joule the tank gives (0: the paper's reward, energy only through
+    the constraints)"""
     risk_cost: Literal["enforced", "force"] = field(default="enforced", metadata=TRAIN)
     """the violations the safety critic learns as its cost: every enforced one (the paper's) or
     force violations only (budget and flow violations still end the episode)"""
@@ -201,6 +204,10 @@ class TrainConfig:
             raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
         if not 0 <= self.switch_explore <= 1:
             raise ValueError(f"--switch-explore={self.switch_explore} must be in [0, 1]")
+        if not (math.isfinite(self.energy_cost) and self.energy_cost >= 0):
+            raise ValueError(
+                f"--energy-cost={self.energy_cost} must be a finite reward per joule >= 0"
+            )
         if not 0 < self.gamma < 1:
             raise ValueError(f"--gamma={self.gamma} must be in (0, 1)")
         if not 0 <= self.gamma_safe < 1:

@@ -45,9 +45,11 @@ def offline_risk_records(
     setpoint: str | None = None,
     reward: str | None = None,
     cost: str = "enforced",
+    energy_cost: float = 0.0,
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
-    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``);
+    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``, with
+    `energy_cost` per joule the step drew, as the env's ``energy_cost``);
     `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
     with other setpoint semantics than `setpoint` (when given): an action does not do the same
@@ -68,7 +70,9 @@ def offline_risk_records(
         raise ValueError(f"--pretrain-data {path} has no violations under config {name!r}")
     return {
         "records": records,
-        "task_records": None if reward is None else dataset.task_records(config, reward),
+        "task_records": None
+        if reward is None
+        else dataset.task_records(config, reward, energy_cost),
         "path": str(path),
         "transitions": len(records["cost"]),
         "violations": n_viol,

@@ -154,12 +154,14 @@ def prepare(cfg: TrainConfig) -> Plan:
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
             pretrain = offline_risk_records(
-                run_dir.offline, exp, cfg.setpoint, reward, cfg.risk_cost
+                run_dir.offline, exp, cfg.setpoint, reward, cfg.risk_cost, cfg.energy_cost
             )
         else:
             collect_into = run_dir.offline
     elif source != "none":
-        pretrain = offline_risk_records(source, exp, cfg.setpoint, reward, cfg.risk_cost)
+        pretrain = offline_risk_records(
+            source, exp, cfg.setpoint, reward, cfg.risk_cost, cfg.energy_cost
+        )
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
 
@@ -461,7 +463,13 @@ class _Run:
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
         )
-        return offline_risk_records(data, self.plan.experiment, reward=task_reward(cfg))
+        return offline_risk_records(
+            data,
+            self.plan.experiment,
+            reward=task_reward(cfg),
+            cost=cfg.risk_cost,
+            energy_cost=cfg.energy_cost,
+        )
 
     def _agent_config(self) -> Any:
         cfg, resume = self.cfg, self.plan.resume
@@ -471,12 +479,14 @@ class _Run:
             "max_steps": cfg.max_steps,
             "setpoint": cfg.setpoint,
             "windup": cfg.windup,
+            "energy_cost": cfg.energy_cost,
         }
         if resume:
             from learner import AgentConfig
 
-            # A run from before the setpoint option had the measured setpoint.
-            self.env.update(setpoint="measured", windup=0.06)
+            # A run from before the setpoint option had the measured setpoint, one from before
+            # the energy cost none.
+            self.env.update(setpoint="measured", windup=0.06, energy_cost=0.0)
             for key in self.env:
                 if key in resume.run:
                     self.env[key] = resume.run[key]
@@ -586,6 +596,7 @@ class _Run:
                     reward=self.env["reward"],
                     setpoint=self.env["setpoint"],
                     windup=self.env["windup"],
+                    energy_cost=self.env["energy_cost"],
                     warmup_switch=not cfg.no_warmup_switch,
                     recovery_sample=cfg.recovery_sample,
                     recovery_penalty=cfg.recovery_penalty,

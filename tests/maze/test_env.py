@@ -166,3 +166,24 @@ def test_progress_reward_pays_distance_gained():
     assert reward == pytest.approx(400 * (d0 - info["distance"]))
     with pytest.raises(ValueError, match="reward='speed'"):
         PassiveMazeEnv(reward="speed")
+
+
+def test_energy_cost_charges_each_step_for_the_energy_it_drew():
+    actions = [np.array([0.03, 0.0, 1000, 1000]), np.array([0.0, 0.02, 600, 300])] * 3
+    runs = []
+    for cost in (0.0, 25.0):
+        env = PassiveMazeEnv("eb8", reward="progress", energy_cost=cost)
+        env.reset(seed=4)
+        runs.append([env.step(a)[1:] for a in actions])
+    drawn = 0.0
+    for (r0, *_, i0), (r1, *_, i1) in zip(*runs, strict=True):
+        # Same physics; the cost only changes the reward, by 25 per joule of the step.
+        assert i1["energy_drawn"] == pytest.approx(i0["energy_drawn"])
+        assert r1 == pytest.approx(r0 - 25.0 * i1["energy_drawn"])
+        assert i1["reward_energy"] == pytest.approx(-25.0 * i1["energy_drawn"])
+        assert i0["reward_energy"] == 0.0
+        drawn += i1["energy_drawn"]
+    assert drawn > 0.1  # the stiff pushes drew energy, so the cost had something to charge
+    for bad in (-1.0, float("nan"), True, "10"):
+        with pytest.raises(ValueError, match="energy_cost="):
+            PassiveMazeEnv(energy_cost=bad)

@@ -102,3 +102,12 @@ def test_recomputed_distance_reward_is_the_stored_one(spread):
     assert np.abs(rec["action"]).max() <= 1.0
     with pytest.raises(ValueError, match="reward='shaped'"):
         task_records(data, "shaped")
+
+
+def test_recomputed_reward_charges_the_energy_each_step_drew(spread):
+    data = spread.for_config("eb4")
+    plain = task_records(data, "progress")
+    charged = task_records(data, "progress", energy_cost=25.0)
+    drawn = np.maximum(-data["tank_net"], 0.0)
+    assert drawn.max() > 0.05  # the behaviour policy moves the arm
+    np.testing.assert_allclose(charged["reward"], plain["reward"] - 25.0 * drawn, atol=1e-4)
