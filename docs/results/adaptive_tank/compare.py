@@ -8,7 +8,7 @@ two tanks see the same sphere placements and start points. Results go to ``OUT/c
 (one row per config) and ``OUT/episodes.csv`` (one row per episode), and a bar chart to
 ``OUT/compare.png``.
 
-    python docs/results/adaptive_tank/compare.py /work/runs/ablation/plain-sac/s0/checkpoint \\
+    python docs/results/adaptive_tank/compare.py runs/ablation/plain-sac/s0/checkpoint \\
         --pairs 6,6-ef5,8-ef7 --episodes 100 --out docs/results/adaptive_tank
 """
 

@@ -8,8 +8,8 @@ directory left by a run that died before its first checkpoint is started again: 
 be stopped and started again at any point, and asked for more ``--env-steps`` later it
 continues the finished runs to the new total.
 
-    nohup python docs/results/recovery_rl/ablation.py --root /work/runs/ablation \\
-        --data /work/runs/offline --variants default,plain-sac --seeds 0 > ablation.log 2>&1 &
+    nohup python docs/results/recovery_rl/ablation.py --root runs/ablation \\
+        --data runs/offline --variants default,plain-sac --seeds 0 > ablation.log 2>&1 &
 
 Figures per run (from its ``metrics.jsonl``): training episodes, successes, episodes ended by
 a violation, violations per success, the share of steps the recovery policy acted, the

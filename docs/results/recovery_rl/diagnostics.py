@@ -16,7 +16,7 @@ point in lane B where the trained policies stall, the risk a checkpoint's safety
 straight moves towards the exit, next to what executing them does (largest force, success).
 
     python docs/results/recovery_rl/diagnostics.py violations --steps 3000
-    python docs/results/recovery_rl/diagnostics.py pretrain --data /work/runs/offline \\
+    python docs/results/recovery_rl/diagnostics.py pretrain --data runs/offline \\
         --updates 3000 --variants wrench:0.3,wrench:0,wrench+position:0.3,wrench+position:0
 """
 
