@@ -75,7 +75,7 @@ class RolloutActor:
 
     agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
     CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
-    tank_mode, max_steps, ticks_per_step, reward).
+    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost).
     """
 
     def __init__(
@@ -124,9 +124,8 @@ class RolloutActor:
             "ticks_per_step": ticks_per_step,
             "reward": reward,
             "setpoint": setpoint,
+            "energy_cost": energy_cost,
         }
-        if energy_cost:
-            self._env_kwargs["energy_cost"] = float(energy_cost)
         if windup is not None:
             self._env_kwargs["windup"] = float(windup)
         self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))

@@ -304,3 +304,21 @@ def test_risk_cost_force_leaves_budget_violations_out_of_the_risk_records():
     assert force["risk"]["cost"].sum() == np.sum(force["episodes"]["violation_force"])
     with pytest.raises(ValueError, match="risk_cost='tank'"):
         RolloutActor(cfg, "eb2", risk_cost="tank", **kw)
+
+
+def test_energy_cost_reaches_the_task_records_and_nothing_else():
+    """--energy-cost: the same seeded stream, the same actions and risk records; each task
+    reward lower by the cost times the energy its step drew, which the episodes sum up."""
+    kw = {"seed": 2, "index": 0, "max_steps": 200, "random_steps": 300}
+    cfg = maze_agent_config(0)
+    plain = RolloutActor(cfg, "eb4", **kw).collect(200)
+    charged = RolloutActor(cfg, "eb4", energy_cost=25.0, **kw).collect(200)
+    np.testing.assert_array_equal(plain["task"]["action"], charged["task"]["action"])
+    np.testing.assert_array_equal(plain["risk"]["cost"], charged["risk"]["cost"])
+    penalty = plain["task"]["reward"] - charged["task"]["reward"]
+    assert np.all(penalty >= -1e-4) and penalty.sum() > 1.0
+    # Over whole episodes the penalty is 25 per joule drawn: at least the episode's net use
+    # (a step that refills the tank is not credited), and not much more.
+    used = float(np.sum(charged["episodes"]["energy_used"]))
+    done = float(np.sum(plain["episodes"]["return"]) - np.sum(charged["episodes"]["return"]))
+    assert 25.0 * used * (1 - 1e-6) <= done < 25.0 * used * 1.1

@@ -24,6 +24,8 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"gamma_safe": 1.0}, "--gamma-safe=1.0"),
         ({"gamma": 0.0}, "--gamma=0.0"),
         ({"switch_explore": 1.5}, "--switch-explore=1.5"),
+        ({"energy_cost": -1.0}, "--energy-cost=-1.0 must be a finite reward per joule"),
+        ({"energy_cost": float("inf")}, "--energy-cost=inf"),
         ({"task_record": "both"}, "--task-record"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
         ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
