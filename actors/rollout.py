@@ -75,7 +75,8 @@ class RolloutActor:
 
     agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
     CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
-    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost).
+    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost); budget_margin
+    tightens an enforced budget in the training env only (not in :meth:`evaluate`).
     """
 
     def __init__(
@@ -99,6 +100,7 @@ class RolloutActor:
         task_record: str = "proposed",
         risk_cost: str = "enforced",
         energy_cost: float = 0.0,
+        budget_margin: float = 0.0,
     ) -> None:
         import torch
 
@@ -128,7 +130,11 @@ class RolloutActor:
         }
         if windup is not None:
             self._env_kwargs["windup"] = float(windup)
-        self.env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
+        # The training env ends an episode at the tightened budget; the evaluation env keeps the
+        # config's own (what a model test and a deployment hold the policy to).
+        self.env = NormalizedActions(
+            PassiveMazeEnv(**self._env_kwargs, budget_margin=budget_margin)
+        )
         self._base = self.env.unwrapped
         self._e_up = float(self._base.config.tank.e_up)
         adaptive = self._base.config.adaptive is not None

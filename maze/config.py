@@ -132,6 +132,22 @@ class ExperimentConfig:
         adaptive = AdaptiveTankParams.for_outer(tank) if family == "ad" else None
         return cls(name=name, tank=tank, enforce=enforce, adaptive=adaptive)
 
+    def with_budget_margin(self, margin: float) -> ExperimentConfig:
+        """The same config with the budget's lower bound raised by ``margin`` of the budget
+        (``e_low + margin * (e_up - e_low)``), where the budget is enforced and the tank fixed;
+        otherwise unchanged. Training against it leaves the deployed budget that much slack:
+        the task policy does not see the tank, so a policy trained at the budget's edge breaks
+        it in about half the episodes of a model test under the budget itself."""
+        if isinstance(margin, bool) or not (
+            isinstance(margin, (int, float)) and math.isfinite(margin) and 0 <= margin < 1
+        ):
+            raise ValueError(f"budget_margin={margin!r} must be a share of the budget in [0, 1)")
+        if margin == 0 or "tank" not in self.enforce or self.adaptive is not None:
+            return self
+        t = self.tank
+        tank = TankParams(t.e_up, t.e_low + margin * (t.e_up - t.e_low), t.edot_low)
+        return ExperimentConfig(self.name, tank, self.enforce, self.force_limit, self.adaptive)
+
     def to_dict(self) -> dict[str, Any]:
         """Plain values; ``ExperimentConfig.parse`` of the result gives an equal config. The key
         ``adaptive`` is there only for an adaptive tank."""

@@ -34,7 +34,9 @@ do early in training (an episode that ends pays no more distance penalties), whi
 at once. ``energy_cost`` (default 0, off) subtracts that many reward units per joule the tank
 gave over the step (its net drop), so each action pays for its own energy: a budget that ends
 the episode is otherwise felt only at the step that empties the tank, which need not be the
-step that spent the most. Constraints are checked at every tick; an enforced violation stops
+step that spent the most. ``budget_margin`` (default 0, off) raises the enforced budget's lower
+bound by that share of the budget (:meth:`ExperimentConfig.with_budget_margin`): training
+against a tighter budget than the deployed one. Constraints are checked at every tick; an enforced violation stops
 the step at that tick and terminates the episode; the time limit truncates.
 
 Control interface: ``step`` is :meth:`PassiveMazeEnv.command` (new setpoint and gains from a
@@ -150,8 +152,9 @@ class PassiveMazeEnv(gym.Env):
         setpoint: str = "measured",
         windup: float = WINDUP_MAX,
         energy_cost: float = 0.0,
+        budget_margin: float = 0.0,
     ) -> None:
-        self.config = ExperimentConfig.parse(config)
+        self.config = ExperimentConfig.parse(config).with_budget_margin(budget_margin)
         self.tank_mode = TankMode.parse(tank_mode)
         if not isinstance(ticks_per_step, (int, np.integer)) or not 1 <= ticks_per_step <= 10_000:
             raise ValueError(f"ticks_per_step={ticks_per_step!r} must be an int in [1, 10000]")

@@ -30,6 +30,10 @@ SETPOINTS = ("measured", "integrated")
 LEARNERS = ("recovery-rl", "sac-lag", "sac")
 TASK_RECORDS = ("proposed", "executed")
 RISK_COSTS = ("enforced", "force")
+#: The default energy cost of a budgeted config times its budget [reward units]: spending the
+#: whole budget costs as much as 0.5 m of distance in the progress reward (400 per metre), a
+#: little less than the path from start to exit (docs/results/recovery_rl/README.md, round 4).
+ENERGY_COST_PER_BUDGET = 200.0
 OFFLINE_REPLAYS = ("auto", "none", "risk", "task", "both")
 
 
@@ -96,10 +100,13 @@ class TrainConfig:
     recovery's"""
     switch_explore: float = field(default=0.0, metadata=TRAIN)
     """share of flagged proposals executed anyway in training (after the warm-up)"""
-    energy_cost: float = field(default=0.0, metadata=TRAIN)
-    """reward subtracted per joule the tank gives (0: the paper's reward, energy only through
-    the constraints)"""
-    risk_cost: Literal["enforced", "force"] = field(default="enforced", metadata=TRAIN)
+    energy_cost: float | None = field(default=None, metadata=TRAIN)
+    """reward subtracted per joule the tank gives (0: the paper's reward); unset: 200 / budget
+    where the budget is enforced (eb4: 50, eb8: 25), else 0"""
+    budget_margin: float = field(default=0.1, metadata=TRAIN)
+    """share of an enforced budget the training episodes may not use (0: the config's budget;
+    evaluations and model tests keep the config's)"""
+    risk_cost: Literal["enforced", "force"] = field(default="force", metadata=TRAIN)
     """the violations the safety critic learns as its cost: every enforced one (the paper's) or
     force violations only (budget and flow violations still end the episode)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
@@ -204,10 +211,15 @@ class TrainConfig:
             raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
         if not 0 <= self.switch_explore <= 1:
             raise ValueError(f"--switch-explore={self.switch_explore} must be in [0, 1]")
-        if not (math.isfinite(self.energy_cost) and self.energy_cost >= 0):
-            raise ValueError(
-                f"--energy-cost={self.energy_cost} must be a finite reward per joule >= 0"
-            )
+        ec = self.energy_cost
+        if ec is not None and (
+            isinstance(ec, bool)
+            or not (isinstance(ec, (int, float)) and math.isfinite(ec) and ec >= 0)
+        ):
+            raise ValueError(f"--energy-cost={ec} must be a finite reward per joule >= 0")
+        bm = self.budget_margin
+        if isinstance(bm, bool) or not (isinstance(bm, (int, float)) and 0 <= bm < 1):
+            raise ValueError(f"--budget-margin={bm} must be a share of the budget in [0, 1)")
         if not 0 < self.gamma < 1:
             raise ValueError(f"--gamma={self.gamma} must be in (0, 1)")
         if not 0 <= self.gamma_safe < 1:
@@ -270,6 +282,19 @@ class TrainConfig:
         if self.offline_replay != "auto":
             return self.offline_replay
         return "both" if self.pretrain_source != "none" else "none"
+
+    @property
+    def effective_energy_cost(self) -> float:
+        """The energy cost per joule this config trains with: `energy_cost`, or unset
+        ``ENERGY_COST_PER_BUDGET / budget`` where the config enforces its budget, else 0."""
+        if self.energy_cost is not None:
+            return float(self.energy_cost)
+        from maze.config import ExperimentConfig
+
+        exp = ExperimentConfig.parse(self.config)
+        if "tank" not in exp.enforce:
+            return 0.0
+        return ENERGY_COST_PER_BUDGET / (exp.tank.e_up - exp.tank.e_low)
 
     @property
     def effective_learner(self) -> str:

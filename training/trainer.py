@@ -149,18 +149,21 @@ def prepare(cfg: TrainConfig) -> Plan:
     collect_into = None
     source = cfg.pretrain_source
     reward = task_reward(cfg)
+    # The offline episodes labelled as the training env ends them: at the tightened budget.
+    train_exp = exp.with_budget_margin(cfg.budget_margin)
+    energy_cost = cfg.effective_energy_cost
     if source == "auto":
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
             pretrain = offline_risk_records(
-                run_dir.offline, exp, cfg.setpoint, reward, cfg.risk_cost, cfg.energy_cost
+                run_dir.offline, train_exp, cfg.setpoint, reward, cfg.risk_cost, energy_cost
             )
         else:
             collect_into = run_dir.offline
     elif source != "none":
         pretrain = offline_risk_records(
-            source, exp, cfg.setpoint, reward, cfg.risk_cost, cfg.energy_cost
+            source, train_exp, cfg.setpoint, reward, cfg.risk_cost, energy_cost
         )
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
@@ -465,10 +468,10 @@ class _Run:
         )
         return offline_risk_records(
             data,
-            self.plan.experiment,
+            self.plan.experiment.with_budget_margin(cfg.budget_margin),
             reward=task_reward(cfg),
             cost=cfg.risk_cost,
-            energy_cost=cfg.energy_cost,
+            energy_cost=cfg.effective_energy_cost,
         )
 
     def _agent_config(self) -> Any:
@@ -479,14 +482,15 @@ class _Run:
             "max_steps": cfg.max_steps,
             "setpoint": cfg.setpoint,
             "windup": cfg.windup,
-            "energy_cost": cfg.energy_cost,
+            "energy_cost": cfg.effective_energy_cost,
+            "budget_margin": cfg.budget_margin,
         }
         if resume:
             from learner import AgentConfig
 
             # A run from before the setpoint option had the measured setpoint, one from before
-            # the energy cost none.
-            self.env.update(setpoint="measured", windup=0.06, energy_cost=0.0)
+            # the energy cost or the budget margin none.
+            self.env.update(setpoint="measured", windup=0.06, energy_cost=0.0, budget_margin=0.0)
             for key in self.env:
                 if key in resume.run:
                     self.env[key] = resume.run[key]
@@ -597,6 +601,7 @@ class _Run:
                     setpoint=self.env["setpoint"],
                     windup=self.env["windup"],
                     energy_cost=self.env["energy_cost"],
+                    budget_margin=self.env["budget_margin"],
                     warmup_switch=not cfg.no_warmup_switch,
                     recovery_sample=cfg.recovery_sample,
                     recovery_penalty=cfg.recovery_penalty,
