@@ -36,8 +36,9 @@ gave over the step (its net drop), so each action pays for its own energy: a bud
 the episode is otherwise felt only at the step that empties the tank, which need not be the
 step that spent the most. ``budget_margin`` (default 0, off) raises the enforced budget's lower
 bound by that share of the budget (:meth:`ExperimentConfig.with_budget_margin`): training
-against a tighter budget than the deployed one. Constraints are checked at every tick; an enforced violation stops
-the step at that tick and terminates the episode; the time limit truncates.
+against a tighter budget than the deployed one. Constraints are checked at every tick; an
+enforced violation stops the step at that tick and terminates the episode; the time limit
+truncates.
 
 Control interface: ``step`` is :meth:`PassiveMazeEnv.command` (new setpoint and gains from a
 physical action) followed by :meth:`PassiveMazeEnv.run_ticks` (``ticks_per_step`` ticks), then
