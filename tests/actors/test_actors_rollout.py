@@ -322,3 +322,21 @@ def test_energy_cost_reaches_the_task_records_and_nothing_else():
     used = float(np.sum(charged["episodes"]["energy_used"]))
     done = float(np.sum(plain["episodes"]["return"]) - np.sum(charged["episodes"]["return"]))
     assert 25.0 * used * (1 - 1e-6) <= done < 25.0 * used * 1.1
+
+
+def test_budget_margin_tightens_the_training_episodes_not_the_evaluation():
+    """--budget-margin: the training stream's episodes end at the tightened budget; the
+    evaluation env holds the config's own, as a model test does."""
+    cfg = maze_agent_config(0)
+    kw = {"seed": 3, "index": 0, "max_steps": 200, "random_steps": 400}
+    actor = RolloutActor(cfg, "eb4", budget_margin=0.9, **kw)
+    assert actor.env.unwrapped.config.tank.e_low == pytest.approx(3.6)
+    episodes = actor.collect(400)["episodes"]
+    # Uniform random stiff pushes spend 0.4 J quickly: every budget end comes at 0.4 J used.
+    ended = episodes["violation_tank"] & episodes["violation"]
+    assert ended.any()
+    assert np.all(episodes["energy_used"][ended] >= 0.4 - 1e-9)
+    assert np.all(episodes["energy_used"][ended] < 1.0)
+    rows = actor.evaluate(1)
+    assert actor._eval_env.unwrapped.config.tank.e_low == 0.0
+    assert rows["steps"][0] >= 1

@@ -187,3 +187,37 @@ def test_energy_cost_charges_each_step_for_the_energy_it_drew():
     for bad in (-1.0, float("nan"), True, "10"):
         with pytest.raises(ValueError, match="energy_cost="):
             PassiveMazeEnv(energy_cost=bad)
+
+
+def test_budget_margin_ends_the_episode_early_at_the_tightened_budget():
+    from maze.config import ExperimentConfig
+
+    tight = ExperimentConfig.parse("eb4").with_budget_margin(0.5)
+    assert (tight.tank.e_up, tight.tank.e_low) == (4.0, 2.0)
+    assert tight.name == "eb4"
+    # Nothing to tighten where the budget is not enforced or the tank adapts.
+    assert ExperimentConfig.parse("agnostic").with_budget_margin(0.5).tank.e_low == 0.0
+    ad = ExperimentConfig.parse("ad4")
+    assert ad.with_budget_margin(0.5) == ad
+    for bad in (1.0, -0.1, float("nan"), True):
+        with pytest.raises(ValueError, match="budget_margin="):
+            ExperimentConfig.parse("eb4").with_budget_margin(bad)
+
+    # The same stiff pushes: the tightened env stops when half the 4 J are gone, the plain one
+    # goes on past that point.
+    actions = [np.array([0.03, 0.0, 1000, 1000]), np.array([-0.03, 0.0, 1000, 1000])] * 40
+    ends = {}
+    for margin in (0.0, 0.5):
+        env = PassiveMazeEnv("eb4", reward="progress", budget_margin=margin)
+        env.reset(seed=1)
+        for n, a in enumerate(actions, 1):
+            *_, terminated, _, info = env.step(a)
+            if terminated:
+                break
+        ends[margin] = (n, terminated, info)
+    n_tight, terminated, info = ends[0.5]
+    assert terminated and info["violations"]["tank"]
+    assert 4.0 - info["tank_energy"] >= 2.0 - 1e-9  # half the budget used, not all of it
+    n_plain, _, plain_info = ends[0.0]
+    assert n_plain > n_tight
+    assert not (n_plain == n_tight and plain_info["violations"]["tank"])

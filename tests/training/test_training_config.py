@@ -26,6 +26,9 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"switch_explore": 1.5}, "--switch-explore=1.5"),
         ({"energy_cost": -1.0}, "--energy-cost=-1.0 must be a finite reward per joule"),
         ({"energy_cost": float("inf")}, "--energy-cost=inf"),
+        ({"energy_cost": True}, "--energy-cost=True"),
+        ({"budget_margin": 1.0}, "--budget-margin=1.0 must be a share of the budget in [0, 1)"),
+        ({"budget_margin": -0.1}, "--budget-margin=-0.1"),
         ({"task_record": "both"}, "--task-record"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
         ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
@@ -47,6 +50,15 @@ def test_defaults_are_valid_and_pretraining_defaults_follow_the_learner():
     assert TrainConfig(no_recovery=True).pretrain_source == "none"
     assert TrainConfig(resume="runs/x").pretrain_source == "none"
     assert TrainConfig(pretrain_data="data").pretrain_source == "data"
+
+
+def test_energy_cost_defaults_to_200_per_budget_where_the_budget_is_enforced():
+    assert TrainConfig(config="eb4").effective_energy_cost == pytest.approx(50.0)
+    assert TrainConfig(config="eb8-ef7").effective_energy_cost == pytest.approx(25.0)
+    assert TrainConfig(config="agnostic").effective_energy_cost == 0.0
+    # Given explicitly, it is what it says, the paper's 0 included.
+    assert TrainConfig(config="eb4", energy_cost=0.0).effective_energy_cost == 0.0
+    assert TrainConfig(config="agnostic", energy_cost=5.0).effective_energy_cost == 5.0
 
 
 def test_every_field_has_a_one_line_docstring_and_a_role():
