@@ -210,11 +210,13 @@ def test_budget_margin_ends_the_episode_early_at_the_tightened_budget():
     for margin in (0.0, 0.5):
         env = PassiveMazeEnv("eb4", reward="progress", budget_margin=margin)
         env.reset(seed=1)
-        for n, a in enumerate(actions, 1):
+        steps = 0
+        for a in actions:
             *_, terminated, _, info = env.step(a)
+            steps += 1
             if terminated:
                 break
-        ends[margin] = (n, terminated, info)
+        ends[margin] = (steps, terminated, info)
     n_tight, terminated, info = ends[0.5]
     assert terminated and info["violations"]["tank"]
     assert 4.0 - info["tank_energy"] >= 2.0 - 1e-9  # half the budget used, not all of it
