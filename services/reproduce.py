@@ -49,8 +49,9 @@ SCALES: dict[str, dict[str, object]] = {
         "configs": "agnostic,eb4,eb8,eb8-ef7",
         "seeds": 3,
         # Recovery RL with the default offline data learned the maze in 4,000 to 15,000
-        # steps (docs/results/recovery_rl).
+        # steps (docs/results/recovery_rl); the 4 J budget takes longer (round four there).
         "env_steps": 20_000,
+        "env_steps_for": {"eb4": 35_000},
         "episodes": 100,  # per model in the model test
         "deploy_episodes": 40,  # per model and mode in the deployment experiment
         "test_seeds": 3,
@@ -153,7 +154,15 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
 
     def sweep_argv(configs_arg: str, dest: Path, train_args: list[str]) -> list[str]:
         argv = ["sweep", "--configs", configs_arg, "--seeds", f"0-{seeds - 1}"]
-        argv += ["--env-steps", str(sz["env_steps"]), "--out", str(dest), *train_args]
+        argv += ["--env-steps", str(sz["env_steps"])]
+        steps_for = {
+            c: n
+            for c, n in dict(sz.get("env_steps_for", {})).items()  # type: ignore[call-overload]
+            if c in configs_arg.split(",")
+        }
+        if steps_for:
+            argv += ["--env-steps-for", ",".join(f"{c}={n}" for c, n in steps_for.items())]
+        argv += ["--out", str(dest), *train_args]
         if not _plain_sac(train_args):  # pre-training only matters to Recovery RL
             argv += ["--pretrain-data", str(offline)]
             argv += ["--pretrain-updates", str(sz["pretrain_updates"])]

@@ -194,7 +194,13 @@ def estimate_wall_time(
     group_rate = rates["group_seed_env_steps_per_s"]
     if group_size == 1:
         group_rate = rates["one_seed_env_steps_per_s"]
-    per_learner_steps = group_size * int(scale["env_steps"])
+    # Configs with their own step count (`env_steps_for`) lengthen the mean learner's run.
+    steps_for = dict(scale.get("env_steps_for", {}))  # type: ignore[arg-type]
+    every = [
+        *(int(steps_for.get(c, scale["env_steps"])) for c in str(scale["configs"]).split(",")),
+        *[int(scale["env_steps"])] * n_cmp,
+    ]
+    per_learner_steps = group_size * sum(every) / len(every)
     train_s = waves * per_learner_steps / group_rate
     pre_s = (
         waves * group_size * int(scale["pretrain_updates"]) / rates["pretrain_seed_updates_per_s"]

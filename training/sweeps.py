@@ -83,6 +83,8 @@ class SweepConfig:
     """seeds: a range 0-9, a list 0,3,5, or both"""
     env_steps: int = 10_000
     """env steps per trial"""
+    env_steps_for: str = ""
+    """env steps of some configs instead, e.g. eb4=35000,eb8=25000 (the others: --env-steps)"""
     out: str = "runs/sweep"
     """sweep directory"""
     actors_per_trial: int = 1
@@ -109,7 +111,34 @@ class SweepConfig:
                 "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
             )
         self.learner_list()
-        return parse_configs(self.configs), parse_seeds(self.seeds)
+        configs = parse_configs(self.configs)
+        unknown = sorted(set(self.steps_per_config()) - set(configs))
+        if unknown:
+            raise ValueError(
+                f"--env-steps-for names {unknown}, which are not among --configs {configs}"
+            )
+        return configs, parse_seeds(self.seeds)
+
+    def steps_per_config(self) -> dict[str, int]:
+        """`env_steps_for` parsed: {config: env steps} (ValueError naming a bad entry)."""
+        out: dict[str, int] = {}
+        for item in filter(None, (x.strip() for x in str(self.env_steps_for).split(","))):
+            name, sep, value = item.partition("=")
+            try:
+                steps = int(value) if sep else 0
+            except ValueError:
+                steps = 0
+            if not name.strip() or steps < 1:
+                raise ValueError(
+                    f"--env-steps-for entry {item!r} must be CONFIG=STEPS with STEPS an "
+                    "integer >= 1, e.g. eb4=35000"
+                )
+            out[name.strip().lower()] = steps
+        return out
+
+    def steps_for(self, config: str) -> int:
+        """Env steps of `config`'s trials: its `env_steps_for` entry, else `env_steps`."""
+        return self.steps_per_config().get(config, self.env_steps)
 
     def learner_list(self) -> list[str]:
         """The learners of this sweep, in order (ValueError for an unknown name)."""
@@ -310,7 +339,7 @@ def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool
         "config": config,
         "seed": seed,
         "actors": sc.actors_per_trial,
-        "env_steps": sc.env_steps,
+        "env_steps": sc.steps_for(config),
         "out": str(d),
         "progress": False,
         "rerun": "none",
@@ -330,10 +359,11 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     trials = []
     for learner in learners:
         lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
-        params = lc.trial.replace(env_steps=sc.env_steps).trial_params()
         # `auto` and what it stands for in this sweep train the same run.
         same = {"offline_replay": ("auto", lc.trial.offline_kept)}
         for config in configs:
+            steps = sc.steps_for(config)
+            params = lc.trial.replace(env_steps=steps).trial_params()
             for seed in seeds:
                 d = sc.trial_dir(out, learner, config, seed)
                 run_dir = RunDir(d)
@@ -348,12 +378,12 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
                     run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
                     _check_params(d, {**run_meta, "env_steps": None}, params, same)
                     done = int(counters["env_steps"])
-                    if done == sc.env_steps:  # finished, but the marker was not written
+                    if done == steps:  # finished, but the marker was not written
                         t.record = trial_record(config, seed, params, counters, d)
-                    elif done > sc.env_steps:
+                    elif done > steps:
                         raise ValueError(
-                            f"{d} holds a run of {done} env steps, more than --env-steps="
-                            f"{sc.env_steps}; use another --out"
+                            f"{d} holds a run of {done} env steps, more than the sweep's "
+                            f"{steps} for {config}; use another --out"
                         )
                     else:
                         t.cfg = _trial_config(lc, config, seed, d, resume=True)
@@ -688,8 +718,18 @@ def write_table(
         line.append("-" if r[PER_SUCCESS] is None else f"{r[PER_SUCCESS]:.2f}")
         cells.append(line)
     who = f"learners {', '.join(learners)}; " if len(learners) > 1 else ""
+    steps = sorted({int(t.params["env_steps"]) for t in trials})
+    per_trial = (
+        f"{steps[0]} env steps per trial"
+        if len(steps) == 1
+        else "env steps per trial: "
+        + ", ".join(
+            f"{c} {s}"
+            for c, s in dict.fromkeys((t.config, int(t.params["env_steps"])) for t in trials)
+        )
+    )
     lines = [
-        f"Sweep over seeds {seeds} ({who}{trials[0].params['env_steps']} env steps per trial): "
+        f"Sweep over seeds {seeds} ({who}{per_trial}): "
         "mean ± sd over seeds; violations per success: episodes ended by a violation per "
         "success, over all seeds ('-': no success)",
         "",

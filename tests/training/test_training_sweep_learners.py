@@ -223,3 +223,40 @@ def test_a_finished_trial_of_what_auto_stands_for_is_kept(tmp_path):
     marker.write_text(json.dumps({"params": {**params, "offline_replay": "both"}}))
     with pytest.raises(ValueError, match="offline-replay='both'"):
         _plan(_sc(tmp_path, configs="agnostic", seeds="0"))
+
+
+def test_env_steps_for_gives_some_configs_their_own_length(tmp_path):
+    sc = _sc(tmp_path, configs="agnostic,eb4", seeds="0-1", env_steps_for="eb4=250")
+    trials = _plan(sc)
+    steps = {(t.config, t.seed): (t.cfg.env_steps, t.params["env_steps"]) for t in trials}
+    assert steps == {
+        ("agnostic", 0): (100, 100),
+        ("agnostic", 1): (100, 100),
+        ("eb4", 0): (250, 250),
+        ("eb4", 1): (250, 250),
+    }
+    # A finished eb4 trial of the sweep's length is kept; one of the common length is another run.
+    params = next(t.params for t in trials if t.config == "eb4")
+    marker = tmp_path / "out" / "eb4" / "seed0" / "trial.json"
+    marker.parent.mkdir(parents=True)
+    marker.write_text(json.dumps({"successes": 1, "episodes": 2, "params": params}))
+    kept = {t.seed: t.cfg for t in _plan(sc) if t.config == "eb4"}
+    assert kept[0] is None and kept[1] is not None
+    marker.write_text(json.dumps({"params": {**params, "env_steps": 100}}))
+    with pytest.raises(ValueError, match="env-steps=100"):
+        _plan(sc)
+
+
+@pytest.mark.parametrize(
+    ("value", "message"),
+    [
+        ("eb4", "entry 'eb4' must be CONFIG=STEPS"),
+        ("eb4=0", "entry 'eb4=0'"),
+        ("eb4=many", "entry 'eb4=many'"),
+        ("eb8=300", "names ['eb8'], which are not among --configs"),
+    ],
+)
+def test_bad_env_steps_for_names_the_entry(tmp_path, value, message):
+    with pytest.raises(ValueError) as e:
+        _sc(tmp_path, configs="agnostic,eb4", seeds="0", env_steps_for=value).validate()
+    assert message in str(e.value)
