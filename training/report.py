@@ -65,6 +65,10 @@ VERSION_KEYS = ("python", "torch", "mujoco", "ray")
 HOLDS, FAILS, UNTESTED = "holds", "does not hold", "not tested"
 
 
+#: The key under which `_trial_params` keeps each trial's config beside its parameters.
+CONFIG_KEY = "_config"
+
+
 def _csv(directory: str | Path | None, name: str) -> list[dict[str, str]] | None:
     if directory is None:
         return None
@@ -368,7 +372,10 @@ def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
         except (OSError, ValueError):
             continue
         if isinstance(rec, dict) and isinstance(rec.get("params"), dict):
-            params.append(rec["params"])
+            # The config is a run field, not a parameter: kept beside them for the table.
+            params.append(
+                {**rec["params"], CONFIG_KEY: rec.get("config", marker.parent.parent.name)}
+            )
     return params
 
 
@@ -380,7 +387,7 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
     for p in params:
         by_learner.setdefault(_learner_of(p), p)
     first = params[0]
-    own = ("learner", "no_recovery")  # what differs between the learners of one sweep
+    own = ("learner", "no_recovery", CONFIG_KEY)  # what differs between the learners of one sweep
     same = all(
         {k: v for k, v in p.items() if k not in own}
         == {k: v for k, v in first.items() if k not in own}
@@ -400,16 +407,32 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
         "max_steps": "episode time limit (env steps of 0.1 s)",
         "tank_mode": "tank mode in training",
         "reward": "reward form",
+        "risk_cost": "safety critic's cost (Recovery RL only)",
+        "energy_cost": "energy cost per joule (unset: 200 / enforced budget)",
+        "budget_margin": "share of an enforced budget training may not use",
         "pretrain_updates": "offline pre-training updates (Recovery RL only)",
     }
-    rows += [[label, f"{first[k]}"] for k, label in labels.items() if k in first]
-    note = "" if same else " (the trials differ: these are the first trial's)"
+    rows += [[label, _setting(params, k)] for k, label in labels.items() if k in first]
+    note = "" if same else " (where the trials differ, each value with its configs)"
     return [
         f"{len(params)} trials, all with these settings{note}:",
         "",
         *markdown_table(["setting", "value"], rows),
         "",
     ]
+
+
+def _setting(params: list[dict[str, Any]], key: str) -> str:
+    """One setting over the trials: its value, or each value with the configs that have it."""
+    by_value: dict[str, list[str]] = {}
+    for p in params:
+        value = p.get(key)
+        configs = by_value.setdefault("unset" if value is None else f"{value}", [])
+        if p.get(CONFIG_KEY) not in configs:
+            configs.append(str(p.get(CONFIG_KEY)))
+    if len(by_value) == 1:
+        return next(iter(by_value))
+    return "; ".join(f"{v} ({', '.join(c)})" for v, c in by_value.items())
 
 
 def _learner_of(p: dict[str, Any]) -> str:

@@ -260,3 +260,17 @@ def test_bad_env_steps_for_names_the_entry(tmp_path, value, message):
     with pytest.raises(ValueError) as e:
         _sc(tmp_path, configs="agnostic,eb4", seeds="0", env_steps_for=value).validate()
     assert message in str(e.value)
+
+
+def test_report_settings_name_each_value_with_its_configs(tmp_path):
+    """A sweep whose configs train for different lengths (--env-steps-for): the report's
+    settings table gives each length with the configs that have it."""
+    params = _plan(_sc(tmp_path, configs="agnostic,eb4", seeds="0", env_steps_for="eb4=250"))
+    for t in params:
+        t.dir.mkdir(parents=True)
+        (t.dir / "trial.json").write_text(json.dumps({"config": t.config, "params": t.params}))
+    lines = rep._settings_section(rep._trial_params(tmp_path / "out"))
+    assert "each value with its configs" in lines[0]
+    row = next(line for line in lines if "env steps per trial" in line)
+    assert "100 (agnostic); 250 (eb4)" in row
+    assert any("energy cost per joule" in line and "| unset |" in line for line in lines)
