@@ -484,13 +484,21 @@ class _Run:
             "windup": cfg.windup,
             "energy_cost": cfg.effective_energy_cost,
             "budget_margin": cfg.budget_margin,
+            "risk_cost": cfg.risk_cost,
         }
         if resume:
             from learner import AgentConfig
 
             # A run from before the setpoint option had the measured setpoint, one from before
-            # the energy cost or the budget margin none.
-            self.env.update(setpoint="measured", windup=0.06, energy_cost=0.0, budget_margin=0.0)
+            # the energy cost or the budget margin none, one from before the risk cost was
+            # recorded the enforced one (then the default).
+            self.env.update(
+                setpoint="measured",
+                windup=0.06,
+                energy_cost=0.0,
+                budget_margin=0.0,
+                risk_cost="enforced",
+            )
             for key in self.env:
                 if key in resume.run:
                     self.env[key] = resume.run[key]
@@ -607,7 +615,7 @@ class _Run:
                     recovery_penalty=cfg.recovery_penalty,
                     switch_explore=cfg.switch_explore,
                     task_record=cfg.task_record,
-                    risk_cost=cfg.risk_cost,
+                    risk_cost=self.env["risk_cost"],
                     random_steps=random_steps,
                     trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
                 )

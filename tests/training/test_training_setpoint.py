@@ -21,3 +21,23 @@ def test_the_setpoint_is_recorded_and_kept_on_resume(tmp_path):
     resumed = train(cfg.replace(resume=str(out), env_steps=90, setpoint="measured"))
     _, meta = load_checkpoint(resumed.checkpoint)
     assert meta["extra"]["run"]["setpoint"] == "integrated"
+
+
+def test_the_tank_settings_are_recorded_and_kept_on_resume(tmp_path):
+    """The energy cost (resolved from unset: 200 / 4 J), the budget margin and the risk cost
+    are the run's: a resume trains on with them, whatever is given again."""
+    out = tmp_path / "run"
+    cfg = TrainConfig(
+        config="eb4", ray=False, env_steps=60, warmup=30, max_steps=20, pretrain_data="none",
+        progress=False, out=str(out), rerun="none", random_warmup=20, eval_every=0,
+        budget_margin=0.2,
+    )  # fmt: skip
+    _, meta = load_checkpoint(train(cfg).checkpoint)
+    run = meta["extra"]["run"]
+    assert (run["energy_cost"], run["budget_margin"], run["risk_cost"]) == (50.0, 0.2, "force")
+    again = cfg.replace(
+        resume=str(out), env_steps=90, energy_cost=0.0, budget_margin=0.0, risk_cost="enforced"
+    )
+    _, meta = load_checkpoint(train(again).checkpoint)
+    run = meta["extra"]["run"]
+    assert (run["energy_cost"], run["budget_margin"], run["risk_cost"]) == (50.0, 0.2, "force")
