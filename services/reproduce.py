@@ -49,9 +49,10 @@ SCALES: dict[str, dict[str, object]] = {
         "configs": "agnostic,eb4,eb8,eb8-ef7",
         "seeds": 3,
         # Recovery RL with the default offline data learned the maze in 4,000 to 15,000
-        # steps (docs/results/recovery_rl); the 4 J budget takes longer (round four there).
+        # steps (docs/results/recovery_rl); the 4 J budget and the flow limit take longer
+        # (rounds four and five there).
         "env_steps": 20_000,
-        "env_steps_for": {"eb4": 35_000},
+        "env_steps_for": {"eb4": 35_000, "eb8-ef7": 35_000},
         "episodes": 100,  # per model in the model test
         "deploy_episodes": 40,  # per model and mode in the deployment experiment
         "test_seeds": 3,
