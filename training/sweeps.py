@@ -359,11 +359,16 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     trials = []
     for learner in learners:
         lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
-        # `auto` and what it stands for in this sweep train the same run.
-        same = {"offline_replay": ("auto", lc.trial.offline_kept)}
         for config in configs:
             steps = sc.steps_for(config)
             params = lc.trial.replace(env_steps=steps).trial_params()
+            # `auto` and what it stands for in this sweep train the same run; so do an unset
+            # energy cost and the one it resolves to for this config (a checkpoint records
+            # the resolved one).
+            same = {
+                "offline_replay": ("auto", lc.trial.offline_kept),
+                "energy_cost": (None, lc.trial.replace(config=config).effective_energy_cost),
+            }
             for seed in seeds:
                 d = sc.trial_dir(out, learner, config, seed)
                 run_dir = RunDir(d)

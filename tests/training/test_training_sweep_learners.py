@@ -274,3 +274,15 @@ def test_report_settings_name_each_value_with_its_configs(tmp_path):
     row = next(line for line in lines if "env steps per trial" in line)
     assert "100 (agnostic); 250 (eb4)" in row
     assert any("energy cost per joule" in line and "| unset |" in line for line in lines)
+
+
+def test_an_unset_energy_cost_matches_a_checkpoint_of_what_it_resolves_to(tmp_path):
+    """A checkpoint records the resolved energy cost (eb4: 200 / 4 J = 50); a sweep that leaves
+    it unset resumes that run, and refuses one trained at another cost."""
+    sc = _sc(tmp_path, configs="eb4", seeds="0")
+    (t,) = _plan(sc)
+    assert t.params["energy_cost"] is None
+    same = {"energy_cost": (None, sc.trial.replace(config="eb4").effective_energy_cost)}
+    sweeps._check_params(t.dir, {"energy_cost": 50.0}, t.params, same)
+    with pytest.raises(ValueError, match=r"energy-cost=25\.0"):
+        sweeps._check_params(t.dir, {"energy_cost": 25.0}, t.params, same)
