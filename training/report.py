@@ -67,6 +67,8 @@ HOLDS, FAILS, UNTESTED = "holds", "does not hold", "not tested"
 
 #: The key under which `_trial_params` keeps each trial's config beside its parameters.
 CONFIG_KEY = "_config"
+#: The key under which the report keeps a sweep row's mean env steps per trial.
+STEPS_KEY = "_env_steps_mean"
 
 
 def _csv(directory: str | Path | None, name: str) -> list[dict[str, str]] | None:
@@ -183,6 +185,24 @@ def _learners(sweep: list[dict[str, str]] | None) -> list[str]:
     return list(dict.fromkeys(r["learner"] for r in sweep or [] if r.get("learner")))
 
 
+def _with_env_steps(
+    sweep: list[dict[str, str]] | None, trials: list[dict[str, str]] | None
+) -> list[dict[str, str]] | None:
+    """The sweep rows with the mean env steps their trials ran (`STEPS_KEY`, from
+    trials.csv), where the table has them."""
+    if not sweep or not trials:
+        return sweep
+    done: dict[tuple[str, str], list[float]] = {}
+    for t in trials:
+        key = (t.get("learner") or "recovery-rl", t.get("config", ""))
+        done.setdefault(key, []).append(_f(t.get("env_steps_done")))
+    out = []
+    for r in sweep:
+        got = done.get((r.get("learner") or "recovery-rl", r.get("config", "")))
+        out.append({**r, STEPS_KEY: f"{sum(got) / len(got)}"} if got else dict(r))
+    return out
+
+
 def _one_learner(sweep: list[dict[str, str]]) -> tuple[list[dict[str, str]], str | None]:
     """The rows of one learner of a table of several (Recovery RL where it has them, else its
     first learner) and that learner's name; a table of one learner as it is, and None."""
@@ -203,19 +223,31 @@ def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
 
 def _training_cost(sweep: list[dict[str, str]]) -> tuple[str, str]:
     succ = {r["config"]: _f(r["successes_mean"]) for r in sweep}
+    steps = {r["config"]: _f(r.get(STEPS_KEY)) for r in sweep}
+    # Configs trained for different lengths (sweep --env-steps-for) compare by rate.
+    per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
+    if per_k:
+        succ = {c: 1000.0 * succ[c] / steps[c] for c in succ}
+    what = "successes per 1,000 env steps" if per_k else "successes"
     pairs = [(a, b) for a in succ for b in succ if tighter(a, b)]
     if not pairs:
         return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(succ)})"
     good = [(a, b) for a, b in pairs if succ[a] <= succ[b]]
     bad = [(a, b) for a, b in pairs if succ[a] > succ[b]]
-    text = f"tighter config has no more training successes in {len(good)} of {len(pairs)} pairs"
+    text = f"tighter config has no more training {what} in {len(good)} of {len(pairs)} pairs"
     if bad:
         text += "; exceptions: " + ", ".join(
             f"{a} {succ[a]:.1f} > {b} {succ[b]:.1f}" for a, b in bad
         )
     text += (
-        " (mean successes over seeds: "
+        f" (mean {what} over seeds: "
         + ", ".join(f"{c} {succ[c]:.1f}" for c in config_order(succ))
+        + (
+            "; the configs trained for different lengths: "
+            + ", ".join(f"{c} {steps[c]:.0f}" for c in config_order(steps))
+            if per_k
+            else ""
+        )
         + ")"
     )
     if not bad and not any(succ[a] < succ[b] for a, b in good):
@@ -519,7 +551,7 @@ def build_report(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
-    sweep = _csv(sweep_dir, "summary.csv")
+    sweep = _with_env_steps(_csv(sweep_dir, "summary.csv"), _csv(sweep_dir, "trials.csv"))
     model_test = _csv(model_test_dir, "model_test.csv")
     deploy = _csv(deploy_dir, "deploy_summary.csv")
     infos = {

@@ -286,3 +286,20 @@ def test_an_unset_energy_cost_matches_a_checkpoint_of_what_it_resolves_to(tmp_pa
     sweeps._check_params(t.dir, {"energy_cost": 50.0}, t.params, same)
     with pytest.raises(ValueError, match=r"energy-cost=25\.0"):
         sweeps._check_params(t.dir, {"energy_cost": 25.0}, t.params, same)
+
+
+def test_training_cost_compares_rates_when_configs_trained_for_different_lengths():
+    """Claim 4 with eb4 trained 35,000 steps and eb8 20,000: eb4's 250 successes are fewer
+    per step than eb8's 180, so the tighter config still costs successes."""
+    rows = [
+        {"config": "agnostic", "successes_mean": "360", rep.STEPS_KEY: "20000"},
+        {"config": "eb4", "successes_mean": "250", rep.STEPS_KEY: "35000"},
+        {"config": "eb8", "successes_mean": "180", rep.STEPS_KEY: "20000"},
+    ]
+    verdict, text = rep._training_cost(rows)
+    assert verdict == rep.HOLDS and "successes per 1,000 env steps in 3 of 3 pairs" in text
+    assert "eb4 7.1" in text and "eb4 35000" in text
+    # The same counts over equal lengths: eb4 has more than eb8, an exception.
+    same = [{**r, rep.STEPS_KEY: "20000"} for r in rows]
+    verdict, text = rep._training_cost(same)
+    assert verdict == rep.FAILS and "eb4 250.0 > eb8 180.0" in text
