@@ -12,6 +12,7 @@ tank level and flow limit that adapt to contact inside them (``adaptive``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections.abc import Iterable
@@ -146,7 +147,7 @@ class ExperimentConfig:
             return self
         t = self.tank
         tank = TankParams(t.e_up, t.e_low + margin * (t.e_up - t.e_low), t.edot_low)
-        return ExperimentConfig(self.name, tank, self.enforce, self.force_limit, self.adaptive)
+        return dataclasses.replace(self, tank=tank)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values; ``ExperimentConfig.parse`` of the result gives an equal config. The key

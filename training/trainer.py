@@ -103,7 +103,6 @@ class Plan:
 def prepare(cfg: TrainConfig) -> Plan:
     """Check the config and the files it names, before any work. ValueError otherwise."""
     from maze.config import ExperimentConfig
-    from training.pretrain import offline_risk_records
 
     cfg.validate()
     exp = ExperimentConfig.parse(cfg.config)
@@ -148,24 +147,32 @@ def prepare(cfg: TrainConfig) -> Plan:
     pretrain = None
     collect_into = None
     source = cfg.pretrain_source
-    reward = task_reward(cfg)
-    # The offline episodes labelled as the training env ends them: at the tightened budget.
-    train_exp = exp.with_budget_margin(cfg.budget_margin)
-    energy_cost = cfg.effective_energy_cost
     if source == "auto":
         # The paper's pipeline: collect the offline violation data first (reused when the run
         # directory already has it; collected after the checks that need Ray).
         if run_dir.offline.exists():
-            pretrain = offline_risk_records(
-                run_dir.offline, train_exp, cfg.setpoint, reward, cfg.risk_cost, energy_cost
-            )
+            pretrain = offline_records(cfg, exp, run_dir.offline)
         else:
             collect_into = run_dir.offline
     elif source != "none":
-        pretrain = offline_risk_records(
-            source, train_exp, cfg.setpoint, reward, cfg.risk_cost, energy_cost
-        )
+        pretrain = offline_records(cfg, exp, source)
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
+
+
+def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, Any]:
+    """The run's pre-training records from the offline data at `path`: labelled as the
+    training env ends its episodes (at the budget tightened by `budget_margin`), with the
+    run's risk cost, reward form and energy cost."""
+    from training.pretrain import offline_risk_records
+
+    return offline_risk_records(
+        path,
+        exp.with_budget_margin(cfg.budget_margin),
+        cfg.setpoint,
+        task_reward(cfg),
+        cfg.risk_cost,
+        cfg.effective_energy_cost,
+    )
 
 
 def task_reward(cfg: TrainConfig) -> str | None:
@@ -450,7 +457,6 @@ class _Run:
 
     def _collect_offline(self, data: Path, cpus: int) -> dict[str, Any]:
         from offline_data.collect import collect
-        from training.pretrain import offline_risk_records
 
         cfg = self.cfg
         self.log(
@@ -466,13 +472,7 @@ class _Run:
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
         )
-        return offline_risk_records(
-            data,
-            self.plan.experiment.with_budget_margin(cfg.budget_margin),
-            reward=task_reward(cfg),
-            cost=cfg.risk_cost,
-            energy_cost=cfg.effective_energy_cost,
-        )
+        return offline_records(cfg, self.plan.experiment, data)
 
     def _agent_config(self) -> Any:
         cfg, resume = self.cfg, self.plan.resume
