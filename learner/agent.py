@@ -33,6 +33,7 @@ import torch
 from torch import nn
 
 from learner.config import AgentConfig
+from learner.memory import keep_freed_memory
 from learner.networks import (
     HeadCache,
     MLPCache,
@@ -506,6 +507,8 @@ class StackedLearner:
         self.size = len(self.agents)
         self.config = cfg = self.agents[0].config
         self.device = self.agents[0].device
+        if self.device.type == "cpu":
+            keep_freed_memory()
         self.task_view = self.agents[0].actor.view
         self.risk_view = self.agents[0].recovery.view
         for a in self.agents[1:]:
