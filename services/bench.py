@@ -221,6 +221,15 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
          "seed-env-steps/s"),
     ]  # fmt: skip
     for part, what, key, unit in rows:
-        print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
+        line = f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}"
+        if key.startswith("train_"):
+            run = key.rsplit("_seed", 1)[0] if "group" in key else "train_1_seed"
+            overall = key.replace(run, f"{run}_overall")
+            line += (
+                f"   (overall {out[overall]:,.1f}: {out[f'{run}_startup_s']:.0f} s start-up, "
+                f"{out[f'{run}_final_eval_s']:.0f} s final evaluation)"
+            )
+        print(line)
     print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
+    print("  (training rates: steady, from the first train chunk to the last)")
     return out

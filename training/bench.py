@@ -9,7 +9,10 @@ the wall time of a whole experiment estimated from it (`estimate_wall_time`).
   group learner of 5 seeds, on replays filled with collected fragments;
 * training end to end: env steps/s of a real `train` run of one seed, and seed-env-steps/s of
   `train_group` with 5 seeds (one learner, 5 rollout actors sharing a CPU), with the group's
-  learner on every CPU (as training runs it) and on one thread.
+  learner on every CPU (as training runs it) and on one thread. Each rate is the steady one,
+  from the first train chunk's result to the last; the run's other seconds (actors starting,
+  random warm-up, the final evaluation) are reported apart, since a short run would otherwise
+  measure mostly them.
 
 The lowest rate of a row names the bottleneck.
 """
@@ -22,7 +25,53 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
+
+from training.driver import Driver
+
+
+class _TimedDriver(Driver):
+    """A `Driver` that notes when each train chunk's result arrives (with the env steps then)
+    and when its final evaluation starts and ends; every instance is kept in `runs`."""
+
+    runs: ClassVar[list[_TimedDriver]] = []
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.marks: list[tuple[float, int]] = []
+        self.eval_span: list[float] = []
+        _TimedDriver.runs.append(self)
+
+    def after_train(self, metrics: dict[str, Any]) -> None:
+        super().after_train(metrics)
+        self.marks.append((time.perf_counter(), self.env_steps))
+
+    def submit_final_evaluation(self) -> None:
+        self.eval_span = [time.perf_counter()]
+        super().submit_final_evaluation()
+
+    def finish_evaluations(self) -> None:
+        super().finish_evaluations()
+        if len(self.eval_span) == 1:
+            self.eval_span.append(time.perf_counter())
+
+
+def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
+    """From the `_TimedDriver`s of one run (one lane per seed): seed-env-steps/s between the
+    first and the last train chunk's result, the final evaluation's seconds (all lanes
+    together) and the rest of the run's wall time (start-up and random warm-up)."""
+    first = min(d.marks[0][0] for d in lanes)
+    last = max(d.marks[-1][0] for d in lanes)
+    steps = sum(d.marks[-1][1] - d.marks[0][1] for d in lanes)
+    if last <= first or steps <= 0:
+        raise RuntimeError("bench train: the run had too few train chunks for a steady rate")
+    spans = [d.eval_span for d in lanes if len(d.eval_span) == 2]
+    eval_s = max(e for _, e in spans) - min(b for b, _ in spans) if spans else 0.0
+    return {
+        "steps_per_s": steps / (last - first),
+        "eval_s": eval_s,
+        "startup_s": max(0.0, wall_s - (last - first) - eval_s),
+    }
 
 
 def _rate(fn: Callable[[], Any], seconds: float, batch: int) -> float:
@@ -126,33 +175,53 @@ def bench_train(
 
         # -- training end to end -------------------------------------------------------------
         warmup = 200
+        # Enough updates past the warm-up for several chunks, whatever `seconds` is.
+        least = max(fragment, 6 * TRAIN_CHUNK)
         with tempfile.TemporaryDirectory() as tmp:
             base = TrainConfig(
                 config=config, warmup=warmup, random_warmup=warmup, fragment=fragment,
                 pretrain_data="none", progress=False, rerun="none", max_steps=max_steps,
             )  # fmt: skip
-            steps = warmup + max(fragment, int(seconds * out["learner_updates_per_s"]))
-            one = train(base.replace(env_steps=steps, out=str(Path(tmp) / "one")))
-            out["train_1_seed_env_steps_per_s"] = one.env_steps_per_s
+            steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
+            _TimedDriver.runs = []
+            one = train(
+                base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=_TimedDriver
+            )
+            _put(out, "train_1_seed", steady_rates(_TimedDriver.runs, one.wall_s), one.wall_s,
+                 one.new_env_steps)  # fmt: skip
             steps = warmup + max(
-                fragment, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
+                least, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
             )
             # The group as training runs it (its learner on every CPU), then with its learner
             # on one thread, as it ran before: what the threads give, side by side.
             for key, threads in (("", 0), ("_1_thread", 1)):
+                _TimedDriver.runs = []
                 results = train_group(
                     [base.replace(seed=s, env_steps=steps, learner_threads=threads,
                                   out=str(Path(tmp) / f"g{key}{s}"))
-                     for s in range(group)]
+                     for s in range(group)],
+                    driver_cls=_TimedDriver,
                 )  # fmt: skip
-                out[f"train_group{group}{key}_seed_env_steps_per_s"] = float(
-                    np.sum([r.new_env_steps for r in results]) / results[0].wall_s
-                )
+                wall = results[0].wall_s
+                _put(out, f"train_group{group}{key}", steady_rates(_TimedDriver.runs, wall), wall,
+                     sum(r.new_env_steps for r in results))  # fmt: skip
     out["speedup_group_to_1_seed"] = (
         out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
     )
     out["cpus"] = float(cpus)
     return out
+
+
+def _put(
+    out: dict[str, float], key: str, steady: dict[str, float], wall: float, steps: int
+) -> None:
+    """A training run's figures under `key`: the steady rate as `<key>_..._per_s`, the overall
+    one (every second of the run), start-up and final evaluation seconds."""
+    unit = "env_steps_per_s" if key == "train_1_seed" else "seed_env_steps_per_s"
+    out[f"{key}_{unit}"] = steady["steps_per_s"]
+    out[f"{key}_overall_{unit}"] = steps / max(wall, 1e-9)
+    out[f"{key}_startup_s"] = steady["startup_s"]
+    out[f"{key}_final_eval_s"] = steady["eval_s"]
 
 
 def rates_from_bench(bench: dict[str, float], group: int = 5) -> dict[str, float]:
@@ -163,6 +232,10 @@ def rates_from_bench(bench: dict[str, float], group: int = 5) -> dict[str, float
         "group_size": float(group),
         "pretrain_seed_updates_per_s": bench[f"group{group}_pretrain_seed_updates_per_s"],
         "collect_steps_per_s_per_core": bench["collect_1_actor_steps_per_s"],
+        "one_seed_startup_s": bench["train_1_seed_startup_s"],
+        "one_seed_eval_s": bench["train_1_seed_final_eval_s"],
+        "group_startup_s": bench[f"train_group{group}_startup_s"],
+        "group_eval_s": bench[f"train_group{group}_final_eval_s"],
     }
 
 
@@ -177,9 +250,14 @@ def estimate_wall_time(
     a machine with `cpus` cores, from measured rates on this one (`measure_rates`).
 
     Learners run in parallel, one per ``actors_per_trial + 1`` cores; a learner trains up to
-    `seeds_per_learner` seeds at the group rate. Evaluation episodes run on every core.
+    `seeds_per_learner` seeds at the group's steady rate, after its start-up seconds, and
+    stops for an evaluation every ``eval_every`` updates and at the end (each as long as the
+    measured final evaluation; rates without these figures count them as 0). Evaluation
+    episodes of the model test run on every core.
     """
     import math
+
+    from training.config import TrainConfig
 
     n_configs = len(str(scale["configs"]).split(","))
     n_cmp = len([c for c in str(scale.get("comparison_configs", "")).split(",") if c])
@@ -192,16 +270,20 @@ def estimate_wall_time(
     # A learner is the bottleneck: it moves its seeds together at about the seed-steps rate
     # measured for a group, whatever the group's size (one seed alone: the lone rate).
     group_rate = rates["group_seed_env_steps_per_s"]
+    startup_s, stop_s = rates.get("group_startup_s", 0.0), rates.get("group_eval_s", 0.0)
     if group_size == 1:
         group_rate = rates["one_seed_env_steps_per_s"]
+        startup_s, stop_s = rates.get("one_seed_startup_s", 0.0), rates.get("one_seed_eval_s", 0.0)
     # Configs with their own step count (`env_steps_for`) lengthen the mean learner's run.
     steps_for = dict(scale.get("env_steps_for", {}))  # type: ignore[arg-type]
     every = [
         *(int(steps_for.get(c, scale["env_steps"])) for c in str(scale["configs"]).split(",")),
         *[int(scale["env_steps"])] * n_cmp,
     ]
-    per_learner_steps = group_size * sum(every) / len(every)
-    train_s = waves * per_learner_steps / group_rate
+    mean_steps = sum(every) / len(every)
+    per_learner_steps = group_size * mean_steps
+    evals = int(mean_steps) // int(scale.get("eval_every", TrainConfig.eval_every)) + 1
+    train_s = waves * (per_learner_steps / group_rate + startup_s + evals * stop_s)
     pre_s = (
         waves * group_size * int(scale["pretrain_updates"]) / rates["pretrain_seed_updates_per_s"]
     )
@@ -226,7 +308,9 @@ def print_estimates(seconds: float, scales: dict[str, dict[str, Any]]) -> None:
     here = os.cpu_count() or 1
     print(
         f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
-        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s):"
+        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s, "
+        f"{rates['group_startup_s']:.0f} s to start, {rates['group_eval_s']:.0f} s per "
+        "evaluation):"
     )
     for name, scale in scales.items():
         cells = []

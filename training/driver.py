@@ -385,12 +385,20 @@ class Driver:
 
     def final_evaluation(self) -> None:
         """An evaluation of the last weights, when the run evaluates at all."""
+        self.submit_final_evaluation()
+        self.finish_evaluations()
+
+    def submit_final_evaluation(self) -> None:
+        """Send the final evaluation (see `final_evaluation`) without waiting for it."""
         if self.eval_every:
             self.next_eval = self.updates
             self._maybe_eval()
-            for ref in list(self.pending):
-                if self.pending[ref][0] == "eval":
-                    self._dispatch(ref)
+
+    def finish_evaluations(self) -> None:
+        """Wait for the evaluations in flight and record them."""
+        for ref in list(self.pending):
+            if self.pending[ref][0] == "eval":
+                self._dispatch(ref)
 
     def loop(self) -> None:
         final_updates = self.rule.due(self.target)

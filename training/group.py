@@ -296,8 +296,11 @@ class GroupDriver:
                         d.after_train(metrics)
                 else:
                     lane._dispatch(ref)
+        # Every seed's final evaluation at once, each on its own rollout actor.
         for d in self.lanes:
-            d.final_evaluation()
+            d.submit_final_evaluation()
+        for d in self.lanes:
+            d.finish_evaluations()
 
 
 def check_group(cfgs: Sequence[TrainConfig]) -> None:

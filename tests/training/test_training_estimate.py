@@ -41,3 +41,33 @@ def test_more_cores_run_learners_in_parallel_and_one_seed_uses_the_lone_rate():
     )
     one = estimate_wall_time(SCALE, RATES, cpus=2, seeds_per_learner=1)
     assert one["train_s"] == pytest.approx(2 * 10 * 20_000 / 50.0)
+
+
+def test_start_up_and_evaluations_add_to_each_learner_run():
+    timed = {**RATES, "group_startup_s": 30.0, "group_eval_s": 10.0}
+    base = estimate_wall_time(SCALE, RATES, cpus=2)
+    est = estimate_wall_time(SCALE, timed, cpus=2)
+    # 4 learners one after another; each starts once and evaluates at 5,000, 10,000, 15,000,
+    # 20,000 updates and at the end (the default eval_every), 5 stops of 10 s.
+    assert est["train_s"] - base["train_s"] == pytest.approx(4 * (30.0 + 5 * 10.0))
+    rarer = estimate_wall_time({**SCALE, "eval_every": 10_000}, timed, cpus=2)
+    assert est["train_s"] - rarer["train_s"] == pytest.approx(4 * 2 * 10.0)
+
+
+def test_steady_rate_counts_only_the_seconds_between_the_first_and_last_chunk():
+    from types import SimpleNamespace
+
+    from training.bench import steady_rates
+
+    # Two lanes: chunks answered at 10 s and 30 s, each lane 400 env steps further; the final
+    # evaluation of both ran from 31 s to 36 s; the run took 40 s.
+    lanes = [
+        SimpleNamespace(marks=[(10.0, 300), (20.0, 500), (30.0, 700)], eval_span=[31.0, 35.0]),
+        SimpleNamespace(marks=[(10.0, 250), (30.0, 650)], eval_span=[31.5, 36.0]),
+    ]
+    got = steady_rates(lanes, wall_s=40.0)
+    assert got["steps_per_s"] == pytest.approx(800 / 20.0)
+    assert got["eval_s"] == pytest.approx(5.0)
+    assert got["startup_s"] == pytest.approx(40.0 - 20.0 - 5.0)
+    with pytest.raises(RuntimeError, match="too few train chunks"):
+        steady_rates([SimpleNamespace(marks=[(10.0, 300)], eval_span=[])], wall_s=20.0)
