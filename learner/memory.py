@@ -25,6 +25,8 @@ MMAP_THRESHOLD = 32 << 20
 TRIM_THRESHOLD = 1 << 30
 # A user's own settings of the same thresholds win.
 _USER_SETTINGS = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+#: Set to 0 to leave glibc's defaults (for a side-by-side measurement, or a tight memory cap).
+SWITCH = "PASSIVE_RL_KEEP_FREED_MEMORY"
 
 _applied: bool | None = None
 
@@ -32,8 +34,8 @@ _applied: bool | None = None
 def keep_freed_memory() -> bool:
     """Set the thresholds, once per process; True when this set them.
 
-    False, and nothing changes, off glibc (no `mallopt`) or where the environment sets
-    either threshold itself (glibc has then applied the user's values).
+    False, and nothing changes, off glibc (no `mallopt`), where the environment sets either
+    threshold itself (glibc has then applied the user's values) or sets `SWITCH` to 0.
     """
     global _applied
     if _applied is None:
@@ -43,6 +45,8 @@ def keep_freed_memory() -> bool:
 
 def _apply() -> bool:
     if not sys.platform.startswith("linux") or any(k in os.environ for k in _USER_SETTINGS):
+        return False
+    if os.environ.get(SWITCH, "1").strip() == "0":
         return False
     try:
         mallopt = ctypes.CDLL(None).mallopt

@@ -59,6 +59,9 @@ def test_freed_update_sized_blocks_are_reused_without_page_faults() -> None:
     assert off["faults"] > 25 * pages, off
 
 
-def test_a_users_own_threshold_is_left_alone() -> None:
-    got = _probe("on", {"MALLOC_MMAP_THRESHOLD_": "131072"})
-    assert got["applied"] is False
+def test_a_users_own_threshold_or_the_switch_leaves_glibc_alone() -> None:
+    assert _probe("on", {"MALLOC_MMAP_THRESHOLD_": "131072"})["applied"] is False
+    off = _probe("on", {"PASSIVE_RL_KEEP_FREED_MEMORY": "0"})
+    assert off["applied"] is False
+    pages = 20 * 256 * 256 * 4 // 4096
+    assert off["faults"] > 25 * pages, off
