@@ -156,7 +156,10 @@ def open_stream(sink: RerunSink, application_id: str, blueprint=None):
     elif sink.kind == "spawn":
         rec.spawn(port=sink.port, default_blueprint=blueprint)
     elif sink.kind == "serve":
-        server = rr.GrpcServerSink(bind_ip=LOOPBACK, port=sink.port)
+        # RelayServerSink is the name from rerun-sdk 0.47 on; older releases call it
+        # GrpcServerSink (deprecated alias since).
+        server_sink = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+        server = server_sink(bind_ip=LOOPBACK, port=sink.port)
         rec.set_sinks(server, default_blueprint=blueprint)
         uri = server.uri
     else:
