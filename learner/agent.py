@@ -191,8 +191,13 @@ class Agent:
         risk = self.safety_critic.risk(o, a_task)
         if self.config.use_recovery:
             switch = risk > self.config.eps_risk
-            # Computed for the whole batch: branch-free and cheap next to a host sync.
-            a_exec = torch.where(switch.unsqueeze(-1), self.recovery.mode(o), a_task)
+            if self.device.type == "cpu" and not bool(switch.any()):
+                # Most steps do not switch, and on CPU looking costs nothing: the recovery
+                # policy need not run (a fifth of a rollout actor's acting time).
+                a_exec = a_task
+            else:
+                # Computed for the whole batch: branch-free and cheap next to a host sync.
+                a_exec = torch.where(switch.unsqueeze(-1), self.recovery.mode(o), a_task)
         else:
             switch = torch.zeros_like(risk, dtype=torch.bool)
             a_exec = a_task
