@@ -215,21 +215,23 @@ def bench_train(seconds: float, config: str = "agnostic", fragment: int = 50) ->
         ("learner only", "1 seed", "learner_updates_per_s", "updates/s"),
         ("", "5 seeds in one learner", "group5_learner_seed_updates_per_s", "seed-updates/s"),
         ("", "5 seeds, pre-training", "group5_pretrain_seed_updates_per_s", "seed-updates/s"),
-        ("training", "1 seed", "train_1_seed_env_steps_per_s", "env steps/s"),
-        ("", "5 seeds in one learner", "train_group5_seed_env_steps_per_s", "seed-env-steps/s"),
-        ("", "5 seeds, learner on 1 thread", "train_group5_1_thread_seed_env_steps_per_s",
-         "seed-env-steps/s"),
     ]  # fmt: skip
     for part, what, key, unit in rows:
-        line = f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}"
-        if key.startswith("train_"):
-            run = key.rsplit("_seed", 1)[0] if "group" in key else "train_1_seed"
-            overall = key.replace(run, f"{run}_overall")
-            line += (
-                f"   (overall {out[overall]:,.1f}: {out[f'{run}_startup_s']:.0f} s start-up, "
-                f"{out[f'{run}_final_eval_s']:.0f} s final evaluation)"
-            )
-        print(line)
+        print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
+    # Training runs: (label, the run's key prefix as training.bench._put writes it, rate).
+    runs = [
+        ("1 seed", "train_1_seed", "env_steps_per_s", "env steps/s"),
+        ("5 seeds in one learner", "train_group5", "seed_env_steps_per_s", "seed-env-steps/s"),
+        ("5 seeds, learner on 1 thread", "train_group5_1_thread", "seed_env_steps_per_s",
+         "seed-env-steps/s"),
+    ]  # fmt: skip
+    for i, (what, run, rate, unit) in enumerate(runs):
+        print(
+            f"  {'training' if i == 0 else '':<16} {what:<28} {out[f'{run}_{rate}']:>10,.1f} "
+            f"{unit}   (overall {out[f'{run}_overall_{rate}']:,.1f}: "
+            f"{out[f'{run}_startup_s']:.0f} s start-up, {out[f'{run}_final_eval_s']:.0f} s final "
+            "evaluation)"
+        )
     print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     print("  (training rates: steady, from the first train chunk to the last)")
     return out

@@ -187,8 +187,7 @@ def bench_train(
             one = train(
                 base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=_TimedDriver
             )
-            _put(out, "train_1_seed", steady_rates(_TimedDriver.runs, one.wall_s), one.wall_s,
-                 one.new_env_steps)  # fmt: skip
+            _put(out, "train_1_seed", "env_steps_per_s", one.wall_s, one.new_env_steps)
             steps = warmup + max(
                 least, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
             )
@@ -202,9 +201,9 @@ def bench_train(
                      for s in range(group)],
                     driver_cls=_TimedDriver,
                 )  # fmt: skip
-                wall = results[0].wall_s
-                _put(out, f"train_group{group}{key}", steady_rates(_TimedDriver.runs, wall), wall,
-                     sum(r.new_env_steps for r in results))  # fmt: skip
+                steps_done = sum(r.new_env_steps for r in results)
+                run = f"train_group{group}{key}"
+                _put(out, run, "seed_env_steps_per_s", results[0].wall_s, steps_done)
     out["speedup_group_to_1_seed"] = (
         out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
     )
@@ -212,12 +211,11 @@ def bench_train(
     return out
 
 
-def _put(
-    out: dict[str, float], key: str, steady: dict[str, float], wall: float, steps: int
-) -> None:
-    """A training run's figures under `key`: the steady rate as `<key>_..._per_s`, the overall
-    one (every second of the run), start-up and final evaluation seconds."""
-    unit = "env_steps_per_s" if key == "train_1_seed" else "seed_env_steps_per_s"
+def _put(out: dict[str, float], key: str, unit: str, wall: float, steps: int) -> None:
+    """The figures of the run just timed (`_TimedDriver.runs`) under `key`: the steady rate as
+    `<key>_<unit>`, the overall one (every second of the run) as `<key>_overall_<unit>`,
+    start-up and final evaluation seconds."""
+    steady = steady_rates(_TimedDriver.runs, wall)
     out[f"{key}_{unit}"] = steady["steps_per_s"]
     out[f"{key}_overall_{unit}"] = steps / max(wall, 1e-9)
     out[f"{key}_startup_s"] = steady["startup_s"]
