@@ -189,10 +189,10 @@ class PolicyServer:
     ) -> None:
         """Poll the checkpoint; load changed weights for :meth:`swap` (runs in a thread).
         ``on_loaded`` is called after each successful load (the serving loop swaps there)."""
-        try:
-            last = self._fingerprint()
-        except OSError:
-            last = None
+        # No fingerprint yet: the first look compares the checkpoint's weights with those
+        # served, so a checkpoint replaced between the load and this thread's start is not
+        # missed.
+        last = None
         while not stop.wait(period_s):
             try:
                 fp = self._fingerprint()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -15,9 +16,38 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+# Ray gives its workers ports 10002-19999 by default; ports from 20000 up to the kernel's
+# ephemeral range are taken only by a process that asks for that very port.
+_FIRST_PORT = 20000
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
 def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket() as s:
+    """A TCP port on 127.0.0.1 that is free right now, for a process to listen on.
+
+    Drawn at random between Ray's worker ports and the kernel's ephemeral range: a port the
+    kernel hands out for a bind to port 0 or for an outgoing connection (as Ray, Zenoh and every
+    client on the machine do all the time) could be taken again before the caller's process
+    binds it; a port below that range is taken only by another process that draws the same one.
+    """
+    low = _ephemeral_low()
+    rng = random.SystemRandom()
+    if low - _FIRST_PORT >= 1000:
+        for _ in range(100):
+            port = rng.randrange(_FIRST_PORT, low)
+            with socket.socket() as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    continue
+                return port
+    with socket.socket() as s:  # an unusual port range: whatever the kernel gives
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 

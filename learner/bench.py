@@ -365,3 +365,57 @@ def _synthetic_replays(cfg: AgentConfig, rng: np.random.Generator) -> tuple[Task
     )
     risk.add_batch({"obs": obs, "action": action, "cost": cost, "next_obs": next_obs, "done": cost})
     return task, risk
+
+
+# An update's allocation pattern in small: four 5 MB tensors (a 10-seed group's twin-critic
+# activation) alive at once and freed, 50 rounds after 5 warm-up rounds; prints the rounds'
+# minor page faults.
+_FAULT_PROBE = """
+import resource, sys
+import torch
+from learner.memory import keep_freed_memory
+keep_freed_memory()
+def one_round():
+    alive = []
+    for _ in range(4):
+        t = torch.empty(20, 256, 256)
+        t.fill_(1.0)
+        alive.append(t)
+    del alive
+for _ in range(5):
+    one_round()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    one_round()
+print(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def freed_memory_page_faults(repeats: int = 3) -> dict[str, float]:
+    """Page faults per round of update-sized tensors, with `learner.memory`'s setting and with
+    glibc's defaults (`PASSIVE_RL_KEEP_FREED_MEMORY=0`), each in fresh interpreters, the two
+    alternated; median of `repeats`. glibc's dynamic thresholds make the second figure depend
+    on the interpreter's heap, which is why this is measured rather than asserted."""
+    import statistics
+    import subprocess
+
+    from learner.memory import SWITCH
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    faults: dict[str, list[int]] = {"on": [], "off": []}
+    for _ in range(repeats):
+        for mode in faults:
+            run_env = {**env, SWITCH: "1" if mode == "on" else "0"}
+            out = subprocess.run(
+                [sys.executable, "-c", _FAULT_PROBE],
+                capture_output=True,
+                text=True,
+                check=True,
+                env=run_env,
+                timeout=300,
+            )
+            faults[mode].append(int(out.stdout.strip().splitlines()[-1]))
+    tensor_pages = 20 * 256 * 256 * 4 // 4096
+    return {f"faults_per_round_{mode}": statistics.median(v) / 50 for mode, v in faults.items()} | {
+        "tensor_pages": tensor_pages
+    }

@@ -147,7 +147,8 @@ def bench_learner_cli(seconds: float) -> dict[str, dict]:
     CPU and (when present) CUDA; then offline collection per actor."""
     import torch
 
-    from learner.bench import bench_learner, bench_multi_learner
+    from learner import memory
+    from learner.bench import bench_learner, bench_multi_learner, freed_memory_page_faults
     from offline_data.collect import WorkerStream
 
     out: dict[str, dict] = {}
@@ -182,6 +183,13 @@ def bench_learner_cli(seconds: float) -> dict[str, dict]:
                 f"limit this run {m['limit_updates_per_s']:,.1f}/s)"
             )
             print(_gemm_line(m))
+    pf = freed_memory_page_faults()
+    print(
+        f"bench freed-memory setting: {pf['faults_per_round_on']:,.0f} page faults per round of "
+        f"four {pf['tensor_pages']}-page tensors with it, {pf['faults_per_round_off']:,.0f} "
+        f"with glibc's defaults ({memory.SWITCH}=0)"
+    )
+    out["cpu/freed_memory"] = pf
     # Offline collection per actor: one collector's stream, in this process (what each Ray
     # collector actor runs).
     stream = WorkerStream(0, seed=0)

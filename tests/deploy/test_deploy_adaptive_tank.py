@@ -4,7 +4,6 @@ the control and training recordings: the adapted level and flow limit next to th
 from __future__ import annotations
 
 import signal
-import socket
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from deploy.recording import (
     read_entities,
     read_scalars,
 )
+from deploy.subprocesses import free_port
 
 FIXED_KEYS = {"energy", "e_up", "edot_low"}
 
@@ -60,9 +60,7 @@ def test_core_of_a_fixed_tank_reports_only_its_bounds():
 
 @pytest.mark.parametrize("config", ["ad6-ef5", "eb6-ef5"])
 def test_control_summary_and_recording(config, tmp_path, deploy_key):
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     handler = signal.getsignal(signal.SIGINT)
     rrd = tmp_path / "e.rrd"
     s = control(

@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import signal
-import socket
 
 import numpy as np
 import pytest
 
 from deploy.controller import ControlSettings, control
 from deploy.recording import read_entities
+from deploy.subprocesses import free_port
 
 
 def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key):
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]
+    port = free_port()
     handler = signal.getsignal(signal.SIGINT)
     rrd = tmp_path / "e.rrd"
     s = control(

@@ -21,7 +21,9 @@ from deploy.transport import session_config
 
 KEYS = P.keys(P.DEFAULT_PREFIX)
 START_TIMEOUT = 90  # s: torch + MuJoCo imports on a loaded 2-core machine
-RUN_TIMEOUT = 90
+# s: a bound on "never happened", start-up of a process included (imports take most of
+# START_TIMEOUT on a loaded 2-core machine); never a speed goal.
+RUN_TIMEOUT = 180
 
 
 def _ep(port: int) -> str:
@@ -40,7 +42,16 @@ def _server_info(session, timeout: float = 2.0) -> dict | None:
 
 
 def test_serve_and_control_end_to_end(
-    tmp_path, procs, serve_args, control_args, port, checkpoint, summary_of, deploy_key, auth
+    tmp_path,
+    procs,
+    serve_args,
+    control_args,
+    port,
+    port2,
+    checkpoint,
+    summary_of,
+    deploy_key,
+    auth,
 ):
     args = serve_args(_ep(port), checkpoint=checkpoint, key=deploy_key)
     server = procs(args, tmp_path, "serve")
@@ -48,19 +59,30 @@ def test_serve_and_control_end_to_end(
     rrd, summary = tmp_path / "run.rrd", tmp_path / "summary.json"
     args = control_args(
         _ep(port),
-        duration=3,
+        listen=_ep(port2),
+        duration=600,
         layer="on",
         extra=["--rerun", f"save:{rrd}"],
         summary=summary,
         key=deploy_key,
     )
     ctl = procs(args, tmp_path, "control")
+    # Until the spring has drawn on the tank under applied actions, however long that takes.
+    with zenoh.open(session_config(connect=[_ep(port), _ep(port2)])) as monitor:
+        end = time.monotonic() + RUN_TIMEOUT
+        while True:
+            live = _query(monitor, KEYS["control_info"])
+            if live and live["actions_applied"] >= 10 and live["ticks"] >= 2000:
+                break
+            assert ctl.p.poll() is None and time.monotonic() < end, f"{live}\n{ctl.text()}"
+            time.sleep(0.1)
+    ctl.p.send_signal(signal.SIGINT)
     assert ctl.wait(RUN_TIMEOUT) == 0, ctl.text()
     s = summary_of(summary, ctl)
     assert s["tank_mode"] == "filter" and s["config"]["name"] == "eb6-ef5"
     assert s["auth"] == {"mode": "hmac-sha256", "key_id": auth.key_id.hex()}
     assert "insecure" not in ctl.err.read_text().lower()
-    assert s["exit"] == "duration"
+    assert s["exit"] == "stopped"
     assert s["ticks"] > 0 and s["observations_published"] > 0
     assert s["actions_applied"] > 0, s
     assert s["policy_versions"] == [0]
@@ -153,13 +175,13 @@ def test_hot_switch_then_server_dies(
         newer.version = 3
         save_checkpoint(ckpt, newer)
         wait_for(session, KEYS["info"], lambda i: i["reloads"] == 1, "the reload")
-        live = wait_for(
+        # Fresh actions of the new version, not a hold (how soon depends on the machine's load).
+        wait_for(
             session,
             KEYS["control_info"],
-            lambda i: 3 in i["policy_versions"],
-            "an action of version 3",
+            lambda i: 3 in i["policy_versions"] and i["hold_ticks_trailing"] < 300,
+            "a fresh action of version 3",
         )
-        assert live["hold_ticks_trailing"] < 300, live  # fresh actions: not holding
         server.kill()
         # The control process goes on ticking and holds (300 ms age limit).
         live = wait_for(

@@ -89,14 +89,13 @@ def _loopback_listeners(port: int) -> list[str]:
 
 def test_serve_binds_loopback_only(tmp_path):
     import os
-    import socket
     import sys
+
+    from deploy.subprocesses import free_port
 
     if not sys.platform.startswith("linux") or not os.path.exists("/proc/net/tcp"):
         pytest.skip("reads /proc/net/tcp")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     rec = EnergyRecorder(parse_sink(f"serve:{port}"), flow_limit=-0.5, force_limit=40.0)
     try:
         # The path after the port is the SDK's (/proxy up to 0.4x, /relay in later ones).

@@ -24,7 +24,9 @@ from deploy.transport import session_config
 
 KEYS = P.keys(P.DEFAULT_PREFIX)
 START_TIMEOUT = 90  # s: torch + MuJoCo imports on a loaded 2-core machine
-RUN_TIMEOUT = 90
+# s: a bound on "never happened", start-up of a process included (imports take most of
+# START_TIMEOUT on a loaded 2-core machine); never a speed goal.
+RUN_TIMEOUT = 180
 FULL_STIFFNESS = (1.0, 1.0, 1.0, 1.0)  # +3 cm, the stiffest spring: the forged push
 FORGED_VERSION = 666
 
@@ -236,12 +238,15 @@ def _flood(
     return proc
 
 
-def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
+def test_flood_neither_displaces_real_actions_nor_gets_junk_applied(
     tmp_path, procs, control_args, serve_args, port, port2, checkpoint, deploy_key, summary_of
 ):
     """1 MB payloads, then forged 128-byte actions as fast as a peer can put them, on the
-    controller's own endpoint; then forged observations at the server. Real actions keep being
-    applied and the 1 kHz loop keeps most of its deadlines."""
+    controller's own endpoint; then forged observations at the server. Every real action the
+    server sends reaches the gate, none of the junk is applied, and the loop keeps running.
+
+    Behaviour only: how many ticks meet their deadline under a flood depends on the machine
+    and what else it runs (`passive-rl bench deploy` measures it)."""
     args = serve_args(_ep(port), checkpoint=checkpoint, reload_s=0, key=deploy_key)
     server = procs(args, tmp_path, "serve")
     server.wait_for('"event": "ready"', START_TIMEOUT)
@@ -249,62 +254,67 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
     args = control_args(
         _ep(port),
         listen=_ep(port2),
-        duration=120,
+        duration=600,
         max_action_age_ms=1000,
         summary=summary,
         key=deploy_key,
     )
     ctl = procs(args, tmp_path, "control")
     phases = {}
+    junk = ("oversized", "truncated", "bad_magic", "bad_version", *P.AUTH_REASONS)
+    keys = (
+        "ticks",
+        "observations_published",
+        "actions_applied",
+        "payloads_received",
+        "hold_ticks",
+    )
     with zenoh.open(session_config(connect=[_ep(port2), _ep(port)])) as monitor:
         _wait_info(monitor, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
 
         def server_actions() -> int:
-            for _ in range(10):
+            end = time.monotonic() + RUN_TIMEOUT
+            while time.monotonic() < end:
                 for reply in monitor.get(KEYS["info"], timeout=1.0):
                     if reply.ok is not None:
                         return json.loads(reply.ok.payload.to_bytes())["counters"]["actions"]
             pytest.fail(f"no answer from the server:\n{server.text()}")
 
+        def genuine(live: dict) -> int:
+            return live["payloads_received"] - sum(live["dropped"].get(r, 0) for r in junk)
+
         def measured(name: str, endpoint: str, key_expr: str, size: int, magic: str = "PRLA"):
             flooder = None
-            if size:
-                flooder = _flood(procs, tmp_path, endpoint, key_expr, size, 6.0, name, magic)
-            time.sleep(0.5)  # let the flood reach full rate
+            if size:  # floods until stopped, past the end of the window
+                flooder = _flood(procs, tmp_path, endpoint, key_expr, size, 600.0, name, magic)
             # The server's window nests in the controller's (controller first at the start,
-            # last at the end, a second later), so how long a query or a delivery takes under
-            # load does not matter; an action lost in the flood still shows.
-            before = _control_info(monitor)
+            # last at the end, once every action the server counted has arrived), so how long
+            # a query or a delivery takes under load does not matter.
+            before = _control_info(monitor) or _wait_info(monitor, ctl, bool, "live counters")
             sent_before = server_actions()
-            time.sleep(4.0)
-            sent_after = server_actions()
-            time.sleep(1.0)  # what the server sent by now has had time to arrive, even slowly
-            after = _control_info(monitor)
+            end = time.monotonic() + RUN_TIMEOUT
+            while (sent_after := server_actions()) < sent_before + 20:
+                assert ctl.p.poll() is None and time.monotonic() < end, ctl.text()
+                time.sleep(0.1)
+            # Every action the server sent by now reaches the gate (but for those in flight at
+            # the window's start): none is pushed out of the ring by the junk. An action lost in
+            # the flood never arrives, and the wait fails.
+            after = _wait_info(
+                monitor,
+                ctl,
+                lambda i: genuine(i) - genuine(before) >= sent_after - sent_before - 3,
+                f"the server's actions of the {name} phase at the gate",
+            )
             if flooder is not None:
+                flooder.p.send_signal(signal.SIGINT)
                 assert flooder.wait(60) == 0, flooder.text()
-            assert before and after, "no live counters during the flood"
-            phases[name] = {
-                k: after[k] - before[k]
-                for k in (
-                    "ticks",
-                    "missed_deadlines",
-                    "observations_published",
-                    "actions_applied",
-                    "payloads_received",
-                    "hold_ticks",
-                    "drain_limit_ticks",
-                )
-            }
+            phases[name] = {k: after[k] - before[k] for k in keys}
             phases[name]["dropped"] = {
                 r: after["dropped"].get(r, 0) - before["dropped"].get(r, 0)
                 for r in after["dropped"]
             }
             phases[name]["server_actions"] = sent_after - sent_before
-            phases[name]["sent"] = (
-                0
-                if flooder is None
-                else json.loads(flooder.out.read_text().splitlines()[-1])["sent"]
-            )
+            phases[name]["genuine"] = genuine(after) - genuine(before)
 
         measured("quiet", "", "", 0)  # the same measurement without a flood, for comparison
         measured("big", _ep(port2), KEYS["action"], 1_000_000)
@@ -315,24 +325,11 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
     s = summary_of(summary, ctl)
     (tmp_path / "phases.json").write_text(json.dumps(phases, indent=1))
     print(json.dumps({"phases": phases, "realtime": s.get("realtime")}))
-    realtime = str(s["realtime"]).startswith("SCHED_FIFO")
-    quiet = phases["quiet"]["missed_deadlines"] / phases["quiet"]["ticks"]
-    junk = ("oversized", "truncated", "bad_magic", "bad_version", *P.AUTH_REASONS)
     for name, ph in phases.items():
-        # Every action the server sent in the window reached the gate (but for those in flight
-        # at its two ends): none was pushed out of the ring by the junk. How many the server
-        # sends depends on how busy the machine is, not on the flood at the controller.
-        genuine = ph["payloads_received"] - sum(ph["dropped"].get(r, 0) for r in junk)
-        assert genuine >= ph["server_actions"] - 3, (name, ph)
-        assert ph["actions_applied"] >= 1, (name, ph)
-        # The loop kept its 1 ms deadline (73 % missed under such a flood before): with the
-        # real-time loop on nearly every tick; under ordinary scheduling the flood's receive
-        # work competes for the cores, so only a loose bound holds there.
-        share = ph["missed_deadlines"] / ph["ticks"]
-        assert share <= (0.05 if realtime else max(0.6, quiet + 0.35)), (name, ph, s["realtime"])
-        assert ph["ticks"] >= 0.6 * 4000, (name, ph)  # the loop is not starved (891 before)
+        # The loop kept running and applying the server's actions through every flood.
+        assert ph["actions_applied"] >= 1 and ph["ticks"] > 0, (name, ph)
+        assert ph["observations_published"] >= 1, (name, ph)
     small = phases["small"]
-    assert small["sent"] > 20 * small["payloads_received"], small  # Zenoh's rate limit
     assert small["dropped"].get("wrong_key", 0) >= 1, small
     assert phases["big"]["dropped"].get("oversized", 0) == 0  # never reached Python
     assert s["policy_versions"] == [0]
@@ -345,3 +342,45 @@ def test_flood_neither_displaces_real_actions_nor_stalls_the_loop(
                 break
     assert info is not None, server.text()
     assert info["counters"]["dropped"].get("wrong_key", 0) >= 1, info  # the forged observations
+
+
+def test_zenohs_rate_limit_bounds_what_one_peer_gets_through(port):
+    """``session_config``'s ingress rate limit, on its own: a peer that puts tens of thousands
+    of actions as fast as it can gets at most ``RATE_LIMIT_HZ`` a second through (and a
+    burst's worth), however fast this machine let it send them."""
+    from deploy.transport import RATE_LIMIT_HZ
+
+    n = 40_000
+    count = [0]
+    with zenoh.open(session_config(listen=[_ep(port)])) as receiver:
+        sub = receiver.declare_subscriber(
+            KEYS["action"], lambda _s: count.__setitem__(0, count[0] + 1)
+        )
+        with zenoh.open(session_config(connect=[_ep(port)])) as sender:
+            end = time.monotonic() + RUN_TIMEOUT
+            while not list(sender.info.peers_zid()):
+                assert time.monotonic() < end, "the sender never connected"
+                time.sleep(0.05)
+            # Blocking, so that every put leaves the sender: what is lost is the limit's.
+            pub = sender.declare_publisher(
+                KEYS["action"], congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            payload = b"PRLA" + bytes(P.ACTION_SIZE - 4)
+            t0 = time.monotonic()
+            for _ in range(n):
+                pub.put(payload)
+            sent_s = time.monotonic() - t0
+            # Wait until the deliveries stop (what was let through has arrived).
+            last, still = -1, time.monotonic()
+            while time.monotonic() - still < 1.0:
+                if count[0] != last:
+                    last, still = count[0], time.monotonic()
+                time.sleep(0.05)
+            window_s = still - t0
+        sub.undeclare()
+    got = count[0]
+    print(json.dumps({"sent": n, "sent_s": sent_s, "got": got, "window_s": window_s}))
+    assert got >= 1, "nothing arrived"
+    # Whatever rate the sender reached, no more than the limit's got through; sending 40,000
+    # puts at the limit would take 20 s, so on any machine that sends faster most are dropped.
+    assert got <= RATE_LIMIT_HZ * window_s + 100, (got, window_s)

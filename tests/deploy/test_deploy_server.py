@@ -97,7 +97,8 @@ def test_hot_switch_rebuilds_the_compiled_policy(tmp_path, checkpoint):
     watcher = threading.Thread(target=server.watch, args=(stop, 0.05, loaded.set), daemon=True)
     watcher.start()
     try:
-        time.sleep(0.3)  # the watcher has read the current checkpoint's fingerprint
+        # Saved at any time after the server's load: however late the watcher's thread starts,
+        # it compares the weights with those served.
         newer = Agent(maze_agent_config(seed=7))
         newer.version = 5
         save_checkpoint(ckpt, newer)
@@ -176,3 +177,34 @@ def test_serve_answers_at_once_and_stops_promptly(checkpoint, auth):
     assert result["realtime"] == "off"
     names = {t.name for t in threading.enumerate()}
     assert not names & {"policy-serve", "policy-info", "checkpoint-watch"}, names
+
+
+def test_a_checkpoint_replaced_before_the_watcher_starts_is_still_loaded(tmp_path, checkpoint):
+    from actors.agents import maze_agent_config
+    from learner import Agent, save_checkpoint
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, ckpt)
+    server = PolicyServer(ckpt)
+    newer = Agent(maze_agent_config(seed=3))
+    newer.version = 2
+    save_checkpoint(ckpt, newer)  # after the load, before the watcher's first look
+    stop, loaded = threading.Event(), threading.Event()
+    watcher = threading.Thread(target=server.watch, args=(stop, 0.05, loaded.set), daemon=True)
+    watcher.start()
+    try:
+        assert loaded.wait(30), "the replaced checkpoint was missed"
+    finally:
+        stop.set()
+        watcher.join(timeout=5)
+    assert server.swap() and server.policy.version == 2
+    # An unchanged checkpoint is not loaded again.
+    stop.clear()
+    loaded.clear()
+    watcher = threading.Thread(target=server.watch, args=(stop, 0.05, loaded.set), daemon=True)
+    watcher.start()
+    try:
+        assert not loaded.wait(0.5)
+    finally:
+        stop.set()
+        watcher.join(timeout=5)
