@@ -5,8 +5,8 @@ only its owner may read or write (mode 0600). ``serve`` and ``control`` load the
 (``--key FILE``) and sign every observation and action with HMAC-SHA256 under it (see
 ``deploy.protocol``). The key id (the first 8 bytes of a SHA-256 of the key, printed as 16 hex
 digits) travels in every message, so that two machines can be checked to hold the same key
-without showing it. :func:`load_message_auth` turns ``--key FILE`` / ``--insecure-no-auth``
-into the signer and verifier the processes use.
+without showing it. :func:`deploy.protocol.load_message_auth` turns ``--key FILE`` /
+``--insecure-no-auth`` into the signer and verifier the processes use.
 """
 
 from __future__ import annotations
@@ -18,10 +18,6 @@ import stat
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:  # deploy.protocol imports this module
-    from deploy.protocol import MessageAuth
 
 KEY_SIZE = 32
 KEY_ID_SIZE = 8
@@ -110,25 +106,6 @@ def load_key(path: str | os.PathLike[str]) -> Credentials:
             "(make one with: passive-rl deploy keygen --out FILE)"
         )
     return Credentials(key)
-
-
-def load_message_auth(
-    key: str | os.PathLike[str] | None, insecure_no_auth: bool, prefix: str | None = None
-) -> MessageAuth:
-    """``--key FILE`` / ``--insecure-no-auth`` as a ``deploy.protocol.MessageAuth`` for the
-    key expressions under ``prefix`` (default: the protocol's); ValueError when neither or both
-    is given, or the key file is refused (:func:`load_key`)."""
-    from deploy.protocol import DEFAULT_PREFIX, MessageAuth
-
-    if key is not None and insecure_no_auth:
-        raise ValueError("--key and --insecure-no-auth exclude each other")
-    if key is None and not insecure_no_auth:
-        raise ValueError(
-            "--key FILE is required: every observation and action is signed with "
-            "the deployment key (make one with: passive-rl deploy keygen --out "
-            "deploy.key); --insecure-no-auth runs without, for experiments only"
-        )
-    return MessageAuth(None if key is None else load_key(key), prefix or DEFAULT_PREFIX)
 
 
 INSECURE_WARNING = (

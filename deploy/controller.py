@@ -186,7 +186,7 @@ class ControlSettings:
     def message_auth(self) -> protocol.MessageAuth:
         """The signer/verifier of this run: the key of ``key``, or none with
         ``insecure_no_auth``; ValueError when neither (or both) is given."""
-        from deploy.auth import load_message_auth
+        from deploy.protocol import load_message_auth
 
         return load_message_auth(self.key, self.insecure_no_auth, self.prefix)
 

@@ -78,12 +78,13 @@ from __future__ import annotations
 
 import hmac
 import math
+import os
 import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from deploy.auth import KEY_ID_SIZE, Credentials
+from deploy.auth import KEY_ID_SIZE, Credentials, load_key
 
 PROTOCOL_VERSION = 2
 DEFAULT_PREFIX = "passive_rl/deploy"
@@ -360,3 +361,20 @@ def decode_action(payload: bytes | bytearray | memoryview, auth: MessageAuth = N
         action,
         stream,
     )
+
+
+def load_message_auth(
+    key: str | os.PathLike[str] | None, insecure_no_auth: bool, prefix: str | None = None
+) -> MessageAuth:
+    """``--key FILE`` / ``--insecure-no-auth`` as a :class:`MessageAuth` for the
+    key expressions under ``prefix`` (default: the protocol's); ValueError when neither or both
+    is given, or the key file is refused (:func:`deploy.auth.load_key`)."""
+    if key is not None and insecure_no_auth:
+        raise ValueError("--key and --insecure-no-auth exclude each other")
+    if key is None and not insecure_no_auth:
+        raise ValueError(
+            "--key FILE is required: every observation and action is signed with "
+            "the deployment key (make one with: passive-rl deploy keygen --out "
+            "deploy.key); --insecure-no-auth runs without, for experiments only"
+        )
+    return MessageAuth(None if key is None else load_key(key), prefix or DEFAULT_PREFIX)

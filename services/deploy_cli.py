@@ -191,8 +191,8 @@ def run_keygen(args: argparse.Namespace) -> int:
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    from deploy.auth import load_message_auth, warn_insecure
-    from deploy.protocol import keys
+    from deploy.auth import warn_insecure
+    from deploy.protocol import keys, load_message_auth
     from deploy.server import serve
     from deploy.transport import check_endpoint
 

@@ -161,3 +161,96 @@ def test_imports_follow_the_layers() -> None:
             + "\n  ".join(problems),
             pytrace=False,
         )
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports (anywhere in its body). ``from a import b``
+    names the module ``a.b`` where that is one, else ``a``; a package's ``__init__`` is the
+    module ``a`` itself (importing ``a.b`` runs it first, which is no edge of its own: it is
+    how Python imports, not something a module chose)."""
+    files = _module_files()
+    modules = {_module_name(p) for p in files}
+    graph: dict[str, set[str]] = {}
+    for path in files:
+        me = _module_name(path)
+        targets: set[str] = set()
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names if a.name in modules)
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:
+                    pkg = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
+                    pkg = pkg[: len(pkg) - (node.level - 1)]
+                    base = ".".join([*pkg, *([node.module] if node.module else [])])
+                else:
+                    base = node.module or ""
+                for alias in node.names:
+                    sub = f"{base}.{alias.name}"
+                    if sub in modules:
+                        targets.add(sub)
+                    elif base in modules:
+                        targets.add(base)
+        graph[me] = targets - {me}
+    return graph
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[list[str]] = []
+    counter = [0]
+    sys.setrecursionlimit(max(sys.getrecursionlimit(), 10_000))
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(out)
+
+
+def test_the_cycle_finder_finds_a_cycle() -> None:
+    graph = {"a.x": {"a.y"}, "a.y": {"a.z"}, "a.z": {"a.x"}, "b": {"a.x"}, "c": set()}
+    assert _cycles(graph) == [["a.x", "a.y", "a.z"]]
+
+
+def test_no_module_imports_itself_through_a_cycle() -> None:
+    """Between packages the layers forbid cycles; inside a package this does: two modules that
+    import each other (even inside a function) are one job split in two, or a job that
+    belongs below both. A package's ``__init__`` re-exporting its modules is no cycle unless
+    one of them imports the package back."""
+    cycles = _cycles(_import_graph())
+    if cycles:
+        pytest.fail(
+            f"{len(cycles)} import cycle(s):\n  " + "\n  ".join(" <-> ".join(c) for c in cycles),
+            pytrace=False,
+        )
