@@ -324,6 +324,7 @@ def test_energy_cost_reaches_the_task_records_and_nothing_else():
     assert 25.0 * used * (1 - 1e-6) <= done < 25.0 * used * 1.1
 
 
+@pytest.mark.slow
 def test_budget_margin_tightens_the_training_episodes_not_the_evaluation():
     """--budget-margin: the training stream's episodes end at the tightened budget; the
     evaluation env holds the config's own, as a model test does."""

@@ -48,6 +48,7 @@ def _train(out, *extra):
     )
 
 
+@pytest.mark.slow
 def test_train_end_to_end_then_resume(tmp_path, capsys, request):
     import ray
 
@@ -206,6 +207,7 @@ def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
     assert ray_local.is_initialized()  # a Ray the command did not start stays up
 
 
+@pytest.mark.slow
 def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_path, capsys):
     import os
     import signal
@@ -271,6 +273,7 @@ def test_stale_run_directory_and_bad_out_paths_fail_before_ray(tmp_path, capsys,
     assert "cannot create or write" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, capsys):
     from offline_data.behaviour import DEFAULT_PARAMS
     from offline_data.collect import WorkerStream, assemble
@@ -297,6 +300,7 @@ def test_pretrain_on_offline_data_before_online_training(ray_local, tmp_path, ca
     assert meta["extra"]["run"]["env_config"] == "eb8"
 
 
+@pytest.mark.slow
 def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, capsys):
     """Recovery RL's default: no --pretrain-data means auto (collect, then pre-train)."""
     out = tmp_path / "auto"
@@ -331,6 +335,7 @@ def test_pretrain_auto_collects_the_offline_data_first(ray_local, tmp_path, caps
     assert meta["extra"]["run"]["pretrain"]["data"] == str(out / "offline")
 
 
+@pytest.mark.slow
 def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_path, capsys):
     out = tmp_path / "ratio"
     argv = ["train", "--actors", "1", "--env-steps", "130", "--warmup", "60", "--fragment", "20"]
@@ -343,6 +348,7 @@ def test_samples_per_insert_ratio_is_exact_for_fractional_rates(ray_local, tmp_p
         assert r["updates"] <= int(max(0, r["env_steps"] - 60) * 2.5)
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_resume_continues(tmp_path):
     """A run stopped by SIGTERM (Ctrl-C alike) leaves a checkpoint that --resume continues."""
     import signal

@@ -58,6 +58,7 @@ def test_core_of_a_fixed_tank_reports_only_its_bounds():
     assert s == {"energy": 6.0, "e_up": 6.0, "edot_low": -0.5}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("config", ["ad6-ef5", "eb6-ef5"])
 def test_control_summary_and_recording(config, tmp_path, deploy_key):
     port = free_port()

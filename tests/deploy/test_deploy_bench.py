@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import pytest
+
 from deploy.bench import GOALS, bench_deploy, print_bench_deploy
 
 STATS = {"n", "p50", "p99", "max"}
 
 
+@pytest.mark.slow
 def test_bench_deploy_short_run(tmp_path, checkpoint, capsys):
     res = bench_deploy(3.0, ping_count=50, checkpoint=checkpoint, out_dir=tmp_path)
     for key in (

@@ -7,6 +7,11 @@ from __future__ import annotations
 import json
 import socket
 
+import pytest
+
+# Real processes on real sessions: the end-to-end part of the suite.
+pytestmark = pytest.mark.slow
+
 START_TIMEOUT = 90  # s: imports on a loaded 2-core machine
 
 

@@ -12,6 +12,7 @@ from deploy.recording import read_entities
 from deploy.subprocesses import free_port
 
 
+@pytest.mark.slow
 def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key):
     port = free_port()
     handler = signal.getsignal(signal.SIGINT)

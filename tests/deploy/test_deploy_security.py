@@ -22,6 +22,9 @@ from deploy import protocol as P
 from deploy.auth import Credentials
 from deploy.transport import session_config
 
+# Real processes on real sessions: the end-to-end part of the suite.
+pytestmark = pytest.mark.slow
+
 KEYS = P.keys(P.DEFAULT_PREFIX)
 START_TIMEOUT = 90  # s: torch + MuJoCo imports on a loaded 2-core machine
 # s: a bound on "never happened", start-up of a process included (imports take most of

@@ -39,6 +39,7 @@ def _fake_fragment(n: int, seed: int, violations: int = 2) -> dict:
     return {"task": task, "risk": risk, "steps": n}
 
 
+@pytest.mark.slow
 def test_learner_trains_publishes_and_actors_pick_up_weights(ray_local):
     cfg = maze_agent_config(0, batch_size=32, hidden=32)
     learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict())

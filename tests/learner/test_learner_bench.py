@@ -24,6 +24,7 @@ def test_bench_reports_full_update_rate_and_the_matmul_limit() -> None:
     assert 0 < result["ratio_to_limit_overall"] <= result["ratio_to_limit"] * 1.001
 
 
+@pytest.mark.slow
 def test_multi_seed_bench_counts_seed_updates() -> None:
     result = bench_multi_learner(seeds=3, seconds=0.3, batch_size=16, hidden=16)
     assert result["seeds"] == 3

@@ -113,6 +113,7 @@ def _policy_cost(agent: LagrangianAgent, obs: np.ndarray) -> tuple[float, float]
     return float(agent.cost_values(obs, a)[:, 0].mean()), float((a[:, 0] > 0).mean())
 
 
+@pytest.mark.slow
 def test_an_update_trains_the_cost_critics_and_the_multiplier_lowers_the_cost():
     torch.set_num_threads(1)
     cfg = AgentConfig(

@@ -55,6 +55,7 @@ def _mean_return(policy, episodes: int, seed: int) -> float:
     return float(np.mean(returns))
 
 
+@pytest.mark.slow
 def test_sac_learns_point_mass_to_goal() -> None:
     cfg = AgentConfig(
         obs_dim=2,
@@ -132,6 +133,7 @@ def test_roc_auc_helper() -> None:
     assert _roc_auc(np.array([0.5, 0.5]), np.array([0, 1])) == 0.5
 
 
+@pytest.mark.slow
 def test_safety_critic_separates_risky_pairs_and_recovery_lowers_risk() -> None:
     cfg = AgentConfig(hidden=64, obs_scale=SCALE, obs_offset=OFFSET, seed=0)  # tau_safe 2e-4
     agent = Agent(cfg)

@@ -52,6 +52,7 @@ def test_collected_data_has_every_kind_of_violation(dataset):
     assert rc["tank_energy_max_abs_error"] < 1e-9
 
 
+@pytest.mark.slow
 def test_same_seed_and_workers_give_identical_arrays(dataset, ray_local):
     again = collect_arrays(N, workers=WORKERS, seed=SEED, progress=False)
     assert set(again) == set(COLUMNS)
@@ -114,6 +115,7 @@ def test_relabelled_cost_matches_running_the_env_with_that_config(dataset, confi
     env.close()
 
 
+@pytest.mark.slow
 def test_cli_collect_and_inspect(ray_local, tmp_path, capsys):
     out = tmp_path / "cli"
     assert (

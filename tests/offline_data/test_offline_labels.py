@@ -45,6 +45,7 @@ powers = st.lists(st.floats(-40.0, 60.0, allow_nan=False), min_size=1, max_size=
     e_up=st.floats(0.05, 10.0),
     e_low=st.floats(0.0, 0.04),
 )
+@pytest.mark.slow
 def test_summary_reintegration_equals_the_tick_by_tick_tank(episodes, e_up, e_low):
     steps, episode = [], []
     for e, ep in enumerate(episodes):

@@ -6,6 +6,9 @@ import pytest
 
 from services import cli
 
+# Real processes on real sessions: the end-to-end part of the suite.
+pytestmark = pytest.mark.slow
+
 #: Labels of the rows `bench train` prints, each with a positive rate.
 TRAIN_ROWS = (
     "plain loop in this process",

@@ -42,6 +42,7 @@ def _sweep(out, *extra):
     )
 
 
+@pytest.mark.slow
 def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
     import ray
 
@@ -164,6 +165,7 @@ def test_every_train_option_reaches_the_trials(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_a_sweep_is_a_library_call(tmp_path):
     """A Python script runs a sweep of `train` without the command line."""
     import ray
@@ -185,6 +187,7 @@ def test_a_sweep_is_a_library_call(tmp_path):
         assert t.record["params"]["no_recovery"] is True
 
 
+@pytest.mark.slow
 def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):
     """Without --pretrain-data, Recovery RL trials pre-train on one data set collected once
     into OUT/offline."""

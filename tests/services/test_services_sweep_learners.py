@@ -27,6 +27,7 @@ def _sweep(out):
     return cli.main([*argv, "--rerun", "none", "--out", str(out)])
 
 
+@pytest.mark.slow
 def test_two_learners_in_one_sweep_then_resume(tmp_path, capsys):
     import ray
 

@@ -23,6 +23,7 @@ def _rows(out):
     return [json.loads(line) for line in RunDir(out).metrics.read_text().splitlines()]
 
 
+@pytest.mark.slow
 def test_a_seed_in_a_group_runs_exactly_as_alone_and_resumes_alone(tmp_path):
     group = train_group([BASE.replace(seed=s, out=str(tmp_path / f"g{s}")) for s in (0, 1)])
     alone = train(BASE.replace(seed=1, out=str(tmp_path / "alone1")))
@@ -41,6 +42,7 @@ def test_a_seed_in_a_group_runs_exactly_as_alone_and_resumes_alone(tmp_path):
     assert RunDir(tmp_path / "g1").load_actor_states(1) is not None
 
 
+@pytest.mark.slow
 def test_a_group_resumes_together(tmp_path):
     cfgs = [BASE.replace(seed=s, out=str(tmp_path / f"g{s}"), eval_every=0) for s in (2, 3)]
     train_group(cfgs)
@@ -66,6 +68,7 @@ def test_a_group_is_seeds_of_one_setup(cfgs, message):
         check_group(cfgs)
 
 
+@pytest.mark.slow
 def test_a_grouped_seed_survives_a_killed_rollout_actor_on_ray(tmp_path, capsys):
     import os
     import signal

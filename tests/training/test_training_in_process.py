@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from learner import load_checkpoint
 from training import TrainConfig, train
 from training.rundir import RunDir
 
 
+@pytest.mark.slow
 def test_a_run_without_ray_trains_checkpoints_and_resumes(tmp_path):
     import ray
 

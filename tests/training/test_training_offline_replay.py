@@ -27,6 +27,7 @@ def _replay_rows(run, name):
     "keep, task_extra, risk_extra",
     [("none", 0, 0), ("auto", 400, 400), ("task", 400, 0), ("risk", 0, 400)],
 )
+@pytest.mark.slow
 def test_offline_records_stay_in_the_replays(data, tmp_path, keep, task_extra, risk_extra):
     out = tmp_path / "run"
     cfg = TrainConfig(

@@ -22,6 +22,9 @@ import pytest
 
 from training.session import SESSION_ENV, ray_session
 
+# Real processes on real sessions: the end-to-end part of the suite.
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[2]
 #: Ray opens some ports a while after `ray.init` returns: wait for these this long at most.
 UP_S = 60.0

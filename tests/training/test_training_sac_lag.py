@@ -55,6 +55,7 @@ def lone(tmp_path_factory):
     return cfg, result, _rows(out)
 
 
+@pytest.mark.slow
 def test_a_sac_lag_run_checkpoints_records_its_multipliers_resumes_and_is_evaluated(lone):
     from actors.evaluation import EvaluationActor
     from deploy import protocol as P
@@ -102,6 +103,7 @@ def test_a_sac_lag_run_checkpoints_records_its_multipliers_resumes_and_is_evalua
     assert act.risk == pytest.approx(info["risk"], abs=1e-6)
 
 
+@pytest.mark.slow
 def test_sac_lag_seeds_in_a_group_run_exactly_as_alone(lone, tmp_path):
     from training.group import train_group
 
@@ -141,6 +143,7 @@ def test_the_learner_option_and_its_checks():
             TrainConfig(**changes).validate()
 
 
+@pytest.mark.slow
 def test_a_sac_lag_run_on_ray_with_three_constraints(tmp_path):
     out = tmp_path / "ray"
     cfg = BASE.replace(config="eb8-ef7", ray=True, env_steps=150, warmup=75, out=str(out))

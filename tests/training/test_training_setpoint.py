@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
+
 from learner import load_checkpoint
 from training import TrainConfig, train
 
 
+@pytest.mark.slow
 def test_the_setpoint_is_recorded_and_kept_on_resume(tmp_path):
     out = tmp_path / "run"
     cfg = TrainConfig(
@@ -23,6 +26,7 @@ def test_the_setpoint_is_recorded_and_kept_on_resume(tmp_path):
     assert meta["extra"]["run"]["setpoint"] == "integrated"
 
 
+@pytest.mark.slow
 def test_the_tank_settings_are_recorded_and_kept_on_resume(tmp_path):
     """The energy cost (resolved from unset: 200 / 4 J), the budget margin and the risk cost
     are the run's: a resume trains on with them, whatever is given again."""
