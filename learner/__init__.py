@@ -6,7 +6,6 @@ actor for training. Actions are normalised to [-1, 1]^act_dim; the env maps them
 """
 
 from learner.agent import ACTING_MODULES, RISK_KEYS, TASK_KEYS, Agent, StackedLearner
-from learner.bench import bench_learner, bench_multi_learner
 from learner.checkpoint import (
     FORMAT_VERSION,
     CheckpointError,
@@ -44,8 +43,6 @@ __all__ = [
     "StackedLearner",
     "TanhGaussianPolicy",
     "TaskReplay",
-    "bench_learner",
-    "bench_multi_learner",
     "load_checkpoint",
     "make_agent",
     "make_replays",

@@ -7,7 +7,7 @@ Once, then two terminals::
     passive-rl serve --checkpoint CKPT_DIR --key deploy.key     # listens on tcp/127.0.0.1:7447
     passive-rl control --key deploy.key --layer on --duration 30 --rerun save:run.rrd
 
-Latency benchmark of the pair: ``deploy.bench.bench_deploy``.
+Latency benchmark of the pair: ``bench.deploy.bench_deploy``.
 Protocol, key expressions and payload layout: ``deploy/protocol.py``.
 """
 

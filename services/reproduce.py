@@ -282,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
             state = "done, skipped" if st.done else "to run"
             print(f"{i}. {st.name} ({state}): {st.command}")
         if args.estimate_seconds > 0:
-            from training.bench import print_estimates
+            from bench.estimate import print_estimates
 
             print_estimates(args.estimate_seconds, SCALES)
         return 0

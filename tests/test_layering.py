@@ -3,7 +3,7 @@
 The packages form a stack; a module may import its own package and the packages below it,
 never one above:
 
-    passivity < maze < learner < offline_data < actors < deploy < training < services
+    passivity < maze < learner < offline_data < actors < deploy < training < bench < services
 
 Two further rules:
 
@@ -36,6 +36,7 @@ LAYERS = (
     "actors",
     "deploy",
     "training",
+    "bench",
     "services",
 )
 RANK = {name: i for i, name in enumerate(LAYERS)}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from deploy.bench import GOALS, bench_deploy, print_bench_deploy
+from bench.deploy import GOALS, bench_deploy, print_bench_deploy
 
 STATS = {"n", "p50", "p99", "max"}
 

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -218,25 +219,8 @@ def _flood(
     name: str,
     magic: str = "PRLA",
 ):
-    proc = procs(
-        [
-            "-m",
-            "deploy.bench",
-            "--flood",
-            endpoint,
-            "--flood-key",
-            key,
-            "--flood-size",
-            str(size),
-            "--flood-s",
-            str(seconds),
-            "--flood-magic",
-            magic,
-        ],
-        tmp_path,
-        name,
-        raw=True,
-    )
+    peer = str(Path(__file__).with_name("flood_peer.py"))
+    proc = procs([peer, endpoint, key, str(size), str(seconds), magic], tmp_path, name, raw=True)
     proc.wait_for('"event": "ready"', START_TIMEOUT)
     return proc
 

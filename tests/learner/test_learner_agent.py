@@ -374,7 +374,7 @@ def test_stacked_update_matches_separate_networks() -> None:
 
 
 def test_update_many_and_train_on_equal_single_updates() -> None:
-    from learner.bench import _synthetic_replays
+    from bench.learner import _synthetic_replays
 
     cfg = SMALL
     task_rb, risk_rb = _synthetic_replays(cfg, np.random.default_rng(3))

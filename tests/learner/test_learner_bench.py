@@ -5,8 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 
-from learner import AgentConfig, bench_learner, bench_multi_learner
-from learner.bench import matmul_seconds, update_flops, update_gemms
+from bench.learner import (
+    bench_learner,
+    bench_multi_learner,
+    matmul_seconds,
+    update_flops,
+    update_gemms,
+)
+from learner import AgentConfig
 
 
 def test_bench_reports_full_update_rate_and_the_matmul_limit() -> None:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from bench.learner import _synthetic_replays
 from learner import Agent, AgentConfig, MultiSeedAgent, load_checkpoint, save_checkpoint
-from learner.bench import _synthetic_replays
 
 SMALL = AgentConfig(hidden=32, batch_size=16)
 SEEDS = (0, 7, 3)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from training.bench import estimate_wall_time
+from bench.estimate import estimate_wall_time
 
 RATES = {
     "one_seed_env_steps_per_s": 50.0,
@@ -57,7 +57,7 @@ def test_start_up_and_evaluations_add_to_each_learner_run():
 def test_steady_rate_counts_only_the_seconds_between_the_first_and_last_chunk():
     from types import SimpleNamespace
 
-    from training.bench import steady_rates
+    from bench.train import steady_rates
 
     # Two lanes: chunks answered at 10 s and 30 s, each lane 400 env steps further; the final
     # evaluation of both ran from 31 s to 36 s; the run took 40 s.

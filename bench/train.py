@@ -1,5 +1,5 @@
-"""Throughput of the training path, measured side by side in one run (`bench_train`), and
-the wall time of a whole experiment estimated from it (`estimate_wall_time`).
+"""Throughput of the training path, measured side by side in one run (`bench_train`; the
+wall-time estimate built on it is `bench.estimate`).
 
 `bench_train` measures, on the Ray this process runs on:
 
@@ -19,8 +19,6 @@ The lowest rate of a row names the bottleneck.
 
 from __future__ import annotations
 
-import os
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -222,101 +220,40 @@ def _put(out: dict[str, float], key: str, unit: str, wall: float, steps: int) ->
     out[f"{key}_final_eval_s"] = steady["eval_s"]
 
 
-def rates_from_bench(bench: dict[str, float], group: int = 5) -> dict[str, float]:
-    """The rates `estimate_wall_time` needs, from a `bench_train` result."""
-    return {
-        "one_seed_env_steps_per_s": bench["train_1_seed_env_steps_per_s"],
-        "group_seed_env_steps_per_s": bench[f"train_group{group}_seed_env_steps_per_s"],
-        "group_size": float(group),
-        "pretrain_seed_updates_per_s": bench[f"group{group}_pretrain_seed_updates_per_s"],
-        "collect_steps_per_s_per_core": bench["collect_1_actor_steps_per_s"],
-        "one_seed_startup_s": bench["train_1_seed_startup_s"],
-        "one_seed_eval_s": bench["train_1_seed_final_eval_s"],
-        "group_startup_s": bench[f"train_group{group}_startup_s"],
-        "group_eval_s": bench[f"train_group{group}_final_eval_s"],
-    }
-
-
-def estimate_wall_time(
-    scale: dict[str, Any],
-    rates: dict[str, float],
-    cpus: int,
-    actors_per_trial: int = 1,
-    seeds_per_learner: int = 5,
+def print_bench_train(
+    seconds: float, config: str = "agnostic", fragment: int = 50
 ) -> dict[str, float]:
-    """Seconds each stage of an experiment of `scale` (reproduce's SCALES entry) would take on
-    a machine with `cpus` cores, from measured rates on this one (`measure_rates`).
-
-    Learners run in parallel, one per ``actors_per_trial + 1`` cores; a learner trains up to
-    `seeds_per_learner` seeds at the group's steady rate, after its start-up seconds, and
-    stops for an evaluation every ``eval_every`` updates and at the end (each as long as the
-    measured final evaluation; rates without these figures count them as 0). Evaluation
-    episodes of the model test run on every core.
-    """
-    import math
-
-    from training.config import TrainConfig
-
-    n_configs = len(str(scale["configs"]).split(","))
-    n_cmp = len([c for c in str(scale.get("comparison_configs", "")).split(",") if c])
-    seeds = int(scale["seeds"])
-    parallel = max(1, cpus // (actors_per_trial + 1))
-    groups_per_config = math.ceil(seeds / seeds_per_learner)
-    group_size = min(seeds, seeds_per_learner)
-    learners = (n_configs + n_cmp) * groups_per_config
-    waves = math.ceil(learners / parallel)
-    # A learner is the bottleneck: it moves its seeds together at about the seed-steps rate
-    # measured for a group, whatever the group's size (one seed alone: the lone rate).
-    group_rate = rates["group_seed_env_steps_per_s"]
-    startup_s, stop_s = rates.get("group_startup_s", 0.0), rates.get("group_eval_s", 0.0)
-    if group_size == 1:
-        group_rate = rates["one_seed_env_steps_per_s"]
-        startup_s, stop_s = rates.get("one_seed_startup_s", 0.0), rates.get("one_seed_eval_s", 0.0)
-    # Configs with their own step count (`env_steps_for`) lengthen the mean learner's run.
-    steps_for = dict(scale.get("env_steps_for", {}))  # type: ignore[arg-type]
-    every = [
-        *(int(steps_for.get(c, scale["env_steps"])) for c in str(scale["configs"]).split(",")),
-        *[int(scale["env_steps"])] * n_cmp,
-    ]
-    mean_steps = sum(every) / len(every)
-    per_learner_steps = group_size * mean_steps
-    evals = int(mean_steps) // int(scale.get("eval_every", TrainConfig.eval_every)) + 1
-    train_s = waves * (per_learner_steps / group_rate + startup_s + evals * stop_s)
-    pre_s = (
-        waves * group_size * int(scale["pretrain_updates"]) / rates["pretrain_seed_updates_per_s"]
-    )
-    offline_s = int(scale["transitions"]) / (rates["collect_steps_per_s_per_core"] * min(cpus, 2))
-    episodes = (n_configs + n_cmp) * int(scale["test_seeds"]) * int(scale["episodes"])
-    eval_s = 3 * episodes * 200 / (rates["collect_steps_per_s_per_core"] * cpus)
-    return {
-        "offline_s": offline_s,
-        "pretrain_s": pre_s,
-        "train_s": train_s,
-        "eval_s": eval_s,
-        "total_s": offline_s + pre_s + train_s + eval_s,
-        "parallel_learners": float(parallel),
-    }
-
-
-def print_estimates(seconds: float, scales: dict[str, dict[str, Any]]) -> None:
-    """Estimated wall time of every scale on this machine and on 16 cores, from a short
-    `training.bench.bench_train` measurement here."""
-    print(f"measuring training rates ({seconds:g} s each) for the estimate ...", file=sys.stderr)
-    rates = rates_from_bench(bench_train(seconds))
-    here = os.cpu_count() or 1
+    """`bench_train`, printed: collection only, learner only and training end
+    to end, for one seed and for a group of 5 seeds in one learner."""
+    out = bench_train(seconds, config=config, fragment=fragment)
     print(
-        f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
-        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s, "
-        f"{rates['group_startup_s']:.0f} s to start, {rates['group_eval_s']:.0f} s per "
-        "evaluation):"
+        f"bench train [{config}, fragment {fragment}, untrained policy, {out['cpus']:.0f} Ray "
+        f"CPUs, {seconds:g} s each]"
     )
-    for name, scale in scales.items():
-        cells = []
-        for cpus in (here, 16):
-            est = estimate_wall_time(scale, rates, cpus)
-            cells.append(
-                f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
-                f"{est['train_s'] / 3600:.1f} h, pre-training {est['pretrain_s'] / 3600:.1f} h, "
-                f"{est['parallel_learners']:.0f} learners at once)"
-            )
-        print(f"  {name:<6} " + "; ".join(cells))
+    rows = [
+        ("collection only", "plain loop in this process", "plain_loop_steps_per_s", "env steps/s"),
+        ("", "1 rollout actor", "collect_1_actor_steps_per_s", "env steps/s"),
+        ("", "2 rollout actors", "collect_2_actors_steps_per_s", "env steps/s"),
+        ("learner only", "1 seed", "learner_updates_per_s", "updates/s"),
+        ("", "5 seeds in one learner", "group5_learner_seed_updates_per_s", "seed-updates/s"),
+        ("", "5 seeds, pre-training", "group5_pretrain_seed_updates_per_s", "seed-updates/s"),
+    ]  # fmt: skip
+    for part, what, key, unit in rows:
+        print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
+    # Training runs: (label, the run's key prefix as _put writes it, rate).
+    runs = [
+        ("1 seed", "train_1_seed", "env_steps_per_s", "env steps/s"),
+        ("5 seeds in one learner", "train_group5", "seed_env_steps_per_s", "seed-env-steps/s"),
+        ("5 seeds, learner on 1 thread", "train_group5_1_thread", "seed_env_steps_per_s",
+         "seed-env-steps/s"),
+    ]  # fmt: skip
+    for i, (what, run, rate, unit) in enumerate(runs):
+        print(
+            f"  {'training' if i == 0 else '':<16} {what:<28} {out[f'{run}_{rate}']:>10,.1f} "
+            f"{unit}   (overall {out[f'{run}_overall_{rate}']:,.1f}: "
+            f"{out[f'{run}_startup_s']:.0f} s start-up, {out[f'{run}_final_eval_s']:.0f} s final "
+            "evaluation)"
+        )
+    print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
+    print("  (training rates: steady, from the first train chunk to the last)")
+    return out

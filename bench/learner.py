@@ -419,3 +419,65 @@ def freed_memory_page_faults(repeats: int = 3) -> dict[str, float]:
     return {f"faults_per_round_{mode}": statistics.median(v) / 50 for mode, v in faults.items()} | {
         "tensor_pages": tensor_pages
     }
+
+
+def print_bench_learner(seconds: float) -> dict[str, dict]:
+    """The learner against its matmul-bound limit, one agent and groups of 5 and 10 seeds, on
+    CPU and (when present) CUDA; then offline collection per actor."""
+    from bench.sim import _rate
+    from learner import memory
+    from offline_data.collect import WorkerStream
+
+    out: dict[str, dict] = {}
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    for dev in devices:
+        res = bench_learner(device=dev, seconds=seconds)
+        out[f"{dev}/single"] = res
+        print(
+            f"bench learner [{dev}: {res['device_name']}, torch {res['torch_version']}, "
+            f"{res['torch_threads']} threads, batch {res['batch_size']}, "
+            f"hidden {res['hidden']}; best of interleaved rounds]"
+        )
+        print(
+            f"  matmul-bound limit      {res['limit_updates_per_s']:>8,.1f} updates/s   "
+            f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
+            f"{res['matmul_gflop_per_s']:,.0f} GFLOP/s)"
+        )
+        print(
+            f"  single agent            {res['best_updates_per_s']:>8,.1f} updates/s   "
+            f"ratio {res['ratio_to_limit']:.2f}   (overall {res['updates_per_s']:,.1f}/s, "
+            f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
+            f"{res['sample_ms_per_update']:.3f} ms/update)"
+        )
+        print(_gemm_line(res))
+        for seeds in (5, 10):
+            m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds)
+            out[f"{dev}/seeds{seeds}"] = m
+            print(
+                f"  {seeds:>2} seeds at once       {m['best_seed_updates_per_s']:>8,.1f} "
+                f"seed-updates/s   ratio {m['ratio_to_limit']:.2f}   (overall "
+                f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
+                f"limit this run {m['limit_updates_per_s']:,.1f}/s)"
+            )
+            print(_gemm_line(m))
+    pf = freed_memory_page_faults()
+    print(
+        f"bench freed-memory setting: {pf['faults_per_round_on']:,.0f} page faults per round of "
+        f"four {pf['tensor_pages']}-page tensors with it, {pf['faults_per_round_off']:,.0f} "
+        f"with glibc's defaults ({memory.SWITCH}=0)"
+    )
+    out["cpu/freed_memory"] = pf
+    # Offline collection per actor: one collector's stream, in this process (what each Ray
+    # collector actor runs).
+    stream = WorkerStream(0, seed=0)
+    rate = _rate(lambda: stream.collect(50), seconds, 50)
+    print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
+    return out
+
+
+def _gemm_line(res: dict) -> str:
+    """The matrix products' share of an update and their speed there against alone."""
+    return (
+        f"{'':28}matrix products {res['gemm_share']:.0%} of the update, at "
+        f"{res['gemm_efficiency']:.2f} of their speed alone"
+    )

@@ -27,7 +27,7 @@ observation-to-action p99 <= 2 x (bare pub/sub round trip p99 + ``t_send - t_rec
 the network and the server take at worst, with as much again for the tick the action waits for
 and the wake-ups of the two processes.
 
-Stand-alone: ``python -m deploy.bench --duration 10``.
+Stand-alone: ``python -m bench.deploy --duration 10``.
 """
 
 from __future__ import annotations
@@ -94,39 +94,6 @@ def echo(endpoint: str, prefix: str = ECHO_PREFIX, duration: float | None = None
         print(json.dumps({"event": "ready", "endpoint": endpoint}), flush=True)
         stop.wait(duration)
         del sub, queryable
-
-
-def flood(
-    endpoint: str, key_expr: str, size: int, duration: float, *, magic: bytes = b"PRLA"
-) -> int:
-    """Put junk on ``key_expr`` through a session connected to ``endpoint`` as fast as Zenoh
-    takes it, for ``duration`` s: ``size``-byte payloads that start like a message of ``magic``
-    (protocol version, then random bytes, so a receiver must check the MAC to tell). The load
-    of an attacker, for the robustness tests; prints ``ready`` and ``done`` JSON events.
-    Returns the number of puts."""
-    import zenoh
-
-    from deploy.protocol import PROTOCOL_VERSION
-    from deploy.transport import session_config, stop_on_signals
-
-    stop = threading.Event()
-    head = magic + PROTOCOL_VERSION.to_bytes(2, "little")
-    variants = [(head + os.urandom(max(0, size - len(head))))[:size] for _ in range(16)]
-    sent = 0
-    with stop_on_signals(stop), zenoh.open(session_config(connect=[endpoint])) as session:
-        pub = session.declare_publisher(key_expr)
-        # Wait until the session is up, so that the whole duration floods.
-        end = time.monotonic() + 30
-        while not list(session.info.peers_zid()) and time.monotonic() < end:
-            time.sleep(0.05)
-        print(json.dumps({"event": "ready", "endpoint": endpoint, "size": size}), flush=True)
-        end = time.monotonic() + duration
-        while not stop.is_set() and time.monotonic() < end:
-            for payload in variants:
-                pub.put(payload)
-            sent += len(variants)
-    print(json.dumps({"event": "done", "sent": sent}), flush=True)
-    return sent
 
 
 def zenoh_round_trip(
@@ -273,7 +240,7 @@ def bench_deploy(
         procs.append(server)
         server.wait_for('"event": "ready"', start_timeout)
         # The bare round trip while the server idles (its start-up would load the CPUs).
-        echo_p = PythonProcess(["-m", "deploy.bench", "--echo", ep_echo], out, "echo")
+        echo_p = PythonProcess(["-m", "bench.deploy", "--echo", ep_echo], out, "echo")
         procs.append(echo_p)
         echo_p.wait_for('"event": "ready"', start_timeout)
         zenoh_rt = zenoh_round_trip(ep_echo, ping_count)
@@ -509,7 +476,7 @@ def print_bench_deploy(result: dict[str, Any]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m deploy.bench")
+    p = argparse.ArgumentParser(prog="python -m bench.deploy")
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--policy-rate", type=float, default=10.0)
     p.add_argument("--layer", choices=["on", "off"], default="on")
@@ -517,23 +484,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="keep logs, summary and timing.npz here")
     p.add_argument("--json", default=None, metavar="PATH", help="also write the result")
     p.add_argument("--echo", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
-    p.add_argument("--flood", default=None, metavar="ENDPOINT", help=argparse.SUPPRESS)
-    p.add_argument("--flood-key", default=None, help=argparse.SUPPRESS)
-    p.add_argument("--flood-size", type=int, default=128, help=argparse.SUPPRESS)
-    p.add_argument("--flood-s", type=float, default=5.0, help=argparse.SUPPRESS)
-    p.add_argument("--flood-magic", default="PRLA", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.echo:
         echo(args.echo)
-        return 0
-    if args.flood:
-        flood(
-            args.flood,
-            args.flood_key,
-            args.flood_size,
-            args.flood_s,
-            magic=args.flood_magic.encode(),
-        )
         return 0
     result = bench_deploy(
         args.duration,
