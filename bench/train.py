@@ -94,9 +94,8 @@ def bench_train(
     from learner.actor import remote_learner_actor
     from training.config import TrainConfig
     from training.driver import TRAIN_CHUNK
-    from training.group import RemoteGroupLearner, train_group
     from training.session import ray_session
-    from training.trainer import learner_threads, train
+    from training.trainer import learner_threads, train, train_group
 
     cfg = maze_agent_config(seed=0)
     max_steps = 200
@@ -149,15 +148,15 @@ def bench_train(
 
         # -- learner only --------------------------------------------------------------------
         threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
-        learner = remote_learner_actor(num_cpus=1).remote(cfg.to_dict(), "cpu", threads)
-        ray.get([learner.add_fragment.remote(f) for f in frags])
+        learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
+        ray.get([learner.add_fragment.remote(0, f) for f in frags])
         out["learner_updates_per_s"] = _rate(
             lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
         )
         ray.kill(learner)
         configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
         threads = learner_threads(TrainConfig(), cpus, 1, group)
-        glearner = ray.remote(num_cpus=1)(RemoteGroupLearner).remote(configs, None, threads)
+        glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
         ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
         out[f"group{group}_learner_seed_updates_per_s"] = _rate(
             lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group

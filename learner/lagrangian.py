@@ -531,7 +531,7 @@ class LagrangianAgent:
 
 class LagrangianGroup:
     """S sac-lag agents of one config (seeds may differ), with `learner.MultiSeedAgent`'s
-    interface for a group learner (`training.group`). The seeds are updated one after
+    interface for the learner actor (`learner.actor`). The seeds are updated one after
     another, each exactly as alone: there is no stacked update for sac-lag, so a group
     shares a process but not the speed-up of stacking."""
 

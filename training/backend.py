@@ -2,14 +2,17 @@
 
 The driver only ever calls ``backend.call(handle, method, *args)`` (a request whose result
 comes later), ``wait``, ``get``, ``kill`` and two data-path calls: ``publish`` (the learner's
-weights for the actors) and ``feed`` (a fragment to the learner). On Ray the weights travel as
-one object reference per version and fragments go from the actor to the learner without
+weights for the actors) and ``feed`` (a fragment to the learner). A seed's driver holds a
+`LaneHandle` (the learner and its seed's lane) where it names the learner, and talks through a
+`LaneBackend`, which puts the lane in front of the learner's per-seed calls. On Ray the weights
+travel as one object reference per version and fragments go from the actor to the learner without
 passing through the driver; in process, the same calls run at once, in order, which makes a
 run easy to step through in a debugger.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 
@@ -27,12 +30,12 @@ class RayBackend:
         self.task_error: type[BaseException] = ray.exceptions.RayTaskError
 
     def learner(
-        self, agent_config: dict[str, Any], num_cpus: float, num_gpus: float, threads: int
+        self, agent_configs: list[dict[str, Any]], num_cpus: float, num_gpus: float, threads: int
     ) -> Any:
         from learner.actor import remote_learner_actor
 
         cls = remote_learner_actor(num_cpus=num_cpus, num_gpus=num_gpus)
-        return cls.remote(agent_config, None, threads)
+        return cls.remote(agent_configs, None, threads)
 
     def rollout_actor(self, num_cpus: float, *args: Any, **kwargs: Any) -> Any:
         from actors.rollout import remote_rollout_actor
@@ -49,11 +52,11 @@ class RayBackend:
         ready, _ = self.ray.wait(refs, num_returns=1, timeout=timeout)
         return ready
 
-    def publish(self, learner: Any) -> tuple[int, Any]:
-        return self.ray.get(learner.publish.remote())
+    def publish(self, learner: Any, lane: int) -> tuple[int, Any]:
+        return self.ray.get(learner.publish.remote(lane))
 
-    def feed(self, learner: Any, fragment_ref: Any) -> None:
-        learner.add_fragment.remote(fragment_ref)  # the learner pulls the data itself
+    def feed(self, learner: Any, lane: int, fragment_ref: Any) -> None:
+        learner.add_fragment.remote(lane, fragment_ref)  # the learner pulls the data itself
 
     def kill(self, handle: Any) -> None:
         self.ray.kill(handle)
@@ -76,11 +79,12 @@ class InProcessBackend:
     task_error: type[BaseException] = Exception
 
     def learner(
-        self, agent_config: dict[str, Any], num_cpus: float, num_gpus: float, threads: int
+        self, agent_configs: list[dict[str, Any]], num_cpus: float, num_gpus: float, threads: int
     ) -> Any:
         from learner.actor import LearnerActor
 
-        return LearnerActor(agent_config, None, None)
+        # This process's threads stay as they are (the caller's own torch settings).
+        return LearnerActor(agent_configs, None, None)
 
     def rollout_actor(self, num_cpus: float, *args: Any, **kwargs: Any) -> Any:
         from actors.rollout import RolloutActor
@@ -96,11 +100,55 @@ class InProcessBackend:
     def wait(self, refs: list[Any], timeout: float | None) -> list[Any]:
         return refs[:1]
 
-    def publish(self, learner: Any) -> tuple[int, Any]:
-        return learner.get_weights()
+    def publish(self, learner: Any, lane: int) -> tuple[int, Any]:
+        return learner.get_weights(lane)
 
-    def feed(self, learner: Any, fragment_ref: Any) -> None:
-        learner.add_fragment(self.get(fragment_ref))
+    def feed(self, learner: Any, lane: int, fragment_ref: Any) -> None:
+        learner.add_fragment(lane, self.get(fragment_ref))
 
     def kill(self, handle: Any) -> None:
         pass
+
+
+@dataclass(frozen=True)
+class LaneHandle:
+    """One seed (lane) of the learner actor: what a seed's driver calls "the learner"."""
+
+    learner: Any
+    lane: int
+
+
+class LaneBackend:
+    """A backend for seeds' drivers: a call on a `LaneHandle` goes to the learner with the
+    seed's lane first (`learner.actor.LearnerActor`'s per-seed methods take it first); every
+    other call goes to `base` as it is."""
+
+    def __init__(self, base: RayBackend | InProcessBackend) -> None:
+        self.base = base
+        self.actor_errors = base.actor_errors
+        self.task_error = base.task_error
+
+    def call(self, handle: Any, method: str, *args: Any) -> Any:
+        if isinstance(handle, LaneHandle):
+            return self.base.call(handle.learner, method, handle.lane, *args)
+        return self.base.call(handle, method, *args)
+
+    def get(self, ref: Any, timeout: float | None = None) -> Any:
+        return self.base.get(ref, timeout)
+
+    def wait(self, refs: list[Any], timeout: float | None) -> list[Any]:
+        return self.base.wait(refs, timeout)
+
+    def publish(self, handle: LaneHandle) -> tuple[int, Any]:
+        return self.base.publish(handle.learner, handle.lane)
+
+    def feed(self, handle: LaneHandle, fragment_ref: Any) -> None:
+        # On Ray the reference goes on as it is: the learner fetches the data itself.
+        self.base.feed(handle.learner, handle.lane, fragment_ref)
+
+    def rollout_actor(self, num_cpus: float, *args: Any, **kwargs: Any) -> Any:
+        return self.base.rollout_actor(num_cpus, *args, **kwargs)
+
+    def kill(self, handle: Any) -> None:
+        if not isinstance(handle, LaneHandle):  # the learner is the group's, not the seed's
+            self.base.kill(handle)

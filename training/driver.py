@@ -1,4 +1,6 @@
-"""The collection / training loop of one run, and its samples-per-insert rule.
+"""The collection / training loop of S >= 1 seeds on one learner (`run_lanes`), each seed's
+bookkeeping (`Driver`: its rollout actors, counters, metrics, evaluations, checkpoints), and
+the samples-per-insert rule.
 
 * N rollout actors each have at most ONE outstanding ``collect(fragment)`` request, so the
   object store never grows without bound.
@@ -188,14 +190,6 @@ class Driver:
             self.inflight_steps += n
             self._next_actor = (i + 1) % n_act
 
-    def _submit_train(self) -> None:
-        if self.train_inflight:
-            return
-        k = self.rule.next_chunk(self.env_steps, self.updates)
-        if k > 0:
-            self.pending[self.backend.call(self.learner, "train", k)] = ("train", k)
-            self.train_inflight = k
-
     def _maybe_eval(self) -> None:
         if self.next_eval is None or self.updates < self.next_eval:
             return
@@ -312,9 +306,6 @@ class Driver:
         if all(a is None for a in self.actors):
             raise RuntimeError("all rollout actors died") from err
 
-    def _on_train(self, ref: Any) -> None:
-        self.after_train(self.backend.get(ref))
-
     def after_train(self, metrics: dict[str, Any]) -> None:
         """A train chunk's result (its mean metrics and the learner's counters) arrived."""
         self.train_inflight = 0
@@ -373,8 +364,6 @@ class Driver:
         kind, *rest = self.pending.pop(ref)
         if kind == "collect":
             self._on_collect(ref, *rest)
-        elif kind == "train":
-            self._on_train(ref)
         else:
             self._on_eval(ref, *rest)
 
@@ -383,13 +372,9 @@ class Driver:
         """Every env step collected and every owed update done."""
         return self.env_steps >= self.target and self.updates >= self.rule.due(self.target)
 
-    def final_evaluation(self) -> None:
-        """An evaluation of the last weights, when the run evaluates at all."""
-        self.submit_final_evaluation()
-        self.finish_evaluations()
-
     def submit_final_evaluation(self) -> None:
-        """Send the final evaluation (see `final_evaluation`) without waiting for it."""
+        """Send an evaluation of the last weights, when the run evaluates at all, without
+        waiting for it (`finish_evaluations` does)."""
         if self.eval_every:
             self.next_eval = self.updates
             self._maybe_eval()
@@ -400,21 +385,52 @@ class Driver:
             if self.pending[ref][0] == "eval":
                 self._dispatch(ref)
 
-    def loop(self) -> None:
-        final_updates = self.rule.due(self.target)
-        while True:
-            self._submit_collects()
-            self._submit_train()
-            if not self.pending:
-                if self.env_steps >= self.target and self.updates >= final_updates:
-                    break
-                if all(a is None for a in self.actors):
-                    raise RuntimeError("no rollout actor left")
-                continue
-            ready = self.backend.wait(list(self.pending), timeout=1.0)
-            for ref in ready:
-                self._dispatch(ref)
-            if self.bar is not None and not ready:
-                self._postfix()
-                self.bar.refresh()
-        self.final_evaluation()
+
+def run_lanes(backend: Any, learner: Any, lanes: list[Driver]) -> None:
+    """The loop of the module docstring for every seed of the learner at once: each lane's
+    collects as its samples-per-insert rule allows, and one chunk of updates for the whole
+    learner when every lane owes it, so the rule holds for every seed. Then every seed's final
+    evaluation at once, each on its own rollout actor."""
+    train_ref: Any = None
+    while True:
+        for d in lanes:
+            d._submit_collects()
+        if train_ref is None:
+            # Every lane owes at least k updates: no seed gets ahead of its own ratio.
+            k = min(d.rule.next_chunk(d.env_steps, d.updates) for d in lanes)
+            if k > 0:
+                train_ref = backend.base.call(learner, "train", k)
+                for d in lanes:
+                    d.train_inflight = k
+        owner: dict[Any, Driver | None] = {r: d for d in lanes for r in d.pending}
+        if train_ref is not None:
+            owner[train_ref] = None
+        if not owner:
+            if all(d.done for d in lanes):
+                break
+            if any(all(a is None for a in d.actors) for d in lanes):
+                raise RuntimeError(
+                    "no rollout actor left"
+                    if len(lanes) == 1
+                    else "a seed of the group has no rollout actor left"
+                )
+            continue
+        ready = backend.wait(list(owner), timeout=1.0)
+        for ref in ready:
+            lane = owner[ref]
+            if lane is None:
+                results = backend.get(ref)
+                train_ref = None
+                for d, metrics in zip(lanes, results, strict=True):
+                    d.after_train(metrics)
+            else:
+                lane._dispatch(ref)
+        if not ready:
+            for d in lanes:
+                if d.bar is not None:
+                    d._postfix()
+                    d.bar.refresh()
+    for d in lanes:
+        d.submit_final_evaluation()
+    for d in lanes:
+        d.finish_evaluations()

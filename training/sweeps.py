@@ -450,7 +450,7 @@ def run_group(
 ) -> list[dict]:
     """Several seeds of one config in one learner (runs as a Ray task): `train_group`, then
     each trial's marker. Returns the trials' records, in order."""
-    from training.group import train_group
+    from training.trainer import train_group
 
     results = train_group(cfgs, rollout_cpus=rollout_cpus)
     records = []

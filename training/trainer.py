@@ -1,184 +1,42 @@
-"""`train(cfg) -> TrainResult`: one distributed training run on the maze (``cfg.learner``:
-Recovery RL by default, SAC-Lagrangian or plain SAC; only Recovery RL pre-trains).
+"""`train(cfg) -> TrainResult` and `train_group(cfgs) -> [TrainResult]`: training runs on
+the maze (``cfg.learner``: Recovery RL by default, SAC-Lagrangian or plain SAC; only Recovery
+RL pre-trains). A run is a group of one: `train` is `train_group` of one seed, through the
+same learner actor, driver and checkpoint code.
 
-Order of work: every value and file is checked first (`TrainConfig.validate`, `prepare`),
-before Ray, torch or MuJoCo start; then the Ray session (`ray_session`) or, with
-``cfg.ray`` off, everything in this process; offline data is collected when pre-training
-needs it (``pretrain_data`` auto); the learner pre-trains the safety critic and recovery
-policy; then the rollout actors and the learner run the `Driver` loop until ``env_steps``;
-a checkpoint (`RunDir.save_checkpoint`) ends the run, also when it is interrupted
-(Ctrl-C / SIGTERM), and ``resume`` continues it exactly.
+A group is S runs that differ only in their seed (and run directory). Each keeps everything
+of a lone run: its own rollout actor(s), replays, RNG streams, counters, metrics, recording
+and checkpoint, in exactly the run directory format, so evaluation, resume and the report
+cannot tell a grouped seed from a lone one (a seed trained in a group may be resumed alone,
+and the reverse). What they share is the learner process: a `learner.actor.LearnerActor`
+holds the S agents with their parameters stacked, and one update runs every seed's update as
+one batched matrix product per layer; SAC-Lagrangian seeds too.
 
-A resumed run keeps its own settings: the agent's config from the checkpoint and the env
-settings (reward, tank mode, time limit) from the run metadata; values given again are not
-applied.
+Order of work: every value and file is checked first (`TrainConfig.validate`,
+`training.run.prepare`), before Ray, torch or MuJoCo start; then the Ray session
+(`ray_session`) or, with ``cfg.ray`` off, everything in this process; offline data is
+collected when pre-training needs it (``pretrain_data`` auto); the learner pre-trains the
+safety critic and recovery policy; then the rollout actors and the learner run the driver loop
+(`training.driver.run_lanes`, one `Driver` per seed) until ``env_steps``; a checkpoint
+(`RunDir.save_checkpoint`) ends each run, also when it is interrupted (Ctrl-C / SIGTERM), and
+``resume`` continues it exactly.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
+import dataclasses
 import signal
-import sys
 import threading
 import time
-from dataclasses import dataclass, field
-from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 from training.config import TrainConfig
-from training.driver import Driver, EpisodeStats, SamplesPerInsert
-from training.rundir import REPLAY_FILES, ResumePoint, RunDir
+from training.driver import Driver, run_lanes
+from training.run import Plan, SeedRun, TrainResult, prepare
 from training.session import RaySession, ray_session
 
-
-@dataclass
-class TrainResult:
-    """What a training run did."""
-
-    config: str
-    seed: int
-    out: Path
-    checkpoint: Path
-    env_steps: int
-    updates: int
-    episodes: int
-    successes: int
-    violations: dict[str, int]
-    wall_s: float
-    new_env_steps: int  # this session's, for the rates
-    new_updates: int
-    actors: int
-    lost_actors: int = 0  # rollout actors given up during the run (never came back)
-    interrupted: bool = False
-    last_eval: dict[str, Any] | None = None
-    counters: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def env_steps_per_s(self) -> float:
-        return self.new_env_steps / max(self.wall_s, 1e-9)
-
-    @property
-    def updates_per_s(self) -> float:
-        return self.new_updates / max(self.wall_s, 1e-9)
-
-    def summary(self) -> str:
-        """The one-line summary ``passive-rl train`` prints."""
-        name = f"train {self.config} seed {self.seed}"
-        if self.interrupted:
-            return (
-                f"{name}: interrupted at {self.env_steps} env steps, {self.updates} updates; "
-                f"checkpoint {self.checkpoint} (continue with --resume {self.out})"
-            )
-        line = (
-            f"{name}: {self.env_steps} env steps, {self.updates} updates, {self.episodes} "
-            f"episodes, {self.successes} successes, violations {self.violations} in "
-            f"{self.wall_s:.1f} s ({self.env_steps_per_s:.1f} env steps/s, "
-            f"{self.updates_per_s:.1f} updates/s, {self.actors} actors"
-            + (f", {self.lost_actors} lost" if self.lost_actors else "")
-            + ")"
-        )
-        if self.last_eval is not None:
-            e = self.last_eval
-            line += (
-                f"; final evaluation {round(e['mean_success'] * e['episodes'])}/{e['episodes']}"
-                " successes"
-            )
-        return f"{line}; checkpoint {self.checkpoint}"
-
-
-@dataclass
-class Plan:
-    """What `prepare` found: the parsed experiment and every file the run reads or writes."""
-
-    cfg: TrainConfig
-    experiment: Any  # maze.config.ExperimentConfig
-    run_dir: RunDir
-    resume: ResumePoint | None
-    pretrain: dict[str, Any] | None  # risk records of existing offline data
-    collect_into: Path | None  # offline data to collect first
-    rerun: Any  # deploy.recording.RerunSink or None
-
-
-def prepare(cfg: TrainConfig) -> Plan:
-    """Check the config and the files it names, before any work. ValueError otherwise."""
-    from maze.config import ExperimentConfig
-
-    cfg.validate()
-    exp = ExperimentConfig.parse(cfg.config)
-    if cfg.pretrain_source != "none":
-        from offline_data.dataset import check_config_served
-
-        check_config_served(exp)  # ad* configs: refused before data is collected or read
-    resume = None
-    if cfg.resume is not None:
-        resume = RunDir(cfg.resume).resume_point(exp.name)
-        run_dir = RunDir(cfg.out or cfg.resume)
-        done = int(resume.counters["env_steps"])
-        if cfg.env_steps <= done:
-            raise ValueError(
-                f"--env-steps={cfg.env_steps} is not more than the {done} env steps the run in "
-                f"{cfg.resume} already has (--env-steps is the total)"
-            )
-    else:
-        run_dir = RunDir(cfg.out or Path("runs") / f"{exp.name}-s{cfg.seed}")
-        if run_dir.checkpoint.exists():
-            raise ValueError(
-                f"{run_dir.path} already holds a run ({run_dir.checkpoint}); "
-                "use --resume to continue it or another --out"
-            )
-        if run_dir.metrics.exists():
-            # An earlier run that stopped before its first checkpoint: appending to its
-            # metrics would repeat episode numbers and step counts backwards.
-            raise ValueError(
-                f"{run_dir.path} holds {run_dir.metrics.name} of an earlier run that has no "
-                "checkpoint; remove it (or the directory) or choose another --out"
-            )
-    check_writable_dir(run_dir.path, "--out")
-    from deploy.recording import RerunSink, parse_sink
-
-    if cfg.rerun == "none":
-        sink = None
-    elif cfg.rerun is None:
-        resumes = int(resume.counters.get("resumes", 0)) + 1 if resume else 0
-        sink = RerunSink("save", path=run_dir.recording(resumes))
-    else:
-        sink = parse_sink(cfg.rerun)
-    pretrain = None
-    collect_into = None
-    source = cfg.pretrain_source
-    if source == "auto":
-        # The paper's pipeline: collect the offline violation data first (reused when the run
-        # directory already has it; collected after the checks that need Ray).
-        if run_dir.offline.exists():
-            pretrain = offline_records(cfg, exp, run_dir.offline)
-        else:
-            collect_into = run_dir.offline
-    elif source != "none":
-        pretrain = offline_records(cfg, exp, source)
-    return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
-
-
-def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, Any]:
-    """The run's pre-training records from the offline data at `path`: labelled as the
-    training env ends its episodes (at the budget tightened by `budget_margin`), with the
-    run's risk cost, reward form and energy cost."""
-    from training.pretrain import offline_risk_records
-
-    return offline_risk_records(
-        path,
-        exp.with_budget_margin(cfg.budget_margin),
-        cfg.setpoint,
-        task_reward(cfg),
-        cfg.risk_cost,
-        cfg.effective_energy_cost,
-    )
-
-
-def task_reward(cfg: TrainConfig) -> str | None:
-    """The reward form the offline task records are computed in, or None when the run keeps
-    no offline data in its task replay (``--offline-replay``)."""
-    return cfg.reward if cfg.offline_kept in ("task", "both") else None
+__all__ = ["Plan", "TrainResult", "check_group", "prepare", "train", "train_group"]
 
 
 def learner_threads(cfg: TrainConfig, cpus: float, actor_cpus: float, seeds: int = 1) -> int:
@@ -195,34 +53,11 @@ def learner_threads(cfg: TrainConfig, cpus: float, actor_cpus: float, seeds: int
     return cfg.learner_threads or max(1, min(int(usable), 4))
 
 
-def learner_name(agent_cfg: Any) -> str:
-    """The `TrainConfig.learner` name of an agent config: recovery-rl, sac-lag or sac."""
-    if agent_cfg.algorithm == "sac-lag":
-        return "sac-lag"
-    return "recovery-rl" if agent_cfg.use_recovery else "sac"
-
-
-def check_writable_dir(path: Path, what: str) -> None:
-    """ValueError unless `path` is a directory this process can write, or can be created."""
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{what} {path} is not a directory")
-    parent = path
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {path}: cannot create or write into {parent}")
-
-
 def train(cfg: TrainConfig, *, driver_cls: type[Driver] = Driver) -> TrainResult:
-    """Run (or continue) the training run `cfg` to its ``env_steps``; see the module
-    docstring. `driver_cls` replaces the loop class (tests inject faults with it)."""
-    plan = prepare(cfg)  # before Ray, torch or MuJoCo start
-    if cfg.ray:
-        session: Any = ray_session()
-    else:
-        session = contextlib.nullcontext(RaySession(started=False, cpus=1, gpus=0))
-    with session as ray_info:
-        return _Run(plan, ray_info, driver_cls).run()
+    """Run (or continue) the training run `cfg` to its ``env_steps``: a group of one (see the
+    module docstring). `driver_cls` replaces the per-seed driver class (tests inject faults
+    with it)."""
+    return train_group([cfg], driver_cls=driver_cls)[0]
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:
@@ -259,392 +94,100 @@ def run_loops(runs: list[Any], loop: Any) -> tuple[bool, float]:
     return interrupted, wall
 
 
-class _Run:
-    """One session of a run: builds the learner and actors, runs the driver, checkpoints."""
-
-    def __init__(
-        self,
-        plan: Plan,
-        ray_info: RaySession,
-        driver_cls: type[Driver],
-        backend: Any = None,
-    ) -> None:
-        from training.backend import InProcessBackend, RayBackend
-
-        self.plan, self.cfg = plan, plan.cfg
-        self.ray_info = ray_info
-        self.driver_cls = driver_cls
-        if backend is None:
-            backend = RayBackend() if self.cfg.ray else InProcessBackend()
-        self.backend: Any = backend
-        self.learner: Any = None
-        self.actors: list[Any] = []
-        self.recorder: Any = None
-
-    def log(self, msg: str) -> None:
-        print(msg, file=sys.stderr)
-
-    def run(self) -> TrainResult:
-        try:
-            self.check_resources(self.cfg.actors)
-            records = self.offline_records()
-            agent_cfg = self._agent_config()
-            cpus, gpus = self.ray_info.cpus, self.ray_info.gpus
-            spare = cpus - self.cfg.actors
-            self.learner = self.backend.learner(
-                agent_cfg.to_dict(),
-                min(1, spare),
-                1 if gpus else 0,
-                learner_threads(self.cfg, cpus, self.cfg.actors),
-            )
-            self.restore(self.learner, agent_cfg)
-            if records is not None:
-                self.pretrain_meta = self._pretrain(self.learner, records)
-            driver = self.build(self.learner, agent_cfg)
-            interrupted, wall = run_loops([self], lambda: driver.loop())
-            return self.result(interrupted, wall)
-        finally:
-            self.close()
-
-    def close(self) -> None:
-        if self.recorder is not None:
-            self.recorder.close()
-            self.recorder = None
-        if self.cfg.ray and not self.ray_info.started:
-            # A Ray we did not start: free the CPUs our actors hold.
-            for handle in [*self.actors, self.learner]:
-                if handle is not None:
-                    self.backend.kill(handle)
-
-    def check_resources(self, n_actors: float) -> None:
-        cpus = self.ray_info.cpus
-        if self.cfg.ray and n_actors > cpus:
+def check_group(cfgs: Sequence[TrainConfig]) -> None:
+    """ValueError unless the configs are seeds of one setup, each with its own directory."""
+    if not cfgs:
+        raise ValueError("a group needs at least one training config")
+    ref = cfgs[0]
+    for c in cfgs[1:]:
+        diff = [
+            f.name
+            for f in dataclasses.fields(TrainConfig)
+            if f.name not in ("seed", "out", "resume")
+            and getattr(c, f.name) != getattr(ref, f.name)
+        ]
+        if diff:
             raise ValueError(
-                f"--actors={self.cfg.actors} is more than the {cpus} CPU(s) Ray offers "
-                "(one CPU per rollout actor)"
+                f"the runs of a group differ only in seed and directory, not in {diff}"
             )
+    seeds = [c.seed for c in cfgs]
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"the seeds of a group must differ: {seeds}")
+    if any(c.out is None and c.resume is None for c in cfgs):
+        return  # default directories differ by seed
+    dirs = [c.out or c.resume for c in cfgs]
+    if len(set(dirs)) != len(dirs):
+        raise ValueError(f"the runs of a group need their own directories: {dirs}")
 
-    def offline_records(self) -> dict[str, Any] | None:
-        """The pre-training data: read by `prepare`, or collected now (pretrain_data auto)."""
-        self.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
-        if self.plan.collect_into is not None:
-            return self._collect_offline(self.plan.collect_into, self.ray_info.cpus)
-        return self.plan.pretrain
 
-    def restore(self, learner: Any, agent_cfg: Any) -> None:
-        """Counters from the resumed checkpoint, and the learner's state from it."""
-        resume = self.plan.resume
-        self.counters = resume.counters if resume else {}
-        self.start_steps = int(self.counters.get("env_steps", 0))
-        self.stats = EpisodeStats(self.counters)
-        self.resumes = int(self.counters.get("resumes", -1)) + 1
-        self.pretrain_meta: dict[str, Any] | None = None
-        if resume:
-            self._restore_learner(learner, resume, agent_cfg, self.start_steps)
-            if resume.dir.parent.resolve() == self.plan.run_dir.path.resolve():
-                self.plan.run_dir.trim_metrics(self.counters)
+def train_group(
+    cfgs: Sequence[TrainConfig],
+    *,
+    rollout_cpus: float | None = None,
+    driver_cls: type[Driver] = Driver,
+) -> list[TrainResult]:
+    """Train (or continue) S seeds of one setup with one group learner; see the module
+    docstring. rollout_cpus: Ray CPUs of each rollout actor (default: the CPUs left by the
+    learner, shared by all S x actors). Returns each seed's `TrainResult`, in order."""
+    from training.backend import InProcessBackend, LaneBackend, LaneHandle, RayBackend
 
-    def build(self, learner: Any, agent_cfg: Any, rollout_cpus: float = 1.0) -> Driver:
-        """The rollout actors and the driver of this run, with its checkpoint and recording."""
-        cfg, plan, exp = self.cfg, self.plan, self.plan.experiment
-        resume, out, stats = plan.resume, plan.run_dir, self.stats
-        self.actors = self._make_actors(agent_cfg, resume, self.resumes, rollout_cpus)
-        run_meta = {
-            "env_config": exp.name,
-            "learner": learner_name(agent_cfg),
-            "experiment": exp.to_dict(),
-            "seed": cfg.seed,
-            "actors": cfg.actors,
-            "fragment": cfg.fragment,
-            "updates_per_step": cfg.updates_per_step,
-            "warmup": cfg.warmup,
-            **{k: self.env[k] for k in ("tank_mode", "max_steps", "reward")},
-            **{k: v for k, v in self.env.items() if k not in ("tank_mode", "max_steps", "reward")},
-            "pretrain": self.pretrain_meta
-            if self.pretrain_meta is not None
-            else (resume.run.get("pretrain") if resume else None),
-        }
-        from actors.episodes import EPISODE_FIELDS
-
-        rule = SamplesPerInsert(cfg.warmup, cfg.updates_per_step, cfg.fragment, cfg.actors)
-        driver = self.driver_cls(
-            self.backend,
-            rule,
-            learner,
-            self.actors,
-            env_steps=cfg.env_steps,
-            start_steps=self.start_steps,
-            stats=stats,
-            episode_fields=EPISODE_FIELDS,
-            eval_every=cfg.eval_every,
-            eval_episodes=cfg.eval_episodes,
-            checkpoint_every=cfg.checkpoint_every,
-            fragments=int(self.counters.get("fragments", 0)),
-        )
-        self.driver = driver
-        if plan.rerun is not None:
-            from training.recording import TrainingRecorder
-
-            self.recorder = TrainingRecorder(plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low)
-            driver.recorder = self.recorder
-            if self.recorder.uri:
-                self.log(f"training recording: {self.recorder.uri}")
-
-        from actors.agents import env_spaces_meta
-
-        def checkpoint() -> None:
-            actor_states = driver.quiesce()  # every fragment in flight arrives first
-            state = self.backend.get(self.backend.call(learner, "state"))
-            extra = {
-                "run": run_meta,
-                "counters": {
-                    "env_steps": driver.env_steps,
-                    "updates": driver.updates,
-                    "fragments": driver.fragments,
-                    "resumes": self.resumes,
-                    "actor_failures": driver.failures,
-                    "actor_restarts": driver.restarts,
-                    "steps_per_actor": driver.steps_per_actor,
-                    **stats.to_dict(),
-                },
-                "env": env_spaces_meta(),
-                "replay_files": dict(REPLAY_FILES),
-            }
-            out.save_checkpoint(state, extra, actor_states)
-
-        driver.checkpoint = checkpoint
-        from tqdm import tqdm
-
-        driver.bar = tqdm(
-            total=cfg.env_steps,
-            initial=self.start_steps,
-            unit="step",
-            file=sys.stderr,
-            disable=not cfg.progress,
-            dynamic_ncols=True,
-            desc=f"train {exp.name} s{cfg.seed}",
-        )
-        return driver
-
-    def result(self, interrupted: bool, wall: float) -> TrainResult:
-        cfg, out, driver, stats = self.cfg, self.plan.run_dir, self.driver, self.stats
-        return TrainResult(
-            config=self.plan.experiment.name,
-            seed=cfg.seed,
-            out=out.path,
-            checkpoint=out.checkpoint,
-            env_steps=driver.env_steps,
-            updates=driver.updates,
-            episodes=stats.episodes,
-            successes=stats.successes,
-            violations=dict(stats.violations),
-            wall_s=wall,
-            new_env_steps=driver.env_steps - self.start_steps,
-            new_updates=driver.updates - driver.start_updates,
-            actors=cfg.actors,
-            lost_actors=len(driver.lost),
-            interrupted=interrupted,
-            last_eval=driver.last_eval,
-            counters={
-                "failures": driver.failures,
-                "restarts": driver.restarts,
-                "fragments": driver.fragments,
-                "resumes": self.resumes,
-            },
-        )
-
-    # -- pieces ----------------------------------------------------------------------------
-
-    def _collect_offline(self, data: Path, cpus: int) -> dict[str, Any]:
-        from offline_data.collect import collect
-
-        cfg = self.cfg
-        self.log(
-            f"collecting {cfg.pretrain_transitions} offline transitions into {data} "
-            "(for the pre-training; --pretrain-data none skips it)"
-        )
-        collect(
-            cfg.pretrain_transitions,
-            data,
-            workers=max(1, min(2, cpus)),
-            seed=cfg.seed,
-            progress=cfg.progress,
-            in_process=not cfg.ray,
-            setpoint=cfg.setpoint,
-        )
-        return offline_records(cfg, self.plan.experiment, data)
-
-    def _agent_config(self) -> Any:
-        cfg, resume = self.cfg, self.plan.resume
-        self.env = {
-            "reward": cfg.reward,
-            "tank_mode": cfg.tank_mode,
-            "max_steps": cfg.max_steps,
-            "setpoint": cfg.setpoint,
-            "windup": cfg.windup,
-            "energy_cost": cfg.effective_energy_cost,
-            "budget_margin": cfg.budget_margin,
-            "risk_cost": cfg.risk_cost,
-        }
-        if resume:
-            from learner import AgentConfig
-
-            # A run from before the setpoint option had the measured setpoint, one from before
-            # the energy cost or the budget margin none, one from before the risk cost was
-            # recorded the enforced one (then the default).
-            self.env.update(
-                setpoint="measured",
-                windup=0.06,
-                energy_cost=0.0,
-                budget_margin=0.0,
-                risk_cost="enforced",
+    check_group(cfgs)
+    plans = [prepare(c) for c in cfgs]  # every check before Ray, torch or MuJoCo start
+    resumed = {p.resume is not None for p in plans}
+    if len(resumed) > 1:
+        raise ValueError("a group resumes all its runs or none (resume the others alone)")
+    if True in resumed:
+        steps = {int(p.resume.counters["env_steps"]) for p in plans}  # type: ignore[union-attr]
+        if len(steps) > 1:
+            raise ValueError(
+                f"the runs of a group must have the same env steps to resume together: {steps}"
             )
-            for key in self.env:
-                if key in resume.run:
-                    self.env[key] = resume.run[key]
-            return AgentConfig.from_dict(resume.meta["config"])
-        from actors.agents import maze_agent_config
-
-        learner = cfg.effective_learner
-        lagrangian: dict[str, Any] = {}
-        if learner == "sac-lag":
-            from maze.config import VIOLATION_TYPES
-
-            # One cost (critic and multiplier) per constraint the experiment enforces.
-            enforced = self.plan.experiment.enforce
-            lagrangian = {
-                "algorithm": "sac-lag",
-                "constraints": tuple(k for k in VIOLATION_TYPES if k in enforced),
-                "cost_limit": cfg.cost_limit,
-                "lagrange_kp": cfg.lagrange_kp,
-                "lagrange_ki": cfg.lagrange_ki,
-                "lagrange_kd": cfg.lagrange_kd,
-                "lagrange_window": cfg.lagrange_window,
-            }
-        return maze_agent_config(
-            seed=cfg.seed,
-            risk_state=cfg.risk_state,
-            eps_risk=cfg.eps_risk,
-            violation_fraction=cfg.violation_fraction,
-            gamma_safe=cfg.gamma_safe,
-            gamma=cfg.gamma,
-            use_recovery=learner == "recovery-rl",
-            **lagrangian,
-        )
-
-    def _restore_learner(
-        self, learner: Any, resume: ResumePoint, agent_cfg: Any, start_steps: int
-    ) -> None:
-        from learner import load_checkpoint
-
-        agent, _ = load_checkpoint(resume.dir, expected_config=agent_cfg, device="cpu")
-        replays = RunDir(resume.dir.parent).load_replays()
-        self.backend.get(
-            self.backend.call(
-                learner,
-                "load_state",
-                agent.state_dict(),
-                replays["task_replay"],
-                replays["risk_replay"],
-                start_steps,
+    use_ray = cfgs[0].ray
+    session: Any = ray_session() if use_ray else contextlib.nullcontext(RaySession(False, 1, 0))
+    with session as ray_info:
+        backend = LaneBackend(RayBackend() if use_ray else InProcessBackend())
+        runs = [SeedRun(p, ray_info, driver_cls, backend=backend) for p in plans]
+        n_actors = sum(c.actors for c in cfgs)
+        cpus = ray_info.cpus
+        share = rollout_cpus or max(0.01, min(1.0, (cpus - 1) / n_actors))
+        learner: Any = None
+        try:
+            runs[0].check_resources(cfgs[0].actors)  # per seed: at most one actor per CPU
+            records = runs[0].offline_records()
+            for r in runs[1:]:  # one config: every seed pre-trains on the same records
+                r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
+            agent_cfgs = [r.agent_config() for r in runs]
+            threads = learner_threads(cfgs[0], cpus, n_actors * share, len(cfgs))
+            learner = backend.base.learner(
+                [c.to_dict() for c in agent_cfgs],
+                min(1, max(0, cpus - n_actors * share)),
+                1 if ray_info.gpus else 0,
+                threads,
             )
-        )
-
-    def _pretrain(self, learner: Any, pretrain: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.cfg
-        t = time.perf_counter()
-        m = self.backend.get(
-            self.backend.call(learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
-        )
-        self.backend.get(
-            self.backend.call(learner, "add_offline", *self.offline_records_kept(pretrain))
-        )
-        return self.pretrain_record(pretrain, m, time.perf_counter() - t)
-
-    def offline_records_kept(self, pretrain: dict[str, Any]) -> tuple[Any, Any]:
-        """(task records, risk records) of the offline data that stay in the online replays
-        after the pre-training (``--offline-replay``); None for what does not."""
-        keep = self.cfg.offline_kept
-        task = pretrain["task_records"] if keep in ("task", "both") else None
-        risk = pretrain["records"] if keep in ("risk", "both") else None
-        return task, risk
-
-    def pretrain_record(
-        self, pretrain: dict[str, Any], m: dict[str, Any], seconds: float
-    ) -> dict[str, Any]:
-        """The run metadata of a pre-training (and its log line)."""
-        cfg = self.cfg
-        meta = {
-            "data": pretrain["path"],
-            "transitions": pretrain["transitions"],
-            "violations": pretrain["violations"],
-            "updates": cfg.pretrain_updates,
-            "kept_in_replay": cfg.offline_kept,
-            "risk_loss": m["risk_loss"],
-            "seconds": round(seconds, 2),
-        }
-        self.log(
-            f"pretrained safety critic + recovery on {pretrain['transitions']} offline "
-            f"transitions ({pretrain['violations']} violations): {cfg.pretrain_updates} "
-            f"updates, risk loss {m['risk_loss']:.4f}, {meta['seconds']} s"
-        )
-        return meta
-
-    def _make_actors(
-        self, agent_cfg: Any, resume: ResumePoint | None, resumes: int, num_cpus: float = 1.0
-    ) -> list:
-        cfg = self.cfg
-
-        def make(seed: int, random_steps: int) -> list[Any]:
-            return [
-                self.backend.rollout_actor(
-                    num_cpus,
-                    agent_cfg.to_dict(),
-                    self.plan.experiment.name,
-                    seed,
-                    i,
-                    self.env["tank_mode"],
-                    self.env["max_steps"],
-                    reward=self.env["reward"],
-                    setpoint=self.env["setpoint"],
-                    windup=self.env["windup"],
-                    energy_cost=self.env["energy_cost"],
-                    budget_margin=self.env["budget_margin"],
-                    warmup_switch=not cfg.no_warmup_switch,
-                    recovery_sample=cfg.recovery_sample,
-                    recovery_penalty=cfg.recovery_penalty,
-                    switch_explore=cfg.switch_explore,
-                    task_record=cfg.task_record,
-                    risk_cost=self.env["risk_cost"],
-                    random_steps=random_steps,
-                    trace_every=cfg.trace_every if self.plan.rerun is not None else 0,
+            for i, (r, c) in enumerate(zip(runs, agent_cfgs, strict=True)):
+                r.learner = LaneHandle(learner, i)
+                r.restore(r.learner, c)
+            if records is not None:
+                t = time.perf_counter()
+                n = cfgs[0].pretrain_updates
+                per_seed = backend.get(
+                    backend.base.call(learner, "pretrain", records["records"], n)
                 )
-                for i in range(cfg.actors)
-            ]
-
-        warm_steps = -(-cfg.random_warmup // cfg.actors)
-        states = RunDir(resume.dir.parent).load_actor_states(cfg.actors) if resume else None
-        if states is not None:
-            # Same seeds, then each actor replays to where it stopped: the streams continue.
-            actors = make(cfg.seed, warm_steps)
-            try:
-                replayed = [
-                    self.backend.get(self.backend.call(a, "set_state", st))
-                    for a, st in zip(actors, states, strict=True)
-                ]
-                self.log(
-                    f"resume: {cfg.actors} rollout actor stream(s) continue exactly "
-                    f"({sum(replayed)} steps of running episodes replayed)"
+                backend.get(
+                    backend.base.call(
+                        learner, "add_offline", *runs[0].offline_records_kept(records)
+                    )
                 )
-                return actors
-            except (self.backend.task_error, ValueError) as e:
-                self.log(f"resume: actor states not usable ({getattr(e, 'cause', e)})")
-                for a in actors:
-                    self.backend.kill(a)
-        if resume:
-            self.log(
-                "resume: the actors start fresh streams (no usable actor states for "
-                f"--actors={cfg.actors}); their running episodes are not continued"
-            )
-        # A resumed run without states draws fresh streams (seed shifted by resumes).
-        return make(cfg.seed + 1_000_003 * resumes, 0 if resume else warm_steps)
+                for r, m in zip(runs, per_seed, strict=True):
+                    r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)
+            for r, c in zip(runs, agent_cfgs, strict=True):
+                r.build(r.learner, c, rollout_cpus=share)
+            lanes = [r.driver for r in runs]
+            interrupted, wall = run_loops(runs, lambda: run_lanes(backend, learner, lanes))
+            return [r.result(interrupted, wall) for r in runs]
+        finally:
+            for r in runs:
+                r.close()
+            if use_ray and not ray_info.started and learner is not None:
+                with contextlib.suppress(Exception):
+                    backend.base.kill(learner)

@@ -12,7 +12,7 @@ import pytest
 # Real processes on real sessions: the end-to-end part of the suite.
 pytestmark = pytest.mark.slow
 
-START_TIMEOUT = 90  # s: imports on a loaded 2-core machine
+START_TIMEOUT = 180  # s: imports; on a 2-core machine loaded eight times over, 90 s and more
 
 
 def _ep(port: int) -> str:

@@ -27,10 +27,11 @@ from deploy.transport import session_config
 pytestmark = pytest.mark.slow
 
 KEYS = P.keys(P.DEFAULT_PREFIX)
-START_TIMEOUT = 90  # s: torch + MuJoCo imports on a loaded 2-core machine
+# s: torch + MuJoCo imports; on a 2-core machine loaded eight times over they took 90 s and more.
+START_TIMEOUT = 180
 # s: a bound on "never happened", start-up of a process included (imports take most of
 # START_TIMEOUT on a loaded 2-core machine); never a speed goal.
-RUN_TIMEOUT = 180
+RUN_TIMEOUT = 300
 FULL_STIFFNESS = (1.0, 1.0, 1.0, 1.0)  # +3 cm, the stiffest spring: the forged push
 FORGED_VERSION = 666
 

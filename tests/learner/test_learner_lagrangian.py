@@ -237,7 +237,7 @@ def test_the_learner_process_takes_rollout_fragments_with_per_constraint_costs()
         lagrange_window=1, task_replay_capacity=1000, risk_replay_capacity=1000,
     )  # fmt: skip
     actor = RolloutActor(cfg.to_dict(), config="eb8-ef7", max_steps=20, random_steps=10)
-    learner = LearnerActor(cfg, num_threads=1)
+    learner = LearnerActor([cfg], num_threads=1)
     frag = actor.collect(80)
     costs = frag["risk"]["cost"]
     assert costs.shape == (80, 3) and set(np.unique(costs)) <= {0.0, 1.0}
@@ -254,25 +254,26 @@ def test_the_learner_process_takes_rollout_fragments_with_per_constraint_costs()
     assert not frag["recovery"].any()
     np.testing.assert_array_equal(frag["task"]["action"], frag["risk"]["action"])
 
-    learner.add_fragment(frag)
-    assert learner.agent._pid_counts["steps"] == int(kept.sum())  # window of 1 episode
-    out = learner.train(4)
-    assert out["updates"] == 4 and set(learner.agent.lagrange_info()) <= set(out)
-    assert {"lagrange_force", "lagrange_tank", "lagrange_flow"} <= set(learner.counters())
-    version, weights = learner.get_weights()
+    learner.add_fragment(0, frag)
+    agent = learner.agent.agent(0)
+    assert agent._pid_counts["steps"] == int(kept.sum())  # window of 1 episode
+    [out] = learner.train(4)
+    assert out["updates"] == 4 and set(agent.lagrange_info()) <= set(out)
+    assert {"lagrange_force", "lagrange_tank", "lagrange_flow"} <= set(learner.counters(0))
+    version, weights = learner.get_weights(0)
     assert actor.set_weights(weights, version) == version
-    state = learner.state()
-    fresh = LearnerActor(cfg.to_dict(), num_threads=1)
-    fresh.load_state(state["agent"], state["task_replay"], state["risk_replay"], 80)
+    state = learner.state(0)
+    fresh = LearnerActor([cfg.to_dict()], num_threads=1)
+    fresh.load_state(0, state["agent"], state["task_replay"], state["risk_replay"], 80)
     kept_keys = ("updates", "version", "env_steps", "risk_replay_size", "lagrange_force")
-    assert {k: fresh.counters()[k] for k in kept_keys} == {
-        k: learner.counters()[k] for k in kept_keys
+    assert {k: fresh.counters(0)[k] for k in kept_keys} == {
+        k: learner.counters(0)[k] for k in kept_keys
     }
     offline = {**frag["risk"], "cost": costs.max(1)}  # a Recovery RL risk dataset
     with pytest.raises(ValueError, match="pre-train"):
         learner.pretrain(offline, 1)
     with pytest.raises(ValueError, match="episode costs"):
-        learner.add_fragment({k: v for k, v in frag.items() if k != "episode_costs"})
+        learner.add_fragment(0, {k: v for k, v in frag.items() if k != "episode_costs"})
 
 
 def test_a_safetensors_header_length_with_low_byte_0x80_is_not_taken_for_a_pickle(tmp_path):

@@ -10,8 +10,8 @@ import pytest
 from learner import load_checkpoint
 from training import TrainConfig, train
 from training.driver import Driver
-from training.group import check_group, train_group
 from training.rundir import ACTORS_FILE, RunDir, load_replays
+from training.trainer import check_group, train_group
 
 BASE = TrainConfig(
     ray=False, env_steps=120, warmup=60, max_steps=30, pretrain_data="none", progress=False,

@@ -105,7 +105,7 @@ def test_a_sac_lag_run_checkpoints_records_its_multipliers_resumes_and_is_evalua
 
 @pytest.mark.slow
 def test_sac_lag_seeds_in_a_group_run_exactly_as_alone(lone, tmp_path):
-    from training.group import train_group
+    from training.trainer import train_group
 
     _, result, rows = lone
     group = train_group([BASE.replace(seed=s, out=str(tmp_path / f"g{s}")) for s in (0, 1)])
