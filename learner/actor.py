@@ -62,6 +62,11 @@ class LearnerActor:
         device: str | None = None,
         num_threads: int | None = None,
     ) -> None:
+        if isinstance(agent_configs, (AgentConfig, Mapping)):
+            raise TypeError(
+                "LearnerActor takes a list of agent configs, one per seed (got one config: "
+                "pass [config] for a single seed)"
+            )
         cfgs = [
             c if isinstance(c, AgentConfig) else AgentConfig.from_dict(dict(c))
             for c in agent_configs

@@ -111,3 +111,12 @@ def test_pretrain_on_risk_arrays_and_validation():
         f = _fake_fragment(5, 4)
         f["risk"] = _fake_fragment(4, 4)["risk"]
         a.add_fragment(0, f)
+
+
+def test_a_single_config_is_refused_with_what_to_pass():
+    cfg = maze_agent_config(0, batch_size=16, hidden=16)
+    for one in (cfg, cfg.to_dict()):
+        with pytest.raises(TypeError, match=r"pass \[config\]"):
+            LearnerActor(one)
+    with pytest.raises(ValueError, match="at least one"):
+        LearnerActor([])
