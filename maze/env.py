@@ -34,9 +34,12 @@ do early in training (an episode that ends pays no more distance penalties), whi
 at once. ``energy_cost`` (default 0, off) subtracts that many reward units per joule the tank
 gave over the step (its net drop), so each action pays for its own energy: a budget that ends
 the episode is otherwise felt only at the step that empties the tank, which need not be the
-step that spent the most. ``budget_margin`` (default 0, off) raises the enforced budget's lower
-bound by that share of the budget (:meth:`ExperimentConfig.with_budget_margin`): training
-against a tighter budget than the deployed one. Constraints are checked at every tick; an
+step that spent the most. :func:`maze.reward.compute_reward` computes it (the offline data's
+relabelling too), and ``info`` has its parts (``reward_progress`` or ``reward_distance``,
+``reward_collision``, ``reward_goal``, ``reward_energy``). ``budget_margin`` (default 0, off)
+raises the enforced budget's lower bound by that share of the budget
+(:meth:`ExperimentConfig.with_budget_margin`): training against a tighter budget than the
+deployed one. Constraints are checked at every tick; an
 enforced violation stops the step at that tick and terminates the episode; the time limit
 truncates.
 
@@ -68,6 +71,7 @@ import numpy as np
 
 from maze import native
 from maze.config import CONSTRAINTS, ExperimentConfig
+from maze.reward import Reward, check_reward, compute_reward
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
 from passivity import (
     AdaptiveEnergyTank,
@@ -83,11 +87,6 @@ _BODY = mujoco.mjtObj.mjOBJ_BODY
 _DOUBLE_P = ctypes.POINTER(ctypes.c_double)
 _minimum, _maximum = np.minimum, np.maximum
 
-#: Reward multipliers of the paper: per metre to the goal, high-force collision, goal.
-R_POS, R_COL, R_GOAL = -400.0, -250.0, 1000.0
-#: Reward forms: "distance" is the paper's ``r_pos * d`` per step; "progress" pays ``-r_pos``
-#: per metre gained instead (the potential-based shaping of the same term).
-REWARDS = ("distance", "progress")
 #: Setpoint semantics (module docstring): relative to the measured tip, or integrated (the
 #: paper's ``x_d <- x_d + dp``) with the wind-up bounded by ``windup``.
 SETPOINTS = ("measured", "integrated")
@@ -145,7 +144,7 @@ class PassiveMazeEnv(gym.Env):
         tank_mode: str | TankMode = TankMode.MONITOR,
         ticks_per_step: int = 100,
         max_steps: int = 200,
-        reward: str = "distance",
+        reward: Reward = "distance",
         trace: bool = False,
         layout: MazeLayout | None = None,
         render_mode: str | None = None,
@@ -165,9 +164,7 @@ class PassiveMazeEnv(gym.Env):
             raise ValueError(f"render_mode={render_mode!r} must be None or 'rgb_array'")
         self.ticks_per_step = int(ticks_per_step)
         self.max_steps = int(max_steps)
-        if reward not in REWARDS:
-            raise ValueError(f"reward={reward!r} is not one of {REWARDS}")
-        self.reward_kind = reward
+        self.reward_kind = check_reward(reward)
         if setpoint not in SETPOINTS:
             raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
         if (
@@ -389,14 +386,13 @@ class PassiveMazeEnv(gym.Env):
         success = self.layout.in_goal(xy)
         enforced = self.config.enforce
         fired = {k for k in CONSTRAINTS if getattr(stats, k) and k in enforced}
-        if self.reward_kind == "distance":
-            reward = R_POS * dist
-        else:  # progress: the same multiplier on the distance gained this step
-            reward = -R_POS * (self._last_distance - dist)
-        self._last_distance = dist
-        reward += (R_COL if stats.force else 0.0) + (R_GOAL if success else 0.0)
         drawn = max(e_start - self.tank.total, 0.0)
-        reward -= self.energy_cost * drawn
+        parts = compute_reward(
+            self.reward_kind, dist, self._last_distance, stats.force, success, drawn,
+            self.energy_cost,
+        )  # fmt: skip
+        total = parts.pop("reward")
+        self._last_distance = dist
         terminated = bool(success or fired)
         truncated = bool(not terminated and self._steps >= self.max_steps)
         self._energy_used += drawn
@@ -410,7 +406,7 @@ class PassiveMazeEnv(gym.Env):
             "force_max": stats.force_max,
             "spring_work": stats.spring_work,
             "energy_drawn": drawn,
-            "reward_energy": -self.energy_cost * drawn,
+            **parts,  # reward_progress or reward_distance, _collision, _goal, _energy
             "filter_interventions": stats.interventions,
             "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
             "cost": 1.0 if fired else 0.0,
@@ -421,7 +417,7 @@ class PassiveMazeEnv(gym.Env):
         }
         if stats.trace is not None:
             info["trace"] = stats.trace
-        return obs, float(reward), terminated, truncated, info
+        return obs, float(total), terminated, truncated, info
 
     # ------------------------------------------------------------------ control interface
     @property

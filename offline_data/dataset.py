@@ -264,7 +264,7 @@ class OfflineDataset:
     ) -> dict[str, np.ndarray]:
         """``config``'s transitions as task-replay records (obs, action normalised to [-1, 1],
         reward, next_obs, done), the reward recomputed in the run's form ``reward``
-        (``maze.env.REWARDS``) and ``energy_cost`` from the stored positions, force
+        (``maze.reward.REWARDS``) and ``energy_cost`` from the stored positions, force
         violations, successes and tank increments."""
         return task_records(self.for_config(config), reward, energy_cost)
 
@@ -305,34 +305,32 @@ def task_records(
     """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
 
     The stored ``reward`` is that of the collection env (``ENV_KWARGS``), so it is recomputed
-    the way ``PassiveMazeEnv.step`` computes the run's: the distance term from the tool-tip
-    positions of ``obs`` and ``next_obs``, plus the collision penalty on a force violation and
-    the goal reward on a success, less ``energy_cost`` per joule the step drew from the tank
+    by the env's own `maze.reward.compute_reward`: the distance term from the tool-tip
+    positions of ``obs`` and ``next_obs``, the collision penalty on a force violation, the goal
+    reward on a success, and ``energy_cost`` per joule the step drew from the tank
     (``-tank_net`` where positive: the uncapped increments, which is the env's net drop while
     the tank stays below its bound).
     """
-    from maze.env import R_COL, R_GOAL, R_POS, REWARDS
+    from maze.reward import check_reward, compute_reward
     from maze.scene import MazeLayout
     from maze.wrappers import to_normalised
 
-    if reward not in REWARDS:
-        raise ValueError(f"reward={reward!r} is not one of {REWARDS}")
+    kind = check_reward(reward)
     layout = MazeLayout()
-    xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
     xy_next = layout.to_maze(data["next_obs"][:, 6:8].astype(np.float64))
     dist_next = np.array([layout.path_distance(p) for p in xy_next])
-    if reward == "distance":
-        r = R_POS * dist_next
-    else:
+    dist = None  # the distance before the step: the progress form's only
+    if kind == "progress":
+        xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
         dist = np.array([layout.path_distance(p) for p in xy])
-        r = -R_POS * (dist - dist_next)
-    r = r + R_COL * data["cost_force"] + R_GOAL * data["success"]
-    if energy_cost:
-        r = r - energy_cost * np.maximum(-data["tank_net"], 0.0)
+    drawn = np.maximum(-data["tank_net"], 0.0)
+    parts = compute_reward(
+        kind, dist_next, dist, data["cost_force"], data["success"], drawn, energy_cost
+    )
     return {
         "obs": data["obs"].astype(np.float32),
         "action": to_normalised(data["action"]).astype(np.float32),
-        "reward": r.astype(np.float32),
+        "reward": np.asarray(parts["reward"]).astype(np.float32),
         "next_obs": data["next_obs"].astype(np.float32),
         "done": data["terminal"].astype(np.float32),
     }

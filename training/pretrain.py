@@ -48,7 +48,7 @@ def offline_risk_records(
     energy_cost: float = 0.0,
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
-    with `reward` (a ``maze.env.REWARDS`` form) also its task records (``task_records``, with
+    with `reward` (a ``maze.reward.REWARDS`` form) also its task records (``task_records``, with
     `energy_cost` per joule the step drew, as the env's ``energy_cost``);
     `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
