@@ -8,23 +8,22 @@ import numpy as np
 
 from learner import AgentConfig
 from maze import OBS_SCALE, RISK_SLICE, MazeLayout
+from maze.env import RISK_STATES, RiskState
 
 #: Reward scale for the maze: its rewards are O(100) per step and O(1000) at the goal.
 MAZE_REWARD_SCALE = 0.01
 
 
-#: What the safety critic and the recovery policy may see: the paper's wrench, or the wrench and
-#: the tool position (the default: in free space the wrench is zero, so a wrench-only critic
-#: cannot tell a tool next to a wall from one in the middle of a lane, and on this maze most
-#: force violations are impacts from free space; docs/results/recovery_rl).
-RISK_STATES: dict[str, tuple[int, ...]] = {
+#: The observation entries each risk state (`maze.env.RiskState`) shows the safety critic and
+#: the recovery policy.
+RISK_OBS_IDX: dict[RiskState, tuple[int, ...]] = {
     "wrench": tuple(range(RISK_SLICE.start, RISK_SLICE.stop)),
     "wrench+position": tuple(range(9)),
 }
 
 
 def maze_agent_config(
-    seed: int = 0, risk_state: str = "wrench+position", **overrides: Any
+    seed: int = 0, risk_state: RiskState = "wrench+position", **overrides: Any
 ) -> AgentConfig:
     """Paper hyperparameters, with the observation normalised by the maze's typical scales
     (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm) and the rewards
@@ -38,7 +37,7 @@ def maze_agent_config(
     return AgentConfig(
         obs_dim=9,
         act_dim=4,
-        risk_obs_idx=RISK_STATES[risk_state],
+        risk_obs_idx=RISK_OBS_IDX[risk_state],
         obs_offset=tuple(float(v) for v in offset),
         obs_scale=tuple(float(v) for v in OBS_SCALE),
         seed=seed,

@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import ctypes
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, get_args
 
 import gymnasium as gym
 import mujoco
@@ -89,7 +89,8 @@ _minimum, _maximum = np.minimum, np.maximum
 
 #: Setpoint semantics (module docstring): relative to the measured tip, or integrated (the
 #: paper's ``x_d <- x_d + dp``) with the wind-up bounded by ``windup``.
-SETPOINTS = ("measured", "integrated")
+Setpoint = Literal["measured", "integrated"]
+SETPOINTS: tuple[Setpoint, ...] = get_args(Setpoint)
 #: Default bound of the integrated setpoint's distance from the measured tip [m]: two of the
 #: largest steps, so one push shows its contact force before the next can violate (k1 = 1000
 #: N/m at 6 cm is 60 N).
@@ -101,6 +102,12 @@ ACTION_LOW = np.array([-DP_MAX, -DP_MAX, K_MIN, K_MIN], dtype=np.float32)
 ACTION_HIGH = np.array([DP_MAX, DP_MAX, K_MAX, K_MAX], dtype=np.float32)
 #: Slice of the observation the safety critic and the recovery policy see (the wrench).
 RISK_SLICE = slice(0, 6)
+#: What the safety critic and the recovery policy may see: the paper's wrench, or the wrench and
+#: the tool position (the training default: in free space the wrench is zero, so a wrench-only
+#: critic cannot tell a tool next to a wall from one in the middle of a lane, and on this maze
+#: most force violations are impacts from free space; docs/results/recovery_rl).
+RiskState = Literal["wrench", "wrench+position"]
+RISK_STATES: tuple[RiskState, ...] = get_args(RiskState)
 #: Observation scale the learners normalise with (typical magnitudes, not bounds).
 OBS_SCALE = np.array([40, 40, 40, 4, 4, 4, 0.15, 0.15, 0.15], dtype=np.float32)
 
@@ -149,7 +156,7 @@ class PassiveMazeEnv(gym.Env):
         layout: MazeLayout | None = None,
         render_mode: str | None = None,
         native_loop: bool | None = None,
-        setpoint: str = "measured",
+        setpoint: Setpoint = "measured",
         windup: float = WINDUP_MAX,
         energy_cost: float = 0.0,
         budget_margin: float = 0.0,

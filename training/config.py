@@ -15,26 +15,28 @@ is one field here and nothing else. ``metadata["role"]`` says what a field is:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import typing
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, get_args
+
+from maze.env import RiskState, Setpoint
+from maze.reward import Reward
 
 RUN = {"role": "run"}
 TRAIN = {"role": "train"}
 OUTPUT = {"role": "output"}
 
-TANK_MODES = ("off", "monitor", "filter")
-REWARDS = ("progress", "distance")
-RISK_STATES = ("wrench", "wrench+position")
-SETPOINTS = ("measured", "integrated")
-LEARNERS = ("recovery-rl", "sac-lag", "sac")
-TASK_RECORDS = ("proposed", "executed")
-RISK_COSTS = ("enforced", "force")
+#: The learners a run can train. Named here, not in `learner`: the learner layer knows an
+#: algorithm and whether the recovery policy acts (`learner.AgentConfig`), and importing any
+#: of it loads torch, which the command line's parser does without.
+LearnerName = Literal["recovery-rl", "sac-lag", "sac"]
+LEARNERS: tuple[LearnerName, ...] = get_args(LearnerName)
 #: The default energy cost of a budgeted config times its budget [reward units]: spending the
 #: whole budget costs as much as 0.5 m of distance in the progress reward (400 per metre), a
 #: little less than the path from start to exit (docs/results/recovery_rl/README.md, round 4).
 ENERGY_COST_PER_BUDGET = 200.0
-OFFLINE_REPLAYS = ("auto", "none", "risk", "task", "both")
 
 
 @dataclass(frozen=True)
@@ -69,13 +71,11 @@ class TrainConfig:
     """tank mode of the training env"""
     max_steps: int = field(default=200, metadata=TRAIN)
     """episode time limit in env steps"""
-    reward: Literal["progress", "distance"] = field(default="progress", metadata=TRAIN)
+    reward: Reward = field(default="progress", metadata=TRAIN)
     """progress: 400 per metre gained; distance: the paper's -400 per metre still to go"""
     random_warmup: int = field(default=1000, metadata=TRAIN)
     """first env steps (over all actors) taken with uniform random actions"""
-    risk_state: Literal["wrench", "wrench+position"] = field(
-        default="wrench+position", metadata=TRAIN
-    )
+    risk_state: RiskState = field(default="wrench+position", metadata=TRAIN)
     """what safety critic and recovery policy see (wrench: the paper's; blind to impacts)"""
     eps_risk: float = field(default=0.65, metadata=TRAIN)
     """risk above which the recovery policy acts"""
@@ -85,7 +85,7 @@ class TrainConfig:
     """discount of the task critics (the paper's 0.9: a horizon of about 10 env steps)"""
     gamma_safe: float = field(default=0.85, metadata=TRAIN)
     """discount of the safety critic: its horizon, about 1 / (1 - gamma_safe) env steps"""
-    setpoint: Literal["measured", "integrated"] = field(default="measured", metadata=TRAIN)
+    setpoint: Setpoint = field(default="measured", metadata=TRAIN)
     """setpoint per action: measured tip + dp, or previous setpoint + dp (bounded by windup)"""
     windup: float = field(default=0.06, metadata=TRAIN)
     """integrated setpoint: largest distance of the setpoint from the measured tip [m]"""
@@ -111,7 +111,7 @@ class TrainConfig:
     force violations only (budget and flow violations still end the episode)"""
     no_recovery: bool = field(default=False, metadata=TRAIN)
     """plain SAC: never hand over to the recovery policy (ablation); the same as --learner sac"""
-    learner: Literal["recovery-rl", "sac-lag", "sac"] = field(default="recovery-rl", metadata=TRAIN)
+    learner: LearnerName = field(default="recovery-rl", metadata=TRAIN)
     """recovery-rl; sac-lag (SAC-Lagrangian, a PID multiplier per enforced constraint); sac"""
     cost_limit: float = field(default=0.0, metadata=TRAIN)
     """sac-lag: allowed mean episode cost of each enforced constraint (0: no violations)"""
@@ -158,17 +158,7 @@ class TrainConfig:
         from maze.config import ExperimentConfig
 
         ExperimentConfig.parse(self.config)  # the env's own message for unknown names
-        choices = {
-            "tank_mode": TANK_MODES,
-            "reward": REWARDS,
-            "risk_state": RISK_STATES,
-            "setpoint": SETPOINTS,
-            "learner": LEARNERS,
-            "task_record": TASK_RECORDS,
-            "risk_cost": RISK_COSTS,
-            "offline_replay": OFFLINE_REPLAYS,
-        }
-        for name, allowed in choices.items():
+        for name, allowed in _choices().items():
             if getattr(self, name) not in allowed:
                 raise ValueError(
                     f"--{_flag(name)}={getattr(self, name)!r} is not one of {list(allowed)}"
@@ -324,6 +314,17 @@ class TrainConfig:
                 if f.name != "pretrain_data"  # where the data lies, not how it learns
             },
         }
+
+
+@functools.cache
+def _choices() -> dict[str, tuple[Any, ...]]:
+    """The allowed values of every `TrainConfig` field typed by a Literal."""
+    hints = typing.get_type_hints(TrainConfig)
+    return {
+        f.name: get_args(hints[f.name])
+        for f in dataclasses.fields(TrainConfig)
+        if typing.get_origin(hints[f.name]) is Literal
+    }
 
 
 def _flag(name: str) -> str:

@@ -109,3 +109,25 @@ def test_learner_threads_by_seeds_and_cpus():
     assert learner_threads(auto, 16, 5, seeds=5) == 4
     assert learner_threads(auto, 1, 1) == 1  # never fewer than one
     assert learner_threads(auto.replace(learner_threads=3), 2, 1) == 3
+
+
+def test_choices_come_from_the_literal_types():
+    """The env's, the agent's and the learner's names are defined once; TrainConfig's fields,
+    its checks and the command line's choices all read those Literal types."""
+    import typing
+
+    from maze.env import RISK_STATES, SETPOINTS, RiskState, Setpoint
+    from maze.reward import REWARDS, Reward
+    from training.config import LEARNERS, LearnerName
+
+    hints = typing.get_type_hints(TrainConfig)
+    assert (hints["reward"], hints["setpoint"]) == (Reward, Setpoint)
+    assert (hints["risk_state"], hints["learner"]) == (RiskState, LearnerName)
+    for name, allowed in [("reward", REWARDS), ("setpoint", SETPOINTS),
+                          ("risk_state", RISK_STATES), ("learner", LEARNERS)]:  # fmt: skip
+        assert allowed == typing.get_args(hints[name])
+        with pytest.raises(ValueError, match="is not one of") as e:
+            TrainConfig(**{name: "bogus"}).validate()
+        assert str(list(allowed)) in str(e.value)
+        action = next(a for a in _parser()._actions if a.dest == name)
+        assert action.choices == list(allowed)
