@@ -29,7 +29,6 @@ the run with its exit status; running the command again continues from there.
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import shlex
@@ -38,6 +37,10 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from training.config import LearnerName
 
 #: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on four configs, plain SAC
 #: on two); paper: the paper's sizes.
@@ -129,10 +132,16 @@ def _args(value: object) -> list[str]:
     return [str(a) for a in value] if isinstance(value, list) else []
 
 
-def _plain_sac(train_args: list[str]) -> bool:
-    """The training options pick plain SAC (``--learner sac`` or ``--no-recovery``)."""
-    learner = [b for a, b in itertools.pairwise(train_args) if a == "--learner"]
-    return "--no-recovery" in train_args or learner[-1:] == ["sac"]
+def _learner(train_args: list[str]) -> LearnerName:
+    """The learner a scale's training options pick, read as ``passive-rl sweep`` reads them
+    (its own options left aside)."""
+    from training.config import TrainConfig
+    from training.options import add_options, from_namespace
+
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    add_options(parser, TrainConfig, TrainConfig.fields_with_role("train", "output"))
+    known, _ = parser.parse_known_args(train_args)
+    return from_namespace(TrainConfig, known).learner
 
 
 def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
@@ -164,7 +173,7 @@ def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
         if steps_for:
             argv += ["--env-steps-for", ",".join(f"{c}={n}" for c, n in steps_for.items())]
         argv += ["--out", str(dest), *train_args]
-        if not _plain_sac(train_args):  # pre-training only matters to Recovery RL
+        if _learner(train_args) == "recovery-rl":  # pre-training only matters to it
             argv += ["--pretrain-data", str(offline)]
             argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
         return argv

@@ -18,8 +18,9 @@ import dataclasses
 import functools
 import math
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, get_args
+from typing import Any, Literal, cast, get_args
 
 from maze.env import RiskState, Setpoint
 from maze.reward import Reward
@@ -109,9 +110,9 @@ class TrainConfig:
     risk_cost: Literal["enforced", "force"] = field(default="force", metadata=TRAIN)
     """the violations the safety critic learns as its cost: every enforced one (the paper's) or
     force violations only (budget and flow violations still end the episode)"""
-    no_recovery: bool = field(default=False, metadata=TRAIN)
-    """plain SAC: never hand over to the recovery policy (ablation); the same as --learner sac"""
-    learner: LearnerName = field(default="recovery-rl", metadata=TRAIN)
+    learner: LearnerName = field(
+        default="recovery-rl", metadata={**TRAIN, "alias": ("--no-recovery", "sac")}
+    )
     """recovery-rl; sac-lag (SAC-Lagrangian, a PID multiplier per enforced constraint); sac"""
     cost_limit: float = field(default=0.0, metadata=TRAIN)
     """sac-lag: allowed mean episode cost of each enforced constraint (0: no violations)"""
@@ -219,20 +220,15 @@ class TrainConfig:
             ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
             if not (ok and v >= 0):
                 raise ValueError(f"--{_flag(name)}={v!r} must be a finite number >= 0")
-        if self.no_recovery and self.learner == "sac-lag":
-            raise ValueError(
-                "--no-recovery is plain SAC (--learner sac); it cannot be combined with "
-                "--learner sac-lag"
-            )
         if self.pretrain_data not in (None, "none"):
             if self.resume is not None:
                 raise ValueError(
                     "--pretrain-data cannot be combined with --resume (the resumed "
                     "agent was already trained)"
                 )
-            if self.no_recovery or self.learner == "sac":
+            if self.learner == "sac":
                 raise ValueError(
-                    "--pretrain-data with --no-recovery: plain SAC never uses the safety "
+                    "--pretrain-data with --learner sac: plain SAC never uses the safety "
                     "critic the pre-training trains"
                 )
             if self.learner == "sac-lag":
@@ -261,7 +257,7 @@ class TrainConfig:
         do not)."""
         if self.pretrain_data is not None:
             return self.pretrain_data
-        if self.effective_learner != "recovery-rl" or self.resume is not None:
+        if self.learner != "recovery-rl" or self.resume is not None:
             return "none"
         return "auto"
 
@@ -286,11 +282,6 @@ class TrainConfig:
             return 0.0
         return ENERGY_COST_PER_BUDGET / (exp.tank.e_up - exp.tank.e_low)
 
-    @property
-    def effective_learner(self) -> str:
-        """The learner this config trains: `learner`, with --no-recovery meaning "sac"."""
-        return "sac" if self.no_recovery else self.learner
-
     # -- views ----------------------------------------------------------------------------
 
     def replace(self, **changes: Any) -> TrainConfig:
@@ -314,6 +305,24 @@ class TrainConfig:
                 if f.name != "pretrain_data"  # where the data lies, not how it learns
             },
         }
+
+
+def learner_name(params: Mapping[str, Any]) -> LearnerName:
+    """The learner that `params` name, for every record that names one: a run's or trial's
+    parameters, a table row (``learner``), or an agent config (``algorithm``,
+    ``use_recovery``); none of them: Recovery RL, the default.
+
+    Parameters recorded before ``--learner`` (trial markers, scripts' changes) marked plain
+    SAC ``no_recovery: true``, next to the default learner; they still read as "sac". A name
+    outside `LEARNERS` (a hand-made record) comes back as it is, for the caller to show.
+    """
+    if params.get("no_recovery"):
+        return "sac"
+    if params.get("learner"):
+        return cast(LearnerName, str(params["learner"]))
+    if params.get("algorithm") == "sac-lag":
+        return "sac-lag"
+    return "sac" if params.get("use_recovery") is False else "recovery-rl"
 
 
 @functools.cache

@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from maze.config import VIOLATION_TYPES, ExperimentConfig, config_order
+from training.config import LEARNERS, LearnerName, learner_name
 from training.stats import markdown_table, mean_sd
 
 #: Env reset seed of test episode 0 (far from the training streams' seeds).
@@ -122,7 +123,7 @@ class Run:
     config: str
     seed: int
     dir: Path
-    learner: str = "recovery-rl"
+    learner: LearnerName = "recovery-rl"
 
     @property
     def checkpoint(self) -> Path:
@@ -160,34 +161,25 @@ def find_runs(root: str | Path) -> list[Run]:
             run_meta = meta.get("extra", {}).get("run", {}) or {}
         except (OSError, ValueError, AttributeError):
             run_meta = {}
+        agent = meta.get("config") if isinstance(meta, dict) else None
         p_config, p_seed = _from_path(run_dir)
         config = run_meta.get("env_config", p_config)
         seed = run_meta.get("seed", p_seed)
         if config is None:
             print(f"evaluate: {run_dir}: config unknown, skipped", file=sys.stderr)
             continue
-        learner = str(run_meta.get("learner") or _learner_of_agent(meta))
+        # The run's own record, else (a checkpoint without one) what its agent config trains.
+        learner = learner_name({**(agent if isinstance(agent, dict) else {}), **run_meta})
         runs.append(Run(str(config), int(seed if seed is not None else 0), run_dir, learner))
     if not runs:
         raise ValueError(f"--runs {root}: no run directories with a checkpoint/meta.json")
     return sorted(runs, key=lambda r: (r.config, r.learner, r.seed, str(r.dir)))
 
 
-def _learner_of_agent(meta: Any) -> str:
-    """The learner of a checkpoint without run metadata, from its agent config."""
-    agent = meta.get("config", {}) if isinstance(meta, dict) else {}
-    if not isinstance(agent, dict):
-        return "recovery-rl"
-    if agent.get("algorithm") == "sac-lag":
-        return "sac-lag"
-    return "sac" if agent.get("use_recovery") is False else "recovery-rl"
-
-
 def learners_of(runs: Iterable[Run]) -> list[str]:
     """The learners of some runs, in the order recovery-rl, sac-lag, sac (others after)."""
-    known = ("recovery-rl", "sac-lag", "sac")
-    names = {r.learner for r in runs}
-    return [n for n in known if n in names] + sorted(names - set(known))
+    names: set[str] = {r.learner for r in runs}
+    return [n for n in LEARNERS if n in names] + sorted(names - set(LEARNERS))
 
 
 def select_runs(runs: list[Run], per_config: int, configs: str | None = None) -> list[Run]:
@@ -415,19 +407,15 @@ def model_test_table(run_rows: list[dict[str, Any]], episodes: int) -> list[dict
     """MODEL_TEST_COLUMNS rows, one per config and learner: violations summed over its runs
     (``-`` where the config does not enforce the constraint), successes mean and sd over runs."""
     rows = []
-    learners = list(dict.fromkeys(r.get("learner", "recovery-rl") for r in run_rows))
+    learners = list(dict.fromkeys(learner_name(r) for r in run_rows))
     pairs = [
         (config, n)
         for config in config_order(r["config"] for r in run_rows)
         for n in learners
-        if any(r["config"] == config and r.get("learner", "recovery-rl") == n for r in run_rows)
+        if any(r["config"] == config and learner_name(r) == n for r in run_rows)
     ]
     for config, learner in pairs:
-        mine = [
-            r
-            for r in run_rows
-            if r["config"] == config and r.get("learner", "recovery-rl") == learner
-        ]
+        mine = [r for r in run_rows if r["config"] == config and learner_name(r) == learner]
         enforced = ExperimentConfig.parse(config).enforce
         mean, sd = mean_sd([r["successes"] for r in mine])
         row: dict[str, Any] = {
@@ -458,11 +446,11 @@ def model_test_markdown(rows: list[dict[str, str]]) -> list[str]:
         "",
     ]
     # The learner column only where the runs are of several learners (a sweep of --learners).
-    several = len({r.get("learner") or "recovery-rl" for r in rows}) > 1
+    several = len({learner_name(r) for r in rows}) > 1
     body = [
         (
             r["config"],
-            *([r.get("learner") or "recovery-rl"] if several else []),
+            *([learner_name(r)] if several else []),
             r["seeds"],
             *(r[f"{k}_violations"] for k in VIOLATION_TYPES),
             f"{float(r['successes_mean']):.1f} ± {float(r['successes_sd']):.1f}",

@@ -3,6 +3,8 @@
 A field becomes ``--field-name``; its type gives the parser (``int``, ``float``, ``str``,
 ``Literal[...]`` gives the choices), its docstring the help text. A ``bool`` field that is
 False by default becomes a ``--flag``; one that is True by default becomes ``--no-flag``.
+``metadata["alias"] = (flag, value)`` keeps an old flag working as the field set to ``value``
+(deprecated, with a note), so that old commands and scripts still run.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import dataclasses
 import functools
 import inspect
 import itertools
+import sys
 import textwrap
 import types
 import typing
@@ -63,6 +66,14 @@ def add_options(
         default = defaults.get(f.name, f.default)
         doc = docs.get(f.name, f.name.replace("_", " "))
         hint = hints[f.name]
+        if "alias" in f.metadata:
+            flag, value = f.metadata["alias"]
+            parser.add_argument(
+                flag,
+                action="store_true",
+                dest=_alias_dest(f),
+                help=f"deprecated: the same as {_flag(f)} {value}",
+            )
         kw: dict[str, Any] = {"dest": f.name, "default": default}
         if hint is bool:
             if default:
@@ -83,9 +94,25 @@ def add_options(
 
 
 def from_namespace(cls: type, ns: argparse.Namespace, **overrides: Any) -> Any:
-    """An instance of dataclass `cls` from the parsed options that name its fields."""
+    """An instance of dataclass `cls` from the parsed options that name its fields (a given
+    alias as its value; ValueError where the field's own flag asks for another)."""
     values = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+    for f in dataclasses.fields(cls):
+        if "alias" in f.metadata and getattr(ns, _alias_dest(f), False):
+            flag, value = f.metadata["alias"]
+            given = values.get(f.name, f.default)
+            if given not in (f.default, value):
+                raise ValueError(
+                    f"{flag} is {_flag(f)} {value}; it cannot be combined with {_flag(f)} {given}"
+                )
+            print(f"note: {flag} is deprecated; use {_flag(f)} {value}", file=sys.stderr)
+            values[f.name] = value
     return cls(**{**values, **overrides})
+
+
+def _alias_dest(f: dataclasses.Field) -> str:
+    """Where the parser keeps whether a field's alias was given (not a field name)."""
+    return f"{f.name}:alias"
 
 
 def to_argv(obj: Any, fields: Iterable[dataclasses.Field]) -> list[str]:

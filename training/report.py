@@ -39,6 +39,7 @@ after its fixed twin) in the sweep table and the claims' texts.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -47,6 +48,7 @@ from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES, ExperimentConfig, config_order
+from training.config import LEARNERS, TrainConfig, learner_name
 from training.evaluation import (
     RUN_INFO,
     deploy_markdown,
@@ -194,11 +196,11 @@ def _with_env_steps(
         return sweep
     done: dict[tuple[str, str], list[float]] = {}
     for t in trials:
-        key = (t.get("learner") or "recovery-rl", t.get("config", ""))
+        key = (learner_name(t), t.get("config", ""))
         done.setdefault(key, []).append(_f(t.get("env_steps_done")))
     out = []
     for r in sweep:
-        got = done.get((r.get("learner") or "recovery-rl", r.get("config", "")))
+        got = done.get((learner_name(r), r.get("config", "")))
         out.append({**r, STEPS_KEY: f"{sum(got) / len(got)}"} if got else dict(r))
     return out
 
@@ -392,9 +394,12 @@ def _comparison_section(
 
 def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
     """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``, or
-    ``<learner>/<config>/seed<k>/trial.json`` in a sweep of several learners)."""
+    ``<learner>/<config>/seed<k>/trial.json`` in a sweep of several learners), as settings of
+    `TrainConfig`: the learner read by `learner_name`, keys it no longer has (an older
+    marker's) left out, so that old and new markers of one setup compare equal."""
     if sweep_dir is None:
         return []
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
     params = []
     markers = [*Path(sweep_dir).glob("*/seed*/trial.json")]
     markers += Path(sweep_dir).glob("*/*/seed*/trial.json")
@@ -405,8 +410,13 @@ def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
             continue
         if isinstance(rec, dict) and isinstance(rec.get("params"), dict):
             # The config is a run field, not a parameter: kept beside them for the table.
+            p = rec["params"]
             params.append(
-                {**rec["params"], CONFIG_KEY: rec.get("config", marker.parent.parent.name)}
+                {
+                    **{k: v for k, v in p.items() if k in known},
+                    "learner": learner_name(p),
+                    CONFIG_KEY: rec.get("config", marker.parent.parent.name),
+                }
             )
     return params
 
@@ -417,9 +427,9 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
         return []
     by_learner: dict[str, dict[str, Any]] = {}
     for p in params:
-        by_learner.setdefault(_learner_of(p), p)
+        by_learner.setdefault(p["learner"], p)
     first = params[0]
-    own = ("learner", "no_recovery", CONFIG_KEY)  # what differs between the learners of one sweep
+    own = ("learner", CONFIG_KEY)  # what differs between the learners of one sweep
     same = all(
         {k: v for k, v in p.items() if k not in own}
         == {k: v for k, v in first.items() if k not in own}
@@ -428,8 +438,9 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
     if len(by_learner) == 1:
         rows = [["agent", _agent(first)]]
     else:
-        known = ("recovery-rl", "sac-lag", "sac")
-        names = sorted(by_learner, key=lambda n: (known.index(n) if n in known else 3, n))
+        names = sorted(
+            by_learner, key=lambda n: (LEARNERS.index(n) if n in LEARNERS else len(LEARNERS), n)
+        )
         rows = [[f"agent ({n})", _agent(by_learner[n])] for n in names]
     labels = {
         "env_steps": "env steps per trial",
@@ -467,15 +478,9 @@ def _setting(params: list[dict[str, Any]], key: str) -> str:
     return "; ".join(f"{v} ({', '.join(c)})" for v, c in by_value.items())
 
 
-def _learner_of(p: dict[str, Any]) -> str:
-    return "sac" if p.get("no_recovery") else str(p.get("learner") or "recovery-rl")
-
-
 def _agent(p: dict[str, Any]) -> str:
     """What a trial's parameters train, in words."""
-    learner = _learner_of(p)
-    if p.get("no_recovery"):
-        return "plain SAC (`--no-recovery`: the recovery policy never acts)"
+    learner = learner_name(p)
     if learner == "sac":
         return "plain SAC (`--learner sac`: no safety critic, no recovery policy)"
     if learner == "sac-lag":

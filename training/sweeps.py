@@ -46,10 +46,10 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from maze.config import VIOLATION_TYPES
-from training.config import LEARNERS, TrainConfig
+from training.config import LEARNERS, LearnerName, TrainConfig, learner_name
 from training.rundir import RunDir, read_json
 from training.stats import markdown_table, mean_sd
 
@@ -140,16 +140,15 @@ class SweepConfig:
         """Env steps of `config`'s trials: its `env_steps_for` entry, else `env_steps`."""
         return self.steps_per_config().get(config, self.env_steps)
 
-    def learner_list(self) -> list[str]:
+    def learner_list(self) -> list[LearnerName]:
         """The learners of this sweep, in order (ValueError for an unknown name)."""
         if not str(self.learners).strip():
-            return [self.trial.effective_learner]
+            return [self.trial.learner]
         names = parse_learners(self.learners)
-        if self.trial.no_recovery or self.trial.learner != "recovery-rl":
-            given = "--no-recovery" if self.trial.no_recovery else f"--learner {self.trial.learner}"
+        if self.trial.learner != "recovery-rl":
             raise ValueError(
                 f"--learners {self.learners!r} sets each trial's learner; it cannot be combined "
-                f"with {given}"
+                f"with --learner {self.trial.learner}"
             )
         return names
 
@@ -159,17 +158,17 @@ class SweepConfig:
         OUT/<config>/seed<k>."""
         return len(self.learner_list()) > 1
 
-    def learner_trial(self, learner: str) -> TrainConfig:
+    def learner_trial(self, learner: LearnerName) -> TrainConfig:
         """The training options of `learner`'s trials (run fields set per trial later): with
         `learners` given, `trial` with that learner, pre-training data for Recovery RL only."""
         if not str(self.learners).strip():
             return self.trial
-        changes: dict[str, Any] = {"learner": learner, "no_recovery": False}
+        changes: dict[str, Any] = {"learner": learner}
         if learner != "recovery-rl":
             changes["pretrain_data"] = None  # nothing to pre-train
         return self.trial.replace(**changes)
 
-    def trial_dir(self, out: Path, learner: str, config: str, seed: int) -> Path:
+    def trial_dir(self, out: Path, learner: LearnerName, config: str, seed: int) -> Path:
         """The run directory of one trial."""
         if self.per_learner_dirs:
             return out / learner / config / f"seed{seed}"
@@ -184,7 +183,7 @@ class Trial:
     params: dict[str, Any]
     cfg: TrainConfig | None = None  # what to run (None: finished)
     record: dict[str, Any] | None = None  # set once finished (marker contents)
-    learner: str = "recovery-rl"
+    learner: LearnerName = "recovery-rl"
     label: str = ""  # how progress lines name it (default: its config)
 
     @property
@@ -229,7 +228,7 @@ def parse_seeds(spec: str) -> list[int]:
     return seeds
 
 
-def parse_learners(spec: str) -> list[str]:
+def parse_learners(spec: str) -> list[LearnerName]:
     """``"recovery-rl,sac"`` -> ["recovery-rl", "sac"] (names of `TrainConfig.learner`)."""
     items = [s.strip() for s in str(spec).split(",")]
     if not str(spec).strip() or any(not s for s in items):
@@ -244,7 +243,7 @@ def parse_learners(spec: str) -> list[str]:
     dup = sorted({n for n in items if items.count(n) > 1})
     if dup:
         raise ValueError(f"--learners {spec!r}: learners {dup} appear more than once")
-    return items
+    return [cast(LearnerName, n) for n in items]
 
 
 def parse_configs(spec: str) -> list[str]:
@@ -267,11 +266,6 @@ def parse_configs(spec: str) -> list[str]:
 
 
 # -- trials ----------------------------------------------------------------------------------
-
-
-def learner_of(params: dict[str, Any]) -> str:
-    """The learner a trial's parameters train (--no-recovery is plain SAC)."""
-    return "sac" if params.get("no_recovery") else str(params.get("learner") or "recovery-rl")
 
 
 def energy_per_episode(run_dir: Path) -> float | None:
@@ -306,7 +300,7 @@ def trial_record(
     viol = {k: int(counters["violations"][k]) for k in VIOLATION_TYPES}
     total = sum(viol.values())
     rec = {
-        "learner": learner_of(params),
+        "learner": learner_name(params),
         "config": config,
         "seed": seed,
         "params": params,
@@ -326,7 +320,7 @@ def complete_record(rec: dict[str, Any], run_dir: Path | None) -> dict[str, Any]
     """A record with the learner, violations per success and energy drain filled in where it
     has none (a marker written before they were recorded)."""
     rec = dict(rec)
-    rec.setdefault("learner", learner_of(rec.get("params", {})))
+    rec.setdefault("learner", learner_name(rec.get("params", {})))
     succ, ended = int(rec["successes"]), int(rec.get("terminal_violations", 0))
     rec.setdefault(PER_SUCCESS, ended / succ if succ else None)
     if rec.get("energy_per_episode") is None and run_dir is not None:
@@ -410,8 +404,10 @@ def _check_params(
     same: dict[str, tuple[Any, Any]] | None = None,
 ) -> None:
     """ValueError naming the first option whose recorded value differs from this sweep's;
-    `same` maps an option to (value, what it stands for here), compared as equal."""
+    `same` maps an option to (value, what it stands for here), compared as equal; the
+    recorded learner is read as `learner_name` reads it (older markers name plain SAC apart)."""
     aliases = same or {}
+    have = {**have, "learner": learner_name(have)}
     for k, b in want.items():
         if have.get(k) is None:  # not recorded (env_steps of a checkpoint: checked apart)
             continue

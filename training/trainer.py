@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from training.config import TrainConfig
+from training.config import TrainConfig, learner_name
 from training.driver import Driver, EpisodeStats, SamplesPerInsert
 from training.rundir import REPLAY_FILES, ResumePoint, RunDir
 from training.session import RaySession, ray_session
@@ -195,13 +195,6 @@ def learner_threads(cfg: TrainConfig, cpus: float, actor_cpus: float, seeds: int
     return cfg.learner_threads or max(1, min(int(usable), 4))
 
 
-def learner_name(agent_cfg: Any) -> str:
-    """The `TrainConfig.learner` name of an agent config: recovery-rl, sac-lag or sac."""
-    if agent_cfg.algorithm == "sac-lag":
-        return "sac-lag"
-    return "recovery-rl" if agent_cfg.use_recovery else "sac"
-
-
 def check_writable_dir(path: Path, what: str) -> None:
     """ValueError unless `path` is a directory this process can write, or can be created."""
     if path.exists() and not path.is_dir():
@@ -351,7 +344,7 @@ class _Run:
         self.actors = self._make_actors(agent_cfg, resume, self.resumes, rollout_cpus)
         run_meta = {
             "env_config": exp.name,
-            "learner": learner_name(agent_cfg),
+            "learner": learner_name(agent_cfg.to_dict()),
             "experiment": exp.to_dict(),
             "seed": cfg.seed,
             "actors": cfg.actors,
@@ -505,7 +498,7 @@ class _Run:
             return AgentConfig.from_dict(resume.meta["config"])
         from actors.agents import maze_agent_config
 
-        learner = cfg.effective_learner
+        learner = cfg.learner
         lagrangian: dict[str, Any] = {}
         if learner == "sac-lag":
             from maze.config import VIOLATION_TYPES

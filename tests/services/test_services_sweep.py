@@ -147,7 +147,7 @@ def test_every_train_option_reaches_the_trials(tmp_path):
     given = ["--no-recovery", "--eps-risk", "0.5", "--risk-state", "wrench+position"]
     given += ["--updates-per-step", "0.5", "--random-warmup", "7", "--reward", "distance"]
     cfg = trial_of(given)
-    assert (cfg.config, cfg.seed, cfg.no_recovery, cfg.eps_risk) == ("eb8", 3, True, 0.5)
+    assert (cfg.config, cfg.seed, cfg.learner, cfg.eps_risk) == ("eb8", 3, "sac", 0.5)
     assert (cfg.risk_state, cfg.updates_per_step, cfg.random_warmup) == ("wrench+position", 0.5, 7)
     assert cfg.reward == "distance" and cfg.resume is None and not cfg.progress
     # Every training option of train is a sweep option with train's default.
@@ -170,7 +170,7 @@ def test_a_sweep_is_a_library_call(tmp_path):
 
     from training import SweepConfig, TrainConfig, sweep
 
-    trial = TrainConfig(warmup=20, max_steps=20, pretrain_data="none", no_recovery=True)
+    trial = TrainConfig(warmup=20, max_steps=20, pretrain_data="none", learner="sac")
     sc = SweepConfig(configs="agnostic", seeds="0-1", env_steps=40, out=str(tmp_path / "s"),
                      trial=trial)  # fmt: skip
     ray.init(num_cpus=2, include_dashboard=False)
@@ -182,7 +182,7 @@ def test_a_sweep_is_a_library_call(tmp_path):
     assert [r["config"] for r in result.rows] == ["agnostic"] and result.rows[0]["seeds"] == 2
     for t in result.trials:
         assert t.record["env_steps_done"] == 40 and t.record["updates"] == 20
-        assert t.record["params"]["no_recovery"] is True
+        assert t.record["params"]["learner"] == "sac" and t.record["learner"] == "sac"
 
 
 def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):

@@ -126,5 +126,6 @@ def test_bad_learner_exit_2(tmp_path, capsys):
     assert "passive-rl sweep: error: --learners" in err
     assert "'ppo' is not a learner; allowed: recovery-rl, sac-lag, sac" in err
     assert cli.main(["sweep", "--learners", "sac,sac-lag", "--no-recovery", "--out", str(out)]) == 2
-    assert "cannot be combined with --no-recovery" in capsys.readouterr().err
+    err = capsys.readouterr().err  # --no-recovery is read as --learner sac
+    assert "--no-recovery is deprecated" in err and "cannot be combined with --learner sac" in err
     assert not out.exists()

@@ -31,7 +31,7 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"budget_margin": -0.1}, "--budget-margin=-0.1"),
         ({"task_record": "both"}, "--task-record"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
-        ({"pretrain_data": "d", "no_recovery": True}, "plain SAC never uses"),
+        ({"pretrain_data": "d", "learner": "sac"}, "plain SAC never uses"),
         ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
         ({"ray": False, "actors": 2}, "without Ray"),
         ({"setpoint": "absolute"}, "--setpoint='absolute' is not one of"),
@@ -47,7 +47,7 @@ def test_bad_values_name_the_value_and_what_is_allowed(changes, message):
 
 def test_defaults_are_valid_and_pretraining_defaults_follow_the_learner():
     assert TrainConfig().validate().pretrain_source == "auto"
-    assert TrainConfig(no_recovery=True).pretrain_source == "none"
+    assert TrainConfig(learner="sac").pretrain_source == "none"
     assert TrainConfig(resume="runs/x").pretrain_source == "none"
     assert TrainConfig(pretrain_data="data").pretrain_source == "data"
 
@@ -80,10 +80,10 @@ def test_the_command_line_round_trips_every_field():
     cfg = TrainConfig(
         config="eb8-ef7", seed=3, actors=2, env_steps=123, out="o", progress=False, ray=False,
         updates_per_step=0.5, tank_mode="filter", reward="distance", risk_state="wrench+position",
-        eps_risk=0.4, no_recovery=True, pretrain_data="none", rerun="none", trace_every=0,
+        eps_risk=0.4, learner="sac", pretrain_data="none", rerun="none", trace_every=0,
     )  # fmt: skip
     argv = to_argv(cfg, dataclasses.fields(TrainConfig))
-    assert "--no-progress" in argv and "--no-ray" in argv and "--no-recovery" in argv
+    assert "--no-progress" in argv and "--no-ray" in argv and "--learner" in argv
     assert from_namespace(TrainConfig, p.parse_args(argv)) == cfg
 
 
@@ -91,7 +91,7 @@ def test_flags_follow_the_field_names_and_help_comes_from_the_docstrings():
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     assert option_flag(fields["env_steps"]) == "--env-steps"
     assert option_flag(fields["progress"]) == "--no-progress"  # True by default
-    assert option_flag(fields["no_recovery"]) == "--no-recovery"  # False by default
+    assert option_flag(fields["recovery_sample"]) == "--recovery-sample"  # False by default
     text = _parser().format_help()
     assert "episode time limit in env steps (default: 200)" in " ".join(text.split())
     with pytest.raises(SystemExit):
@@ -131,3 +131,43 @@ def test_choices_come_from_the_literal_types():
         assert str(list(allowed)) in str(e.value)
         action = next(a for a in _parser()._actions if a.dest == name)
         assert action.choices == list(allowed)
+
+
+def test_no_recovery_is_the_deprecated_spelling_of_learner_sac(capsys):
+    from services import cli
+
+    p = _parser()
+    assert from_namespace(TrainConfig, p.parse_args(["--no-recovery"])).learner == "sac"
+    assert "--no-recovery is deprecated; use --learner sac" in capsys.readouterr().err
+    both = p.parse_args(["--learner", "sac", "--no-recovery"])
+    assert from_namespace(TrainConfig, both).learner == "sac"
+    assert from_namespace(TrainConfig, p.parse_args([])).learner == "recovery-rl"
+    assert "deprecated: the same as --learner sac" in " ".join(p.format_help().split())
+    # Another learner besides it is refused before any work, as before.
+    assert cli.main(["train", "--no-recovery", "--learner", "sac-lag"]) == 2
+    assert "--no-recovery is --learner sac; it cannot be combined with --learner sac-lag" in (
+        capsys.readouterr().err
+    )
+
+
+@pytest.mark.parametrize(
+    ("params", "name"),
+    [
+        ({}, "recovery-rl"),
+        ({"learner": "sac-lag"}, "sac-lag"),
+        ({"learner": "sac", "config": "agnostic"}, "sac"),  # a table row
+        ({"learner": None}, "recovery-rl"),
+        # A marker or a script's changes from before --learner: plain SAC was no_recovery.
+        ({"env_steps": 30000, "no_recovery": True}, "sac"),
+        ({"learner": "recovery-rl", "no_recovery": True}, "sac"),
+        ({"learner": "recovery-rl", "no_recovery": False}, "recovery-rl"),
+        # An agent config (a checkpoint without run metadata).
+        ({"algorithm": "sac-lag", "use_recovery": False}, "sac-lag"),
+        ({"algorithm": "recovery-rl", "use_recovery": False}, "sac"),
+        ({"algorithm": "recovery-rl", "use_recovery": True}, "recovery-rl"),
+    ],
+)
+def test_learner_name_reads_every_record(params, name):
+    from training.config import learner_name
+
+    assert learner_name(params) == name

@@ -127,10 +127,10 @@ def test_the_learner_option_and_its_checks():
     assert cfg.validate().pretrain_source == "none"
     with pytest.raises(SystemExit):
         p.parse_args(["--learner", "ppo"])
-    assert TrainConfig(no_recovery=True).effective_learner == "sac"  # the alias
     assert TrainConfig(learner="sac").pretrain_source == "none"
+    with pytest.raises(ValueError, match="cannot be combined with --learner sac-lag"):
+        from_namespace(TrainConfig, p.parse_args(["--no-recovery", "--learner", "sac-lag"]))
     for changes, message in [
-        ({"learner": "sac-lag", "no_recovery": True}, "cannot be combined"),
         ({"learner": "sac-lag", "pretrain_data": "d"}, "nothing|no safety critic"),
         ({"learner": "sac", "pretrain_data": "d"}, "plain SAC never uses"),
         ({"cost_limit": -0.1}, "--cost-limit=-0.1"),

@@ -42,10 +42,10 @@ def test_single_learner_keeps_the_flat_layout(tmp_path):
     assert {t.learner for t in _plan(_sc(tmp_path, configs="agnostic", seeds="0"))} == {
         "recovery-rl"
     }
-    # --no-recovery (the alias of sac) is the trial's learner as before.
-    sc = _sc(tmp_path, configs="agnostic", seeds="0", trial=QUIET.replace(no_recovery=True))
+    # Plain SAC as the trial's own learner, without --learners: the flat layout too.
+    sc = _sc(tmp_path, configs="agnostic", seeds="0", trial=QUIET.replace(learner="sac"))
     (t,) = _plan(sc)
-    assert t.learner == "sac" and t.cfg.no_recovery and t.dir == out / "agnostic" / "seed0"
+    assert t.learner == "sac" and t.cfg.learner == "sac" and t.dir == out / "agnostic" / "seed0"
     assert not out.exists()  # planning writes nothing
 
 
@@ -58,7 +58,7 @@ def test_learners_nest_run_dirs_and_set_each_trial(tmp_path):
         f"{n}/agnostic/seed{k}" for n in ("recovery-rl", "sac-lag", "sac") for k in (0, 1)
     ]
     for t in trials:
-        assert t.cfg.learner == t.learner and not t.cfg.no_recovery
+        assert t.cfg.learner == t.learner
         assert t.params["learner"] == t.learner and t.name == f"{t.learner}/agnostic"
         assert t.cfg.out == str(t.dir) and t.cfg.seed == t.seed
     # Offline data goes to Recovery RL trials only (nothing to pre-train for the others).
@@ -74,13 +74,30 @@ def test_learners_nest_run_dirs_and_set_each_trial(tmp_path):
     ]
 
 
+def test_a_marker_from_before_learner_is_reused_as_plain_sac(tmp_path):
+    """A finished trial whose marker says ``no_recovery: true`` (next to the default learner)
+    is a plain SAC trial: reused by a sweep of --learner sac, refused by one of Recovery RL."""
+    from training.rundir import RunDir
+
+    d = tmp_path / "out" / "agnostic" / "seed0"
+    d.mkdir(parents=True)
+    counters = {"episodes": 3, "successes": 1, "violations": {"force": 1, "tank": 0, "flow": 0},
+                "env_steps": 100, "updates": 5}  # fmt: skip
+    params = {"env_steps": 100, "learner": "recovery-rl", "no_recovery": True}
+    RunDir(d).write_marker(sweeps.trial_record("agnostic", 0, params, counters, d))
+    sac = _sc(tmp_path, configs="agnostic", seeds="0", trial=QUIET.replace(learner="sac"))
+    (t,) = _plan(sac)
+    assert t.cfg is None and t.record["learner"] == "sac"  # finished: nothing to run
+    with pytest.raises(ValueError, match="with learner='sac', this sweep asks for learner='rec"):
+        _plan(_sc(tmp_path, configs="agnostic", seeds="0"))
+
+
 @pytest.mark.parametrize(
     ("learners", "trial", "message"),
     [
         ("recovery-rl,ppo", QUIET, "'ppo' is not a learner; allowed: recovery-rl, sac-lag, sac"),
         ("sac,sac", QUIET, "learners ['sac'] appear more than once"),
         ("sac,,sac-lag", QUIET, "expected a comma-separated list of recovery-rl, sac-lag, sac"),
-        ("sac,sac-lag", QUIET.replace(no_recovery=True), "cannot be combined with --no-recovery"),
         ("sac,sac-lag", QUIET.replace(learner="sac"), "cannot be combined with --learner sac"),
     ],
 )
@@ -104,7 +121,7 @@ def _trial(tmp_path, learner, config, seed, successes, ended, energies):
         "env_steps": 100,
         "updates": 5,
     }
-    params = {"env_steps": 100, "learner": learner, "no_recovery": False}
+    params = {"env_steps": 100, "learner": learner}
     rec = sweeps.trial_record(config, seed, params, counters, d)
     return sweeps.Trial(config, seed, d, params, record=rec, learner=learner)
 

@@ -34,7 +34,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # The paper's / the earlier defaults: wrench-only critic, warm-up actions unchecked.
     "paper": {"risk_state": "wrench", "no_warmup_switch": True},
     "wp-ws": {"risk_state": "wrench+position", "no_warmup_switch": False},
-    "plain-sac": {"no_recovery": True},
+    "plain-sac": {"learner": "sac"},
     "measured": {"setpoint": "measured"},
     "integrated": {"setpoint": "integrated"},
     "vf0.3": {"violation_fraction": 0.3},
@@ -60,7 +60,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "gs0.5": {"gamma_safe": 0.5},
     "gs0.5-penalty": {"gamma_safe": 0.5, "recovery_penalty": -250.0},
     # A longer task horizon: the exit's +1000 seen from 20 steps away (0.9: 12 %, 0.99: 82 %).
-    "sac-g0.99": {"no_recovery": True, "gamma": 0.99},
+    "sac-g0.99": {"learner": "sac", "gamma": 0.99},
     "penalty-eps0.76-g0.99": {"recovery_penalty": -250.0, "eps_risk": 0.76, "gamma": 0.99},
     # Let a share of the flagged proposals through, so that the critic's false alarms (fast
     # moves along a free lane, which it never saw executed) get corrected.
@@ -68,8 +68,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "explore0.5": {"switch_explore": 0.5},
     "exec-explore0.2": {"switch_explore": 0.2, "task_record": "executed"},
     # Fixed against self-adaptive tank in training (plain SAC: offline data cannot label ad*).
-    "sac-eb8": {"no_recovery": True, "config": "eb8"},
-    "sac-ad8": {"no_recovery": True, "config": "ad8"},
+    "sac-eb8": {"learner": "sac", "config": "eb8"},
+    "sac-ad8": {"learner": "sac", "config": "ad8"},
     # Offline data kept in the online replays after pre-training (with path-start data).
     "offline-both": {"offline_replay": "both"},
     "offline-risk": {"offline_replay": "risk"},
@@ -97,6 +97,8 @@ COLUMNS = (
 
 def command(changes: dict[str, Any], seed: int, env_steps: int, out: Path, data: str) -> str:
     """The ``passive-rl train`` command line of one run (what `run_one` does in-process)."""
+    from training.config import learner_name
+
     parts = [f"passive-rl train --seed {seed} --env-steps {env_steps} --out {out}"]
     for k, v in changes.items():
         flag = "--" + k.replace("_", "-")
@@ -104,7 +106,7 @@ def command(changes: dict[str, Any], seed: int, env_steps: int, out: Path, data:
             parts.append(flag if v else "")
         else:
             parts.append(f"{flag} {v}")
-    if not changes.get("no_recovery"):
+    if learner_name(changes) == "recovery-rl":  # only Recovery RL pre-trains
         parts.append(f"--pretrain-data {data}")
     return " ".join(p for p in parts if p)
 
@@ -138,6 +140,7 @@ def run_one(
 ) -> dict[str, Any]:
     """Train (or resume, or skip) one run and return its row."""
     from training import TrainConfig, train
+    from training.config import learner_name
 
     changes = {**base, **VARIANTS[variant]}
     out = root / variant / f"s{seed}"
@@ -166,7 +169,7 @@ def run_one(
         progress=False,
         rerun="none",
         actors=1,
-        pretrain_data=None if changes.get("no_recovery") or resume else data,
+        pretrain_data=None if learner_name(changes) != "recovery-rl" or resume else data,
         **changes,
     )
     t0 = time.perf_counter()
