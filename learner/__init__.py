@@ -5,7 +5,7 @@ Pure torch + NumPy (no Ray, no MuJoCo): rollout actors import it for inference, 
 actor for training. Actions are normalised to [-1, 1]^act_dim; the env maps them to units.
 """
 
-from learner.agent import ACTING_MODULES, RISK_KEYS, TASK_KEYS, Agent, StackedLearner
+from learner.agent import ACTING_MODULES, Agent
 from learner.bench import bench_learner, bench_multi_learner
 from learner.checkpoint import (
     FORMAT_VERSION,
@@ -25,6 +25,7 @@ from learner.replay import (
     row_layout,
     split_transition,
 )
+from learner.stacked import RISK_KEYS, TASK_KEYS, StackedLearner
 
 __all__ = [
     "ACTING_MODULES",

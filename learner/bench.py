@@ -30,10 +30,11 @@ import numpy as np
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from learner.agent import Agent, StackedLearner
+from learner.agent import Agent
 from learner.config import AgentConfig
 from learner.multi import MultiSeedAgent
 from learner.replay import RiskReplay, TaskReplay
+from learner.stacked import StackedLearner
 
 _N_SYNTHETIC = 20_000  # replay fill; about the size of the reference's offline data
 _VIOLATION_RATE = 0.034  # the paper's offline data: 1,363 violations in 40,000 tuples

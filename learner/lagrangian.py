@@ -47,9 +47,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from learner.agent import Agent, _check_tensors, adam_state_tensors, restore_rng
+from learner.agent import Agent, _check_tensors, restore_rng
 from learner.config import AgentConfig
 from learner.networks import ObsView, QNetwork, TanhGaussianPolicy
+from learner.optim import adam_state_tensors
 from learner.replay import CostReplay, TaskReplay, row_layout
 
 #: Networks in state_dict order, and those a rollout actor needs to act and report its risk.

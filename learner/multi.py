@@ -20,9 +20,10 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from learner.agent import Agent, Batch, StackedLearner
+from learner.agent import Agent
 from learner.config import AgentConfig
 from learner.replay import RiskReplay, TaskReplay
+from learner.stacked import Batch, MetricMean, StackedLearner
 
 
 class MultiSeedAgent:
@@ -86,9 +87,7 @@ class MultiSeedAgent:
     ) -> list[dict[str, float]]:
         """update (task, risk) or update_risk (None, risk) per pair of per-seed batch lists;
         per-seed mean metrics, read from the device once."""
-        from learner.agent import _MetricMean
-
-        mean = _MetricMean()
+        mean = MetricMean()
         for task, risk in batches:
             mean.add(self._stack.update(task, risk))
         return mean.result() if mean.count else [{} for _ in self.agents]

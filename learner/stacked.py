@@ -1,0 +1,387 @@
+"""The training engine: the update of S agents of one config at once (`StackedLearner`).
+
+S = 1 for a lone `learner.agent.Agent`, more for `learner.multi.MultiSeedAgent`. The
+parameters of same-shape networks (twin critics, twin safety heads, and the same network
+across seeds) live stacked along a leading dimension (`_Stacked`) and are evaluated with
+batched matmuls; each agent's modules keep their own parameters as views into that storage.
+The steps' gradients are `learner.gradients`, the optimiser `learner.optim`.
+
+The engine reads and sets what `StackMember` names on each agent; it does not import the
+agent's module (which builds a StackedLearner for every agent).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from learner.config import AgentConfig
+from learner.gradients import STEPS, feature_major
+from learner.memory import keep_freed_memory
+from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy
+from learner.optim import StackedAdam, adam_step
+from learner.replay import RiskReplay, TaskReplay, row_layout
+
+TASK_KEYS = ("obs", "action", "reward", "next_obs", "done")
+RISK_KEYS = ("obs", "action", "cost", "next_obs", "done")
+
+Batch = Mapping[str, np.ndarray]
+
+
+class StackMember(Protocol):
+    """What `StackedLearner` reads and sets on each agent it trains (`learner.agent.Agent`):
+    the networks it stacks, alpha, the optimiser groups, the learning RNG and counters."""
+
+    config: AgentConfig
+    device: torch.device
+    actor: TanhGaussianPolicy
+    qf1: QNetwork
+    qf2: QNetwork
+    qf1_target: QNetwork
+    qf2_target: QNetwork
+    safety_critic: SafetyCritic
+    safety_critic_target: SafetyCritic
+    recovery: TanhGaussianPolicy
+    log_alpha: torch.Tensor
+    optimizers: dict[str, StackedAdam]
+    updates: int
+    risk_updates: int
+    version: int
+    _optim_params: dict[str, list[tuple[str, torch.Tensor]]]
+    _learn_gen: torch.Generator
+    _stack: StackedLearner
+
+    def _share_views(self, task_view: ObsView, risk_view: ObsView) -> None: ...
+
+
+class _Stacked:
+    """Same-shape networks (G of them) with their parameters stacked along a leading dim.
+
+    params[l] is layer tensor l: weights (G, out, in), biases (G, out, 1) so that they
+    broadcast over the batch as they are; a group of one is kept 2-D, without G, for
+    plain matmuls. The modules' own parameters become views of the slices, so module code,
+    optimisers and checkpoints keep seeing ordinary per-network tensors while the update
+    runs one batched matmul for all G.
+    """
+
+    def __init__(self, nets: Sequence[nn.Module]) -> None:
+        names = [n for n, _ in nets[0].named_parameters()]
+        self.params: list[torch.Tensor] = []
+        self.members: list[list[nn.Parameter]] = []
+        for name in names:
+            ps = [net.get_parameter(name) for net in nets]
+            stacked = torch.stack([p.detach() for p in ps]) if len(ps) > 1 else ps[0].detach()
+            if stacked.dim() == (2 if len(ps) > 1 else 1):
+                stacked = stacked.unsqueeze(-1)
+            stacked = stacked.clone(memory_format=torch.contiguous_format)
+            for p, view in zip(ps, self._split(stacked, ps), strict=True):
+                p.data = view
+            self.params.append(stacked)
+            self.members.append(ps)
+
+    @staticmethod
+    def _split(stacked: torch.Tensor, ps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        return stacked.view(len(ps), *ps[0].shape).unbind(0)
+
+    @torch.no_grad()
+    def lerp_from(self, source: _Stacked, tau: float) -> None:
+        for t, s in zip(self.params, source.params, strict=True):
+            t.lerp_(s, tau)
+
+
+# Networks of each stacked group, per agent, in the order they are stacked (per seed).
+_GROUPS: dict[str, Callable[[StackMember], tuple[nn.Module, ...]]] = {
+    "actor": lambda a: (a.actor.net,),
+    "critic": lambda a: (a.qf1.net, a.qf2.net),
+    "critic_target": lambda a: (a.qf1_target.net, a.qf2_target.net),
+    "safety": lambda a: (a.safety_critic.head1, a.safety_critic.head2),
+    "safety_target": lambda a: (a.safety_critic_target.head1, a.safety_critic_target.head2),
+    "recovery": lambda a: (a.recovery.net,),
+}
+
+
+class StackedLearner:
+    """The update of S agents of one config at once; S = 1 is a lone Agent's update.
+
+    Seeds never interact: each has its own parameters (slices of the stacked tensors), Adam
+    state, learning RNG and counters, so a seed's result equals that agent's update alone.
+    Batches are packed rows (S, B, row_width) as `RiskReplay.sample_rows` writes them.
+    """
+
+    def __init__(self, agents: Sequence[StackMember], compile: bool = False) -> None:
+        if not agents:
+            raise ValueError("StackedLearner needs at least one agent")
+        self.agents = list(agents)
+        self.size = len(self.agents)
+        self.config = cfg = self.agents[0].config
+        self.device = self.agents[0].device
+        if self.device.type == "cpu":
+            keep_freed_memory()
+        self.task_view = self.agents[0].actor.view
+        self.risk_view = self.agents[0].recovery.view
+        for a in self.agents[1:]:
+            a._share_views(self.task_view, self.risk_view)
+        self.nets = {
+            name: _Stacked([m for a in self.agents for m in members(a)])
+            for name, members in _GROUPS.items()
+        }
+        self.log_alpha = torch.stack([a.log_alpha.detach() for a in self.agents])
+        for a, view in zip(self.agents, self.log_alpha.unbind(0), strict=True):
+            a.log_alpha.data = view
+
+        # The stacked tensors each optimiser steps, and the module parameters they hold.
+        stacks = {
+            "actor": self.nets["actor"],
+            "critic": self.nets["critic"],
+            "safety_critic": self.nets["safety"],
+            "recovery": self.nets["recovery"],
+        }
+        optimizers: dict[str, StackedAdam] = {}
+        for name in self.agents[0]._optim_params:
+            if name == "alpha":
+                params = [self.log_alpha]
+                members = [[a.log_alpha for a in self.agents]]
+            else:
+                params, members = stacks[name].params, stacks[name].members
+            opt = StackedAdam(params, members, self.size, cfg.lr)
+            for a in self.agents:  # an agent that trained before keeps its moments
+                old = a.optimizers.get(name)
+                for _, p in a._optim_params[name]:
+                    if old is not None and p in old.state:
+                        opt.load_member(p, old.state[p])
+            opt.refresh()
+            optimizers[name] = opt
+        self.optimizers = optimizers
+        for a in self.agents:
+            a.optimizers = optimizers
+            a._stack = self
+
+        layout = row_layout(cfg.obs_dim, cfg.act_dim)
+        self._obs, self._act, self._next_obs = layout["obs"], layout["action"], layout["next_obs"]
+        self._signal, self._done = layout["signal"].start, layout["done"].start
+        self.row_width = layout["done"].stop
+        self._staging: dict[tuple[str, int], np.ndarray] = {}
+        self._noise_bufs: dict[tuple[str, int], torch.Tensor] = {}
+        self._fns: dict[str, Callable[..., Any]] = dict(STEPS)
+        if compile:
+            self.compile()
+
+    def compile(self) -> None:
+        """Run the four steps' loss-and-gradient functions through torch.compile.
+
+        Off by default: on the CPU measured (2 cores, torch 2.13) compiled updates ran
+        slower than these eager ones, after minutes of compilation on the first update.
+        Results agree to float tolerance.
+        """
+        self._fns = {k: torch.compile(f, fullgraph=True, dynamic=False) for k, f in STEPS.items()}
+
+    # -- batches -----------------------------------------------------------------------
+
+    def pack(self, role: str, batches: Sequence[Batch]) -> torch.Tensor:
+        """Per-seed field dicts -> packed rows on the device, (S, B, row_width)."""
+        keys = TASK_KEYS if role == "task" else RISK_KEYS
+        if len(batches) != self.size:
+            raise ValueError(f"{len(batches)} {role} batches for {self.size} seeds")
+        for b in batches:
+            missing = [k for k in keys if k not in b]
+            if missing:
+                raise KeyError(f"batch lacks {missing}; expected keys {list(keys)}")
+        n = len(batches[0]["obs"])
+        rows = self._stage(role, n)
+        cols = (self._obs, self._act, self._signal, self._next_obs, self._done)
+        for s, b in enumerate(batches):
+            for key, col in zip(keys, cols, strict=True):
+                value = np.asarray(b[key], dtype=np.float32)
+                rows[s, :, col] = value.reshape(n) if isinstance(col, int) else value
+        return self._to_device(rows)
+
+    def sample(
+        self,
+        role: str,
+        replays: Sequence[TaskReplay | RiskReplay],
+        batch_size: int,
+        rngs: Sequence[np.random.Generator],
+    ) -> torch.Tensor:
+        """One batch per seed from that seed's replay and rng, packed on the device."""
+        rows = self._stage(role, batch_size)
+        for s, (replay, rng) in enumerate(zip(replays, rngs, strict=True)):
+            replay.sample_rows(batch_size, rng, out=rows[s])
+        return self._to_device(rows)
+
+    def _stage(self, role: str, batch_size: int) -> np.ndarray:
+        # Reused every step: on CPU the update reads it in place, and a copy to CUDA from
+        # pageable memory has consumed it by the time the copy call returns.
+        key = (role, batch_size)
+        if key not in self._staging:
+            self._staging[key] = np.zeros((self.size, batch_size, self.row_width), np.float32)
+        return self._staging[key]
+
+    def _to_device(self, rows: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(rows).to(self.device, non_blocking=True)
+
+    def _noise(self, role: str, batch_size: int) -> torch.Tensor:
+        """Two standard-normal draws (2, S, B, act_dim), each seed from its own stream, in
+        the order and shapes of the policies' sample() calls."""
+        key = (role, batch_size)
+        buf = self._noise_bufs.get(key)
+        if buf is None:
+            shape = (2, self.size, batch_size, self.config.act_dim)
+            buf = self._noise_bufs[key] = torch.empty(shape, device=self.device)
+        for j in range(2):
+            for s, a in enumerate(self.agents):
+                buf[j, s].normal_(generator=a._learn_gen)
+        return buf
+
+    # -- the update --------------------------------------------------------------------
+
+    @torch.no_grad()
+    def update(
+        self,
+        task: Sequence[Batch] | torch.Tensor | None,
+        risk: Sequence[Batch] | torch.Tensor | None,
+    ) -> dict[str, torch.Tensor]:
+        """One step of every seed; metrics are (S,) tensors, left on the device.
+
+        task and risk: per-seed dicts or packed rows. With a task batch this is a full
+        update (risk=None: plain SAC); without, a risk-only update.
+        """
+        if task is None and risk is None:
+            raise ValueError("an update needs a task batch, a risk batch or both")
+        metrics: dict[str, torch.Tensor] = {}
+        if task is not None:
+            rows = task if isinstance(task, torch.Tensor) else self.pack("task", task)
+            metrics.update(self._sac_step(rows))
+        if risk is not None:
+            rows = risk if isinstance(risk, torch.Tensor) else self.pack("risk", risk)
+            metrics.update(self._risk_step(rows))
+        for a in self.agents:
+            if task is not None:
+                a.updates += 1
+            else:
+                a.risk_updates += 1
+            a.version += 1
+        return metrics
+
+    def train_on(
+        self,
+        task_replays: Sequence[TaskReplay] | None,
+        risk_replays: Sequence[RiskReplay] | None,
+        n_updates: int,
+        batch_size: int | None,
+        rngs: Sequence[np.random.Generator],
+    ) -> list[dict[str, float]]:
+        """n_updates steps on batches sampled from each seed's replays; per-seed means."""
+        bs = self.config.batch_size if batch_size is None else int(batch_size)
+        if len(rngs) != self.size:
+            raise ValueError(f"{len(rngs)} rngs for {self.size} seeds")
+        mean = MetricMean()
+        for _ in range(int(n_updates)):
+            # Per seed the task batch is drawn before the risk batch, as update() callers do.
+            task = None if task_replays is None else self.sample("task", task_replays, bs, rngs)
+            risk = None if risk_replays is None else self.sample("risk", risk_replays, bs, rngs)
+            mean.add(self.update(task, risk))
+        return mean.result() if n_updates > 0 else [{} for _ in range(self.size)]
+
+    def _sac_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg, nets, fn, opt = self.config, self.nets, self._fns, self.optimizers
+        act = rows[..., self._act].transpose(1, 2)
+        rew, done = rows[..., self._signal], rows[..., self._done]
+        x = feature_major(self.task_view(rows[..., self._obs]))
+        x_next = feature_major(self.task_view(rows[..., self._next_obs]))
+        noise = self._noise("task", rows.shape[1])
+        alpha = self.log_alpha.exp().unsqueeze(1)
+
+        grads, critic_loss, q_mean = fn["critic"](
+            nets["critic"].params,
+            nets["critic_target"].params,
+            nets["actor"].params,
+            x, x_next, act, rew, done, noise[0], alpha, cfg.reward_scale, cfg.gamma,
+        )  # fmt: skip
+        adam_step([(opt["critic"], grads)])
+        # Against the critics just updated, as the sequential SAC update does.
+        grads, actor_loss, logp = fn["actor"](
+            nets["actor"].params, nets["critic"].params, x, noise[1], alpha
+        )
+        metrics = {
+            "critic_loss": critic_loss,
+            "actor_loss": actor_loss,
+            "q_mean": q_mean,
+            "entropy": -logp.mean(1),
+        }
+        items = [(opt["actor"], grads)]
+        if cfg.autotune_alpha:
+            shifted = (logp + cfg.target_entropy).mean(1)
+            # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
+            # Alpha's step does not depend on the actor's, so one kernel call does both.
+            metrics["alpha_loss"] = -self.log_alpha * shifted
+            items.append((opt["alpha"], [-shifted]))
+        adam_step(items)
+        metrics["alpha"] = self.log_alpha.exp()
+
+        nets["critic_target"].lerp_from(nets["critic"], cfg.tau)
+        return metrics
+
+    def _risk_step(self, rows: torch.Tensor) -> dict[str, torch.Tensor]:
+        cfg, nets, fn, opt = self.config, self.nets, self._fns, self.optimizers
+        act = rows[..., self._act].transpose(1, 2)
+        cost, done = rows[..., self._signal], rows[..., self._done]
+        x = feature_major(self.risk_view(rows[..., self._obs]))
+        x_next = feature_major(self.risk_view(rows[..., self._next_obs]))
+        task_next = feature_major(self.task_view(rows[..., self._next_obs]))
+        noise = self._noise("risk", rows.shape[1])
+
+        grads, risk_loss, risk_mean, risk_target_mean = fn["safety"](
+            nets["safety"].params,
+            nets["safety_target"].params,
+            nets["actor"].params,
+            x, x_next, task_next, act, cost, done, noise[0], cfg.gamma_safe,
+        )  # fmt: skip
+        adam_step([(opt["safety_critic"], grads)])
+        grads, recovery_loss = fn["recovery"](
+            nets["recovery"].params, nets["safety"].params, x, noise[1]
+        )
+        adam_step([(opt["recovery"], grads)])
+
+        nets["safety_target"].lerp_from(nets["safety"], cfg.tau_safe)
+        return {
+            "risk_loss": risk_loss,
+            "risk_mean": risk_mean,
+            "risk_target_mean": risk_target_mean,
+            "recovery_risk": recovery_loss,
+        }
+
+    @staticmethod
+    def to_floats(metrics: Mapping[str, torch.Tensor]) -> list[dict[str, float]]:
+        """Per-seed dicts of host floats, with one device-to-host transfer for all."""
+        values = torch.stack([v.float() for v in metrics.values()]).t().tolist()
+        return [dict(zip(metrics, row, strict=True)) for row in values]
+
+
+class MetricMean:
+    """Running sum of per-step metric dicts of (S,) tensors, kept on the device."""
+
+    def __init__(self) -> None:
+        self.keys: tuple[str, ...] | None = None
+        self.total: torch.Tensor | None = None
+        self.count = 0
+
+    def add(self, metrics: Mapping[str, torch.Tensor]) -> None:
+        keys = tuple(metrics)
+        values = torch.stack([v.float() for v in metrics.values()])
+        if self.total is None:
+            self.keys, self.total = keys, values.double()
+        elif keys != self.keys:
+            raise ValueError(f"metrics {keys} differ from earlier steps' {self.keys}")
+        else:
+            self.total.add_(values)
+        self.count += 1
+
+    def result(self) -> list[dict[str, float]]:
+        if self.total is None or self.keys is None:
+            return [{}]
+        rows = (self.total / self.count).t().tolist()
+        return [dict(zip(self.keys, row, strict=True)) for row in rows]
