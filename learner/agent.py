@@ -35,7 +35,7 @@ from torch import nn
 
 from learner.config import AgentConfig
 from learner.networks import ObsView, QNetwork, SafetyCritic, TanhGaussianPolicy
-from learner.optim import ADAM_KEYS, StackedAdam, adam_state_tensors
+from learner.optim import ADAM_KEYS, StackedAdam, adam_state_tensors, adam_step
 from learner.replay import RiskReplay, TaskReplay
 from learner.stacked import RISK_KEYS, TASK_KEYS, Batch, MetricMean, StackedLearner
 
@@ -45,8 +45,10 @@ __all__ = [
     "TASK_KEYS",
     "Agent",
     "Batch",
+    "StackedAdam",
     "StackedLearner",
     "adam_state_tensors",
+    "adam_step",
     "restore_rng",
 ]
 
