@@ -64,7 +64,7 @@ POLICY_INFERENCE_P99_MS = 0.5
 
 
 def _percentiles(x) -> dict[str, Any]:
-    from deploy.controller import percentiles
+    from deploy.ticklog import percentiles
 
     return percentiles(np.asarray(x, dtype=np.float64))
 

@@ -33,7 +33,7 @@ The info queryable has a thread of its own, answering at most one query per
 ``INFO_MIN_INTERVAL_S``; the main thread only waits for the end (SIGINT/SIGTERM, ``duration``,
 ``stop``) and then wakes the two with a message of the session to itself. While serving, the
 garbage collector runs only in the serving thread right after an answer has gone out, and only
-on what was allocated since the start (``deploy.controller.paused_gc``).
+on what was allocated since the start (``deploy.realtime.paused_gc``).
 
 Hot switching: a background thread polls the checkpoint directory (``reload_s``, default 0.5 s;
 ``save_checkpoint`` replaces it atomically). When ``meta.json`` names other weights (SHA-256),
@@ -79,7 +79,7 @@ INFERENCE_CAP = 1_000_000
 #: ``policy/info`` reports percentiles over this many of the latest inference times.
 INFO_WINDOW = 1024
 #: SCHED_FIFO priority of the serving thread where permitted: below the control loop's
-#: (``deploy.controller.RT_PRIORITY``), so that on a shared machine the loop still comes first.
+#: (``deploy.realtime.RT_PRIORITY``), so that on a shared machine the loop still comes first.
 SERVE_RT_PRIORITY = 9
 #: Pause of the serving thread after a pass that met ``OBS_DRAIN`` (seconds).
 FLOOD_PAUSE_S = 0.0002
@@ -339,7 +339,7 @@ class PolicyServer:
         counts), over the ``last`` answers or all kept."""
         import numpy as np
 
-        from deploy.controller import percentiles
+        from deploy.ticklog import percentiles
 
         # A copy first (one step under the interpreter lock): an array that exports its buffer
         # cannot grow, and the serving thread appends to it meanwhile.
@@ -395,8 +395,8 @@ def _answer_loop(
     started: threading.Event | None = None,
 ) -> None:
     """The serving thread: wait for observations, answer the newest valid one of each pass.
-    ``realtime``: this thread's scheduling (``deploy.controller.realtime_scheduling``)."""
-    from deploy.controller import collect_if_due, realtime_scheduling
+    ``realtime``: this thread's scheduling (``deploy.realtime.realtime_scheduling``)."""
+    from deploy.realtime import collect_if_due, realtime_scheduling
 
     counters = server.counters
     with realtime_scheduling(realtime, SERVE_RT_PRIORITY) as obtained:
@@ -504,7 +504,7 @@ def _serve(
                 name="checkpoint-watch",
             )
         )
-    from deploy.controller import paused_gc
+    from deploy.realtime import paused_gc
 
     # What exists now (torch, the agent, Zenoh's objects) lives for the whole run: frozen, a
     # collection while serving only walks what is new; and collections run only where the

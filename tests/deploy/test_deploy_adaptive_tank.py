@@ -8,7 +8,8 @@ import signal
 import numpy as np
 import pytest
 
-from deploy.controller import ControlCore, ControlSettings, control
+from deploy.controller import ControlSettings, control
+from deploy.core import ControlCore
 from deploy.recording import (
     ADAPTIVE_SCALARS,
     SCALARS,

@@ -59,7 +59,7 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key
 def test_paused_gc_collects_only_when_asked():
     import gc
 
-    from deploy.controller import collect_if_due, paused_gc
+    from deploy.realtime import collect_if_due, paused_gc
 
     class Cycle:
         def __init__(self) -> None:
@@ -81,7 +81,7 @@ def test_paused_gc_collects_only_when_asked():
 
 def test_locked_memory_locks_or_says_why_and_unlocks_after():
     """mlockall where permitted (as root here); otherwise the reason, never an exception."""
-    from deploy.controller import locked_memory
+    from deploy.realtime import locked_memory
 
     def locked_kb() -> int:
         with open("/proc/self/status", encoding="ascii") as f:
@@ -100,7 +100,8 @@ def test_locked_memory_locks_or_says_why_and_unlocks_after():
 def test_pinned_cpu_pins_the_thread_and_restores_it():
     import os
 
-    from deploy.controller import ControlSettings, pinned_cpu
+    from deploy.controller import ControlSettings
+    from deploy.realtime import pinned_cpu
 
     allowed = sorted(os.sched_getaffinity(0))
     with pinned_cpu("off") as got:

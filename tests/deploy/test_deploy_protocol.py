@@ -12,7 +12,9 @@ import pytest
 
 from deploy import protocol as P
 from deploy.auth import Credentials, load_key, write_key
-from deploy.controller import ActionGate, ControlCore, ControlSettings
+from deploy.controller import ControlSettings
+from deploy.core import ControlCore
+from deploy.gate import ActionGate
 from deploy.transport import check_endpoint, is_loopback
 
 OBS = np.arange(9, dtype=np.float32) / 10
