@@ -113,6 +113,8 @@ MAX_LAG_NS = 20 * TICK_NS
 #: The recorder, an info reply or the garbage collector may use the slack before a deadline
 #: only when this much is left.
 PUMP_SLACK_NS = 400_000
+#: Longest a live-counters query waits for slack before the loop answers it anyway.
+INFO_MAX_WAIT_NS = 200_000_000
 #: Capacity of the action subscriber's ring; Zenoh keeps the newest when it is full.
 ACTION_RING = 64
 #: Payloads checked per tick at most: bounds the time a flood can take from one tick.
@@ -340,6 +342,7 @@ class Controller:
         c = log.c
         seq = 0
         tick = 0
+        last_info_ns = time.monotonic_ns()
         current: protocol.Action | None = None
         holding = True
         periods, ages_us = log.periods, log.ages_us
@@ -480,16 +483,21 @@ class Controller:
                 if lag > MAX_LAG_NS:
                     c["slips"] += 1
                     release = done
-            if release - done > PUMP_SLACK_NS:
+            slack = release - done > PUMP_SLACK_NS
+            if slack or done - last_info_ns > INFO_MAX_WAIT_NS:
+                # Live counters, answered in the slack; a loop that has had no slack for
+                # INFO_MAX_WAIT_NS answers one anyway, so that an overloaded controller can
+                # still be watched (at most one reply per INFO_MAX_WAIT_NS then).
+                last_info_ns = done
                 query = info_q.try_recv()
-                if query is not None:  # live counters, answered in the slack only
+                if query is not None:
                     with query:
                         query.reply(
                             self.keys["control_info"], json.dumps(self.summary(), default=float)
                         )
-                elif recorder is not None:
+                elif recorder is not None and slack:
                     recorder.pump()
-                if release - time.monotonic_ns() > PUMP_SLACK_NS:
+                if slack and release - time.monotonic_ns() > PUMP_SLACK_NS:
                     collect_if_due()  # the collector runs here, never inside a tick
             remaining = release - time.monotonic_ns()
             if remaining > 0:

@@ -120,3 +120,46 @@ def test_pinned_cpu_pins_the_thread_and_restores_it():
         ControlSettings(cpu=bad)
     with pytest.raises(ValueError, match="not with --realtime off"):
         ControlSettings(cpu=allowed[0], realtime="off")
+
+
+@pytest.mark.slow
+def test_a_loop_without_slack_still_answers_its_live_counters(tmp_path, deploy_key, monkeypatch):
+    """An overloaded loop (here: no tick ever leaves the slack the info reply waits for) still
+    answers a live-counters query, at most every INFO_MAX_WAIT_NS: the controller can be
+    watched exactly when it is in trouble."""
+    import json
+    import threading
+    import time
+
+    import zenoh
+
+    from deploy import controller, protocol
+    from deploy.transport import session_config
+
+    monkeypatch.setattr(controller, "PUMP_SLACK_NS", 10**12)  # never any slack
+    port, listen = free_port(), free_port()
+    stop = threading.Event()
+    out: dict = {}
+    settings = ControlSettings(
+        layer=True,
+        endpoint=f"tcp/127.0.0.1:{port}",
+        listen=f"tcp/127.0.0.1:{listen}",
+        duration=300,
+        key=str(deploy_key),
+    )
+    runner = threading.Thread(target=lambda: out.update(control(settings, stop)), daemon=True)
+    runner.start()
+    key = protocol.keys(protocol.DEFAULT_PREFIX)["control_info"]
+    live = None
+    try:
+        with zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{listen}"])) as monitor:
+            end = time.monotonic() + 120
+            while live is None and time.monotonic() < end and runner.is_alive():
+                for reply in monitor.get(key, timeout=1.0):
+                    if reply.ok is not None:
+                        live = json.loads(reply.ok.payload.to_bytes())
+    finally:
+        stop.set()
+        runner.join(timeout=60)
+    assert live is not None and live["running"] and live["ticks"] > 0, out
+    assert out["exit"] == "stopped", out
