@@ -425,7 +425,7 @@ def freed_memory_page_faults(repeats: int = 3) -> dict[str, float]:
 def print_bench_learner(seconds: float) -> dict[str, dict]:
     """The learner against its matmul-bound limit, one agent and groups of 5 and 10 seeds, on
     CPU and (when present) CUDA; then offline collection per actor."""
-    from bench.sim import _rate
+    from bench.sim import rate_of
     from learner import memory
     from offline_data.collect import WorkerStream
 
@@ -471,7 +471,7 @@ def print_bench_learner(seconds: float) -> dict[str, dict]:
     # Offline collection per actor: one collector's stream, in this process (what each Ray
     # collector actor runs).
     stream = WorkerStream(0, seed=0)
-    rate = _rate(lambda: stream.collect(50), seconds, 50)
+    rate = rate_of(lambda: stream.collect(50), seconds, 50)
     print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
     return out
 

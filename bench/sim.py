@@ -4,9 +4,11 @@ tick loops and env steps/s on one compiled model, best of interleaved rounds."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 
-def _rate(fn, seconds: float, batch: int) -> float:
+def rate_of(fn: Callable[[], Any], seconds: float, batch: int) -> float:
     """Calls of ``fn`` (each doing ``batch`` units) per second, over about ``seconds``."""
     fn()  # warm up
     n, t0 = 0, time.perf_counter()
@@ -23,7 +25,7 @@ def _best_of(fns: dict[str, tuple], seconds: float, rounds: int = 5) -> dict[str
     best = dict.fromkeys(fns, 0.0)
     for _ in range(rounds):
         for name, (fn, batch) in fns.items():
-            best[name] = max(best[name], _rate(fn, seconds / rounds, batch))
+            best[name] = max(best[name], rate_of(fn, seconds / rounds, batch))
     return best
 
 

@@ -21,10 +21,10 @@ from __future__ import annotations
 
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
+from bench.sim import rate_of
 from training.driver import Driver
 
 
@@ -72,16 +72,6 @@ def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
     }
 
 
-def _rate(fn: Callable[[], Any], seconds: float, batch: int) -> float:
-    """Calls of `fn` (each doing `batch` units) per second, over about `seconds`."""
-    fn()  # warm up
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        fn()
-        n += batch
-    return n / (time.perf_counter() - t0)
-
-
 def bench_train(
     seconds: float, config: str = "agnostic", fragment: int = 50, group: int = 5
 ) -> dict[str, float]:
@@ -112,7 +102,7 @@ def bench_train(
         obs, _, terminated, truncated, _ = env.step(action)
         state["obs"] = env.reset()[0] if terminated or truncated else obs
 
-    out["plain_loop_steps_per_s"] = _rate(plain_step, seconds, 1)
+    out["plain_loop_steps_per_s"] = rate_of(plain_step, seconds, 1)
     torch.set_num_threads(threads)
 
     with ray_session() as session:
@@ -150,7 +140,7 @@ def bench_train(
         threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
         learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
         ray.get([learner.add_fragment.remote(0, f) for f in frags])
-        out["learner_updates_per_s"] = _rate(
+        out["learner_updates_per_s"] = rate_of(
             lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
         )
         ray.kill(learner)
@@ -158,13 +148,13 @@ def bench_train(
         threads = learner_threads(TrainConfig(), cpus, 1, group)
         glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
         ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
-        out[f"group{group}_learner_seed_updates_per_s"] = _rate(
+        out[f"group{group}_learner_seed_updates_per_s"] = rate_of(
             lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group
         )
         risk = {k: np.concatenate([ray.get(f)["risk"][k] for f in frags]) for k in
                 ("obs", "action", "cost", "next_obs", "done")}  # fmt: skip
         risk["cost"][::20] = 1.0  # some violations, as offline data has
-        out[f"group{group}_pretrain_seed_updates_per_s"] = _rate(
+        out[f"group{group}_pretrain_seed_updates_per_s"] = rate_of(
             lambda: ray.get(glearner.pretrain.remote(risk, TRAIN_CHUNK)), seconds,
             TRAIN_CHUNK * group,
         )  # fmt: skip
