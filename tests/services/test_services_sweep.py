@@ -8,6 +8,7 @@ import json
 import pytest
 
 from services import cli
+from training import sweep_plan
 from training import sweeps as sweep
 from training.rundir import CHECKPOINT_DIR, MARKER_FILE, METRICS_FILE
 
@@ -143,7 +144,7 @@ def test_every_train_option_reaches_the_trials(tmp_path):
     def trial_of(argv):
         args = build_parser().parse_args(["sweep", "--out", str(tmp_path), *argv])
         sc = from_namespace(sweep.SweepConfig, args, trial=from_namespace(TrainConfig, args))
-        return sweep._trial_config(sc, "eb8", 3, tmp_path / "eb8" / "seed3", resume=False)
+        return sweep_plan._trial_config(sc, "eb8", 3, tmp_path / "eb8" / "seed3", resume=False)
 
     given = ["--no-recovery", "--eps-risk", "0.5", "--risk-state", "wrench+position"]
     given += ["--updates-per-step", "0.5", "--random-warmup", "7", "--reward", "distance"]

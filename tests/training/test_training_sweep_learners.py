@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from training import TrainConfig, sweeps
+from training import TrainConfig, sweep_plan, sweeps
 from training import report as rep
 from training.evaluation import model_test_markdown, model_test_table
 
@@ -300,9 +300,9 @@ def test_an_unset_energy_cost_matches_a_checkpoint_of_what_it_resolves_to(tmp_pa
     (t,) = _plan(sc)
     assert t.params["energy_cost"] is None
     same = {"energy_cost": (None, sc.trial.replace(config="eb4").effective_energy_cost)}
-    sweeps._check_params(t.dir, {"energy_cost": 50.0}, t.params, same)
+    sweep_plan._check_params(t.dir, {"energy_cost": 50.0}, t.params, same)
     with pytest.raises(ValueError, match=r"energy-cost=25\.0"):
-        sweeps._check_params(t.dir, {"energy_cost": 25.0}, t.params, same)
+        sweep_plan._check_params(t.dir, {"energy_cost": 25.0}, t.params, same)
 
 
 def test_training_cost_compares_rates_when_configs_trained_for_different_lengths():

@@ -1,0 +1,184 @@
+"""`SweepConfig`, the options of one sweep, and the parsers of its list options (configs,
+seeds, learners); `training.sweeps` runs it."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+from training.config import LEARNERS, LearnerName, TrainConfig
+
+DEFAULT_CONFIGS = "agnostic,eb4,eb8,eb10,eb8-ef7"
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """Every (config, seed) trial of one training setup, or every (learner, config, seed) of
+    several learners (`sweep`)."""
+
+    configs: str = DEFAULT_CONFIGS
+    """comma-separated experiment configs"""
+    learners: str = ""
+    """comma-separated learners side by side (recovery-rl, sac-lag, sac); with two or more
+    each trial is in OUT/<learner>/<config>/seed<k> (default: --learner alone, in
+    OUT/<config>/seed<k>)"""
+    seeds: str = "0-9"
+    """seeds: a range 0-9, a list 0,3,5, or both"""
+    env_steps: int = 10_000
+    """env steps per trial"""
+    env_steps_for: str = ""
+    """env steps of some configs instead, e.g. eb4=35000,eb8=25000 (the others: --env-steps)"""
+    out: str = "runs/sweep"
+    """sweep directory"""
+    actors_per_trial: int = 1
+    """rollout actors per trial"""
+    max_parallel: int = 0
+    """at most this many learners at once (0: as many as the CPUs allow)"""
+    seeds_per_learner: int = 5
+    """seeds of one config (and learner) trained together in one learner (stacked networks);
+    1: alone"""
+    trial: TrainConfig = field(default_factory=TrainConfig)
+    """the training options every trial gets (its run fields are set per trial)"""
+
+    def validate(self) -> tuple[list[str], list[int]]:
+        """Check the values; returns the parsed configs and seeds. ValueError otherwise."""
+        if self.actors_per_trial < 1:
+            raise ValueError(f"--actors-per-trial={self.actors_per_trial} must be >= 1")
+        if self.max_parallel < 0:
+            raise ValueError(f"--max-parallel={self.max_parallel} must be >= 0")
+        if self.seeds_per_learner < 1:
+            raise ValueError(f"--seeds-per-learner={self.seeds_per_learner} must be >= 1")
+        if self.trial.rerun not in (None, "none"):
+            raise ValueError(
+                f"--rerun={self.trial.rerun!r}: each trial records to "
+                "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
+            )
+        self.learner_list()
+        configs = parse_configs(self.configs)
+        unknown = sorted(set(self.steps_per_config()) - set(configs))
+        if unknown:
+            raise ValueError(
+                f"--env-steps-for names {unknown}, which are not among --configs {configs}"
+            )
+        return configs, parse_seeds(self.seeds)
+
+    def steps_per_config(self) -> dict[str, int]:
+        """`env_steps_for` parsed: {config: env steps} (ValueError naming a bad entry)."""
+        out: dict[str, int] = {}
+        for item in filter(None, (x.strip() for x in str(self.env_steps_for).split(","))):
+            name, sep, value = item.partition("=")
+            try:
+                steps = int(value) if sep else 0
+            except ValueError:
+                steps = 0
+            if not name.strip() or steps < 1:
+                raise ValueError(
+                    f"--env-steps-for entry {item!r} must be CONFIG=STEPS with STEPS an "
+                    "integer >= 1, e.g. eb4=35000"
+                )
+            out[name.strip().lower()] = steps
+        return out
+
+    def steps_for(self, config: str) -> int:
+        """Env steps of `config`'s trials: its `env_steps_for` entry, else `env_steps`."""
+        return self.steps_per_config().get(config, self.env_steps)
+
+    def learner_list(self) -> list[LearnerName]:
+        """The learners of this sweep, in order (ValueError for an unknown name)."""
+        if not str(self.learners).strip():
+            return [self.trial.learner]
+        names = parse_learners(self.learners)
+        if self.trial.learner != "recovery-rl":
+            raise ValueError(
+                f"--learners {self.learners!r} sets each trial's learner; it cannot be combined "
+                f"with --learner {self.trial.learner}"
+            )
+        return names
+
+    @property
+    def per_learner_dirs(self) -> bool:
+        """Run directories OUT/<learner>/<config>/seed<k> (two or more learners), else
+        OUT/<config>/seed<k>."""
+        return len(self.learner_list()) > 1
+
+    def learner_trial(self, learner: LearnerName) -> TrainConfig:
+        """The training options of `learner`'s trials (run fields set per trial later): with
+        `learners` given, `trial` with that learner, pre-training data for Recovery RL only."""
+        if not str(self.learners).strip():
+            return self.trial
+        changes: dict[str, Any] = {"learner": learner}
+        if learner != "recovery-rl":
+            changes["pretrain_data"] = None  # nothing to pre-train
+        return self.trial.replace(**changes)
+
+    def trial_dir(self, out: Path, learner: LearnerName, config: str, seed: int) -> Path:
+        """The run directory of one trial."""
+        if self.per_learner_dirs:
+            return out / learner / config / f"seed{seed}"
+        return out / config / f"seed{seed}"
+
+
+_SEED_ITEM = re.compile(r"^(\d+)(?:-(\d+))?$")
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """``"0-9"`` -> 0..9, ``"0,3,5"`` -> [0, 3, 5], ``"0-2,7"`` -> [0, 1, 2, 7]. ValueError."""
+    items = [s.strip() for s in str(spec).split(",")]
+    if not spec or not str(spec).strip() or any(not s for s in items):
+        raise ValueError(f"--seeds {spec!r}: expected a range like 0-9 or a list like 0,3,5")
+    seeds: list[int] = []
+    for item in items:
+        m = _SEED_ITEM.match(item)
+        if not m:
+            raise ValueError(
+                f"--seeds {spec!r}: {item!r} is not a seed or a range A-B of seeds >= 0 "
+                "(expected e.g. 0-9 or 0,3,5)"
+            )
+        lo = int(m.group(1))
+        hi = int(m.group(2)) if m.group(2) is not None else lo
+        if hi < lo:
+            raise ValueError(f"--seeds {spec!r}: range {item!r} is empty (end below start)")
+        seeds.extend(range(lo, hi + 1))
+    dup = sorted({s for s in seeds if seeds.count(s) > 1})
+    if dup:
+        raise ValueError(f"--seeds {spec!r}: seeds {dup} appear more than once")
+    return seeds
+
+
+def parse_learners(spec: str) -> list[LearnerName]:
+    """``"recovery-rl,sac"`` -> ["recovery-rl", "sac"] (names of `TrainConfig.learner`)."""
+    items = [s.strip() for s in str(spec).split(",")]
+    if not str(spec).strip() or any(not s for s in items):
+        raise ValueError(
+            f"--learners {spec!r}: expected a comma-separated list of {', '.join(LEARNERS)}"
+        )
+    for item in items:
+        if item not in LEARNERS:
+            raise ValueError(
+                f"--learners {spec!r}: {item!r} is not a learner; allowed: {', '.join(LEARNERS)}"
+            )
+    dup = sorted({n for n in items if items.count(n) > 1})
+    if dup:
+        raise ValueError(f"--learners {spec!r}: learners {dup} appear more than once")
+    return [cast(LearnerName, n) for n in items]
+
+
+def parse_configs(spec: str) -> list[str]:
+    """Canonical config names of a comma-separated list (the env's message for unknown ones)."""
+    from maze.config import ExperimentConfig
+
+    items = [s.strip() for s in str(spec).split(",")]
+    if not spec or not str(spec).strip() or any(not s for s in items):
+        raise ValueError(f"--configs {spec!r}: expected a comma-separated list like agnostic,eb8")
+    names = []
+    for item in items:
+        try:
+            names.append(ExperimentConfig.parse(item).name)
+        except ValueError as e:
+            raise ValueError(f"--configs: {e}") from e
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"--configs {spec!r}: configs {dup} appear more than once")
+    return names

@@ -1,0 +1,255 @@
+"""The plan of a sweep: its trials (one per learner, config and seed) with their state
+(finished, to resume, to start), each trial's training config, the markers of finished trials,
+and the grouping of trials into learners. The run of one trial or group, `run_trial` and
+`run_group`, is the body of a scheduled task (`training.sweep_schedule`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from maze.config import VIOLATION_TYPES
+from training.config import LearnerName, TrainConfig, learner_name
+from training.rundir import RunDir, read_json
+from training.sweep_config import SweepConfig
+
+if TYPE_CHECKING:
+    from training.trainer import TrainResult
+
+#: Summary column of the violations per success, pooled over a row's seeds.
+PER_SUCCESS = "violations_per_success"
+
+
+@dataclass
+class Trial:
+    """One (learner, config, seed) of a sweep: its run directory, the parameters it trains
+    with, and what is left to do (`cfg`) or what it gave (`record`)."""
+
+    config: str
+    seed: int
+    dir: Path
+    params: dict[str, Any]
+    cfg: TrainConfig | None = None  # what to run (None: finished)
+    record: dict[str, Any] | None = None  # set once finished (marker contents)
+    learner: LearnerName = "recovery-rl"
+    label: str = ""  # how progress lines name it (default: its config)
+
+    @property
+    def name(self) -> str:
+        return self.label or self.config
+
+
+def energy_per_episode(run_dir: Path) -> float | None:
+    """Mean ``energy_used`` [J] of the episode rows of a run's ``metrics.jsonl`` (None without
+    any)."""
+    path = RunDir(run_dir).metrics
+    total, n = 0.0, 0
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                e = row.get("energy_used") if isinstance(row, dict) else None
+                if row.get("kind") == "episode" and isinstance(e, (int, float)):
+                    total, n = total + float(e), n + 1
+    except OSError:
+        return None
+    return total / n if n else None
+
+
+def trial_record(
+    config: str,
+    seed: int,
+    params: dict[str, Any],
+    counters: dict[str, Any],
+    run_dir: Path | None = None,
+) -> dict[str, Any]:
+    """The marker / table row of a finished trial from its checkpoint counters (and its
+    metrics: the energy drain per episode)."""
+    viol = {k: int(counters["violations"][k]) for k in VIOLATION_TYPES}
+    total = sum(viol.values())
+    rec = {
+        "learner": learner_name(params),
+        "config": config,
+        "seed": seed,
+        "params": params,
+        "episodes": int(counters["episodes"]),
+        "successes": int(counters["successes"]),
+        **{f"violations_{k}": v for k, v in viol.items()},
+        "violations_total": total,
+        "terminal_violations": int(counters.get("terminal_violations", 0)),
+        "success_violation_ratio": int(counters["successes"]) / max(1, total),
+        "updates": int(counters.get("updates", 0)),
+        "env_steps_done": int(counters["env_steps"]),
+    }
+    return complete_record(rec, run_dir)
+
+
+def complete_record(rec: dict[str, Any], run_dir: Path | None) -> dict[str, Any]:
+    """A record with the learner, violations per success and energy drain filled in where it
+    has none (a marker written before they were recorded)."""
+    rec = dict(rec)
+    rec.setdefault("learner", learner_name(rec.get("params", {})))
+    succ, ended = int(rec["successes"]), int(rec.get("terminal_violations", 0))
+    rec.setdefault(PER_SUCCESS, ended / succ if succ else None)
+    if rec.get("energy_per_episode") is None and run_dir is not None:
+        rec["energy_per_episode"] = energy_per_episode(run_dir)
+    return rec
+
+
+def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool) -> TrainConfig:
+    changes: dict[str, Any] = {
+        "config": config,
+        "seed": seed,
+        "actors": sc.actors_per_trial,
+        "env_steps": sc.steps_for(config),
+        "out": str(d),
+        "progress": False,
+        "rerun": "none",
+        "resume": str(d) if resume else None,
+    }
+    if resume:
+        changes["pretrain_data"] = None  # a resumed trial was pre-trained when it started
+    return sc.trial.replace(**changes)
+
+
+def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> list[Trial]:
+    """Every trial with its state; checks each trial's config and files (ValueError)."""
+    from training.trainer import prepare
+
+    learners = sc.learner_list()
+    nested = sc.per_learner_dirs
+    trials = []
+    for learner in learners:
+        lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
+        for config in configs:
+            steps = sc.steps_for(config)
+            params = lc.trial.replace(env_steps=steps).trial_params()
+            # `auto` and what it stands for in this sweep train the same run; so do an unset
+            # energy cost and the one it resolves to for this config (a checkpoint records
+            # the resolved one).
+            same = {
+                "offline_replay": ("auto", lc.trial.offline_kept),
+                "energy_cost": (None, lc.trial.replace(config=config).effective_energy_cost),
+            }
+            for seed in seeds:
+                d = sc.trial_dir(out, learner, config, seed)
+                run_dir = RunDir(d)
+                label = f"{learner}/{config}" if nested else ""
+                t = Trial(config, seed, d, params, learner=learner, label=label)
+                if run_dir.marker.is_file():
+                    rec = read_json(run_dir.marker)
+                    _check_params(d, rec.get("params", {}), params, same)
+                    t.record = complete_record(rec, d)
+                elif run_dir.has_checkpoint():
+                    meta = run_dir.read_meta()
+                    run_meta, counters = meta["extra"]["run"], meta["extra"]["counters"]
+                    _check_params(d, {**run_meta, "env_steps": None}, params, same)
+                    done = int(counters["env_steps"])
+                    if done == steps:  # finished, but the marker was not written
+                        t.record = trial_record(config, seed, params, counters, d)
+                    elif done > steps:
+                        raise ValueError(
+                            f"{d} holds a run of {done} env steps, more than the sweep's "
+                            f"{steps} for {config}; use another --out"
+                        )
+                    else:
+                        t.cfg = _trial_config(lc, config, seed, d, resume=True)
+                else:
+                    # A trial that stopped before its first checkpoint starts again from
+                    # nothing.
+                    run_dir.metrics.unlink(missing_ok=True)
+                    t.cfg = _trial_config(lc, config, seed, d, resume=False)
+                if t.cfg is not None:
+                    prepare(t.cfg)  # the trial's own checks, before any work
+                trials.append(t)
+    return trials
+
+
+def _check_params(
+    run_dir: Path,
+    have: dict[str, Any],
+    want: dict[str, Any],
+    same: dict[str, tuple[Any, Any]] | None = None,
+) -> None:
+    """ValueError naming the first option whose recorded value differs from this sweep's;
+    `same` maps an option to (value, what it stands for here), compared as equal; the
+    recorded learner is read as `learner_name` reads it (older markers name plain SAC apart)."""
+    aliases = same or {}
+    have = {**have, "learner": learner_name(have)}
+    for k, b in want.items():
+        if have.get(k) is None:  # not recorded (env_steps of a checkpoint: checked apart)
+            continue
+        a = have[k]
+        if k in aliases:
+            alias, meant = aliases[k]
+            a, b = (meant if a == alias else a), (meant if b == alias else b)
+        same = math.isclose(float(a), float(b)) if isinstance(b, float) else a == b
+        if not same:
+            flag = k.replace("_", "-")
+            raise ValueError(
+                f"{run_dir} was trained with {flag}={a!r}, this sweep asks for {flag}={b!r}; "
+                "use another --out (or the same options)"
+            )
+
+
+def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
+    """One trial (runs as a Ray task): `train`, then the marker. Returns the trial's record."""
+    from training.trainer import train
+
+    return _write_marker(cfg, config, seed, params, train(cfg))
+
+
+def run_group(
+    cfgs: list[TrainConfig],
+    trials: list[tuple[str, int]],
+    params: dict[str, Any],
+    rollout_cpus: float,
+) -> list[dict[str, Any]]:
+    """Several seeds of one config in one learner (runs as a Ray task): `train_group`, then
+    each trial's marker. Returns the trials' records, in order."""
+    from training.trainer import train_group
+
+    results = train_group(cfgs, rollout_cpus=rollout_cpus)
+    return [
+        _write_marker(cfg, config, seed, params, result)
+        for cfg, (config, seed), result in zip(cfgs, trials, results, strict=True)
+    ]
+
+
+def _write_marker(
+    cfg: TrainConfig, config: str, seed: int, params: dict[str, Any], result: TrainResult
+) -> dict[str, Any]:
+    """The record of a trial that trained, from its checkpoint's counters, written as its
+    marker; RuntimeError for a run that was interrupted (it has no marker, so it resumes)."""
+    if result.interrupted:
+        raise RuntimeError(f"train {config} seed {seed} was interrupted")
+    run_dir = RunDir(cfg.out or "")
+    meta = run_dir.read_meta()
+    record = trial_record(config, seed, params, meta["extra"]["counters"], run_dir.path)
+    run_dir.write_marker(record)
+    return record
+
+
+def learner_units(todo: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
+    """The trials grouped into learners: seeds of one (learner, config) that start together
+    (all fresh, or all resumed from the same env step), at most `seeds_per_learner` per
+    learner."""
+    buckets: dict[tuple[str, str, int], list[Trial]] = {}
+    for t in todo:
+        assert t.cfg is not None
+        start = -1
+        if t.cfg.resume is not None:
+            start = int(RunDir(t.dir).read_meta()["extra"]["counters"]["env_steps"])
+        buckets.setdefault((t.learner, t.config, start), []).append(t)
+    units = []
+    for trials in buckets.values():
+        for k in range(0, len(trials), seeds_per_learner):
+            units.append(trials[k : k + seeds_per_learner])
+    return units
