@@ -49,13 +49,9 @@ from typing import Any
 
 from maze.config import VIOLATION_TYPES, ExperimentConfig, config_order
 from training.config import LEARNERS, TrainConfig, learner_name
-from training.evaluation import (
-    RUN_INFO,
-    deploy_markdown,
-    model_test_markdown,
-    read_csv,
-    versions,
-)
+from training.deployment_tables import deploy_markdown
+from training.eval_files import RUN_INFO, read_csv, versions
+from training.model_test import model_test_markdown
 from training.stats import markdown_table
 
 #: Largest difference in success rate (share of episodes) that counts as "similar success".
