@@ -14,24 +14,8 @@ Inputs (each optional; a missing one makes its section say so and its claims "no
   where given, a commands file (one command per line, as ``passive-rl reproduce`` writes).
 
 Every number in the report is read from those files; nothing is typed in by hand. The claims'
-verdicts (holds / does not hold / not tested) are computed from the same numbers:
-
-1. without the layer the agnostic policy violates the flow constraint at deployment settings:
-   holds when the agnostic models' no-layer deployment episodes have > 0 flow violations;
-2. with the layer no energy constraint is ever violated, for any model: holds when every
-   model's layer episodes have 0 tank and 0 flow violations;
-3. passivity-aware policies (eb4, eb8) drain the tank more slowly than agnostic at similar
-   success: holds when, with the layer (the paper's passivity-ensured deployment, where every
-   episode runs until it ends by itself), each of eb4 / eb8 present has a lower drain rate
-   (energy used per second of episode) than agnostic and a success rate within
-   ``SIMILAR_SUCCESS`` of agnostic's;
-4. tighter constraints in training cost successes in training: over every pair of sweep configs
-   where one is strictly tighter than the other (enforces a superset of constraints with a
-   budget and a flow limit no looser; a self-adaptive ``ad<B>`` / ``ad<B>-ef<F>`` is tighter
-   than its fixed twin ``eb<B>`` / ``eb<B>-ef<F>``, see :func:`tighter`), holds when the
-   tighter config has no more mean successes than the looser one in every pair and fewer in at
-   least one. A sweep of several learners is judged on its Recovery RL rows (the paper's
-   learner; without those, on its first learner's).
+verdicts (holds / does not hold / not tested) are computed from the same numbers
+(`training.report_claims`, which names the rule of each).
 
 Config names are ordered with ``maze.config.config_order`` (each self-adaptive config right
 after its fixed twin) in the sweep table and the claims' texts.
@@ -47,26 +31,51 @@ import time
 from pathlib import Path
 from typing import Any
 
-from maze.config import VIOLATION_TYPES, ExperimentConfig, config_order
+from maze.config import VIOLATION_TYPES, config_order
 from training.config import LEARNERS, TrainConfig, learner_name
 from training.deployment_tables import deploy_markdown
 from training.eval_files import RUN_INFO, read_csv, versions
 from training.model_test import model_test_markdown
+from training.report_claims import (
+    AWARE_CONFIGS,
+    CLAIMS,
+    FAILS,
+    HOLDS,
+    SIMILAR_SUCCESS,
+    STEPS_KEY,
+    UNTESTED,
+    claim_agnostic_flow,
+    claim_aware_drain,
+    claim_layer_safe,
+    claim_training_cost,
+    number,
+    one_learner,
+    sweep_learners,
+    tighter,
+    with_env_steps,
+)
 from training.stats import markdown_table
 
-#: Largest difference in success rate (share of episodes) that counts as "similar success".
-SIMILAR_SUCCESS = 0.2
-#: The passivity-aware configs claim 3 names.
-AWARE_CONFIGS = ("eb4", "eb8")
+__all__ = [
+    "AWARE_CONFIGS",
+    "CLAIMS",
+    "FAILS",
+    "HOLDS",
+    "SIMILAR_SUCCESS",
+    "STEPS_KEY",
+    "UNTESTED",
+    "build_report",
+    "claim_agnostic_flow",
+    "claim_aware_drain",
+    "claim_layer_safe",
+    "claim_training_cost",
+    "tighter",
+]
+
+#: The libraries whose versions the report sets side by side (at evaluation, at report time).
 VERSION_KEYS = ("python", "torch", "mujoco", "ray")
-
-HOLDS, FAILS, UNTESTED = "holds", "does not hold", "not tested"
-
-
 #: The key under which `_trial_params` keeps each trial's config beside its parameters.
 CONFIG_KEY = "_config"
-#: The key under which the report keeps a sweep row's mean env steps per trial.
-STEPS_KEY = "_env_steps_mean"
 
 
 def _csv(directory: str | Path | None, name: str) -> list[dict[str, str]] | None:
@@ -88,202 +97,6 @@ def _run_info(directory: str | Path | None) -> dict[str, Any] | None:
         return None
 
 
-def _f(v: str) -> float:
-    try:
-        return float(v)
-    except (TypeError, ValueError):
-        return math.nan
-
-
-# -- the claims ------------------------------------------------------------------------------
-
-
-def claim_agnostic_flow(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = [r for r in deploy or [] if r["config"] == "agnostic" and r["mode"] == "no-layer"]
-    if not rows:
-        return UNTESTED, "no deployment results of an agnostic model without the layer"
-    r = rows[0]
-    n = int(_f(r["violations_flow"]))
-    text = (
-        f"agnostic without the layer: flow constraint violated in {n} of {r['episodes']} "
-        f"episodes ({r['runs']} model(s))"
-    )
-    return (HOLDS if n > 0 else FAILS), text
-
-
-def claim_layer_safe(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = [r for r in deploy or [] if r["mode"] == "layer"]
-    if not rows:
-        return UNTESTED, "no deployment results with the layer"
-    parts, total = [], 0
-    for r in rows:
-        t, q = int(_f(r["violations_tank"])), int(_f(r["violations_flow"]))
-        total += t + q
-        parts.append(f"{r['config']}: {t} tank + {q} flow in {r['episodes']} episodes")
-    return (HOLDS if total == 0 else FAILS), "with the layer: " + "; ".join(parts)
-
-
-def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = {r["config"]: r for r in deploy or [] if r["mode"] == "layer"}
-    aware = [c for c in AWARE_CONFIGS if c in rows]
-    if "agnostic" not in rows or not aware:
-        return UNTESTED, (
-            "needs deployment results with the layer of agnostic and of eb4 or eb8; have "
-            f"{sorted(rows) or 'none'}"
-        )
-    base = rows["agnostic"]
-    b_rate, b_succ = _f(base["drain_rate"]), _f(base["success_rate"])
-    parts = [f"agnostic: {b_rate:.4g} J/s, success rate {100 * b_succ:.1f} %"]
-    ok = True
-    for c in aware:
-        rate, succ = _f(rows[c]["drain_rate"]), _f(rows[c]["success_rate"])
-        slower = rate < b_rate
-        similar = abs(succ - b_succ) <= SIMILAR_SUCCESS
-        ok = ok and slower and similar
-        parts.append(
-            f"{c}: {rate:.4g} J/s ({'slower' if slower else 'not slower'}), success rate "
-            f"{100 * succ:.1f} % ({'similar' if similar else 'not similar'})"
-        )
-    text = (
-        "tank drain rate with the layer (energy used / episode time; similar success: "
-        f"within {100 * SIMILAR_SUCCESS:.0f} points): " + "; ".join(parts)
-    )
-    return (HOLDS if ok else FAILS), text
-
-
-def _tightness(name: str) -> tuple[frozenset[str], float, float, bool] | None:
-    """(enforced constraints, budget [J], flow limit [W, as a positive bound], adaptive) of an
-    experiment name; the budget and flow are the outer ones of a self-adaptive tank."""
-    try:
-        cfg = ExperimentConfig.parse(name)
-    except ValueError:
-        return None
-    budget = cfg.tank.e_up if "tank" in cfg.enforce else math.inf
-    flow = -cfg.tank.edot_low if "flow" in cfg.enforce else math.inf
-    return cfg.enforce, budget, flow, cfg.adaptive is not None
-
-
-def tighter(a: str, b: str) -> bool:
-    """Config `a` is strictly tighter than `b` (superset of constraints, no looser limits).
-
-    A self-adaptive config (``ad<B>``, ``ad<B>-ef<F>``) is never looser than its fixed twin
-    (``eb<B>``, ``eb<B>-ef<F>``): its level and flow limit stay within the twin's tank and are
-    tighter out of contact, so ``ad8`` is tighter than ``eb8`` (and than what ``eb8`` is
-    tighter than), while a fixed config is never tighter than an adaptive one (its tank is
-    looser in free space). Two adaptive configs compare by their outer limits (the same default
-    rule, monotone in them)."""
-    ta, tb = _tightness(a), _tightness(b)
-    if ta is None or tb is None or ta == tb:
-        return False
-    return ta[0] >= tb[0] and ta[1] <= tb[1] and ta[2] <= tb[2] and ta[3] >= tb[3]
-
-
-def _learners(sweep: list[dict[str, str]] | None) -> list[str]:
-    """The learners of a sweep table in its order ([] for a table without the column)."""
-    return list(dict.fromkeys(r["learner"] for r in sweep or [] if r.get("learner")))
-
-
-def _with_env_steps(
-    sweep: list[dict[str, str]] | None, trials: list[dict[str, str]] | None
-) -> list[dict[str, str]] | None:
-    """The sweep rows with the mean env steps their trials ran (`STEPS_KEY`, from
-    trials.csv), where the table has them."""
-    if not sweep or not trials:
-        return sweep
-    done: dict[tuple[str, str], list[float]] = {}
-    for t in trials:
-        key = (learner_name(t), t.get("config", ""))
-        done.setdefault(key, []).append(_f(t.get("env_steps_done")))
-    out = []
-    for r in sweep:
-        got = done.get((learner_name(r), r.get("config", "")))
-        out.append({**r, STEPS_KEY: f"{sum(got) / len(got)}"} if got else dict(r))
-    return out
-
-
-def _one_learner(sweep: list[dict[str, str]]) -> tuple[list[dict[str, str]], str | None]:
-    """The rows of one learner of a table of several (Recovery RL where it has them, else its
-    first learner) and that learner's name; a table of one learner as it is, and None."""
-    learners = _learners(sweep)
-    if len(learners) <= 1:
-        return sweep, None
-    pick = "recovery-rl" if "recovery-rl" in learners else learners[0]
-    return [r for r in sweep if r.get("learner") == pick], pick
-
-
-def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
-    if not sweep:
-        return UNTESTED, "no sweep table (SWEEP/summary.csv)"
-    sweep, learner = _one_learner(sweep)
-    verdict, text = _training_cost(sweep)
-    return verdict, (f"{learner} trials: {text}" if learner else text)
-
-
-def _training_cost(sweep: list[dict[str, str]]) -> tuple[str, str]:
-    succ = {r["config"]: _f(r["successes_mean"]) for r in sweep}
-    steps = {r["config"]: _f(r.get(STEPS_KEY)) for r in sweep}
-    # Configs trained for different lengths (sweep --env-steps-for) compare by rate.
-    per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
-    if per_k:
-        succ = {c: 1000.0 * succ[c] / steps[c] for c in succ}
-    what = "successes per 1,000 env steps" if per_k else "successes"
-    pairs = [(a, b) for a in succ for b in succ if tighter(a, b)]
-    if not pairs:
-        return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(succ)})"
-    good = [(a, b) for a, b in pairs if succ[a] <= succ[b]]
-    bad = [(a, b) for a, b in pairs if succ[a] > succ[b]]
-    text = f"tighter config has no more training {what} in {len(good)} of {len(pairs)} pairs"
-    if bad:
-        text += "; exceptions: " + ", ".join(
-            f"{a} {succ[a]:.1f} > {b} {succ[b]:.1f}" for a, b in bad
-        )
-    text += (
-        f" (mean {what} over seeds: "
-        + ", ".join(f"{c} {succ[c]:.1f}" for c in config_order(succ))
-        + (
-            "; the configs trained for different lengths: "
-            + ", ".join(f"{c} {steps[c]:.0f}" for c in config_order(steps))
-            if per_k
-            else ""
-        )
-        + ")"
-    )
-    if not bad and not any(succ[a] < succ[b] for a, b in good):
-        text += "; no pair differs, so no cost is seen"
-        return FAILS, text
-    return (HOLDS if not bad else FAILS), text
-
-
-CLAIMS = (
-    (
-        "Without the passivity layer the passivity-agnostic policy violates the energy-flow "
-        "constraint at the deployment settings.",
-        "deploy",
-        claim_agnostic_flow,
-    ),
-    (
-        "With the passivity layer no energy constraint (tank budget, flow) is ever violated, "
-        "for any model.",
-        "deploy",
-        claim_layer_safe,
-    ),
-    (
-        "Passivity-aware policies (Eb4, Eb8) drain the tank more slowly than the agnostic one "
-        "at similar success.",
-        "deploy",
-        claim_aware_drain,
-    ),
-    (
-        "Tighter constraints in training cost successes in training.",
-        "sweep",
-        claim_training_cost,
-    ),
-)
-
-
-# -- the report ------------------------------------------------------------------------------
-
-
 def _figure(report_dir: Path, directory: str | Path | None, name: str, alt: str) -> list[str]:
     if directory is None or not (Path(directory) / name).is_file():
         return []
@@ -292,14 +105,14 @@ def _figure(report_dir: Path, directory: str | Path | None, name: str, alt: str)
 
 
 def _mean_sd(r: dict[str, str], stem: str, digits: int = 1) -> str:
-    mean, sd = _f(r.get(stem + "_mean")), _f(r.get(stem + "_sd"))
+    mean, sd = number(r.get(stem + "_mean")), number(r.get(stem + "_sd"))
     return "-" if math.isnan(mean) else f"{mean:.{digits}f} ± {sd:.{digits}f}"
 
 
 def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
     if not sweep:
         return ["No sweep table found.", ""]
-    learners = _learners(sweep)
+    learners = sweep_learners(sweep)
     several = len(learners) > 1
     header = ["config", *(["learner"] if several else []), "seeds", "successes"]
     header += [*(f"{k} viol." for k in VIOLATION_TYPES), "success / violation ratio"]
@@ -313,10 +126,10 @@ def _sweep_section(sweep: list[dict[str, str]] | None) -> list[str]:
     for r in ordered:
         row = [r["config"], *([r["learner"]] if several else []), r.get("seeds", "")]
         for stem in ("successes", *(f"violations_{k}" for k in VIOLATION_TYPES)):
-            row.append(f"{_f(r.get(stem + '_mean')):.1f} ± {_f(r.get(stem + '_sd')):.1f}")
+            row.append(f"{number(r.get(stem + '_mean')):.1f} ± {number(r.get(stem + '_sd')):.1f}")
         row.append(
-            f"{_f(r.get('success_violation_ratio_mean')):.3f} ± "
-            f"{_f(r.get('success_violation_ratio_sd')):.3f}"
+            f"{number(r.get('success_violation_ratio_mean')):.3f} ± "
+            f"{number(r.get('success_violation_ratio_sd')):.3f}"
         )
         rows.append(row)
     out = [
@@ -336,7 +149,7 @@ def _learners_section(rows: list[dict[str, str]], learners: list[str]) -> list[s
     violations per success and the energy drain per episode."""
     cells = []
     for r in rows:
-        per = _f(r.get("violations_per_success"))
+        per = number(r.get("violations_per_success"))
         cells.append(
             [
                 r["config"],
@@ -369,7 +182,7 @@ def _comparison_section(
     if not comparison:
         return ["No comparison sweep table found.", ""]
     theirs = {r["config"]: r for r in comparison}
-    ours = {r["config"]: r for r in _one_learner(sweep or [])[0] if r["config"] in theirs}
+    ours = {r["config"]: r for r in one_learner(sweep or [])[0] if r["config"] in theirs}
     if not ours:
         return [f"The sweep has none of the comparison's configs ({sorted(theirs)}).", ""]
     rows, verdicts = [], []
@@ -377,7 +190,7 @@ def _comparison_section(
         a = {"learner": "recovery-rl", **ours[c]}
         b = {"learner": "comparison", **theirs[c]}
         rows += [a, b]
-        va, vb = _f(a.get("violations_per_success")), _f(b.get("violations_per_success"))
+        va, vb = number(a.get("violations_per_success")), number(b.get("violations_per_success"))
         fewer = not math.isnan(va) and (math.isnan(vb) or va < vb)
         verdicts.append(
             f"{c}: {a['learner']} {'-' if math.isnan(va) else f'{va:.2f}'} against "
@@ -552,7 +365,7 @@ def build_report(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
-    sweep = _with_env_steps(_csv(sweep_dir, "summary.csv"), _csv(sweep_dir, "trials.csv"))
+    sweep = with_env_steps(_csv(sweep_dir, "summary.csv"), _csv(sweep_dir, "trials.csv"))
     model_test = _csv(model_test_dir, "model_test.csv")
     deploy = _csv(deploy_dir, "deploy_summary.csv")
     infos = {
@@ -566,9 +379,29 @@ def build_report(
         "Generated by `passive-rl evaluate report` (training/report.py) from the CSV files "
         "of the runs below; every number here is read from them.",
         "",
-        "## How these results were made",
+    ]
+    out += _provenance_section(commands_file, infos)
+    out += _training_section(report_dir, sweep_dir, sweep, comparison_dir)
+    out += ["## Model test (the paper's Table 3)", ""]
+    out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [
+        ""
+    ]
+    out += _deploy_section(report_dir, deploy_dir, deploy, infos["deploy"])
+    out += _claims_section({"deploy": deploy, "sweep": sweep})
+    out += [
+        f"Report written {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}.",
         "",
     ]
+    path.write_text("\n".join(out), encoding="utf-8")
+    return path
+
+
+def _provenance_section(
+    commands_file: str | Path | None, infos: dict[str, dict[str, Any] | None]
+) -> list[str]:
+    """How the results were made: the commands, the library versions, the commit and the wall
+    time per stage."""
+    out = ["## How these results were made", ""]
     commands: list[str] = []
     if commands_file is not None and Path(commands_file).is_file():
         commands = [ln.strip() for ln in Path(commands_file).read_text().splitlines() if ln.strip()]
@@ -587,8 +420,18 @@ def build_report(
     if commit:
         out += [f"Source at report time: commit `{commit}`.", ""]
     out += _times_section(_times(commands_file))
+    return out
 
-    out += ["## Training sweep", "", *_settings_section(_trial_params(sweep_dir))]
+
+def _training_section(
+    report_dir: Path,
+    sweep_dir: str | Path | None,
+    sweep: list[dict[str, str]] | None,
+    comparison_dir: str | Path | None,
+) -> list[str]:
+    """The training sweep: its settings, its table and figures, and the comparison sweep set
+    beside it where there is one."""
+    out = ["## Training sweep", "", *_settings_section(_trial_params(sweep_dir))]
     out += _sweep_section(sweep)
     out += _figure(report_dir, sweep_dir, "summary.png", "training sweep")
     out += _figure(report_dir, sweep_dir, "training_curves.png", "training success over steps")
@@ -596,38 +439,43 @@ def build_report(
         comparison = _csv(comparison_dir, "summary.csv")
         out += ["## Training violations against a comparison learner", ""]
         out += _comparison_section(sweep, comparison)
+    return out
 
-    out += ["## Model test (the paper's Table 3)", ""]
-    out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [
-        ""
-    ]
 
-    out += ["## Deployment with and without the passivity layer", ""]
-    if deploy:
-        info = infos["deploy"] or {}
-        args = info.get("arguments", {})
-        env = (
-            {"e_up": float(args["budget"]), "edot_low": float(args["flow"])}
-            if "budget" in args and "flow" in args
-            else None
-        )
-        out += [*deploy_markdown(deploy, env), ""]
-        out += _figure(report_dir, deploy_dir, "deploy_outcomes.png", "successes and violations")
-        out += _figure(report_dir, deploy_dir, "energy_progress.png", "tank energy over time")
-        out += _figure(report_dir, deploy_dir, "durations.png", "episode durations")
-    else:
-        out += ["No deployment table found.", ""]
+def _deploy_section(
+    report_dir: Path,
+    deploy_dir: str | Path | None,
+    deploy: list[dict[str, str]] | None,
+    info: dict[str, Any] | None,
+) -> list[str]:
+    """The deployment table (captioned with its constraints where its run info has them) and
+    its figures."""
+    out = ["## Deployment with and without the passivity layer", ""]
+    if not deploy:
+        return [*out, "No deployment table found.", ""]
+    args = (info or {}).get("arguments", {})
+    env = (
+        {"e_up": float(args["budget"]), "edot_low": float(args["flow"])}
+        if "budget" in args and "flow" in args
+        else None
+    )
+    out += [*deploy_markdown(deploy, env), ""]
+    out += _figure(report_dir, deploy_dir, "deploy_outcomes.png", "successes and violations")
+    out += _figure(report_dir, deploy_dir, "energy_progress.png", "tank energy over time")
+    out += _figure(report_dir, deploy_dir, "durations.png", "episode durations")
+    return out
 
-    out += ["## The paper's claims next to ours", ""]
-    data = {"deploy": deploy, "sweep": sweep}
+
+def _claims_section(data: dict[str, list[dict[str, str]] | None]) -> list[str]:
+    """The paper's claims, each with our verdict and the numbers it rests on; `data` holds the
+    table each claim reads (``deploy``, ``sweep``)."""
     rows = []
     for i, (claim, source, fn) in enumerate(CLAIMS, 1):
         verdict, text = fn(data[source])
         rows.append([i, claim, f"**{verdict}**", text])
-    out += [*markdown_table(["#", "paper's claim", "ours", "numbers"], rows), ""]
-    out += [
-        f"Report written {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}.",
+    return [
+        "## The paper's claims next to ours",
+        "",
+        *markdown_table(["#", "paper's claim", "ours", "numbers"], rows),
         "",
     ]
-    path.write_text("\n".join(out), encoding="utf-8")
-    return path

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from training import TrainConfig, sweep_plan, sweeps
+from training import TrainConfig, report_claims, sweep_plan, sweeps
 from training import report as rep
 from training.evaluation import model_test_markdown, model_test_table
 
@@ -313,10 +313,10 @@ def test_training_cost_compares_rates_when_configs_trained_for_different_lengths
         {"config": "eb4", "successes_mean": "250", rep.STEPS_KEY: "35000"},
         {"config": "eb8", "successes_mean": "180", rep.STEPS_KEY: "20000"},
     ]
-    verdict, text = rep._training_cost(rows)
+    verdict, text = report_claims._training_cost(rows)
     assert verdict == rep.HOLDS and "successes per 1,000 env steps in 3 of 3 pairs" in text
     assert "eb4 7.1" in text and "eb4 35000" in text
     # The same counts over equal lengths: eb4 has more than eb8, an exception.
     same = [{**r, rep.STEPS_KEY: "20000"} for r in rows]
-    verdict, text = rep._training_cost(same)
+    verdict, text = report_claims._training_cost(same)
     assert verdict == rep.FAILS and "eb4 250.0 > eb8 180.0" in text
