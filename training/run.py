@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -202,6 +203,8 @@ class SeedRun:
         self.learner: Any = None
         self.actors: list[Any] = []
         self.recorder: Any = None
+        #: Called after each checkpoint this run writes (a sweep trial reports it to Tune).
+        self.on_checkpoint: Callable[[], None] | None = None
 
     def log(self, msg: str) -> None:
         print(msg, file=sys.stderr)
@@ -310,7 +313,11 @@ class SeedRun:
                 "env": env_spaces_meta(),
                 "replay_files": dict(REPLAY_FILES),
             }
+            if driver.metrics_file is not None:
+                driver.metrics_file.flush()  # the rows up to this checkpoint are on disk with it
             out.save_checkpoint(state, extra, actor_states)
+            if self.on_checkpoint is not None:
+                self.on_checkpoint()
 
         driver.checkpoint = checkpoint
         from tqdm import tqdm

@@ -39,6 +39,11 @@ class SweepConfig:
     seeds_per_learner: int = 5
     """seeds of one config (and learner) trained together in one learner (stacked networks);
     1: alone"""
+    max_failures: int = 3
+    """restarts of a trial whose node or process died, each from its last checkpoint"""
+    storage: str = ""
+    """where Ray Tune keeps the experiment and each trial's checkpoints: a directory, an NFS
+    path or a URI Tune takes, e.g. s3://bucket/sweeps (default: OUT/tune)"""
     trial: TrainConfig = field(default_factory=TrainConfig)
     """the training options every trial gets (its run fields are set per trial)"""
 
@@ -50,6 +55,8 @@ class SweepConfig:
             raise ValueError(f"--max-parallel={self.max_parallel} must be >= 0")
         if self.seeds_per_learner < 1:
             raise ValueError(f"--seeds-per-learner={self.seeds_per_learner} must be >= 1")
+        if self.max_failures < 0:
+            raise ValueError(f"--max-failures={self.max_failures} must be >= 0")
         if self.trial.rerun not in (None, "none"):
             raise ValueError(
                 f"--rerun={self.trial.rerun!r}: each trial records to "

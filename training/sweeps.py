@@ -143,7 +143,9 @@ def sweep(sc: SweepConfig) -> SweepResult:
     for t in trials:
         if t.record is not None and not RunDir(t.dir).marker.is_file():
             RunDir(t.dir).write_marker(t.record)
-    failures = run_trials(sc, todo, _progress(len(todo))) if todo else []
+    # The experiment holds every trial (finished ones return at once), so that running the
+    # same sweep again restores it.
+    failures = run_trials(sc, trials, _progress(len(todo))) if todo else []
     done = [t for t in trials if t.record is not None]
     rows = write_table(done, configs, out, learners) if done else []
     return SweepResult(out, trials, rows, failures)

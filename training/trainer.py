@@ -25,10 +25,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import signal
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from training.config import TrainConfig
@@ -125,10 +126,12 @@ def train_group(
     *,
     rollout_cpus: float | None = None,
     driver_cls: type[Driver] = Driver,
+    on_checkpoint: Callable[[int], None] | None = None,
 ) -> list[TrainResult]:
     """Train (or continue) S seeds of one setup with one group learner; see the module
     docstring. rollout_cpus: Ray CPUs of each rollout actor (default: the CPUs left by the
-    learner, shared by all S x actors). Returns each seed's `TrainResult`, in order."""
+    learner, shared by all S x actors); on_checkpoint: called with a seed's index after each
+    checkpoint of that seed. Returns each seed's `TrainResult`, in order."""
     from training.backend import InProcessBackend, LaneBackend, LaneHandle, RayBackend
 
     check_group(cfgs)
@@ -147,6 +150,9 @@ def train_group(
     with session as ray_info:
         backend = LaneBackend(RayBackend() if use_ray else InProcessBackend())
         runs = [SeedRun(p, ray_info, driver_cls, backend=backend) for p in plans]
+        if on_checkpoint is not None:
+            for i, r in enumerate(runs):
+                r.on_checkpoint = functools.partial(on_checkpoint, i)
         n_actors = sum(c.actors for c in cfgs)
         cpus = ray_info.cpus
         share = rollout_cpus or max(0.01, min(1.0, (cpus - 1) / n_actors))
