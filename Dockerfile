@@ -20,11 +20,16 @@ RUN apt-get update \
 # the project install below then finds it satisfied and pulls no CUDA build.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu "torch>=2.4,<2.14"
 
+# The dependencies in a layer of their own, from pyproject.toml alone: a source edit then
+# rebuilds only the layers below, not torch, Ray and MuJoCo.
 WORKDIR /app
+COPY pyproject.toml /app/
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    && pip install -r /tmp/requirements.txt \
+    && python -c "import torch, ray, mujoco, zenoh, rerun; print('torch', torch.__version__)"
+
 COPY . /app
-RUN pip install -e . \
-    && python -c "import torch, ray, mujoco, zenoh, rerun; print('torch', torch.__version__)" \
-    && passive-rl --help > /dev/null
+RUN pip install --no-deps -e . && passive-rl --help > /dev/null
 
 # Runs (metrics, checkpoints, recordings) go to /app/runs (a volume in docker-compose.yml).
 RUN useradd --create-home --uid 1000 rl && mkdir -p /app/runs /app/.cache \

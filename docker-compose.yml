@@ -3,15 +3,19 @@
 #
 #   docker compose build
 #   docker compose up -d ray-head && docker compose up -d --scale ray-worker=2 ray-worker
-#   docker compose up training              # passive-rl train on the cluster (Ray Client)
+#   docker compose up training              # passive-rl train as a Ray job on the head
 #     (a second run refuses the existing /app/runs/compose; continue it with
-#      docker compose run --rm training passive-rl train --resume /app/runs/compose ...)
+#      docker compose run --rm training ray job submit --address http://ray-head:8265 \
+#        -- passive-rl train --resume /app/runs/compose)
 #   passive-rl deploy keygen --out runs/deploy.key          # once, on the host (mode 0600)
 #   docker compose up policy-server controller rerun-viewer
 #   docker compose --profile zenoh up -d zenoh-router      # optional Zenoh router
 #
-# Every published port binds 127.0.0.1 only: the Ray dashboard / Jobs API (8265), GCS (6379)
-# and Ray Client (10001) have no authentication. Inside the compose network the services reach
+# The training service submits through the Ray Jobs API (the driver runs on the head, where
+# the job supervisor starts it; Ray documents Ray Client's limits for long ML jobs). Its default
+# config, eb8 at 30,000 env steps, is one that learns (docs/results/). Every published port
+# binds 127.0.0.1 only: the Ray dashboard / Jobs API (8265), GCS (6379) and Ray Client (10001)
+# have no authentication. Inside the compose network the services reach
 # each other by name (ray-head, policy-server, rerun-viewer). A sweep as a Ray job from the
 # host: ray job submit --address http://127.0.0.1:8265 -- passive-rl sweep --out /app/runs/sweep
 # (the image already holds the project, so no --working-dir is needed).
@@ -19,7 +23,9 @@
 # policy-server and controller sign and check every observation and action with the deployment
 # key, a compose secret (mounted read-only at /run/secrets/deploy_key; the file on the host must
 # be mode 0600, or both refuse it). Its default place, runs/deploy.key, is kept out of git and of
-# the image's build context; DEPLOY_KEY_FILE=/path/to/key points elsewhere.
+# the image's build context; DEPLOY_KEY_FILE=/path/to/key points elsewhere. The services run as
+# the image's user rl, uid 1000, and compose mounts the file with its owner from the host: a
+# key made by another uid is unreadable there (sudo chown 1000 runs/deploy.key).
 
 name: passive-rl
 
@@ -68,23 +74,26 @@ services:
       ray-head:
         condition: service_healthy
 
-  training:
+  training:  # a Ray job on the head: its driver runs there, its log streams back here
     <<: *passive-rl
     command:
+      - ray
+      - job
+      - submit
+      - --address
+      - http://ray-head:8265
+      - --
       - passive-rl
       - train
       - --config
-      - ${TRAIN_CONFIG:-eb8-ef7}
+      - ${TRAIN_CONFIG:-eb8}
       - --actors
       - ${TRAIN_ACTORS:-1}
       - --env-steps
-      - ${TRAIN_ENV_STEPS:-10000}
+      - ${TRAIN_ENV_STEPS:-30000}
       - --out
       - /app/runs/compose
       - --no-progress
-    environment:
-      RAY_USAGE_STATS_ENABLED: "0"
-      RAY_ADDRESS: ray://ray-head:10001  # train joins the cluster (services.train._init_ray)
     depends_on:
       ray-head:
         condition: service_healthy

@@ -72,20 +72,29 @@ def test_published_ports_bind_loopback_only(services):
     assert "ports" not in services["policy-server"]  # the compose network only
 
 
+def _passive_rl_command(svc: dict) -> list[str] | None:
+    """The ``passive-rl ...`` a service runs: its command, or what it submits as a Ray job
+    (``ray job submit ... -- passive-rl ...``); None for other commands."""
+    cmd = _command(svc)
+    if cmd[:3] == ["ray", "job", "submit"] and "--" in cmd:
+        cmd = cmd[cmd.index("--") + 1 :]
+    return cmd if cmd[0] == "passive-rl" else None
+
+
 def _passive_rl_services(services) -> list[str]:
-    return [n for n, s in services.items() if "command" in s and _command(s)[0] == "passive-rl"]
+    return [n for n, s in services.items() if "command" in s and _passive_rl_command(s)]
 
 
 def test_passive_rl_commands_answer_help_and_parse(services):
     from services import cli
 
     names = _passive_rl_services(services)
-    subs = {n: _command(services[n])[1] for n in names}
+    subs = {n: _passive_rl_command(services[n])[1] for n in names}
     expected = {"training": "train", "policy-server": "serve", "controller": "control"}
     assert expected.items() <= subs.items()
     parser = cli.build_parser()
     for name in names:
-        cmd = _command(services[name])
+        cmd = _passive_rl_command(services[name])
         sub = cmd[1]
         res = subprocess.run(
             [sys.executable, "-m", "services.cli", sub, "--help"],
@@ -104,8 +113,14 @@ def test_service_wiring(services):
     from services import cli
 
     parser = cli.build_parser()
-    train = parser.parse_args(_command(services["training"])[1:])
-    assert _env(services["training"])["RAY_ADDRESS"].startswith(("ray://ray-head:", "ray-head:"))
+    training = _command(services["training"])
+    # A Ray job through the head's Jobs API (not Ray Client), of a config that learns.
+    assert training[: training.index("--")] == [
+        "ray", "job", "submit", "--address", "http://ray-head:8265"
+    ]  # fmt: skip
+    train = parser.parse_args(_passive_rl_command(services["training"])[1:])
+    assert train.config == "eb8"
+    assert "RAY_ADDRESS" not in _env(services["training"])  # the job supervisor sets it
     serve = parser.parse_args(_command(services["policy-server"])[1:])
     control = parser.parse_args(_command(services["controller"])[1:])
     assert serve.checkpoint == f"{train.out}/checkpoint"
@@ -131,7 +146,8 @@ def _help_options(cmd: list[str]) -> set[str]:
     exe = shutil.which(cmd[0])
     if exe is None:
         pytest.skip(f"{cmd[0]} is not installed here")
-    helpcmd = [exe, cmd[1], "--help"] if cmd[0] == "ray" else [exe, "--help"]
+    sub = cmd[1:3] if cmd[1:2] == ["job"] else cmd[1:2]
+    helpcmd = [exe, *sub, "--help"] if cmd[0] == "ray" else [exe, "--help"]
     res = subprocess.run(helpcmd, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
     return set(re.findall(r"--[a-z][a-z0-9-]*", res.stdout))
@@ -146,7 +162,9 @@ def test_ray_and_rerun_commands_use_real_options(services):
             continue
         assert cmd[0] in ("ray", "rerun"), (name, cmd)
         if cmd[0] == "ray":
-            assert cmd[1] == "start"
+            assert cmd[1] in ("start", "job"), (name, cmd)
+        if "--" in cmd:
+            cmd = cmd[: cmd.index("--")]  # what follows is the job's own command line
         known = _help_options(cmd)
         used = {a.split("=", 1)[0] for a in cmd if a.startswith("--")}
         assert used <= known, (name, used - known)
@@ -161,11 +179,15 @@ def test_dockerfile_installs_the_project():
     lines = [ln for ln in lines if ln and not ln.startswith("#")]
     code = "\n".join(lines)  # without comments
     assert lines[0].startswith("FROM python:3.1")
-    assert re.search(r"pip install (-e )?\.(\s|$)", code), "installs the project (pip install .)"
+    assert re.search(r"pip install (--no-deps )?(-e )?\.(\s|$)", code), "installs the project"
     torch_line = next(ln for ln in lines if "torch>=" in ln)
     assert '"torch>=2.4,<2.14"' in torch_line
     assert "--index-url https://download.pytorch.org/whl/cpu" in torch_line
     assert "COPY . /app" in lines
-    assert code.index("whl/cpu") < code.index("pip install -e .")  # torch first: no CUDA pull
+    assert code.index("whl/cpu") < code.index("pip install --no-deps -e .")  # no CUDA pull
+    # The dependencies are installed from pyproject.toml alone, before the source is copied,
+    # so a source edit does not reinstall them; the project install then adds nothing.
+    assert "COPY pyproject.toml /app/" in lines
+    assert code.index("pip install -r /tmp/requirements.txt") < code.index("COPY . /app")
     ignore = (ROOT / ".dockerignore").read_text(encoding="utf-8").split()
     assert ".git" in ignore and "runs" in ignore
