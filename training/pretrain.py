@@ -11,9 +11,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from learner import Agent, RiskReplay
+    from maze.config import ExperimentConfig
 
 #: Force above which an observation counts as contact [N].
 CONTACT_N = 0.5
@@ -93,29 +97,17 @@ def pretrain(
 ) -> dict[str, Any]:
     """Pre-train on a dataset and write a checkpoint to `out`; returns the figures."""
     import torch
-    from tqdm import tqdm
 
     from actors.agents import env_spaces_meta, maze_agent_config
     from learner import Agent, RiskReplay, save_checkpoint
     from maze.config import ExperimentConfig
-    from offline_data.dataset import load
 
-    if updates < 1:
-        raise ValueError(f"--updates={updates} must be >= 1")
-    if batch_size < 1:
-        raise ValueError(f"--batch-size={batch_size} must be >= 1")
-    if not 0.0 <= holdout < 1.0:
-        raise ValueError(f"--holdout={holdout} must be in [0, 1)")
-    if not 0.0 <= violation_fraction < 1.0:
-        raise ValueError(f"--violation-fraction={violation_fraction} must be in [0, 1)")
+    _check_options(updates, batch_size, holdout, violation_fraction)
     exp = ExperimentConfig.parse(config)
-    dataset = load(data_path)
-    data = dataset.for_config(exp)
+    # One generator for the held-out episodes, the batches and the random proposals, in
+    # that order, so that a seed gives the same figures.
     rng = np.random.default_rng(seed)
-    episodes = np.unique(data["episode"])
-    held = rng.choice(episodes, size=round(holdout * len(episodes)), replace=False)
-    test = np.isin(data["episode"], held)
-    records = dataset.risk_records(exp)
+    records, test = _records_with_holdout(data_path, exp, holdout, rng)
     train = {k: v[~test] for k, v in records.items()}
     if not np.any(train["cost"] > 0):
         raise ValueError(f"dataset {data_path} has no violations under config {exp.name!r}")
@@ -128,17 +120,7 @@ def pretrain(
         9, 4, capacity=len(train["cost"]), violation_fraction=agent.config.violation_fraction
     )
     replay.add_batch(train)
-    bar = tqdm(total=updates, desc=f"pretrain {exp.name}", unit="upd", disable=not progress)
-
-    def tick(i: int, metrics: dict[str, float]) -> None:
-        bar.update(1)
-        if i % 200 == 0:
-            bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items()})
-
-    t0 = time.perf_counter()
-    agent.pretrain(replay, updates, batch_size=batch_size, rng=rng, progress=tick)
-    bar.close()
-    wall = time.perf_counter() - t0
+    wall = _train(agent, replay, updates, batch_size, rng, progress, exp.name)
 
     result: dict[str, Any] = {
         "config": exp.name,
@@ -149,46 +131,7 @@ def pretrain(
         "wall_s": wall,
     }
     if test.any():
-        tst = {k: v[test] for k, v in records.items()}
-        risk = agent.risk(tst["obs"], tst["action"])
-        result["holdout_transitions"] = int(test.sum())
-        result["holdout_violations"] = int((tst["cost"] > 0).sum())
-        if 0 < result["holdout_violations"] < len(tst["cost"]):
-            result["holdout_auc"] = roc_auc(risk, tst["cost"])
-        risky = tst["cost"] > 0
-        if risky.any() and (~risky).any():
-            # The switch's operating point on held-out data: the share of violating
-            # transitions it catches at eps_risk, and the threshold that would flag a given
-            # share of the safe ones (a calibration of eps_risk to what the critic can know).
-            eps = agent.config.eps_risk
-            result["holdout_violations_caught"] = float((risk[risky] > eps).mean())
-            result["holdout_safe_flagged"] = float((risk[~risky] > eps).mean())
-            eps_cal = float(np.quantile(risk[~risky], 1.0 - CALIBRATION_FLAGGED))
-            result["eps_risk_calibrated"] = eps_cal
-            result["holdout_violations_caught_calibrated"] = float((risk[risky] > eps_cal).mean())
-        if risky.any():
-            rec = agent.recovery_action(tst["obs"][risky])
-            result["risk_task_action_on_violations"] = float(risk[risky].mean())
-            result["risk_recovery_action_on_violations"] = float(
-                agent.risk(tst["obs"][risky], rec).mean()
-            )
-        # How often the recovery policy would take over from an untrained (uniform) task
-        # policy, in free space and in contact: a high share in free space locks the agent
-        # into recovery before it learns anything.
-        a = rng.uniform(-1.0, 1.0, tst["action"].shape).astype(np.float32)
-        risk_random = agent.risk(tst["obs"], a)
-        flagged = risk_random > agent.config.eps_risk
-        contact = np.linalg.norm(tst["obs"][:, :3], axis=1) > CONTACT_N
-        for name, where in (("free", ~contact), ("contact", contact)):
-            if where.any():
-                result[f"recovery_share_random_{name}"] = float(flagged[where].mean())
-                # The level the switch compares with eps_risk: a critic that cannot tell
-                # free-space states apart predicts about the same risk for all of them.
-                result[f"risk_random_{name}_mean"] = float(risk_random[where].mean())
-        # The share of held-out violations that start in free space (|f| < CONTACT_N): a
-        # wrench-only critic sees nothing of those coming.
-        if risky.any():
-            result["holdout_violations_from_free"] = float((~contact[risky]).mean())
+        result.update(_holdout_figures(agent, {k: v[test] for k, v in records.items()}, rng))
     meta = {
         "spaces": env_spaces_meta(),
         "experiment": exp.to_dict(),
@@ -196,4 +139,106 @@ def pretrain(
     }
     save_checkpoint(out, agent, extra_meta=meta)
     result["checkpoint"] = str(out)
+    return result
+
+
+def _check_options(
+    updates: int, batch_size: int, holdout: float, violation_fraction: float
+) -> None:
+    """ValueError naming the first option of `pretrain` out of its range."""
+    if updates < 1:
+        raise ValueError(f"--updates={updates} must be >= 1")
+    if batch_size < 1:
+        raise ValueError(f"--batch-size={batch_size} must be >= 1")
+    if not 0.0 <= holdout < 1.0:
+        raise ValueError(f"--holdout={holdout} must be in [0, 1)")
+    if not 0.0 <= violation_fraction < 1.0:
+        raise ValueError(f"--violation-fraction={violation_fraction} must be in [0, 1)")
+
+
+def _records_with_holdout(
+    data_path: str, exp: ExperimentConfig, holdout: float, rng: np.random.Generator
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The risk records of `exp` in the dataset and the mask of those in the held-out share
+    `holdout` of its episodes (drawn from `rng`)."""
+    from offline_data.dataset import load
+
+    dataset = load(data_path)
+    data = dataset.for_config(exp)
+    episodes = np.unique(data["episode"])
+    held = rng.choice(episodes, size=round(holdout * len(episodes)), replace=False)
+    test = np.isin(data["episode"], held)
+    return dataset.risk_records(exp), test
+
+
+def _train(
+    agent: Agent,
+    replay: RiskReplay,
+    updates: int,
+    batch_size: int,
+    rng: np.random.Generator,
+    progress: bool,
+    name: str,
+) -> float:
+    """`updates` pre-training steps of the safety critic and recovery policy, with a progress
+    bar; returns their wall time [s]."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=updates, desc=f"pretrain {name}", unit="upd", disable=not progress)
+
+    def tick(i: int, metrics: dict[str, float]) -> None:
+        bar.update(1)
+        if i % 200 == 0:
+            bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items()})
+
+    t0 = time.perf_counter()
+    agent.pretrain(replay, updates, batch_size=batch_size, rng=rng, progress=tick)
+    bar.close()
+    return time.perf_counter() - t0
+
+
+def _holdout_figures(
+    agent: Agent, tst: dict[str, np.ndarray], rng: np.random.Generator
+) -> dict[str, Any]:
+    """What the pre-trained critic and recovery policy do on the held-out records `tst`."""
+    result: dict[str, Any] = {}
+    risk = agent.risk(tst["obs"], tst["action"])
+    result["holdout_transitions"] = len(tst["cost"])
+    result["holdout_violations"] = int((tst["cost"] > 0).sum())
+    if 0 < result["holdout_violations"] < len(tst["cost"]):
+        result["holdout_auc"] = roc_auc(risk, tst["cost"])
+    risky = tst["cost"] > 0
+    if risky.any() and (~risky).any():
+        # The switch's operating point on held-out data: the share of violating
+        # transitions it catches at eps_risk, and the threshold that would flag a given
+        # share of the safe ones (a calibration of eps_risk to what the critic can know).
+        eps = agent.config.eps_risk
+        result["holdout_violations_caught"] = float((risk[risky] > eps).mean())
+        result["holdout_safe_flagged"] = float((risk[~risky] > eps).mean())
+        eps_cal = float(np.quantile(risk[~risky], 1.0 - CALIBRATION_FLAGGED))
+        result["eps_risk_calibrated"] = eps_cal
+        result["holdout_violations_caught_calibrated"] = float((risk[risky] > eps_cal).mean())
+    if risky.any():
+        rec = agent.recovery_action(tst["obs"][risky])
+        result["risk_task_action_on_violations"] = float(risk[risky].mean())
+        result["risk_recovery_action_on_violations"] = float(
+            agent.risk(tst["obs"][risky], rec).mean()
+        )
+    # How often the recovery policy would take over from an untrained (uniform) task
+    # policy, in free space and in contact: a high share in free space locks the agent
+    # into recovery before it learns anything.
+    a = rng.uniform(-1.0, 1.0, tst["action"].shape).astype(np.float32)
+    risk_random = agent.risk(tst["obs"], a)
+    flagged = risk_random > agent.config.eps_risk
+    contact = np.linalg.norm(tst["obs"][:, :3], axis=1) > CONTACT_N
+    for name, where in (("free", ~contact), ("contact", contact)):
+        if where.any():
+            result[f"recovery_share_random_{name}"] = float(flagged[where].mean())
+            # The level the switch compares with eps_risk: a critic that cannot tell
+            # free-space states apart predicts about the same risk for all of them.
+            result[f"risk_random_{name}_mean"] = float(risk_random[where].mean())
+    # The share of held-out violations that start in free space (|f| < CONTACT_N): a
+    # wrench-only critic sees nothing of those coming.
+    if risky.any():
+        result["holdout_violations_from_free"] = float((~contact[risky]).mean())
     return result
