@@ -33,8 +33,9 @@ import ray
 from tqdm import tqdm
 
 from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams, BehaviourPolicy, path_start
-from offline_data.dataset import ENV_KWARGS, DatasetError, save
 from offline_data.labels import tank_summary
+from offline_data.schema import ENV_KWARGS, DatasetError
+from offline_data.storage import save
 
 #: Transitions per request to an actor (about 1 s of work) and requests outstanding per actor.
 FRAGMENT = 250

@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from maze.config import ExperimentConfig
+from maze.config import VIOLATION_TYPES, ExperimentConfig
 
 #: Configurations whose counts the dataset metadata and ``inspect`` report (the paper's runs and
 #: the deployment layer's ``eb6-ef5``). Any other served name can be asked for.
@@ -229,4 +229,33 @@ def config_summary(
         "cost": int((cost & valid).sum()),
         "cost_share": float((cost & valid).sum() / max(n_valid, 1)),
         "violations": {k: int((v & valid).sum()) for k, v in viol.items()},
+    }
+
+
+def table_summary(
+    arrays: dict[str, np.ndarray], configs: tuple[str, ...], collection: ExperimentConfig
+) -> dict[str, Any]:
+    """Counts of a transition table: transitions, episodes, violations by type (`collection`'s
+    thresholds) and per configuration of `configs`."""
+    n = len(arrays["reward"])
+    viol = {k: int(arrays[f"cost_{k}"].sum()) for k in VIOLATION_TYPES}
+    last = np.ones(n, dtype=bool)
+    last[:-1] = arrays["episode"][1:] != arrays["episode"][:-1]
+    return {
+        "transitions": n,
+        "episodes": int(arrays["episode"][-1]) + 1 if n else 0,
+        "terminal": int(arrays["terminal"].sum()),
+        "truncated": int(arrays["truncated"].sum()),
+        "cut": int(arrays["cut"].sum()),
+        "success": int(arrays["success"].sum()),
+        "violations": viol,
+        "violation_share": {k: v / max(n, 1) for k, v in viol.items()},
+        "any_violation": int(
+            (arrays["cost_force"] | arrays["cost_tank"] | arrays["cost_flow"]).sum()
+        ),
+        "episode_length_mean": n / max(int(last.sum()), 1),
+        "configs": {
+            name: config_summary(arrays, ExperimentConfig.parse(name), collection)
+            for name in configs
+        },
     }

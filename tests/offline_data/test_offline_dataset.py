@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import offline_data.dataset as dataset_mod
+import offline_data.storage as storage_mod
 from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams
 from offline_data.collect import WorkerStream, assemble
 from offline_data.dataset import (
@@ -108,7 +108,7 @@ def test_crash_mid_write_leaves_nothing(table, tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise OSError("disk on fire")
 
-    monkeypatch.setattr(dataset_mod, "_write_episodes", boom)
+    monkeypatch.setattr(storage_mod, "_write_episodes", boom)
     with pytest.raises(OSError, match="disk on fire"):
         save(table, tmp_path / "crashed", collection=COLLECTION, behaviour=DEFAULT_PARAMS)
     assert not (tmp_path / "crashed").exists()
@@ -119,7 +119,7 @@ def test_crash_while_overwriting_keeps_the_old_dataset(table, written, tmp_path,
     target = _copy(written, tmp_path / "data")
     before = verify(target)
     monkeypatch.setattr(
-        dataset_mod, "_fsync_tree", lambda root: (_ for _ in ()).throw(KeyboardInterrupt())
+        storage_mod, "_fsync_tree", lambda root: (_ for _ in ()).throw(KeyboardInterrupt())
     )
     with pytest.raises(KeyboardInterrupt):
         save(table, target, collection=COLLECTION, behaviour=DEFAULT_PARAMS, overwrite=True)

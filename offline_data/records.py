@@ -1,0 +1,61 @@
+"""The learner's records from a configuration's offline transitions
+(`offline_data.dataset.OfflineDataset.for_config`): the safety critic's (`risk_records`) and
+the task replay's (`task_records`, the reward recomputed in the run's form by the env's own
+`maze.reward.compute_reward`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def risk_records(data: dict[str, np.ndarray], cost: str = "enforced") -> dict[str, np.ndarray]:
+    """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`);
+    `cost`: "enforced" (every enforced violation) or "force" (force violations only)."""
+    from maze.wrappers import to_normalised
+
+    if cost not in ("enforced", "force"):
+        raise ValueError(f"cost={cost!r} is not one of ['enforced', 'force']")
+    return {
+        "obs": data["obs"].astype(np.float32),
+        "action": to_normalised(data["action"]).astype(np.float32),
+        "cost": data["cost_force" if cost == "force" else "cost"].astype(np.float32),
+        "next_obs": data["next_obs"].astype(np.float32),
+        "done": data["terminal"].astype(np.float32),
+    }
+
+
+def task_records(
+    data: dict[str, np.ndarray], reward: str = "progress", energy_cost: float = 0.0
+) -> dict[str, np.ndarray]:
+    """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
+
+    The stored ``reward`` is that of the collection env (``ENV_KWARGS``), so it is recomputed
+    by the env's own `maze.reward.compute_reward`: the distance term from the tool-tip
+    positions of ``obs`` and ``next_obs``, the collision penalty on a force violation, the goal
+    reward on a success, and ``energy_cost`` per joule the step drew from the tank
+    (``-tank_net`` where positive: the uncapped increments, which is the env's net drop while
+    the tank stays below its bound).
+    """
+    from maze.reward import check_reward, compute_reward
+    from maze.scene import MazeLayout
+    from maze.wrappers import to_normalised
+
+    kind = check_reward(reward)
+    layout = MazeLayout()
+    xy_next = layout.to_maze(data["next_obs"][:, 6:8].astype(np.float64))
+    dist_next = np.array([layout.path_distance(p) for p in xy_next])
+    dist = None  # the distance before the step: the progress form's only
+    if kind == "progress":
+        xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
+        dist = np.array([layout.path_distance(p) for p in xy])
+    drawn = np.maximum(-data["tank_net"], 0.0)
+    parts = compute_reward(
+        kind, dist_next, dist, data["cost_force"], data["success"], drawn, energy_cost
+    )
+    return {
+        "obs": data["obs"].astype(np.float32),
+        "action": to_normalised(data["action"]).astype(np.float32),
+        "reward": np.asarray(parts["reward"]).astype(np.float32),
+        "next_obs": data["next_obs"].astype(np.float32),
+        "done": data["terminal"].astype(np.float32),
+    }
