@@ -289,17 +289,7 @@ def collect_arrays(
     ``setpoint`` is the env's setpoint semantics (``maze.env.SETPOINTS``); ``path_starts`` the
     share of episodes that start along the corridor instead of in the start region
     (:func:`~offline_data.behaviour.path_start`)."""
-    from maze.env import SETPOINTS
-
-    check_path_starts(path_starts)
-    if setpoint not in SETPOINTS:
-        raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
-    if not isinstance(transitions, (int, np.integer)) or transitions < 1:
-        raise ValueError(f"transitions={transitions!r} must be an int >= 1")
-    if not isinstance(workers, (int, np.integer)) or workers < 1:
-        raise ValueError(f"workers={workers!r} must be an int >= 1")
-    if not isinstance(fragment, (int, np.integer)) or fragment < 1:
-        raise ValueError(f"fragment={fragment!r} must be an int >= 1")
+    _check_options(transitions, workers, fragment, setpoint, path_starts)
     if in_process:
         return _collect_in_process(
             int(transitions),
@@ -315,6 +305,40 @@ def collect_arrays(
         raise RuntimeError(
             "collect_arrays needs a Ray session (training.ray_session) or in_process=True"
         )
+    return _collect_on_ray(
+        int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint, path_starts
+    )
+
+
+def _check_options(
+    transitions: int, workers: int, fragment: int, setpoint: str, path_starts: float
+) -> None:
+    """ValueError naming the first argument of `collect_arrays` out of its range."""
+    from maze.env import SETPOINTS
+
+    check_path_starts(path_starts)
+    if setpoint not in SETPOINTS:
+        raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
+    if not isinstance(transitions, (int, np.integer)) or transitions < 1:
+        raise ValueError(f"transitions={transitions!r} must be an int >= 1")
+    if not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise ValueError(f"workers={workers!r} must be an int >= 1")
+    if not isinstance(fragment, (int, np.integer)) or fragment < 1:
+        raise ValueError(f"fragment={fragment!r} must be an int >= 1")
+
+
+def _collect_on_ray(
+    transitions: int,
+    workers: int,
+    seed: int,
+    progress: bool,
+    behaviour: BehaviourParams,
+    fragment: int,
+    setpoint: str,
+    path_starts: float,
+) -> dict[str, np.ndarray]:
+    """`collect_arrays` on one Ray actor per worker, each with up to IN_FLIGHT fragments
+    requested at a time; the actors are killed at the end."""
     actors = []
     try:
         cpus = ray.cluster_resources().get("CPU", 0)
@@ -322,7 +346,7 @@ def collect_arrays(
             raise ValueError(
                 f"workers={workers} needs {workers} CPUs (one env per actor) but Ray has {cpus:g}"
             )
-        share = shares(int(transitions), int(workers))
+        share = shares(transitions, workers)
         actors = [
             CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint, path_starts)
             for w in range(workers)
@@ -342,7 +366,7 @@ def collect_arrays(
                 if remaining[w] > 0:
                     submit(w)
         with tqdm(
-            total=int(transitions), unit="tr", desc="collect", disable=not progress, smoothing=0.05
+            total=transitions, unit="tr", desc="collect", disable=not progress, smoothing=0.05
         ) as bar:
             while pending:
                 [ref], _ = ray.wait(list(pending), num_returns=1)
