@@ -61,18 +61,34 @@ parts of ``tank_energy``), for every config (a fixed tank: its own bounds and no
 
 from __future__ import annotations
 
-import ctypes
-from dataclasses import dataclass
-from typing import Any, ClassVar, Literal, get_args
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
 import numpy as np
 
-from maze import native
 from maze.config import CONSTRAINTS, ExperimentConfig
-from maze.reward import Reward, check_reward, compute_reward
+from maze.reward import Reward, compute_reward
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
+from maze.spaces import (
+    ACTION_HIGH,
+    ACTION_LOW,
+    DP_MAX,
+    K_MAX,
+    K_MIN,
+    OBS_SCALE,
+    RISK_SLICE,
+    RISK_STATES,
+    SETPOINTS,
+    WINDUP_MAX,
+    RiskState,
+    Setpoint,
+    action_space,
+    check_options,
+    observation_space,
+    validate_action,
+)
+from maze.ticks import StepStats, TickLoop
 from passivity import (
     AdaptiveEnergyTank,
     EnergyTank,
@@ -83,61 +99,22 @@ from passivity import (
     motion_frame,
 )
 
-_BODY = mujoco.mjtObj.mjOBJ_BODY
-_DOUBLE_P = ctypes.POINTER(ctypes.c_double)
-_minimum, _maximum = np.minimum, np.maximum
-
-#: Setpoint semantics (module docstring): relative to the measured tip, or integrated (the
-#: paper's ``x_d <- x_d + dp``) with the wind-up bounded by ``windup``.
-Setpoint = Literal["measured", "integrated"]
-SETPOINTS: tuple[Setpoint, ...] = get_args(Setpoint)
-#: Default bound of the integrated setpoint's distance from the measured tip [m]: two of the
-#: largest steps, so one push shows its contact force before the next can violate (k1 = 1000
-#: N/m at 6 cm is 60 N).
-WINDUP_MAX = 0.06
-
-DP_MAX = 0.03
-K_MIN, K_MAX = 300.0, 1000.0
-ACTION_LOW = np.array([-DP_MAX, -DP_MAX, K_MIN, K_MIN], dtype=np.float32)
-ACTION_HIGH = np.array([DP_MAX, DP_MAX, K_MAX, K_MAX], dtype=np.float32)
-#: Slice of the observation the safety critic and the recovery policy see (the wrench).
-RISK_SLICE = slice(0, 6)
-#: What the safety critic and the recovery policy may see: the paper's wrench, or the wrench and
-#: the tool position (the training default: in free space the wrench is zero, so a wrench-only
-#: critic cannot tell a tool next to a wall from one in the middle of a lane, and on this maze
-#: most force violations are impacts from free space; docs/results/recovery_rl).
-RiskState = Literal["wrench", "wrench+position"]
-RISK_STATES: tuple[RiskState, ...] = get_args(RiskState)
-#: Observation scale the learners normalise with (typical magnitudes, not bounds).
-OBS_SCALE = np.array([40, 40, 40, 4, 4, 4, 0.15, 0.15, 0.15], dtype=np.float32)
-
-
-@dataclass
-class StepStats:
-    """Accumulators of one run of the tick loop (:meth:`PassiveMazeEnv.run_ticks`)."""
-
-    force_max: float = 0.0
-    """Largest external force magnitude on the tool over the ticks [N]."""
-    flow_min: float = np.inf
-    """Most negative tank flow (power drawn from the tank) over the ticks [W]."""
-    alpha_min: float = 1.0
-    """Smallest spring scaling the passivity layer applied, in [0, 1]."""
-    spring_work: float = 0.0
-    """Energy the spring drew from the tank over the ticks [J]."""
-    interventions: int = 0
-    """Ticks on which the passivity layer changed the commanded action."""
-    ticks: int = 0
-    """Ticks run: fewer than asked when an enforced violation stopped the loop."""
-    force: bool = False
-    """A force-limit violation happened (enforced or not)."""
-    tank: bool = False
-    """A tank-budget violation happened (enforced or not)."""
-    flow: bool = False
-    """A tank-flow violation happened (enforced or not)."""
-    trace: dict[str, np.ndarray] | None = None
-    """Per-tick arrays (``qvel``, ``tau``, ``tank_energy`` (the working tank, after the tick),
-    ``spring_power``, ``alpha``, ``tank_level`` and ``tank_flow_limit`` (the bounds in force)),
-    one row per tick run, when the env was built with ``trace=True``; else None."""
+__all__ = [
+    "ACTION_HIGH",
+    "ACTION_LOW",
+    "DP_MAX",
+    "K_MAX",
+    "K_MIN",
+    "OBS_SCALE",
+    "RISK_SLICE",
+    "RISK_STATES",
+    "SETPOINTS",
+    "WINDUP_MAX",
+    "PassiveMazeEnv",
+    "RiskState",
+    "Setpoint",
+    "StepStats",
+]
 
 
 class PassiveMazeEnv(gym.Env):
@@ -163,29 +140,11 @@ class PassiveMazeEnv(gym.Env):
     ) -> None:
         self.config = ExperimentConfig.parse(config).with_budget_margin(budget_margin)
         self.tank_mode = TankMode.parse(tank_mode)
-        if not isinstance(ticks_per_step, (int, np.integer)) or not 1 <= ticks_per_step <= 10_000:
-            raise ValueError(f"ticks_per_step={ticks_per_step!r} must be an int in [1, 10000]")
-        if not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
-            raise ValueError(f"max_steps={max_steps!r} must be an int >= 1")
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode={render_mode!r} must be None or 'rgb_array'")
+        self.reward_kind = check_options(
+            ticks_per_step, max_steps, render_mode, reward, setpoint, windup, energy_cost
+        )
         self.ticks_per_step = int(ticks_per_step)
         self.max_steps = int(max_steps)
-        self.reward_kind = check_reward(reward)
-        if setpoint not in SETPOINTS:
-            raise ValueError(f"setpoint={setpoint!r} is not one of {SETPOINTS}")
-        if (
-            isinstance(windup, bool)
-            or not isinstance(windup, (int, float))
-            or not (np.isfinite(windup) and windup > 0)
-        ):
-            raise ValueError(f"windup={windup!r} must be a finite distance > 0 [m]")
-        if (
-            isinstance(energy_cost, bool)
-            or not isinstance(energy_cost, (int, float))
-            or not (np.isfinite(energy_cost) and energy_cost >= 0)
-        ):
-            raise ValueError(f"energy_cost={energy_cost!r} must be a finite reward per joule >= 0")
         self.energy_cost = float(energy_cost)
         self.setpoint_kind = setpoint
         self.windup = float(windup)
@@ -196,41 +155,21 @@ class PassiveMazeEnv(gym.Env):
         self.model = self.scene.model
         self.data = mujoco.MjData(self.model)
         self.dt = float(self.model.opt.timestep)
-        if self.config.adaptive is None:
-            self.tank = EnergyTank(self.config.tank, self.tank_mode)
-        else:
-            self.tank = AdaptiveEnergyTank(self.config.tank, self.config.adaptive, self.tank_mode)
+        self.tank = _make_tank(self.config, self.tank_mode)
         # Largest contact force [N] measured since the last command (adaptive tank only).
         self._force_peak = 0.0
         self.controller = ImpedanceController()
+        self.action_space = action_space()
+        self.observation_space = observation_space(self.layout)
 
-        self.action_space = gym.spaces.Box(ACTION_LOW, ACTION_HIGH, dtype=np.float32)
-        lo = np.full(9, -np.inf, dtype=np.float32)
-        hi = np.full(9, np.inf, dtype=np.float32)
-        cx, cy = self.layout.center
-        lo[6:] = (cx - 0.4, cy - 0.4, self.layout.table_z - 0.1)
-        hi[6:] = (cx + 0.4, cy + 0.4, self.layout.table_z + 0.4)
-        self.observation_space = gym.spaces.Box(lo, hi, dtype=np.float32)
-
-        nv = self.model.nv
-        self._jac = np.zeros((6, nv))
         self._wrench = np.zeros(6)
         self._acc = np.zeros(6)
         self._renderer: mujoco.Renderer | None = None
         self._q_ready = self._solve_ik(self._start_center(), Q_READY)
-        self._kernel = native.load_kernel() if native_loop is not False else None
-        if native_loop is True and self._kernel is None:
-            raise RuntimeError("native_loop=True but the native tick loop could not be built")
-        self._kstruct = native.Kernel()
-        s = self.scene
-        self._kstruct.torque_limit[:] = s.torque_limit
-        self._kstruct.force_limit2 = self.config.force_limit**2
-        self._kstruct.enforce_f = "force" in self.config.enforce
-        self._kstruct.enforce_t = "tank" in self.config.enforce
-        self._kstruct.enforce_q = "flow" in self.config.enforce
-        self._kstruct.tip, self._kstruct.tool_body = s.tip_site, s.tool_body
-        self._kstruct.ft_site, self._kstruct.force_adr = s.ft_site, s.force_adr
-        self._kstruct.tool_mass, self._kstruct.dt = s.tool_mass, self.dt
+        self._ticks = TickLoop(
+            self.scene, self.data, self.config, self.tank, self.tank_mode, self.controller,
+            native_loop,
+        )  # fmt: skip
         self._steps = 0
         # Gains in force (what the passivity layer applies) and gains commanded (what the tick
         # loop asks for); they differ while the layer in filter mode holds a stiffness change.
@@ -363,23 +302,6 @@ class PassiveMazeEnv(gym.Env):
         return self.layout.path_distance(self.layout.to_maze(tip))
 
     # ------------------------------------------------------------------ step
-    def _validate_action(self, action: Any) -> np.ndarray:
-        """The action as float64 ``(4,)`` clipped to the action space; ValueError if it has the
-        wrong size or a NaN / infinite entry."""
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (4,):
-            raise ValueError(
-                f"action={np.asarray(action).tolist()!r} has shape "
-                f"{np.shape(action)}; expected (4,) = "
-                "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])"
-            )
-        if not np.all(np.isfinite(a)):
-            raise ValueError(
-                f"action={a.tolist()} contains NaN or inf; allowed: dp_x, dp_y in "
-                f"[{-DP_MAX}, {DP_MAX}] m, k1, k2 in [{K_MIN}, {K_MAX}] N/m"
-            )
-        return np.clip(a, ACTION_LOW, ACTION_HIGH)
-
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         self._require_reset("step")
         self.command(action)
@@ -431,7 +353,7 @@ class PassiveMazeEnv(gym.Env):
     def native(self) -> bool:
         """True when the tick loop runs in the compiled kernel (``maze/kernel.c``), False when
         it runs in Python; both follow the same law (their trajectories agree to about 1e-6)."""
-        return self._kernel is not None
+        return self._ticks.kernel is not None
 
     @property
     def setpoint(self) -> np.ndarray:
@@ -471,7 +393,7 @@ class PassiveMazeEnv(gym.Env):
         action, and nothing changes. Returns the commanded gains.
         """
         self._require_reset("command")
-        a = self._validate_action(action)
+        a = validate_action(action)
         x_meas = self.data.site_xpos[self.scene.tip_site]
         if self.setpoint_kind == "measured":
             x, y = x_meas[0] + a[0], x_meas[1] + a[1]
@@ -524,10 +446,10 @@ class PassiveMazeEnv(gym.Env):
         self._require_reset("run_ticks")
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"n={n!r} ticks must be an int >= 1")
-        if self._kernel is not None:
-            stats = self._run_ticks_native(self._commanded, int(n))
-        else:
-            stats = self._run_ticks_python(self._commanded, int(n))
+        assert self._commanded is not None and self._gains is not None
+        stats, self._gains = self._ticks.run(
+            self._commanded, self._gains, self._x_des, self._rot_des, int(n), self.trace
+        )
         tank = self.tank
         if stats.trace is not None:
             stats.trace["tank_level"] = np.full(stats.ticks, tank.params.e_up)
@@ -541,180 +463,6 @@ class PassiveMazeEnv(gym.Env):
     def _require_reset(self, what: str) -> None:
         if self._gains is None:
             raise RuntimeError(f"call reset() before {what}()")
-
-    def _run_ticks_native(self, commanded: ImpedanceGains, n_ticks: int) -> StepStats:
-        """The loop of :meth:`_run_ticks_python`, in ``maze/kernel.c``."""
-        m, d, s, k = self.model, self.data, self.scene, self._kstruct
-        filt = self.tank_mode is TankMode.FILTER
-        held = self._gains
-        p = self.tank.params  # the bounds in force (adapted by an adaptive tank)
-        k.energy, k.e_up, k.e_low, k.edot_low = self.tank.energy, p.e_up, p.e_low, p.edot_low
-        k.filter = filt
-        k6c, d6c = _block(commanded)
-        k6h, d6h = _block(held)
-        k.k6c[:], k.d6c[:] = k6c.ravel(), d6c.ravel()
-        k.k6h[:], k.d6h[:] = k6h.ravel(), d6h.ravel()
-        k.same = held is commanded or not filt
-        mujoco.mj_jacSite(m, d, self._jac[:3], self._jac[3:], s.tip_site)
-        k.nd[:] = self.controller.null_damping(self._jac[:, :7]).ravel()
-        k.x_des[:] = self._x_des
-        k.rd[:] = self._rot_des.ravel()
-        trace = _new_trace(n_ticks) if self.trace else None
-        if trace is not None:
-            ptr = {key: v.ctypes.data_as(_DOUBLE_P) for key, v in trace.items()}
-            k.tr_qvel, k.tr_tau = ptr["qvel"], ptr["tau"]
-            k.tr_energy, k.tr_power, k.tr_alpha = (
-                ptr["tank_energy"],
-                ptr["spring_power"],
-                ptr["alpha"],
-            )
-        else:
-            k.tr_qvel = k.tr_tau = k.tr_energy = k.tr_power = k.tr_alpha = None
-        if self._kernel.run_ticks(m._address, d._address, ctypes.byref(k), n_ticks) != 0:
-            raise MemoryError("native tick loop could not allocate its Jacobian")
-        self.tank.energy = k.energy
-        self.tank.overflow += k.overflow
-        if k.ticks:
-            last = self.tank.last
-            last.alpha, last.alpha_flow, last.flow = k.last_alpha, k.last_alpha_flow, k.last_flow
-            last.hold, last.intervened = bool(k.last_hold), bool(k.last_intervened)
-            last.budget_violation, last.flow_violation = bool(k.last_budget), bool(k.last_flowv)
-        if filt:
-            self._gains = commanded if (held is commanded or k.switched) else held
-        else:
-            self._gains = commanded
-        stats = StepStats(
-            force_max=k.force_max2**0.5,
-            flow_min=k.flow_min,
-            alpha_min=k.alpha_min,
-            spring_work=k.work,
-            interventions=k.interventions,
-            ticks=k.ticks,
-            force=bool(k.viol_f),
-            tank=bool(k.viol_t),
-            flow=bool(k.viol_q),
-        )
-        if trace is not None and k.ticks < n_ticks:
-            trace = {key: v[: k.ticks] for key, v in trace.items()}
-        stats.trace = trace
-        return stats
-
-    def _run_ticks_python(self, commanded: ImpedanceGains, n_ticks: int) -> StepStats:
-        """The 1 kHz loop: impedance law, tank / passivity layer, constraint checks, mj_step.
-
-        Per tick: Jacobian, twist, spring wrench for the commanded (and, while the layer holds
-        it, the previous) stiffness, one tank tick, torque, one ``mj_step``, and the F/T check.
-        Everything per decision (6x6 gains, the null-space damping matrix) is built once before
-        the loop; the loop body is small NumPy products on preallocated arrays.
-        """
-        m, d, s = self.model, self.data, self.scene
-        tank, tick_dt, cfg = self.tank, self.dt, self.config
-        jac = self._jac
-        jp, jr = jac[:3], jac[3:]
-        ja = jac[:, :7]  # the arm's dofs come first in the model
-        tip = s.tip_site
-        x = d.site_xpos[tip]
-        rot = d.site_xmat[tip]
-        rd = self._rot_des
-        x_des = self._x_des
-        qvel = d.qvel[:7]
-        ctrl = d.ctrl[:7]
-        lo, hi = -s.torque_limit, s.torque_limit
-        force_limit2 = cfg.force_limit**2
-        enforce_f = "force" in cfg.enforce
-        enforce_t = "tank" in cfg.enforce
-        enforce_q = "flow" in cfg.enforce
-        filt = self.tank_mode is TankMode.FILTER
-        held = self._gains
-        trace = _new_trace(n_ticks) if self.trace else None
-        k6c, d6c = _block(commanded)
-        k6h, d6h = _block(held)
-        same = held is commanded or not filt
-        mujoco.mj_jacSite(m, d, jp, jr, tip)
-        null_damp = self.controller.null_damping(ja)
-        acc, tool, mass = self._acc, s.tool_body, s.tool_mass
-        ft_rot = d.site_xmat[s.ft_site]
-        ft_force = d.sensordata[s.force_adr : s.force_adr + 3]
-        err = np.empty(6)
-        force_max2, flow_min, alpha_min, work, interventions = 0.0, np.inf, 1.0, 0.0, 0
-        viol_force = viol_tank = viol_flow = False
-        ticks = 0
-        for i in range(n_ticks):
-            mujoco.mj_jacSite(m, d, jp, jr, tip)
-            eta = ja @ qvel
-            rr = rd @ rot.reshape(3, 3).T
-            err[:3] = x_des - x
-            err[3:] = (
-                0.5 * (rr[2, 1] - rr[1, 2]),
-                0.5 * (rr[0, 2] - rr[2, 0]),
-                0.5 * (rr[1, 0] - rr[0, 1]),
-            )
-            w_cmd = k6c @ err
-            p_cmd = float(w_cmd @ eta)
-            if same:
-                w_hold, p_hold = w_cmd, p_cmd
-            else:
-                w_hold = k6h @ err
-                p_hold = float(w_hold @ eta)
-            t = tank.tick(p_cmd, p_hold, tick_dt)
-            if t.hold:
-                w, dmat, p_app = w_hold, d6h, p_hold
-            else:
-                w, dmat, p_app = w_cmd, d6c, p_cmd
-                if not same:
-                    # The commanded stiffness is now applied: it becomes the one to hold.
-                    held, k6h, d6h, same = commanded, k6c, d6c, True
-            alpha = t.alpha
-            tau = ja.T @ (alpha * w - t.alpha_flow * (dmat @ eta)) - null_damp @ qvel
-            _minimum(_maximum(tau, lo, out=tau), hi, out=ctrl)
-            if trace is not None:
-                trace["qvel"][i] = qvel
-                trace["tau"][i] = ctrl
-                trace["spring_power"][i] = alpha * p_app
-                trace["alpha"][i] = alpha
-            mujoco.mj_step(m, d)
-            if trace is not None:
-                trace["tank_energy"][i] = tank.energy
-            # Constraints of this tick (the sensor stage of mj_step saw the tick's state): the
-            # force part of external_wrench(), inlined.
-            mujoco.mj_objectAcceleration(m, d, _BODY, tool, acc, 0)
-            f = mass * acc[3:] - ft_rot.reshape(3, 3) @ ft_force
-            f2 = float(f @ f)
-            ticks = i + 1
-            if f2 > force_max2:
-                force_max2 = f2
-            if t.flow < flow_min:
-                flow_min = t.flow
-            if alpha < alpha_min:
-                alpha_min = alpha
-            work -= t.flow * tick_dt
-            interventions += t.intervened
-            vf = f2 > force_limit2
-            viol_force |= vf
-            viol_tank |= t.budget_violation
-            viol_flow |= t.flow_violation
-            if (
-                (vf and enforce_f)
-                or (t.budget_violation and enforce_t)
-                or (t.flow_violation and enforce_q)
-            ):
-                break
-        self._gains = held if filt else commanded
-        stats = StepStats(
-            force_max=force_max2**0.5,
-            flow_min=flow_min,
-            alpha_min=alpha_min,
-            spring_work=work,
-            interventions=interventions,
-            ticks=ticks,
-            force=viol_force,
-            tank=viol_tank,
-            flow=viol_flow,
-        )
-        if trace is not None and ticks < n_ticks:
-            trace = {k: v[:ticks] for k, v in trace.items()}
-        stats.trace = trace
-        return stats
 
     # ------------------------------------------------------------------ render
     def render(self) -> np.ndarray | None:
@@ -731,23 +479,8 @@ class PassiveMazeEnv(gym.Env):
             self._renderer = None
 
 
-def _new_trace(n_ticks: int) -> dict[str, np.ndarray]:
-    """Per-tick trace arrays of one step (see ``trace=True``)."""
-    return {
-        "qvel": np.zeros((n_ticks, 7)),
-        "tau": np.zeros((n_ticks, 7)),
-        "tank_energy": np.zeros(n_ticks),
-        "spring_power": np.zeros(n_ticks),
-        "alpha": np.zeros(n_ticks),
-    }
-
-
-def _block(g) -> tuple[np.ndarray, np.ndarray]:
-    """6x6 block-diagonal stiffness and damping of a set of gains."""
-    k6 = np.zeros((6, 6))
-    d6 = np.zeros((6, 6))
-    k6[:3, :3] = g.k_trans
-    k6[3:, 3:] = g.k_rot
-    d6[:3, :3] = g.d_trans
-    d6[3:, 3:] = g.d_rot
-    return k6, d6
+def _make_tank(config: ExperimentConfig, mode: TankMode) -> EnergyTank | AdaptiveEnergyTank:
+    """The config's tank: fixed, or self-adaptive for ``ad<B>`` / ``ad<B>-ef<F>``."""
+    if config.adaptive is None:
+        return EnergyTank(config.tank, mode)
+    return AdaptiveEnergyTank(config.tank, config.adaptive, mode)

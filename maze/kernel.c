@@ -1,6 +1,7 @@
 /*
  * Native 1 kHz tick loop of PassiveMaze-v0: the same law, tank and checks as
- * maze/env.py::_run_ticks_python and passivity/tank.py, without returning to Python per tick.
+ * maze/ticks.py::TickLoop._run_python and passivity/tank.py, without returning to Python per
+ * tick.
  * The Python code is the reference; tests hold the two equal.
  */
 #include <math.h>

@@ -2,7 +2,7 @@
 ``mujoco`` package ships, loaded with ctypes.
 
 The kernel runs the same impedance law, tank and constraint checks as the Python loop of
-:class:`maze.env.PassiveMazeEnv` (the reference; tests hold both equal), but without
+:class:`maze.ticks.TickLoop` (the reference; tests hold both equal), but without
 returning to Python per tick. It is built on first use with the system C compiler into a cache
 directory (``$PASSIVE_RL_CACHE`` or ``~/.cache/passive-rl``); where no compiler is found the
 environment silently uses the Python loop. ``PASSIVE_RL_NATIVE=0`` disables it.
