@@ -220,63 +220,12 @@ def bench_deploy(
         stack.callback(stop_all)
         ep_server = f"tcp/127.0.0.1:{free_port()}"
         ep_echo = f"tcp/127.0.0.1:{free_port()}"
-        cli = ["-m", "services.deploy_cli"]
-        server = PythonProcess(
-            [
-                *cli,
-                "serve",
-                "--checkpoint",
-                str(ckpt),
-                "--endpoint",
-                ep_server,
-                "--reload-s",
-                "0",
-                "--key",
-                str(key),
-            ],
-            out,
-            "serve",
-        )
-        procs.append(server)
-        server.wait_for('"event": "ready"', start_timeout)
+        server = _start_server(procs, out, ckpt, key, ep_server, start_timeout)
         # The bare round trip while the server idles (its start-up would load the CPUs).
-        echo_p = PythonProcess(["-m", "bench.deploy", "--echo", ep_echo], out, "echo")
-        procs.append(echo_p)
-        echo_p.wait_for('"event": "ready"', start_timeout)
-        zenoh_rt = zenoh_round_trip(ep_echo, ping_count)
-        echo_p.stop()
-        summary_path, timing_path = out / "control.json", out / "timing.npz"
-        ctl = PythonProcess(
-            [
-                *cli,
-                "control",
-                "--endpoint",
-                ep_server,
-                "--duration",
-                str(duration),
-                "--policy-rate",
-                str(policy_rate),
-                "--layer",
-                "on" if layer else "off",
-                "--summary",
-                str(summary_path),
-                "--timing",
-                str(timing_path),
-                "--key",
-                str(key),
-            ],
-            out,
-            "control",
+        zenoh_rt = _bare_round_trip(procs, out, ep_echo, ping_count, start_timeout)
+        summary, raw = _run_control(
+            procs, out, ep_server, key, duration, policy_rate, layer, start_timeout
         )
-        procs.append(ctl)
-        try:
-            rc = ctl.p.wait(timeout=duration + start_timeout)
-        except subprocess.TimeoutExpired as e:
-            raise RuntimeError(f"control did not end in time:\n{ctl.text()}") from e
-        if rc != 0 or not summary_path.is_file():
-            raise RuntimeError(f"control failed (rc={rc}):\n{ctl.text()}")
-        summary = json.loads(summary_path.read_text())
-        raw = dict(np.load(timing_path))
         # The server's own record of the policy's time, printed when it stops.
         server.stop()
         stopped = _event(server.out.read_text(), "stopped")
@@ -290,6 +239,99 @@ def bench_deploy(
         "loadavg_1min_after": _loadavg(),
     }
     return res
+
+
+#: The deployment pair's command line (``serve`` and ``control``).
+_DEPLOY_CLI = ["-m", "services.deploy_cli"]
+
+
+def _start_server(
+    procs: list[PythonProcess],
+    out: Path,
+    ckpt: Path,
+    key: Path,
+    endpoint: str,
+    start_timeout: float,
+) -> PythonProcess:
+    """The policy server on `endpoint`, serving `ckpt` without reloads, once it is ready
+    (added to `procs` first, so that it is stopped whatever happens)."""
+    server = PythonProcess(
+        [
+            *_DEPLOY_CLI,
+            "serve",
+            "--checkpoint",
+            str(ckpt),
+            "--endpoint",
+            endpoint,
+            "--reload-s",
+            "0",
+            "--key",
+            str(key),
+        ],
+        out,
+        "serve",
+    )
+    procs.append(server)
+    server.wait_for('"event": "ready"', start_timeout)
+    return server
+
+
+def _bare_round_trip(
+    procs: list[PythonProcess], out: Path, endpoint: str, ping_count: int, start_timeout: float
+) -> dict[str, Any]:
+    """`zenoh_round_trip` against an echo subprocess on `endpoint`, stopped after it."""
+    echo_p = PythonProcess(["-m", "bench.deploy", "--echo", endpoint], out, "echo")
+    procs.append(echo_p)
+    echo_p.wait_for('"event": "ready"', start_timeout)
+    zenoh_rt = zenoh_round_trip(endpoint, ping_count)
+    echo_p.stop()
+    return zenoh_rt
+
+
+def _run_control(
+    procs: list[PythonProcess],
+    out: Path,
+    endpoint: str,
+    key: Path,
+    duration: float,
+    policy_rate: float,
+    layer: bool,
+    start_timeout: float,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The control process against the server on `endpoint` for `duration` s; returns its
+    summary and raw timing arrays (RuntimeError when it fails or does not end in time)."""
+    summary_path, timing_path = out / "control.json", out / "timing.npz"
+    ctl = PythonProcess(
+        [
+            *_DEPLOY_CLI,
+            "control",
+            "--endpoint",
+            endpoint,
+            "--duration",
+            str(duration),
+            "--policy-rate",
+            str(policy_rate),
+            "--layer",
+            "on" if layer else "off",
+            "--summary",
+            str(summary_path),
+            "--timing",
+            str(timing_path),
+            "--key",
+            str(key),
+        ],
+        out,
+        "control",
+    )
+    procs.append(ctl)
+    try:
+        rc = ctl.p.wait(timeout=duration + start_timeout)
+    except subprocess.TimeoutExpired as e:
+        raise RuntimeError(f"control did not end in time:\n{ctl.text()}") from e
+    if rc != 0 or not summary_path.is_file():
+        raise RuntimeError(f"control failed (rc={rc}):\n{ctl.text()}")
+    summary = json.loads(summary_path.read_text())
+    return summary, dict(np.load(timing_path))
 
 
 def _event(text: str, name: str) -> dict[str, Any]:

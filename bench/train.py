@@ -22,10 +22,13 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from bench.sim import rate_of
 from training.driver import Driver
+
+if TYPE_CHECKING:
+    from learner import AgentConfig
 
 
 class _TimedDriver(Driver):
@@ -75,23 +78,34 @@ def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
 def bench_train(
     seconds: float, config: str = "agnostic", fragment: int = 50, group: int = 5
 ) -> dict[str, float]:
-    import numpy as np
-    import ray
-    import torch
-
+    """The rates of the module docstring, each measured for about `seconds`; ValueError when
+    Ray has fewer than 2 CPUs."""
     from actors.agents import maze_agent_config
-    from actors.rollout import RolloutActor, remote_rollout_actor
-    from learner.actor import remote_learner_actor
-    from training.config import TrainConfig
-    from training.driver import TRAIN_CHUNK
     from training.session import ray_session
-    from training.trainer import learner_threads, train, train_group
 
     cfg = maze_agent_config(seed=0)
     max_steps = 200
-    out: dict[str, float] = {}
+    out = {"plain_loop_steps_per_s": _plain_loop_rate(cfg, config, max_steps, seconds)}
+    with ray_session() as session:
+        cpus = session.cpus
+        if cpus < 2:
+            raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
+        frags = _collection_rates(out, cfg, config, max_steps, fragment, seconds)
+        _learner_rates(out, cfg, cpus, frags, group, seconds)
+        _training_rates(out, config, fragment, max_steps, group, seconds)
+    out["speedup_group_to_1_seed"] = (
+        out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
+    )
+    out["cpus"] = float(cpus)
+    return out
 
-    # -- plain loop (same process, no Ray) ---------------------------------------------------
+
+def _plain_loop_rate(cfg: AgentConfig, config: str, max_steps: int, seconds: float) -> float:
+    """Env steps/s of one env and its agent stepped in this process (no Ray)."""
+    import torch
+
+    from actors.rollout import RolloutActor
+
     threads = torch.get_num_threads()
     local = RolloutActor(cfg, config, seed=0, index=0, max_steps=max_steps)  # 1 torch thread
     env, agent = local.env, local.agent
@@ -102,100 +116,135 @@ def bench_train(
         obs, _, terminated, truncated, _ = env.step(action)
         state["obs"] = env.reset()[0] if terminated or truncated else obs
 
-    out["plain_loop_steps_per_s"] = rate_of(plain_step, seconds, 1)
+    rate = rate_of(plain_step, seconds, 1)
     torch.set_num_threads(threads)
+    return rate
 
-    with ray_session() as session:
-        cpus = session.cpus
-        if cpus < 2:
-            raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
-        # -- collection only -----------------------------------------------------------------
-        rollout = remote_rollout_actor(num_cpus=1, max_restarts=0)
-        actors = [rollout.remote(cfg.to_dict(), config, 0, i, "monitor", max_steps) for i in (0, 1)]
-        ray.get([a.collect.remote(fragment) for a in actors])  # constructed and warm
 
-        def collect_rate(n_actors: int) -> tuple[float, list]:
-            pending = {a.collect.remote(fragment): a for a in actors[:n_actors]}
-            steps, keep, t0 = 0, [], time.perf_counter()
-            while True:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                ref = ready[0]
-                actor = pending.pop(ref)
-                steps += ray.get(ref)["steps"]
-                if len(keep) < 40:
-                    keep.append(ref)
-                if time.perf_counter() - t0 >= seconds:
-                    break
-                pending[actor.collect.remote(fragment)] = actor
-            rate = steps / (time.perf_counter() - t0)
-            ray.wait(list(pending), num_returns=len(pending))
-            return rate, keep
+def _collection_rates(
+    out: dict[str, float],
+    cfg: AgentConfig,
+    config: str,
+    max_steps: int,
+    fragment: int,
+    seconds: float,
+) -> list[Any]:
+    """Env steps/s of 1 and 2 rollout actors into `out`; returns references to some of the
+    fragments (to fill the learners' replays)."""
+    import ray
 
-        out["collect_1_actor_steps_per_s"], frags = collect_rate(1)
-        out["collect_2_actors_steps_per_s"], _ = collect_rate(2)
-        for a in actors:
-            ray.kill(a)
+    from actors.rollout import remote_rollout_actor
 
-        # -- learner only --------------------------------------------------------------------
-        threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
-        learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
-        ray.get([learner.add_fragment.remote(0, f) for f in frags])
-        out["learner_updates_per_s"] = rate_of(
-            lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
-        )
-        ray.kill(learner)
-        configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
-        threads = learner_threads(TrainConfig(), cpus, 1, group)
-        glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
-        ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
-        out[f"group{group}_learner_seed_updates_per_s"] = rate_of(
-            lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group
-        )
-        risk = {k: np.concatenate([ray.get(f)["risk"][k] for f in frags]) for k in
-                ("obs", "action", "cost", "next_obs", "done")}  # fmt: skip
-        risk["cost"][::20] = 1.0  # some violations, as offline data has
-        out[f"group{group}_pretrain_seed_updates_per_s"] = rate_of(
-            lambda: ray.get(glearner.pretrain.remote(risk, TRAIN_CHUNK)), seconds,
-            TRAIN_CHUNK * group,
-        )  # fmt: skip
-        ray.kill(glearner)
+    rollout = remote_rollout_actor(num_cpus=1, max_restarts=0)
+    actors = [rollout.remote(cfg.to_dict(), config, 0, i, "monitor", max_steps) for i in (0, 1)]
+    ray.get([a.collect.remote(fragment) for a in actors])  # constructed and warm
 
-        # -- training end to end -------------------------------------------------------------
-        warmup = 200
-        # Enough updates past the warm-up for several chunks, whatever `seconds` is.
-        least = max(fragment, 6 * TRAIN_CHUNK)
-        with tempfile.TemporaryDirectory() as tmp:
-            base = TrainConfig(
-                config=config, warmup=warmup, random_warmup=warmup, fragment=fragment,
-                pretrain_data="none", progress=False, rerun="none", max_steps=max_steps,
-            )  # fmt: skip
-            steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
-            _TimedDriver.runs = []
-            one = train(
-                base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=_TimedDriver
-            )
-            _put(out, "train_1_seed", "env_steps_per_s", one.wall_s, one.new_env_steps)
-            steps = warmup + max(
-                least, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
-            )
-            # The group as training runs it (its learner on every CPU), then with its learner
-            # on one thread, as it ran before: what the threads give, side by side.
-            for key, threads in (("", 0), ("_1_thread", 1)):
-                _TimedDriver.runs = []
-                results = train_group(
-                    [base.replace(seed=s, env_steps=steps, learner_threads=threads,
-                                  out=str(Path(tmp) / f"g{key}{s}"))
-                     for s in range(group)],
-                    driver_cls=_TimedDriver,
-                )  # fmt: skip
-                steps_done = sum(r.new_env_steps for r in results)
-                run = f"train_group{group}{key}"
-                _put(out, run, "seed_env_steps_per_s", results[0].wall_s, steps_done)
-    out["speedup_group_to_1_seed"] = (
-        out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
+    def collect_rate(n_actors: int) -> tuple[float, list]:
+        pending = {a.collect.remote(fragment): a for a in actors[:n_actors]}
+        steps, keep, t0 = 0, [], time.perf_counter()
+        while True:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            ref = ready[0]
+            actor = pending.pop(ref)
+            steps += ray.get(ref)["steps"]
+            if len(keep) < 40:
+                keep.append(ref)
+            if time.perf_counter() - t0 >= seconds:
+                break
+            pending[actor.collect.remote(fragment)] = actor
+        rate = steps / (time.perf_counter() - t0)
+        ray.wait(list(pending), num_returns=len(pending))
+        return rate, keep
+
+    out["collect_1_actor_steps_per_s"], frags = collect_rate(1)
+    out["collect_2_actors_steps_per_s"], _ = collect_rate(2)
+    for a in actors:
+        ray.kill(a)
+    return frags
+
+
+def _learner_rates(
+    out: dict[str, float],
+    cfg: AgentConfig,
+    cpus: int,
+    frags: list[Any],
+    group: int,
+    seconds: float,
+) -> None:
+    """Updates/s of one learner, and seed-updates/s of a group learner (training and
+    pre-training), on replays filled with `frags`, into `out`."""
+    import numpy as np
+    import ray
+
+    from actors.agents import maze_agent_config
+    from learner.actor import remote_learner_actor
+    from training.config import TrainConfig
+    from training.driver import TRAIN_CHUNK
+    from training.trainer import learner_threads
+
+    threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
+    learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
+    ray.get([learner.add_fragment.remote(0, f) for f in frags])
+    out["learner_updates_per_s"] = rate_of(
+        lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
     )
-    out["cpus"] = float(cpus)
-    return out
+    ray.kill(learner)
+    configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
+    threads = learner_threads(TrainConfig(), cpus, 1, group)
+    glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
+    ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
+    out[f"group{group}_learner_seed_updates_per_s"] = rate_of(
+        lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group
+    )
+    risk = {k: np.concatenate([ray.get(f)["risk"][k] for f in frags]) for k in
+            ("obs", "action", "cost", "next_obs", "done")}  # fmt: skip
+    risk["cost"][::20] = 1.0  # some violations, as offline data has
+    out[f"group{group}_pretrain_seed_updates_per_s"] = rate_of(
+        lambda: ray.get(glearner.pretrain.remote(risk, TRAIN_CHUNK)), seconds,
+        TRAIN_CHUNK * group,
+    )  # fmt: skip
+    ray.kill(glearner)
+
+
+def _training_rates(
+    out: dict[str, float], config: str, fragment: int, max_steps: int, group: int, seconds: float
+) -> None:
+    """The rates of real `train` and `train_group` runs into `out`, each run long enough for
+    several train chunks at the learner rates already in `out`."""
+    from training.config import TrainConfig
+    from training.driver import TRAIN_CHUNK
+    from training.trainer import train, train_group
+
+    warmup = 200
+    # Enough updates past the warm-up for several chunks, whatever `seconds` is.
+    least = max(fragment, 6 * TRAIN_CHUNK)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = TrainConfig(
+            config=config, warmup=warmup, random_warmup=warmup, fragment=fragment,
+            pretrain_data="none", progress=False, rerun="none", max_steps=max_steps,
+        )  # fmt: skip
+        steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
+        _TimedDriver.runs = []
+        one = train(
+            base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=_TimedDriver
+        )
+        _put(out, "train_1_seed", "env_steps_per_s", one.wall_s, one.new_env_steps)
+        steps = warmup + max(
+            least, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
+        )
+        # The group as training runs it (its learner on every CPU), then with its learner
+        # on one thread, as it ran before: what the threads give, side by side.
+        for key, threads in (("", 0), ("_1_thread", 1)):
+            _TimedDriver.runs = []
+            results = train_group(
+                [base.replace(seed=s, env_steps=steps, learner_threads=threads,
+                              out=str(Path(tmp) / f"g{key}{s}"))
+                 for s in range(group)],
+                driver_cls=_TimedDriver,
+            )  # fmt: skip
+            steps_done = sum(r.new_env_steps for r in results)
+            run = f"train_group{group}{key}"
+            _put(out, run, "seed_env_steps_per_s", results[0].wall_s, steps_done)
 
 
 def _put(out: dict[str, float], key: str, unit: str, wall: float, steps: int) -> None:
