@@ -185,7 +185,7 @@ class Controller:
     """Real-time loop around :class:`ControlCore`, Zenoh I/O and the optional recorder."""
 
     def __init__(self, settings: ControlSettings, stop: threading.Event | None = None) -> None:
-        from deploy.recording import parse_sink
+        from rerun_sink import parse_sink
 
         self.s = settings
         self.keys = protocol.keys(settings.prefix)

@@ -35,21 +35,24 @@ in place of the first two. The top view shows the maze from above with the robot
 bottom (world +x up the screen, +y to the left): static ``Transform3D`` on ``maze`` and
 ``tool`` (:data:`TOP_VIEW`) map the logged world x, y into Rerun's 2-D (right, down) frame.
 
-Sinks (``--rerun``): ``save:PATH`` (an .rrd file), ``spawn[:PORT]`` (start a viewer, needs
-the ``rerun`` viewer binary and a display; default port 9876), ``serve[:PORT]`` (a gRPC
-server a viewer connects to with ``rerun rerun+http://127.0.0.1:PORT/proxy``). ``serve``
-binds 127.0.0.1 only (``rr.serve_grpc`` would bind 0.0.0.0): a host other than 127.0.0.1 or
-localhost in ``serve:HOST:PORT`` is refused.
+Sinks (``--rerun``): ``save:PATH``, ``spawn[:PORT]``, ``serve[:PORT]`` (127.0.0.1 only), parsed
+and opened by :mod:`rerun_sink`; its names are importable from here too.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+# The sink names, defined below both recorders (re-exported: they were defined here).
+from rerun_sink import DEFAULT_VIEWER_PORT as DEFAULT_VIEWER_PORT
+from rerun_sink import LOOPBACK as LOOPBACK
+from rerun_sink import RerunSink
+from rerun_sink import open_stream as open_stream
+from rerun_sink import parse_sink as parse_sink
 
 SCALARS = (
     "tank/energy",
@@ -64,8 +67,6 @@ SCALARS = (
 ADAPTIVE_SCALARS = ("tank/level", "tank/flow_limit_adapted", "tank/budget")
 #: Constant limit lines, written at both ends of each chunk.
 LIMITS = ("tank/energy_up", "tank/energy_low", "tank/flow_limit", "wrench/force_limit")
-DEFAULT_VIEWER_PORT = 9876
-LOOPBACK = "127.0.0.1"
 
 #: (legend name, RGB) of each scalar entity.
 _STYLE = {
@@ -91,80 +92,6 @@ _ADAPTIVE_STYLE = {
 #: World x, y -> the 2-D view's (right, down): seen from above with the robot base at the
 #: bottom, world +x up the screen and +y to the left (a static Transform3D on /maze, /tool).
 TOP_VIEW = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
-
-_SINK_HELP = "expected save:PATH, spawn[:PORT] or serve[:PORT] (e.g. save:run.rrd)"
-
-
-@dataclass(frozen=True)
-class RerunSink:
-    """Where a recording goes: ``save`` (``path``), ``spawn`` or ``serve`` (``port``)."""
-
-    kind: str
-    path: Path | None = None
-    port: int | None = None
-
-    def __str__(self) -> str:
-        if self.kind == "save":
-            return f"save:{self.path}"
-        return f"{self.kind}:{self.port}"
-
-
-def _port(text: str, spec: str) -> int:
-    if not text.isdigit() or not 0 < int(text) < 65536:
-        raise ValueError(f"--rerun {spec!r}: port {text!r} must be 1-65535; {_SINK_HELP}")
-    return int(text)
-
-
-def parse_sink(spec: str | None) -> RerunSink | None:
-    """``save:PATH`` | ``spawn[:PORT]`` | ``serve[:[HOST:]PORT]`` -> :class:`RerunSink`.
-
-    ``serve`` listens on 127.0.0.1 only; another HOST raises ValueError."""
-    if spec is None:
-        return None
-    kind, sep, rest = spec.partition(":")
-    if kind == "save":
-        if not rest:
-            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
-        return RerunSink("save", path=Path(rest))
-    if kind == "spawn":
-        if sep and not rest:
-            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
-        return RerunSink("spawn", port=_port(rest, spec) if rest else DEFAULT_VIEWER_PORT)
-    if kind == "serve":
-        if sep and not rest:
-            raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
-        host, _, port = rest.rpartition(":")
-        if host and host not in (LOOPBACK, "localhost"):
-            raise ValueError(
-                f"--rerun {spec!r}: serve binds {LOOPBACK} only (the recording "
-                f"would be readable from the network); use serve:PORT"
-            )
-        return RerunSink("serve", port=_port(port, spec) if port else DEFAULT_VIEWER_PORT)
-    raise ValueError(f"--rerun {spec!r}: {_SINK_HELP}")
-
-
-def open_stream(sink: RerunSink, application_id: str, blueprint=None):
-    """A new ``rr.RecordingStream`` connected to `sink` (with `blueprint` as its default
-    layout); returns (stream, URI of a ``serve`` sink or None). ``serve`` binds 127.0.0.1."""
-    import rerun as rr
-
-    rec = rr.RecordingStream(application_id)
-    uri = None
-    if sink.kind == "save":
-        sink.path.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(str(sink.path), default_blueprint=blueprint)
-    elif sink.kind == "spawn":
-        rec.spawn(port=sink.port, default_blueprint=blueprint)
-    elif sink.kind == "serve":
-        # RelayServerSink is the name from rerun-sdk 0.47 on; older releases call it
-        # GrpcServerSink (deprecated alias since).
-        server_sink = getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
-        server = server_sink(bind_ip=LOOPBACK, port=sink.port)
-        rec.set_sinks(server, default_blueprint=blueprint)
-        uri = server.uri
-    else:
-        raise ValueError(f"unknown Rerun sink {sink.kind!r}")
-    return rec, uri
 
 
 def default_blueprint(adaptive: bool = False):

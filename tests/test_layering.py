@@ -3,11 +3,13 @@
 The packages form a stack; a module may import its own package and the packages below it,
 never one above:
 
-    passivity < maze < learner < offline_data < actors < deploy < training < bench < services
+    passivity < rerun_sink < maze < learner < offline_data < actors < deploy < training < bench
+    < services
 
-Two further rules:
+Three further rules:
 
 * ``passivity`` is the per-tick control math: NumPy and the standard library only.
+* ``rerun_sink`` (where a Rerun recording goes) imports the standard library and Rerun only.
 * ``learner`` is the learning code: no MuJoCo and no Ray, except in ``learner/actor.py`` (the
   Ray actor wrapper). Importing ``maze`` counts as importing MuJoCo (``maze`` imports it).
 
@@ -30,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: The layers, lowest first. Imports point only down this list.
 LAYERS = (
     "passivity",
+    "rerun_sink",
     "maze",
     "learner",
     "offline_data",
@@ -43,6 +46,8 @@ RANK = {name: i for i, name in enumerate(LAYERS)}
 
 #: Third-party packages ``passivity`` may import besides the standard library.
 PASSIVITY_ALLOWED = frozenset({"numpy", "__future__"})
+#: Third-party packages ``rerun_sink`` may import besides the standard library.
+RERUN_SINK_ALLOWED = frozenset({"rerun", "__future__"})
 #: What ``learner`` may not import (outside ``LEARNER_RAY_MODULE``), with the reason.
 LEARNER_FORBIDDEN = {
     "mujoco": "MuJoCo in the learning code",
@@ -121,6 +126,15 @@ def _violations(path: Path) -> list[str]:
         ):
             out.append(
                 f"{where}: import {name} (passivity imports only NumPy and the standard library)"
+            )
+        if (
+            own == "rerun_sink"
+            and top not in RANK
+            and top not in _STDLIB
+            and top not in RERUN_SINK_ALLOWED
+        ):
+            out.append(
+                f"{where}: import {name} (rerun_sink imports only Rerun and the standard library)"
             )
         if own == "learner" and rel != LEARNER_RAY_MODULE and top in LEARNER_FORBIDDEN:
             out.append(f"{where}: import {name} ({LEARNER_FORBIDDEN[top]})")

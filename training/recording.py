@@ -32,8 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from deploy.recording import RerunSink, open_stream
 from maze.config import VIOLATION_TYPES
+from rerun_sink import RerunSink, open_stream
 
 APPLICATION_ID = "passive_rl_training"
 

@@ -88,7 +88,7 @@ class Plan:
     resume: ResumePoint | None
     pretrain: dict[str, Any] | None  # risk records of existing offline data
     collect_into: Path | None  # offline data to collect first
-    rerun: Any  # deploy.recording.RerunSink or None
+    rerun: Any  # rerun_sink.RerunSink or None
 
 
 def prepare(cfg: TrainConfig) -> Plan:
@@ -126,7 +126,7 @@ def prepare(cfg: TrainConfig) -> Plan:
                 "checkpoint; remove it (or the directory) or choose another --out"
             )
     check_writable_dir(run_dir.path, "--out")
-    from deploy.recording import RerunSink, parse_sink
+    from rerun_sink import RerunSink, parse_sink
 
     if cfg.rerun == "none":
         sink = None
