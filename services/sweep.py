@@ -8,9 +8,9 @@
     passive-rl sweep --learners recovery-rl,sac-lag,sac --configs agnostic,eb8 --seeds 0-2 \\
         --out runs/learners      # every learner on every config: OUT/<learner>/<config>/seed<k>
 
-Takes every training option of ``train`` (generated from `training.TrainConfig`) and passes
-it to each trial (``--learners`` sets each trial's ``--learner``; the table then has one row per
-learner and config). As a Ray job::
+Takes every training option of ``train`` (generated from `training.TrainConfig`, grouped by
+its sections) and passes it to each trial (``--learners`` sets each trial's ``--learner``; the
+table then has one row per learner and config). As a Ray job::
 
     ray start --head --dashboard-host 127.0.0.1
     ray job submit --address http://127.0.0.1:8265 --working-dir . -- \\
@@ -26,8 +26,8 @@ import argparse
 import dataclasses
 import sys
 
-from training.config import TrainConfig
-from training.options import add_options, from_namespace
+from training.config import SECTIONS, TrainConfig
+from training.options import add_option_groups, add_options, from_namespace
 from training.sweeps import SweepConfig
 
 SWEEP_FIELDS = [f for f in dataclasses.fields(SweepConfig) if f.name != "trial"]
@@ -38,10 +38,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "sweep", help="train every config x seed on Ray; table + bar charts over seeds"
     )
     add_options(p, SweepConfig, SWEEP_FIELDS)
-    add_options(
-        p.add_argument_group("training", "passed to every trial's passive-rl train"),
+    add_option_groups(
+        p,
         TrainConfig,
         TrainConfig.fields_with_role("train", "output"),
+        SECTIONS,
+        description="passed to every trial's passive-rl train",
     )
     p.set_defaults(func=run)
 

@@ -2,14 +2,25 @@
 
 Each field's docstring (the string literal below it) is its one-line documentation; the
 command line (`training.options`) turns it into the ``--help`` text, so a new training option
-is one field here and nothing else. ``metadata["role"]`` says what a field is:
+is one field here and nothing else. Its metadata says where it belongs:
 
-* ``"run"``: which run it is (config, seed, actors, env steps, directories); a sweep sets
-  these per trial;
-* ``"train"``: shapes what is learned; a sweep passes it to every trial and a finished
-  trial is only reused when these match;
-* ``"output"``: what is recorded or how often (evaluation, checkpoints, recordings); passed
-  through by a sweep, never compared.
+* ``metadata["section"]``: what it is about, one of `SECTIONS` (run and output, environment
+  and tank, learner, Recovery RL, SAC-Lagrangian, pre-training and offline data, evaluation).
+  The fields are ordered by section; ``cfg.section("sac_lag")`` reads one as a dict, and
+  ``passive-rl train --help`` shows one argument group per section. The config stays flat
+  (every caller reads ``cfg.field``), as RLlib's ``AlgorithmConfig`` is flat attributes
+  grouped by section.
+* ``metadata["role"]``: what a sweep does with it:
+
+  * ``"run"``: which run it is (config, seed, actors, env steps, directories); a sweep sets
+    these per trial;
+  * ``"train"``: shapes what is learned; a sweep passes it to every trial and a finished
+    trial is only reused when these match;
+  * ``"output"``: what is recorded or how often (evaluation, checkpoints, recordings); passed
+    through by a sweep, never compared.
+
+* what `TrainConfig.validate` allows: the values of a ``Literal`` type, ``at_least`` for an
+  integer, `Bounds` for a number.
 """
 
 from __future__ import annotations
@@ -17,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -25,9 +37,20 @@ from typing import Any, Literal, cast, get_args
 from maze.env import RiskState, Setpoint
 from maze.reward import Reward
 
-RUN = {"role": "run"}
-TRAIN = {"role": "train"}
-OUTPUT = {"role": "output"}
+#: What a sweep does with a field (see the module docstring).
+Role = Literal["run", "train", "output"]
+#: The sections of a `TrainConfig`, in the order of its fields.
+SectionName = Literal["run", "env", "learner", "recovery", "sac_lag", "pretrain", "eval"]
+#: Each section's title (its argument group in ``--help``), in order.
+SECTIONS: dict[SectionName, str] = {
+    "run": "run and output",
+    "env": "environment and tank",
+    "learner": "learner",
+    "recovery": "Recovery RL",
+    "sac_lag": "SAC-Lagrangian",
+    "pretrain": "pre-training and offline data",
+    "eval": "evaluation",
+}
 
 #: The learners a run can train. Named here, not in `learner`: the learner layer knows an
 #: algorithm and whether the recovery policy acts (`learner.AgentConfig`), and importing any
@@ -41,115 +64,203 @@ ENERGY_COST_PER_BUDGET = 200.0
 
 
 @dataclass(frozen=True)
+class Bounds:
+    """The numbers a field allows: finite, from `low` to `high`, each end open or closed as
+    `ends` says (``"[)"``: low included, high not); `what` words it for the error (default:
+    the interval, e.g. ``in [0, 1)``)."""
+
+    low: float = -math.inf
+    high: float = math.inf
+    ends: str = "[]"
+    what: str = ""
+
+    def __post_init__(self) -> None:
+        if self.ends not in ("[]", "[)", "(]", "()"):
+            raise ValueError(f"Bounds.ends={self.ends!r} is not one of '[]', '[)', '(]', '()'")
+
+    def admits(self, value: object) -> bool:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            return False
+        v = float(value)
+        if not math.isfinite(v):
+            return False
+        above = v >= self.low if self.ends[0] == "[" else v > self.low
+        below = v <= self.high if self.ends[1] == "]" else v < self.high
+        return above and below
+
+    def describe(self) -> str:
+        return self.what or f"in {self.ends[0]}{self.low}, {self.high}{self.ends[1]}"
+
+
+def _meta(section: SectionName, role: Role, **more: Any) -> dict[str, Any]:
+    """A field's metadata: its section and role, and what else the command line or the checks
+    read (``at_least``, ``bounds``, ``metavar``, ``alias``)."""
+    return {"section": section, "role": role, **more}
+
+
+#: The checks of several fields.
+_PROBABILITY_OPEN = Bounds(0, 1, "()")
+_SHARE = Bounds(0, 1, "[)")
+_GAIN = Bounds(0, math.inf, "[)", "a finite number >= 0")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One distributed Recovery RL training run on the maze (`training.train`)."""
 
-    config: str = field(default="agnostic", metadata=RUN)
+    # -- run and output -------------------------------------------------------------------
+    seed: int = field(default=0, metadata=_meta("run", "run", at_least=0))
+    """seed of agent and rollout actors"""
+    actors: int = field(default=1, metadata=_meta("run", "run", at_least=1))
+    """rollout actors (one CPU each)"""
+    env_steps: int = field(default=15_000, metadata=_meta("run", "run", at_least=1))
+    """total environment steps, over all actors"""
+    out: str | None = field(default=None, metadata=_meta("run", "run"))
+    """run directory (default: runs/<config>-s<seed>, or the resumed run's directory)"""
+    resume: str | None = field(default=None, metadata=_meta("run", "run", metavar="DIR"))
+    """continue the run in DIR (its checkpoint, buffers, counters and actor streams)"""
+    progress: bool = field(default=True, metadata=_meta("run", "run"))
+    """a progress bar on stderr"""
+    ray: bool = field(default=True, metadata=_meta("run", "run"))
+    """rollout actors and learner on Ray (without: all in this process, one call at a time)"""
+    checkpoint_every: int = field(default=0, metadata=_meta("run", "output", at_least=0))
+    """also checkpoint every N updates (0: only at the end)"""
+    rerun: str | None = field(default=None, metadata=_meta("run", "output", metavar="SINK"))
+    """Rerun sink: save:PATH, spawn[:PORT], serve[:PORT] or none (default: save:OUT/training.rrd)"""
+    trace_every: int = field(default=50, metadata=_meta("run", "output", at_least=0))
+    """record the tick-level tank energy of every N-th episode of each actor (0: none)"""
+
+    # -- environment and tank -------------------------------------------------------------
+    config: str = field(default="agnostic", metadata=_meta("env", "run"))
     """experiment: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>, ad<B>-ef<F> (no
     offline pre-training for these: --pretrain-data none)"""
-    seed: int = field(default=0, metadata=RUN)
-    """seed of agent and rollout actors"""
-    actors: int = field(default=1, metadata=RUN)
-    """rollout actors (one CPU each)"""
-    env_steps: int = field(default=15_000, metadata=RUN)
-    """total environment steps, over all actors"""
-    out: str | None = field(default=None, metadata=RUN)
-    """run directory (default: runs/<config>-s<seed>, or the resumed run's directory)"""
-    resume: str | None = field(default=None, metadata={**RUN, "metavar": "DIR"})
-    """continue the run in DIR (its checkpoint, buffers, counters and actor streams)"""
-    progress: bool = field(default=True, metadata=RUN)
-    """a progress bar on stderr"""
-    ray: bool = field(default=True, metadata=RUN)
-    """rollout actors and learner on Ray (without: all in this process, one call at a time)"""
-
-    updates_per_step: float = field(default=1.0, metadata=TRAIN)
-    """learner updates per env step after the warmup"""
-    warmup: int = field(default=500, metadata=TRAIN)
-    """env steps collected before the first update"""
-    fragment: int = field(default=50, metadata=TRAIN)
-    """env steps per collect request to a rollout actor"""
-    tank_mode: Literal["off", "monitor", "filter"] = field(default="monitor", metadata=TRAIN)
+    tank_mode: Literal["off", "monitor", "filter"] = field(
+        default="monitor", metadata=_meta("env", "train")
+    )
     """tank mode of the training env"""
-    max_steps: int = field(default=200, metadata=TRAIN)
+    max_steps: int = field(default=200, metadata=_meta("env", "train", at_least=1))
     """episode time limit in env steps"""
-    reward: Reward = field(default="progress", metadata=TRAIN)
+    reward: Reward = field(default="progress", metadata=_meta("env", "train"))
     """progress: 400 per metre gained; distance: the paper's -400 per metre still to go"""
-    random_warmup: int = field(default=1000, metadata=TRAIN)
-    """first env steps (over all actors) taken with uniform random actions"""
-    risk_state: RiskState = field(default="wrench+position", metadata=TRAIN)
-    """what safety critic and recovery policy see (wrench: the paper's; blind to impacts)"""
-    eps_risk: float = field(default=0.65, metadata=TRAIN)
-    """risk above which the recovery policy acts"""
-    violation_fraction: float = field(default=0.3, metadata=TRAIN)
-    """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
-    gamma: float = field(default=0.9, metadata=TRAIN)
-    """discount of the task critics (the paper's 0.9: a horizon of about 10 env steps)"""
-    gamma_safe: float = field(default=0.85, metadata=TRAIN)
-    """discount of the safety critic: its horizon, about 1 / (1 - gamma_safe) env steps"""
-    setpoint: Setpoint = field(default="measured", metadata=TRAIN)
+    setpoint: Setpoint = field(default="measured", metadata=_meta("env", "train"))
     """setpoint per action: measured tip + dp, or previous setpoint + dp (bounded by windup)"""
-    windup: float = field(default=0.06, metadata=TRAIN)
+    windup: float = field(
+        default=0.06,
+        metadata=_meta(
+            "env", "train", bounds=Bounds(0, math.inf, "(]", "a finite distance > 0 [m]")
+        ),
+    )
     """integrated setpoint: largest distance of the setpoint from the measured tip [m]"""
-    no_warmup_switch: bool = field(default=False, metadata=TRAIN)
-    """execute the random warm-up actions unchecked (default: through the safety switch)"""
-    recovery_sample: bool = field(default=False, metadata=TRAIN)
-    """sample the recovery policy in training instead of taking its mode (the reference's)"""
-    recovery_penalty: float = field(default=0.0, metadata=TRAIN)
-    """reward added to the task policy's record of a step the recovery policy took over"""
-    task_record: Literal["proposed", "executed"] = field(default="proposed", metadata=TRAIN)
-    """action in the task record of an overridden step: the proposal (Recovery RL's) or the
-    recovery's"""
-    switch_explore: float = field(default=0.0, metadata=TRAIN)
-    """share of flagged proposals executed anyway in training (after the warm-up)"""
-    energy_cost: float | None = field(default=None, metadata=TRAIN)
+    energy_cost: float | None = field(
+        default=None,
+        metadata=_meta(
+            "env", "train", bounds=Bounds(0, math.inf, "[)", "a finite reward per joule >= 0")
+        ),
+    )
     """reward subtracted per joule the tank gives (0: the paper's reward); unset: 200 / budget
     where the budget is enforced (eb4: 50, eb8: 25), else 0"""
-    budget_margin: float = field(default=0.1, metadata=TRAIN)
+    budget_margin: float = field(
+        default=0.1,
+        metadata=_meta(
+            "env", "train", bounds=Bounds(0, 1, "[)", "a share of the budget in [0, 1)")
+        ),
+    )
     """share of an enforced budget the training episodes may not use (0: the config's budget;
     evaluations and model tests keep the config's)"""
-    risk_cost: Literal["enforced", "force"] = field(default="force", metadata=TRAIN)
-    """the violations the safety critic learns as its cost: every enforced one (the paper's) or
-    force violations only (budget and flow violations still end the episode)"""
+
+    # -- learner --------------------------------------------------------------------------
     learner: LearnerName = field(
-        default="recovery-rl", metadata={**TRAIN, "alias": ("--no-recovery", "sac")}
+        default="recovery-rl", metadata=_meta("learner", "train", alias=("--no-recovery", "sac"))
     )
     """recovery-rl; sac-lag (SAC-Lagrangian, a PID multiplier per enforced constraint); sac"""
-    cost_limit: float = field(default=0.0, metadata=TRAIN)
+    updates_per_step: float = field(
+        default=1.0,
+        metadata=_meta("learner", "train", bounds=Bounds(0, math.inf, "(]", "a finite number > 0")),
+    )
+    """learner updates per env step after the warmup"""
+    warmup: int = field(default=500, metadata=_meta("learner", "train", at_least=0))
+    """env steps collected before the first update"""
+    fragment: int = field(default=50, metadata=_meta("learner", "train", at_least=1))
+    """env steps per collect request to a rollout actor"""
+    random_warmup: int = field(default=1000, metadata=_meta("learner", "train", at_least=0))
+    """first env steps (over all actors) taken with uniform random actions"""
+    gamma: float = field(default=0.9, metadata=_meta("learner", "train", bounds=_PROBABILITY_OPEN))
+    """discount of the task critics (the paper's 0.9: a horizon of about 10 env steps)"""
+    learner_threads: int = field(default=0, metadata=_meta("learner", "output", at_least=0))
+    """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
+    group of seeds every CPU of the run; at most 4)"""
+
+    # -- Recovery RL ----------------------------------------------------------------------
+    risk_state: RiskState = field(default="wrench+position", metadata=_meta("recovery", "train"))
+    """what safety critic and recovery policy see (wrench: the paper's; blind to impacts)"""
+    eps_risk: float = field(
+        default=0.65, metadata=_meta("recovery", "train", bounds=_PROBABILITY_OPEN)
+    )
+    """risk above which the recovery policy acts"""
+    violation_fraction: float = field(
+        default=0.3, metadata=_meta("recovery", "train", bounds=_SHARE)
+    )
+    """share of violations in each safety-critic batch (0: sample the risk replay uniformly)"""
+    gamma_safe: float = field(default=0.85, metadata=_meta("recovery", "train", bounds=_SHARE))
+    """discount of the safety critic: its horizon, about 1 / (1 - gamma_safe) env steps"""
+    risk_cost: Literal["enforced", "force"] = field(
+        default="force", metadata=_meta("recovery", "train")
+    )
+    """the violations the safety critic learns as its cost: every enforced one (the paper's) or
+    force violations only (budget and flow violations still end the episode)"""
+    no_warmup_switch: bool = field(default=False, metadata=_meta("recovery", "train"))
+    """execute the random warm-up actions unchecked (default: through the safety switch)"""
+    recovery_sample: bool = field(default=False, metadata=_meta("recovery", "train"))
+    """sample the recovery policy in training instead of taking its mode (the reference's)"""
+    recovery_penalty: float = field(
+        default=0.0, metadata=_meta("recovery", "train", bounds=Bounds(what="a finite number"))
+    )
+    """reward added to the task policy's record of a step the recovery policy took over"""
+    task_record: Literal["proposed", "executed"] = field(
+        default="proposed", metadata=_meta("recovery", "train")
+    )
+    """action in the task record of an overridden step: the proposal (Recovery RL's) or the
+    recovery's"""
+    switch_explore: float = field(
+        default=0.0, metadata=_meta("recovery", "train", bounds=Bounds(0, 1, "[]"))
+    )
+    """share of flagged proposals executed anyway in training (after the warm-up)"""
+
+    # -- SAC-Lagrangian -------------------------------------------------------------------
+    cost_limit: float = field(default=0.0, metadata=_meta("sac_lag", "train", bounds=_GAIN))
     """sac-lag: allowed mean episode cost of each enforced constraint (0: no violations)"""
-    lagrange_kp: float = field(default=1.0, metadata=TRAIN)
+    lagrange_kp: float = field(default=1.0, metadata=_meta("sac_lag", "train", bounds=_GAIN))
     """sac-lag: proportional gain of the PID rule that sets the Lagrange multipliers"""
-    lagrange_ki: float = field(default=0.1, metadata=TRAIN)
+    lagrange_ki: float = field(default=0.1, metadata=_meta("sac_lag", "train", bounds=_GAIN))
     """sac-lag: integral gain of the PID rule (integral of J_c - cost_limit, kept >= 0)"""
-    lagrange_kd: float = field(default=0.0, metadata=TRAIN)
+    lagrange_kd: float = field(default=0.0, metadata=_meta("sac_lag", "train", bounds=_GAIN))
     """sac-lag: derivative gain of the PID rule (on rises of the episode cost only)"""
-    lagrange_window: int = field(default=10, metadata=TRAIN)
+    lagrange_window: int = field(default=10, metadata=_meta("sac_lag", "train", at_least=1))
     """sac-lag: finished training episodes per PID step (their mean cost is J_c)"""
-    pretrain_updates: int = field(default=3_000, metadata=TRAIN)
+
+    # -- pre-training and offline data ----------------------------------------------------
+    pretrain_updates: int = field(default=3_000, metadata=_meta("pretrain", "train", at_least=1))
     """risk-only updates of the offline pre-training"""
-    pretrain_transitions: int = field(default=40_000, metadata=TRAIN)
+    pretrain_transitions: int = field(
+        default=40_000, metadata=_meta("pretrain", "train", at_least=1)
+    )
     """offline transitions to collect for pretrain_data auto"""
-    pretrain_data: str | None = field(default=None, metadata={**TRAIN, "metavar": "DIR"})
+    pretrain_data: str | None = field(
+        default=None, metadata=_meta("pretrain", "train", metavar="DIR")
+    )
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl"""
     offline_replay: Literal["auto", "none", "risk", "task", "both"] = field(
-        default="auto", metadata=TRAIN
+        default="auto", metadata=_meta("pretrain", "train")
     )
     """after pre-training the offline data stay in the risk replay (the reference's), seed the
     task replay (reward recomputed in the run's form), both, or neither; auto: both when the
     run pre-trains on offline data"""
 
-    learner_threads: int = field(default=0, metadata=OUTPUT)
-    """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
-    group of seeds every CPU of the run; at most 4)"""
-    eval_every: int = field(default=5000, metadata=OUTPUT)
+    # -- evaluation -----------------------------------------------------------------------
+    eval_every: int = field(default=5000, metadata=_meta("eval", "output", at_least=0))
     """evaluate every N updates and at the end (0: never)"""
-    eval_episodes: int = field(default=10, metadata=OUTPUT)
+    eval_episodes: int = field(default=10, metadata=_meta("eval", "output", at_least=1))
     """episodes per evaluation"""
-    checkpoint_every: int = field(default=0, metadata=OUTPUT)
-    """also checkpoint every N updates (0: only at the end)"""
-    rerun: str | None = field(default=None, metadata={**OUTPUT, "metavar": "SINK"})
-    """Rerun sink: save:PATH, spawn[:PORT], serve[:PORT] or none (default: save:OUT/training.rrd)"""
-    trace_every: int = field(default=50, metadata=OUTPUT)
-    """record the tick-level tank energy of every N-th episode of each actor (0: none)"""
 
     # -- checks ---------------------------------------------------------------------------
 
@@ -159,67 +270,35 @@ class TrainConfig:
         from maze.config import ExperimentConfig
 
         ExperimentConfig.parse(self.config)  # the env's own message for unknown names
-        for name, allowed in _choices().items():
-            if getattr(self, name) not in allowed:
+        self._check_values()
+        self._check_pretraining()
+        if not self.ray and self.actors != 1:
+            raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")
+        return self
+
+    def _check_values(self) -> None:
+        """Each field on its own: a Literal's values, an integer's ``at_least``, a number's
+        `Bounds` (an optional field may also be None)."""
+        choices = _choices()
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name in choices and value not in choices[f.name]:
                 raise ValueError(
-                    f"--{_flag(name)}={getattr(self, name)!r} is not one of {list(allowed)}"
+                    f"--{_flag(f.name)}={value!r} is not one of {list(choices[f.name])}"
                 )
-        at_least = {
-            "actors": 1,
-            "env_steps": 1,
-            "warmup": 0,
-            "fragment": 1,
-            "eval_every": 0,
-            "eval_episodes": 1,
-            "checkpoint_every": 0,
-            "max_steps": 1,
-            "seed": 0,
-            "random_warmup": 0,
-            "pretrain_updates": 1,
-            "trace_every": 0,
-            "pretrain_transitions": 1,
-            "learner_threads": 0,
-            "lagrange_window": 1,
-        }
-        for name, low in at_least.items():
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool):
-                raise ValueError(f"--{_flag(name)}={value!r} must be an integer >= {low}")
-            if value < low:
-                raise ValueError(f"--{_flag(name)}={value} must be >= {low}")
-        ups = self.updates_per_step
-        if not (isinstance(ups, (int, float)) and math.isfinite(ups) and ups > 0):
-            raise ValueError(f"--updates-per-step={ups} must be a finite number > 0")
-        pen = self.recovery_penalty
-        if isinstance(pen, bool) or not (isinstance(pen, (int, float)) and math.isfinite(pen)):
-            raise ValueError(f"--recovery-penalty={pen} must be a finite number")
-        w = self.windup
-        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w > 0):
-            raise ValueError(f"--windup={w} must be a finite distance > 0 [m]")
-        if not 0 < self.eps_risk < 1:
-            raise ValueError(f"--eps-risk={self.eps_risk} must be in (0, 1)")
-        if not 0 <= self.violation_fraction < 1:
-            raise ValueError(f"--violation-fraction={self.violation_fraction} must be in [0, 1)")
-        if not 0 <= self.switch_explore <= 1:
-            raise ValueError(f"--switch-explore={self.switch_explore} must be in [0, 1]")
-        ec = self.energy_cost
-        if ec is not None and (
-            isinstance(ec, bool)
-            or not (isinstance(ec, (int, float)) and math.isfinite(ec) and ec >= 0)
-        ):
-            raise ValueError(f"--energy-cost={ec} must be a finite reward per joule >= 0")
-        bm = self.budget_margin
-        if isinstance(bm, bool) or not (isinstance(bm, (int, float)) and 0 <= bm < 1):
-            raise ValueError(f"--budget-margin={bm} must be a share of the budget in [0, 1)")
-        if not 0 < self.gamma < 1:
-            raise ValueError(f"--gamma={self.gamma} must be in (0, 1)")
-        if not 0 <= self.gamma_safe < 1:
-            raise ValueError(f"--gamma-safe={self.gamma_safe} must be in [0, 1)")
-        for name in ("cost_limit", "lagrange_kp", "lagrange_ki", "lagrange_kd"):
-            v = getattr(self, name)
-            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-            if not (ok and v >= 0):
-                raise ValueError(f"--{_flag(name)}={v!r} must be a finite number >= 0")
+            if "at_least" in f.metadata:
+                low = f.metadata["at_least"]
+                if not isinstance(value, int) or isinstance(value, bool):
+                    raise ValueError(f"--{_flag(f.name)}={value!r} must be an integer >= {low}")
+                if value < low:
+                    raise ValueError(f"--{_flag(f.name)}={value} must be >= {low}")
+            bounds: Bounds | None = f.metadata.get("bounds")
+            unset = value is None and f.default is None  # an optional number left unset
+            if bounds is not None and not unset and not bounds.admits(value):
+                raise ValueError(f"--{_flag(f.name)}={value!r} must be {bounds.describe()}")
+
+    def _check_pretraining(self) -> None:
+        """The offline data and the learner, the resume and the offline replay together."""
         if self.pretrain_data not in (None, "none"):
             if self.resume is not None:
                 raise ValueError(
@@ -246,9 +325,6 @@ class TrainConfig:
                 f"--offline-replay={self.offline_replay}: this run reads no offline data "
                 "(it needs Recovery RL with --pretrain-data DIR or auto)"
             )
-        if not self.ray and self.actors != 1:
-            raise ValueError(f"--actors={self.actors}: without Ray (--no-ray) there is one actor")
-        return self
 
     @property
     def pretrain_source(self) -> str:
@@ -293,6 +369,24 @@ class TrainConfig:
     @classmethod
     def fields_with_role(cls, *roles: str) -> list[dataclasses.Field]:
         return [f for f in dataclasses.fields(cls) if f.metadata.get("role") in roles]
+
+    @classmethod
+    def fields_in(cls, section: str) -> list[dataclasses.Field]:
+        """The fields of one section (a name of `SECTIONS`), in order; ValueError for
+        another name."""
+        if section not in SECTIONS:
+            raise ValueError(f"TrainConfig section {section!r} is not one of {list(SECTIONS)}")
+        return [f for f in dataclasses.fields(cls) if f.metadata["section"] == section]
+
+    @staticmethod
+    def sections() -> list[tuple[SectionName, str]]:
+        """(name, title) of every section, in the order of the fields."""
+        return list(SECTIONS.items())
+
+    def section(self, name: str) -> dict[str, Any]:
+        """The values of one section (``cfg.section("sac_lag")``), field name -> value, in
+        order; ValueError for a name not in `SECTIONS`."""
+        return {f.name: getattr(self, f.name) for f in self.fields_in(name)}
 
     def trial_params(self) -> dict[str, Any]:
         """What a finished sweep trial must match to be reused: env steps and every field

@@ -1,10 +1,17 @@
-"""Command-line options generated from a config dataclass.
+"""Command-line options generated from a config dataclass (`training.TrainConfig`, the sweep's
+`SweepConfig`, the deploy commands' settings).
 
 A field becomes ``--field-name``; its type gives the parser (``int``, ``float``, ``str``,
-``Literal[...]`` gives the choices), its docstring the help text. A ``bool`` field that is
-False by default becomes a ``--flag``; one that is True by default becomes ``--no-flag``.
-``metadata["alias"] = (flag, value)`` keeps an old flag working as the field set to ``value``
-(deprecated, with a note), so that old commands and scripts still run.
+``Literal[...]`` gives the choices), its docstring the help text (a dataclass's own or one of
+its bases'). A field without a default is a required option. A ``bool`` field that is False
+by default becomes a ``--flag``; one that is True by default becomes ``--no-flag``. Metadata:
+
+* ``"metavar"``: the placeholder of the value in ``--help``;
+* ``"values"``: a mapping from the words the option takes to the field's values (``--layer
+  on|off`` for a bool), in place of the type's;
+* ``"alias" = (flag, value)`` keeps an old flag working as the field set to ``value``
+  (deprecated, with a note), so that old commands and scripts still run;
+* ``"section"``: with `add_option_groups`, the argument group the option is shown in.
 """
 
 from __future__ import annotations
@@ -19,13 +26,23 @@ import sys
 import textwrap
 import types
 import typing
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any, Literal
 
 
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a dataclass (the string literal after it)."""
+    """The docstring under each field of a dataclass (the string literal after it), its
+    dataclass bases' included (a field declared again takes the subclass's)."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(base):
+            docs.update(_own_field_docs(base))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    """The field docstrings in the body of `cls` itself."""
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
@@ -65,7 +82,6 @@ def add_options(
     for f in fields:
         default = defaults.get(f.name, f.default)
         doc = docs.get(f.name, f.name.replace("_", " "))
-        hint = hints[f.name]
         if "alias" in f.metadata:
             flag, value = f.metadata["alias"]
             parser.add_argument(
@@ -74,29 +90,73 @@ def add_options(
                 dest=_alias_dest(f),
                 help=f"deprecated: the same as {_flag(f)} {value}",
             )
-        kw: dict[str, Any] = {"dest": f.name, "default": default}
-        if hint is bool:
-            if default:
-                parser.add_argument(
-                    option_flag(f), action="store_false", help=f"turn off: {doc}", **kw
-                )
-            else:
-                parser.add_argument(_flag(f), action="store_true", help=doc, **kw)
-            continue
+        _add_option(parser, f, hints[f.name], default, doc)
+
+
+def add_option_groups(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    fields: Iterable[dataclasses.Field],
+    sections: Mapping[str, str],
+    description: str | None = None,
+    defaults: dict[str, Any] | None = None,
+) -> None:
+    """`add_options` with one argument group per section: `sections` maps a name (a field's
+    ``metadata["section"]``) to the group's title, in the order of the groups; `description`
+    goes under each title. A section without any of `fields` gets no group."""
+    chosen = list(fields)
+    untagged = [f.name for f in chosen if f.metadata.get("section") not in sections]
+    if untagged:
+        raise ValueError(f"fields {untagged} have no section of {list(sections)}")
+    for name, title in sections.items():
+        members = [f for f in chosen if f.metadata["section"] == name]
+        if members:
+            group = parser.add_argument_group(title, description)
+            add_options(group, cls, members, defaults)
+
+
+def _add_option(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    f: dataclasses.Field,
+    hint: Any,
+    default: Any,
+    doc: str,
+) -> None:
+    """The option of one field (see the module docstring)."""
+    kw: dict[str, Any] = {"dest": f.name, "default": default}
+    required = default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    if required:
+        kw.update(required=True, default=None)
+    if "metavar" in f.metadata:
+        kw["metavar"] = f.metadata["metavar"]
+    if "values" in f.metadata:
+        words = f.metadata["values"]
+        kw["choices"] = list(words)
+        kw["default"] = next(w for w, v in words.items() if v == default)
+    elif hint is bool:
+        if default:
+            parser.add_argument(option_flag(f), action="store_false", help=f"turn off: {doc}", **kw)
+        else:
+            parser.add_argument(_flag(f), action="store_true", help=doc, **kw)
+        return
+    else:
         choices = _choices(hint)
         if choices is not None:
             kw["choices"] = choices
         kw["type"] = _scalar(hint)
-        if "metavar" in f.metadata:
-            kw["metavar"] = f.metadata["metavar"]
-        shown = "" if default is None or "(default" in doc else f" (default: {default})"
-        parser.add_argument(_flag(f), help=doc + shown, **kw)
+    shown = kw["default"]
+    hidden = required or shown is None or "(default" in doc
+    parser.add_argument(_flag(f), help=doc + ("" if hidden else f" (default: {shown})"), **kw)
 
 
 def from_namespace(cls: type, ns: argparse.Namespace, **overrides: Any) -> Any:
     """An instance of dataclass `cls` from the parsed options that name its fields (a given
     alias as its value; ValueError where the field's own flag asks for another)."""
     values = {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls) if hasattr(ns, f.name)}
+    for f in dataclasses.fields(cls):
+        words = f.metadata.get("values")
+        if words is not None and f.name in values and values[f.name] in words:
+            values[f.name] = words[values[f.name]]
     for f in dataclasses.fields(cls):
         if "alias" in f.metadata and getattr(ns, _alias_dest(f), False):
             flag, value = f.metadata["alias"]
@@ -120,7 +180,10 @@ def to_argv(obj: Any, fields: Iterable[dataclasses.Field]) -> list[str]:
     argv: list[str] = []
     for f in fields:
         value = getattr(obj, f.name)
-        if isinstance(value, bool):
+        words = f.metadata.get("values")
+        if words is not None:
+            argv += [_flag(f), next(w for w, v in words.items() if v == value)]
+        elif isinstance(value, bool):
             if value != f.default:
                 argv.append(option_flag(f))
         elif value is not None:

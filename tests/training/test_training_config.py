@@ -171,3 +171,57 @@ def test_learner_name_reads_every_record(params, name):
     from training.config import learner_name
 
     assert learner_name(params) == name
+
+
+def test_fields_are_ordered_by_section_and_a_section_reads_as_a_dict():
+    from training.config import SECTIONS
+
+    tags = [f.metadata.get("section") for f in dataclasses.fields(TrainConfig)]
+    assert set(tags) == set(SECTIONS), "every section has fields, every field a section"
+    runs = [t for i, t in enumerate(tags) if i == 0 or tags[i - 1] != t]
+    assert runs == list(SECTIONS), "one contiguous run of fields per section, in SECTIONS order"
+    assert TrainConfig.sections() == list(SECTIONS.items())
+    cfg = TrainConfig(learner="sac-lag", cost_limit=2.0, lagrange_window=4)
+    assert cfg.section("sac_lag") == {
+        "cost_limit": 2.0,
+        "lagrange_kp": 1.0,
+        "lagrange_ki": 0.1,
+        "lagrange_kd": 0.0,
+        "lagrange_window": 4,
+    }
+    assert {k: v for name, _ in cfg.sections() for k, v in cfg.section(name).items()} == (
+        cfg.to_dict()
+    )
+    with pytest.raises(ValueError, match=r"section 'sac-lag' is not one of \['run', 'env'"):
+        cfg.section("sac-lag")
+
+
+@pytest.mark.parametrize(
+    ("command", "roles"), [("train", ("run", "train", "output")), ("sweep", ("train", "output"))]
+)
+def test_help_shows_one_argument_group_per_section(command, roles):
+    """``passive-rl train --help`` (and the trial options of ``sweep``) in one group per
+    section, each with exactly the flags of its fields."""
+    from services.cli import build_parser
+    from training.config import SECTIONS
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    groups = {g.title: g for g in sub.choices[command]._action_groups}
+    chosen = TrainConfig.fields_with_role(*roles)
+    for name, title in SECTIONS.items():
+        want = {option_flag(f) for f in chosen if f.metadata["section"] == name}
+        if name == "learner":
+            want.add("--no-recovery")  # the deprecated alias, beside the field it sets
+        have = {s for a in groups[title]._group_actions for s in a.option_strings}
+        assert have == want, title
+
+
+def test_bounds_name_the_interval_and_refuse_what_is_not_a_finite_number():
+    from training.config import Bounds
+
+    share = Bounds(0, 1, "[)")
+    assert share.describe() == "in [0, 1)"
+    assert share.admits(0) and share.admits(0.5) and not share.admits(1.0)
+    assert not any(share.admits(v) for v in (True, "0.5", None, float("nan")))
+    with pytest.raises(ValueError, match=r"Bounds.ends='\[\[' is not one of"):
+        Bounds(0, 1, "[[")
