@@ -91,6 +91,42 @@ class Plan:
     rerun: Any  # rerun_sink.RerunSink or None
 
 
+def agent_config(cfg: TrainConfig, experiment: Any) -> Any:
+    """The learner's `learner.AgentConfig` of a fresh run of `cfg` on `experiment` (a
+    `maze.config.ExperimentConfig`): the maze's agent (`actors.agents.maze_agent_config`) with
+
+    * every field the two configs share by name: ``seed``, ``gamma``, Recovery RL's
+      ``eps_risk``, ``violation_fraction`` and ``gamma_safe`` for every learner (as runs have
+      always recorded them), the SAC-Lagrangian section (``cost_limit``, ``lagrange_*``) for
+      sac-lag only: the other learners keep `AgentConfig`'s defaults there;
+    * the few that are derived: ``risk_obs_idx`` from ``risk_state`` (`maze_agent_config`),
+      ``use_recovery`` (Recovery RL only), and for sac-lag ``algorithm`` and ``constraints``
+      (one cost per constraint the experiment enforces, in `VIOLATION_TYPES` order).
+    """
+    import dataclasses
+
+    from actors.agents import maze_agent_config
+    from learner import AgentConfig
+
+    sac_lag = cfg.learner == "sac-lag"
+    agent_fields = {f.name for f in dataclasses.fields(AgentConfig)}
+    shared = {
+        name: value
+        for section, _ in cfg.sections()
+        if section != "sac_lag" or sac_lag
+        for name, value in cfg.section(section).items()
+        if name in agent_fields
+    }
+    derived: dict[str, Any] = {"use_recovery": cfg.learner == "recovery-rl"}
+    if sac_lag:
+        from maze.config import VIOLATION_TYPES
+
+        enforced = experiment.enforce
+        derived["algorithm"] = "sac-lag"
+        derived["constraints"] = tuple(k for k in VIOLATION_TYPES if k in enforced)
+    return maze_agent_config(risk_state=cfg.risk_state, **shared, **derived)
+
+
 def prepare(cfg: TrainConfig) -> Plan:
     """Check the config and the files it names, before any work. ValueError otherwise."""
     from maze.config import ExperimentConfig
@@ -375,6 +411,8 @@ class SeedRun:
         return offline_records(cfg, self.plan.experiment, data)
 
     def agent_config(self) -> Any:
+        """The learner's `AgentConfig`: a resumed run's from its checkpoint, else built from
+        the config (`agent_config`); also sets the env settings of the run (``self.env``)."""
         cfg, resume = self.cfg, self.plan.resume
         self.env = {
             "reward": cfg.reward,
@@ -403,34 +441,7 @@ class SeedRun:
                 if key in resume.run:
                     self.env[key] = resume.run[key]
             return AgentConfig.from_dict(resume.meta["config"])
-        from actors.agents import maze_agent_config
-
-        learner = cfg.learner
-        lagrangian: dict[str, Any] = {}
-        if learner == "sac-lag":
-            from maze.config import VIOLATION_TYPES
-
-            # One cost (critic and multiplier) per constraint the experiment enforces.
-            enforced = self.plan.experiment.enforce
-            lagrangian = {
-                "algorithm": "sac-lag",
-                "constraints": tuple(k for k in VIOLATION_TYPES if k in enforced),
-                "cost_limit": cfg.cost_limit,
-                "lagrange_kp": cfg.lagrange_kp,
-                "lagrange_ki": cfg.lagrange_ki,
-                "lagrange_kd": cfg.lagrange_kd,
-                "lagrange_window": cfg.lagrange_window,
-            }
-        return maze_agent_config(
-            seed=cfg.seed,
-            risk_state=cfg.risk_state,
-            eps_risk=cfg.eps_risk,
-            violation_fraction=cfg.violation_fraction,
-            gamma_safe=cfg.gamma_safe,
-            gamma=cfg.gamma,
-            use_recovery=learner == "recovery-rl",
-            **lagrangian,
-        )
+        return agent_config(cfg, self.plan.experiment)
 
     def _restore_learner(
         self, learner: Any, resume: ResumePoint, agent_cfg: Any, start_steps: int

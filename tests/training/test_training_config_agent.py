@@ -46,6 +46,30 @@ def test_agent_config_and_env_settings_are_as_before():
         assert now == row, row["changes"]
 
 
+def test_the_fields_shared_by_name_are_the_ones_the_run_passes():
+    """A new `TrainConfig` field named like an `AgentConfig` one reaches the agent (that is
+    the rule); this names today's, so that such a change is seen here."""
+    import dataclasses
+
+    from learner import AgentConfig
+
+    agent = {f.name for f in dataclasses.fields(AgentConfig)}
+    shared = {f.name for f in dataclasses.fields(TrainConfig)} & agent
+    assert shared == {
+        "seed",
+        "gamma",
+        "eps_risk",
+        "violation_fraction",
+        "gamma_safe",
+        "cost_limit",
+        "lagrange_kp",
+        "lagrange_ki",
+        "lagrange_kd",
+        "lagrange_window",
+    }
+    assert {f.name for f in TrainConfig.fields_in("sac_lag")} <= shared
+
+
 if __name__ == "__main__":
     rows = [built(r["changes"]) for r in json.loads(TABLE.read_text(encoding="utf-8"))]
     TABLE.write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
