@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -282,10 +283,19 @@ class SeedRun:
 
     def build(self, learner: Any, agent_cfg: Any, rollout_cpus: float = 1.0) -> Driver:
         """The rollout actors and the driver of this run, with its checkpoint and recording."""
-        cfg, plan, exp = self.cfg, self.plan, self.plan.experiment
-        resume, out, stats = plan.resume, plan.run_dir, self.stats
-        self.actors = self._make_actors(agent_cfg, resume, self.resumes, rollout_cpus)
-        run_meta = {
+        self.actors = self._make_actors(agent_cfg, self.plan.resume, self.resumes, rollout_cpus)
+        driver = self._driver(learner)
+        self.driver = driver
+        self._attach_recorder(driver)
+        driver.checkpoint = self._checkpointer(driver, learner, self._run_meta(agent_cfg))
+        driver.bar = self._progress_bar()
+        return driver
+
+    def _run_meta(self, agent_cfg: Any) -> dict[str, Any]:
+        """The run's settings a checkpoint records (``extra["run"]``): what a resume, a sweep's
+        reuse check and the evaluation read back."""
+        cfg, exp, resume = self.cfg, self.plan.experiment, self.plan.resume
+        return {
             "env_config": exp.name,
             "learner": learner_name(agent_cfg.to_dict()),
             "experiment": exp.to_dict(),
@@ -300,33 +310,49 @@ class SeedRun:
             if self.pretrain_meta is not None
             else (resume.run.get("pretrain") if resume else None),
         }
+
+    def _driver(self, learner: Any) -> Driver:
+        """The driver of this seed's actors, with the samples-per-insert rule and the run's
+        counters so far."""
         from actors.episodes import EPISODE_FIELDS
 
+        cfg = self.cfg
         rule = SamplesPerInsert(cfg.warmup, cfg.updates_per_step, cfg.fragment, cfg.actors)
-        driver = self.driver_cls(
+        return self.driver_cls(
             self.backend,
             rule,
             learner,
             self.actors,
             env_steps=cfg.env_steps,
             start_steps=self.start_steps,
-            stats=stats,
+            stats=self.stats,
             episode_fields=EPISODE_FIELDS,
             eval_every=cfg.eval_every,
             eval_episodes=cfg.eval_episodes,
             checkpoint_every=cfg.checkpoint_every,
             fragments=int(self.counters.get("fragments", 0)),
         )
-        self.driver = driver
-        if plan.rerun is not None:
-            from training.recording import TrainingRecorder
 
-            self.recorder = TrainingRecorder(plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low)
-            driver.recorder = self.recorder
-            if self.recorder.uri:
-                self.log(f"training recording: {self.recorder.uri}")
+    def _attach_recorder(self, driver: Driver) -> None:
+        """The training recording (``--rerun``), when the run has a sink."""
+        plan, exp = self.plan, self.plan.experiment
+        if plan.rerun is None:
+            return
+        from training.recording import TrainingRecorder
 
+        self.recorder = TrainingRecorder(plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low)
+        driver.recorder = self.recorder
+        if self.recorder.uri:
+            self.log(f"training recording: {self.recorder.uri}")
+
+    def _checkpointer(
+        self, driver: Driver, learner: Any, run_meta: dict[str, Any]
+    ) -> Callable[[], None]:
+        """The driver's checkpoint: the learner's state, the run's settings and counters and
+        every actor's stream position, written atomically to the run directory."""
         from actors.agents import env_spaces_meta
+
+        out, stats = self.plan.run_dir, self.stats
 
         def checkpoint() -> None:
             actor_states = driver.quiesce()  # every fragment in flight arrives first
@@ -348,19 +374,22 @@ class SeedRun:
             }
             out.save_checkpoint(state, extra, actor_states)
 
-        driver.checkpoint = checkpoint
+        return checkpoint
+
+    def _progress_bar(self) -> Any:
+        """The progress bar on stderr (off with ``--no-progress``)."""
         from tqdm import tqdm
 
-        driver.bar = tqdm(
+        cfg = self.cfg
+        return tqdm(
             total=cfg.env_steps,
             initial=self.start_steps,
             unit="step",
             file=sys.stderr,
             disable=not cfg.progress,
             dynamic_ncols=True,
-            desc=f"train {exp.name} s{cfg.seed}",
+            desc=f"train {self.plan.experiment.name} s{cfg.seed}",
         )
-        return driver
 
     def result(self, interrupted: bool, wall: float) -> TrainResult:
         cfg, out, driver, stats = self.cfg, self.plan.run_dir, self.driver, self.stats
