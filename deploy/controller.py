@@ -83,7 +83,7 @@ import secrets
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -92,9 +92,9 @@ import numpy as np
 from deploy import protocol
 from deploy.core import ControlCore
 from deploy.gate import ActionGate
-from deploy.realtime import RT_CPU_LIMIT_S as RT_CPU_LIMIT_S  # re-exported (was defined here)
-from deploy.realtime import RT_PRIORITY as RT_PRIORITY  # re-exported (was defined here)
 from deploy.realtime import (
+    REALTIME_MODES,
+    RealtimeMode,
     collect_if_due,
     locked_memory,
     paused_gc,
@@ -102,8 +102,12 @@ from deploy.realtime import (
     realtime_scheduling,
     tight_timer_slack,
 )
+from deploy.realtime import RT_CPU_LIMIT_S as RT_CPU_LIMIT_S  # re-exported (was defined here)
+from deploy.realtime import RT_PRIORITY as RT_PRIORITY  # re-exported (was defined here)
 from deploy.ticklog import I32_MAX, TICK_NS, TIMING_CAP, TickLog
 from deploy.ticklog import percentiles as percentiles  # re-exported (was defined here)
+from deploy.transport import PeerSettings
+from rerun_sink import parse_sink
 
 if TYPE_CHECKING:  # the recorder (Rerun) is imported where it is built
     from deploy.recording import EnergyRecorder
@@ -122,26 +126,49 @@ DRAIN_PER_TICK = 24
 
 
 @dataclass
-class ControlSettings:
-    layer: bool = True
+class ControlSettings(PeerSettings):
+    """The options of ``passive-rl control`` (each field's docstring is its ``--help`` line),
+    with those it shares with the policy server (`deploy.transport.PeerSettings`: ``prefix``,
+    ``key``, ``insecure_no_auth``, ``allow_remote``, keyword-only)."""
+
+    layer: bool = field(default=True, metadata={"values": {"on": True, "off": False}})
+    """passivity layer: on = tank filter, off = tank monitor only"""
     policy_rate: float = 10.0
+    """observation/action rate in Hz"""
     duration: float | None = None
+    """stop after this many seconds of wall time"""
     episodes: int | None = None
-    max_action_age_ms: float | None = None  # None: 2.5 policy periods (250 ms at 10 Hz)
+    """stop after N episodes"""
+    max_action_age_ms: float | None = None
+    """an applied action older than this (from its observation) makes the controller hold
+    (default: 2.5 policy periods, 250 ms at 10 Hz)"""
     max_episode_s: float = 20.0
+    """episode time limit in seconds"""
     config: str = "eb6-ef5"
+    """experiment config of the tank: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>,
+    ad<B>-ef<F>"""
     seed: int = 0
+    """seed of the first episode's reset"""
     endpoint: str = protocol.DEFAULT_ENDPOINT
-    prefix: str = protocol.DEFAULT_PREFIX
-    listen: str | None = None  # optional endpoint of its own, e.g. for info queries
-    rerun: str | None = None
-    summary: str | None = None
-    timing: str | None = None  # .npz of the raw per-tick / per-action timing arrays
-    key: str | None = None  # the deployment key file (deploy.auth); required unless insecure
-    insecure_no_auth: bool = False  # unsigned observations, actions accepted from anyone
-    allow_remote: bool = False  # endpoints off the loopback interface
-    realtime: str = "auto"  # SCHED_FIFO for the loop: "auto" (if permitted), "on", "off"
-    cpu: int | None = None  # CPU the loop thread is pinned to (None: the last one allowed)
+    """Zenoh endpoint of the server to connect to"""
+    listen: str | None = field(default=None, metadata={"metavar": "ENDPOINT"})
+    """also listen on this endpoint (e.g. for control/info queries that do not go through the
+    server)"""
+    rerun: str | None = field(default=None, metadata={"metavar": "SINK"})
+    """record energy traces with Rerun: save:PATH (.rrd file), spawn[:PORT] (start a viewer),
+    serve[:PORT] (gRPC server on 127.0.0.1 only; view with rerun
+    rerun+http://127.0.0.1:PORT/proxy)"""
+    summary: str | None = field(default=None, metadata={"metavar": "PATH"})
+    """also write the final counters as JSON to PATH"""
+    timing: str | None = field(default=None, metadata={"metavar": "PATH"})
+    """write the raw tick periods and action latencies as .npz to PATH"""
+    realtime: RealtimeMode = "auto"
+    """run the 1 kHz loop thread under SCHED_FIFO so that other threads and processes (a flood's
+    receive work included) cannot delay it: auto = when permitted (default), on = fail if not,
+    off = never"""
+    cpu: int | None = field(default=None, metadata={"metavar": "N"})
+    """pin the loop thread to CPU N (default: the last CPU this process may use; not pinned
+    with --realtime off)"""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
@@ -156,8 +183,11 @@ class ControlSettings:
             raise ValueError(f"--max-action-age-ms={self.max_action_age_ms} must be > 0")
         if not (np.isfinite(self.max_episode_s) and self.max_episode_s > 0):
             raise ValueError(f"--max-episode-s={self.max_episode_s} must be > 0")
-        if self.realtime not in ("auto", "on", "off"):
-            raise ValueError(f"--realtime={self.realtime!r} must be auto, on or off")
+        if self.realtime not in REALTIME_MODES:
+            raise ValueError(
+                f"--realtime={self.realtime!r} must be {', '.join(REALTIME_MODES[:-1])} or "
+                f"{REALTIME_MODES[-1]}"
+            )
         if self.cpu is not None and (isinstance(self.cpu, bool) or int(self.cpu) != self.cpu):
             raise ValueError(f"--cpu={self.cpu!r} must be a CPU number")
         if self.cpu is not None and self.realtime == "off":
@@ -173,20 +203,11 @@ class ControlSettings:
     def ticks_per_policy(self) -> int:
         return max(1, round(1000.0 / self.policy_rate))
 
-    def message_auth(self) -> protocol.MessageAuth:
-        """The signer/verifier of this run: the key of ``key``, or none with
-        ``insecure_no_auth``; ValueError when neither (or both) is given."""
-        from deploy.protocol import load_message_auth
-
-        return load_message_auth(self.key, self.insecure_no_auth, self.prefix)
-
 
 class Controller:
     """Real-time loop around :class:`ControlCore`, Zenoh I/O and the optional recorder."""
 
     def __init__(self, settings: ControlSettings, stop: threading.Event | None = None) -> None:
-        from rerun_sink import parse_sink
-
         self.s = settings
         self.keys = protocol.keys(settings.prefix)
         self.auth = settings.message_auth()  # before anything starts: a bad key file fails here
@@ -601,6 +622,8 @@ def control(settings: ControlSettings, stop: threading.Event | None = None) -> d
     Bad settings (a missing or open key file, an unwritable ``--summary``) raise ValueError
     before the loop starts. A run that fails still prints and writes its summary (``exit``
     ``error``), then raises."""
+    settings.check_peer(settings.endpoint, settings.listen)
+    parse_sink(settings.rerun)
     check_writable(settings.summary, "--summary")
     check_writable(settings.timing, "--timing")
     from deploy.auth import warn_insecure

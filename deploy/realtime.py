@@ -22,7 +22,12 @@ import gc
 import os
 import sys
 from collections.abc import Iterator
+from typing import Literal, get_args
 
+#: How a thread asks for real-time scheduling (``--realtime``): where permitted, or fail if
+#: not, or never.
+RealtimeMode = Literal["auto", "on", "off"]
+REALTIME_MODES: tuple[RealtimeMode, ...] = get_args(RealtimeMode)
 #: SCHED_FIFO priority of the loop thread (``--realtime``): above every ordinary thread, below
 #: the kernel's own real-time threads (50 and up).
 RT_PRIORITY = 10

@@ -58,6 +58,7 @@ from typing import Any
 
 from deploy import protocol
 from deploy.transport import (
+    PeerSettings,
     check_endpoint,
     check_port_free,
     publisher_qos,
@@ -85,6 +86,30 @@ SERVE_RT_PRIORITY = 9
 FLOOD_PAUSE_S = 0.0002
 #: How long the end of ``serve`` waits for each of its threads.
 JOIN_TIMEOUT_S = 30.0
+
+
+@dataclass
+class ServeSettings(PeerSettings):
+    """The options of ``passive-rl serve`` (`run_server`; each field's docstring is its
+    ``--help`` line), with those it shares with the control process
+    (`deploy.transport.PeerSettings`: ``prefix``, ``key``, ``insecure_no_auth``,
+    ``allow_remote``, keyword-only). ValueError for a duration or polling period out of
+    range."""
+
+    checkpoint: str
+    """checkpoint directory (save_checkpoint)"""
+    endpoint: str = protocol.DEFAULT_ENDPOINT
+    """Zenoh endpoint to listen on"""
+    duration: float | None = None
+    """stop after this many seconds (default: until SIGINT/SIGTERM)"""
+    reload_s: float = 0.5
+    """poll the checkpoint this often [s] and hot-switch to changed weights (0 disables)"""
+
+    def __post_init__(self) -> None:
+        if self.duration is not None and not self.duration > 0:
+            raise ValueError(f"--duration={self.duration} must be > 0")
+        if not self.reload_s >= 0:
+            raise ValueError(f"--reload-s={self.reload_s} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -384,6 +409,30 @@ def serve(
         # meanwhile, and a failing load still closes the session on the way out.
         server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint, auth=auth)
         return _serve(server, session, stop, duration, reload_s, realtime)
+
+
+def run_server(settings: ServeSettings, stop: threading.Event | None = None) -> dict[str, Any]:
+    """``passive-rl serve``: check the endpoint and the prefix, load the deployment key (a
+    warning on stderr without one), then `serve` the checkpoint. ValueError before anything
+    starts for a refused endpoint or key."""
+    from deploy.auth import warn_insecure
+
+    settings.check_peer(settings.endpoint)
+    auth = settings.message_auth()
+    if not auth.enabled:
+        warn_insecure(
+            "observations and actions", "feed the policy observations and read or forge its actions"
+        )
+    return serve(
+        settings.checkpoint,
+        endpoint=settings.endpoint,
+        prefix=settings.prefix,
+        duration=settings.duration,
+        stop=stop,
+        reload_s=settings.reload_s or None,  # 0: no hot switching
+        auth=auth,
+        allow_remote=settings.allow_remote,
+    )
 
 
 def _answer_loop(

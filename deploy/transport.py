@@ -20,6 +20,9 @@ Bounded input, enforced by Zenoh before a message reaches Python (:func:`session
   that the total rate of messages that can reach a receiver is bounded too.
 
 The receivers (``deploy.controller``, ``deploy.server``) add their own checks on what passes.
+
+:class:`PeerSettings` holds the options both peers take (key expression prefix, deployment
+key, remote endpoints); the settings of each command derive from it.
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ import signal
 import socket
 import threading
 from collections.abc import Iterator
+from dataclasses import dataclass, field
 
-from deploy.protocol import DEFAULT_PREFIX, keys
+from deploy.protocol import DEFAULT_PREFIX, MessageAuth, keys, load_message_auth
 
 _ENDPOINT = re.compile(r"^tcp/(\[[0-9a-fA-F:.]+\]|[A-Za-z0-9.\-]+):(\d{1,5})$")
 
@@ -46,6 +50,38 @@ RX_MAX_MESSAGE = 65536
 RATE_LIMIT_HZ = 2000.0
 #: Remote sessions at once: the controller and the server need one each, plus monitors.
 MAX_SESSIONS = 8
+
+
+@dataclass(kw_only=True)
+class PeerSettings:
+    """What the policy server and the control process both take (``passive-rl serve`` and
+    ``control``: each field's docstring is its ``--help`` line), keyword-only in the settings
+    of each (`deploy.server.ServeSettings`, `deploy.controller.ControlSettings`)."""
+
+    prefix: str = DEFAULT_PREFIX
+    """key expression prefix"""
+    key: str | None = field(default=None, metadata={"metavar": "FILE"})
+    """the deployment key (from passive-rl deploy keygen; mode 0600): observations and actions
+    are signed and checked with it (required)"""
+    insecure_no_auth: bool = False
+    """run without a key: messages are neither signed nor checked, so any peer that reaches the
+    endpoints can drive the robot (experiments only)"""
+    allow_remote: bool = False
+    """allow endpoints off the loopback interface (0.0.0.0, [::], host names, other addresses);
+    without it only 127.x.x.x, ::1 and localhost"""
+
+    def message_auth(self) -> MessageAuth:
+        """The signer/verifier of this run: the key of ``key``, or none with
+        ``insecure_no_auth``; ValueError when neither (or both) is given."""
+        return load_message_auth(self.key, self.insecure_no_auth, self.prefix)
+
+    def check_peer(self, *endpoints: str | None) -> None:
+        """ValueError unless every endpoint given is allowed (loopback only without
+        ``allow_remote``) and the prefix makes valid key expressions."""
+        for endpoint in endpoints:
+            if endpoint is not None:
+                check_endpoint(endpoint, allow_remote=self.allow_remote)
+        keys(self.prefix)
 
 
 def endpoint_host(endpoint: str) -> str:
