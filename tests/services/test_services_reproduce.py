@@ -168,3 +168,29 @@ def test_report_outside_out_reads_published_copies(tmp_path, capsys):
     assert "| sweep | 10.0 |" in text
     cmds = (docs / "commands.txt").read_text().splitlines()
     assert f"--sweep {docs / 'sweep'}" in cmds[-1]
+
+
+def test_run_stages_stops_at_the_first_failing_stage_and_records_its_time(tmp_path):
+    """The plan runner of `training.reproduce`, with a stand-in for the command line."""
+    import json
+
+    from training.reproduce import Stage, run_stages
+
+    plan = [
+        Stage("offline", ["offline"], True),
+        Stage("sweep", ["sweep"], False),
+        Stage("model-test", ["evaluate", "model-test"], False),
+        Stage("report", ["evaluate", "report"], False),
+    ]
+    ran: list[list[str]] = []
+
+    def run_command(argv: list[str]) -> int:
+        ran.append(argv)
+        return 3 if argv[0] == "evaluate" else 0
+
+    out = tmp_path / "rep"
+    assert run_stages(plan, out, out / "README.md", run_command, lambda *_: None) == 3
+    assert ran == [["sweep"], ["evaluate", "model-test"]]  # done skipped, none after a failure
+    times = json.loads((out / "stage_times.json").read_text())
+    assert [(t["stage"], t["rc"]) for t in times] == [("sweep", 0), ("model-test", 3)]
+    assert (out / "commands.txt").read_text().splitlines()[0] == "passive-rl offline"

@@ -1,0 +1,281 @@
+"""The paper's experiments end to end (``passive-rl reproduce``), as a plan of command lines.
+
+Stages, in order, each a ``passive-rl`` command line (`Stage`) that the caller runs (the
+command module runs each in its own process, through ``services.cli.main``):
+
+1. ``offline``: ``offline collect`` -> ``OUT/offline`` (done when it exists);
+2. ``sweep``: ``sweep`` -> ``OUT/sweep`` (done when ``summary.csv`` and every trial's
+   ``trial.json`` exist; the sweep itself also skips finished trials and resumes the others).
+   Recovery RL, the default learner: every trial pre-trains on the offline data set;
+   ``sweep-sac`` (scale ``small``): the same sweep with plain SAC (``--learner sac``) on
+   ``agnostic`` and ``eb8`` -> ``OUT/sweep-sac``, the comparison for Recovery RL's violations
+   per success;
+3. ``model-test``: ``evaluate model-test`` -> ``OUT/model-test`` (done when
+   ``model_test.csv`` exists);
+4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (done when ``deploy_summary.csv``
+   exists);
+5. ``report``: ``evaluate report`` -> ``OUT/README.md`` (or another report file), never done
+   (it only reads CSVs, and is always rebuilt).
+
+`run_stages` runs the plan: it writes ``OUT/commands.txt`` (the stage commands, which the
+report quotes), skips the stages that are done, records each stage's wall time in
+``OUT/stage_times.json`` and stops at the first stage that fails, with its exit status;
+running again continues from there. Before the report it draws the sweep's training curves
+and, for a report outside OUT, copies what the report reads next to it (`publish`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from training.config import LearnerName
+
+#: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on four configs, plain SAC
+#: on two); paper: the paper's sizes.
+SCALES: dict[str, dict[str, object]] = {
+    "small": {
+        "transitions": 40_000,
+        # The four configs of the paper's model test (Table 3): none, two budgets, a budget
+        # and a flow limit.
+        "configs": "agnostic,eb4,eb8,eb8-ef7",
+        "seeds": 3,
+        # Recovery RL with the default offline data learned the maze in 4,000 to 15,000
+        # steps (docs/results/recovery_rl); the 4 J budget and the flow limit take longer
+        # (rounds four and five there).
+        "env_steps": 20_000,
+        "env_steps_for": {"eb4": 35_000, "eb8-ef7": 35_000},
+        "episodes": 100,  # per model in the model test
+        "deploy_episodes": 40,  # per model and mode in the deployment experiment
+        "test_seeds": 3,
+        "pretrain_updates": 3_000,
+        "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
+        # Plain SAC beside it, without and with a budget: what Recovery RL is for.
+        "comparison_configs": "agnostic,eb8",
+        "comparison_args": ["--learner", "sac"],
+    },
+    "paper": {
+        "transitions": 40_000,
+        "configs": "agnostic,eb4,eb6,eb8,eb10,eb8-ef3,eb8-ef5,eb8-ef7",
+        "seeds": 10,
+        "env_steps": 20_000,
+        "episodes": 100,
+        "deploy_episodes": 100,
+        "test_seeds": 3,
+        "pretrain_updates": 10_000,
+        "train_args": [],  # the paper's Recovery RL, pre-trained on the offline data
+        "comparison_configs": "",  # no plain SAC sweep at the paper's scale
+        "comparison_args": [],
+    },
+}
+COMMANDS_FILE = "commands.txt"
+REPORT_FILE = "README.md"
+#: Training success over env steps per config, drawn from the sweep's metrics.
+CURVES_FILE = "training_curves.png"
+#: What `publish` copies next to a report outside OUT.
+LIGHT = {".csv", ".md", ".png", ".json"}
+MARKER_FILE = "trial.json"
+#: Wall time of every stage run, which the report sums up.
+TIMES_FILE = "stage_times.json"
+
+
+@dataclass
+class Stage:
+    """One stage: its name, its ``passive-rl`` arguments, and whether its outputs exist."""
+
+    name: str
+    argv: list[str]
+    done: bool
+
+    @property
+    def command(self) -> str:
+        return "passive-rl " + " ".join(shlex.quote(a) for a in self.argv)
+
+    def shown(self, cwd: Path) -> str:
+        """The command with paths under `cwd` relative to it (what commands.txt records)."""
+        root = str(cwd.resolve()) + os.sep
+        rel = [a[len(root) :] if a.startswith(root) else a for a in self.argv]
+        return "passive-rl " + " ".join(shlex.quote(a) for a in rel)
+
+
+def check_scale(scale: str) -> dict[str, object]:
+    """The sizes of `scale`; ValueError naming the scales for another name."""
+    if scale not in SCALES:
+        raise ValueError(f"scale {scale!r} is not one of {sorted(SCALES)}")
+    return SCALES[scale]
+
+
+def _args(value: object) -> list[str]:
+    """A scale's list of extra training options."""
+    return [str(a) for a in value] if isinstance(value, list) else []
+
+
+def _learner(train_args: list[str]) -> LearnerName:
+    """The learner a scale's training options pick, read as ``passive-rl sweep`` reads them
+    (its own options left aside)."""
+    from training.config import TrainConfig
+    from training.options import add_options, from_namespace
+
+    parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    add_options(parser, TrainConfig, TrainConfig.fields_with_role("train", "output"))
+    known, _ = parser.parse_known_args(train_args)
+    return from_namespace(TrainConfig, known).learner
+
+
+def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
+    if not (sweep / "summary.csv").is_file():
+        return False
+    return all(
+        (sweep / c / f"seed{s}" / "trial.json").is_file() for c in configs for s in range(seeds)
+    )
+
+
+def _sweep_stage(
+    name: str, sz: dict[str, Any], configs: str, dest: Path, extra: object, offline: Path
+) -> Stage:
+    """A sweep of `configs` over the scale's seeds into `dest`, with the training options
+    `extra`; Recovery RL pre-trains on the `offline` data (the other learners have nothing to
+    pre-train)."""
+    seeds = int(sz["seeds"])
+    argv = ["sweep", "--configs", configs, "--seeds", f"0-{seeds - 1}"]
+    argv += ["--env-steps", str(sz["env_steps"])]
+    steps_for = {
+        c: n for c, n in dict(sz.get("env_steps_for", {})).items() if c in configs.split(",")
+    }
+    if steps_for:
+        argv += ["--env-steps-for", ",".join(f"{c}={n}" for c, n in steps_for.items())]
+    train_args = _args(extra)
+    argv += ["--out", str(dest), *train_args]
+    if _learner(train_args) == "recovery-rl":  # pre-training only matters to it
+        argv += ["--pretrain-data", str(offline)]
+        argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
+    return Stage(name, argv, _sweep_done(dest, configs.split(","), seeds))
+
+
+def _offline_stage(sz: dict[str, Any], offline: Path) -> Stage:
+    argv = ["offline", "collect", "--transitions", str(sz["transitions"])]
+    argv += ["--out", str(offline), "--no-progress"]
+    return Stage("offline", argv, offline.is_dir() and any(offline.iterdir()))
+
+
+def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
+    """The model test and the deployment experiment on the main sweep's runs."""
+    model_test, deploy = out / "model-test", out / "deploy"
+    common = ["--runs", str(out / "sweep"), "--seeds", str(sz["test_seeds"])]
+    test_episodes = ["--episodes", str(sz["episodes"])]
+    deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
+    return [
+        Stage(
+            "model-test",
+            ["evaluate", "model-test", *common, *test_episodes, "--out", str(model_test)],
+            (model_test / "model_test.csv").is_file(),
+        ),
+        Stage(
+            "deploy",
+            ["evaluate", "deploy", *common, *deploy_episodes, "--out", str(deploy)],
+            (deploy / "deploy_summary.csv").is_file(),
+        ),
+    ]
+
+
+def _report_stage(src: Path, report: Path, comparison: bool) -> Stage:
+    """The report from the CSVs in `src` (OUT, or the copies next to a report outside it)."""
+    argv = ["evaluate", "report", "--sweep", str(src / "sweep")]
+    argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
+    if comparison:
+        argv += ["--comparison", str(src / "sweep-sac")]
+    argv += ["--commands", str(src / COMMANDS_FILE), "--out", str(report)]
+    return Stage("report", argv, False)
+
+
+def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
+    """The stages (five; six with a plain SAC comparison); with `report` outside OUT, the
+    report reads the copies `publish` puts next to it."""
+    sz: dict[str, Any] = check_scale(scale)
+    src = out if report is None or report.parent == out else report.parent
+    offline = out / "offline"
+    main = _sweep_stage("sweep", sz, str(sz["configs"]), out / "sweep", sz["train_args"], offline)
+    comparison = []
+    if sz["comparison_configs"]:
+        configs, extra = str(sz["comparison_configs"]), sz["comparison_args"]
+        comparison.append(_sweep_stage("sweep-sac", sz, configs, out / "sweep-sac", extra, offline))
+    return [
+        _offline_stage(sz, offline),
+        main,
+        *comparison,
+        *_evaluation_stages(sz, out),
+        _report_stage(src, report or out / REPORT_FILE, bool(comparison)),
+    ]
+
+
+def publish(out: Path, dest: Path, draw_curves: Callable[[Path, Path], Any]) -> None:
+    """Draw the sweep's training curves (`draw_curves(sweep, png)`), then, where DEST is not
+    OUT, copy what the report reads (tables, figures, run info, trial markers, commands,
+    stage times; no checkpoints, replay buffers or data sets) from OUT to DEST, in the same
+    layout."""
+    sweep = out / "sweep"
+    if any(sweep.glob("*/seed*/metrics.jsonl")):
+        draw_curves(sweep, sweep / CURVES_FILE)
+    if dest.resolve() == out.resolve():
+        return
+    files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
+    for sub in ("sweep", "sweep-sac", "model-test", "deploy"):
+        shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
+        if (out / sub).is_dir():
+            files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]
+    for f in files:
+        if f.is_file():
+            target = dest / f.relative_to(out)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(f, target)
+
+
+def record_time(out: Path, stage: str, start: float, end: float, rc: int) -> None:
+    """Append one stage run to OUT/stage_times.json (a resumed stage gets several entries)."""
+    path = out / TIMES_FILE
+    times = json.loads(path.read_text(encoding="utf-8")) if path.is_file() else []
+    times.append({"stage": stage, "start": start, "end": end, "seconds": end - start, "rc": rc})
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(times, indent=1) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def run_stages(
+    plan: list[Stage],
+    out: Path,
+    report: Path,
+    run_command: Callable[[list[str]], int],
+    draw_curves: Callable[[Path, Path], Any],
+) -> int:
+    """Run the stages that are not done, in order, each with `run_command(argv)` (its exit
+    status); see the module docstring. Progress goes to stderr. Returns 0, or the exit
+    status of the stage that failed."""
+    out.mkdir(parents=True, exist_ok=True)
+    commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"
+    (out / COMMANDS_FILE).write_text(commands, encoding="utf-8")
+    for i, st in enumerate(plan, 1):
+        if st.done:
+            print(f"reproduce: stage {i} {st.name}: outputs exist, skipped", file=sys.stderr)
+            continue
+        if st.name == "report":
+            publish(out, report.parent, draw_curves)
+        print(f"reproduce: stage {i} {st.name}: {st.command}", file=sys.stderr)
+        t0 = time.time()
+        rc = run_command(st.argv)
+        if st.name != "report":
+            record_time(out, st.name, t0, time.time(), rc)
+        if rc:
+            print(
+                f"reproduce: stage {st.name} failed (exit {rc}); rerun to resume", file=sys.stderr
+            )
+            return rc
+    return 0
