@@ -345,8 +345,13 @@ class Controller:
 
         One function, longer than the rest, on purpose: a tick's work runs on locals only. A
         call per step, with the loop's state carried in and out of it, would add calls,
-        attribute lookups and tuples to every tick; only the episode's end (once an episode)
-        is a method of its own (:meth:`_episode_end`)."""
+        attribute lookups and tuples to every tick, so what runs every tick stays inline (the
+        drain, the hold rule, the control tick and its violation checks, the recorder's
+        stores, the deadline arithmetic and the sleep). What does not run every tick is a
+        method of its own: an applied action's bookkeeping (`TickLog.action_applied`, once per
+        policy period), the observation (:meth:`_publish_observation`, once per policy
+        period), a missed deadline (`TickLog.missed_deadline`), a live-counters reply
+        (:meth:`_answer_info`) and the episode's end (:meth:`_episode_end`)."""
         from maze.config import VIOLATION_TYPES
 
         s = self.s
@@ -355,7 +360,6 @@ class Controller:
         max_ep_ticks = max(1, round(s.max_episode_s * 1000))
         enforced = env.config.enforce
         gate = self.gate
-        auth, stream = self.auth, self.stream
         max_payload = protocol.MAX_PAYLOAD
         tank = env.tank
         adaptive = core.adaptive
@@ -401,19 +405,7 @@ class Controller:
                 core.apply(newest.action)
                 current = newest
                 holding = False
-                c["actions_applied"] += 1
-                c["recoveries"] += newest.recovery
-                log.versions.add(newest.policy_version)
-                age_ns = now - newest.t_obs_ns
-                age = age_ns / 1e6
-                log.age_sum_ms += age
-                log.age_max_ms = max(log.age_max_ms, age)
-                log.last_applied_tick = tick
-                if len(log.action_tick) < TIMING_CAP:
-                    log.action_tick.append(tick)
-                    log.obs_to_action.append(age_ns)
-                    log.inference.append(newest.t_send_ns - newest.t_recv_ns)
-                    log.obs_to_server.append(newest.t_recv_ns - newest.t_obs_ns)
+                log.action_applied(newest, now, tick)
             # 2. Hold on a stale or missing action.
             if current is None or now - current.t_obs_ns > gate.max_age_ns:
                 if not holding:
@@ -433,19 +425,7 @@ class Controller:
                     end = "success"
                 else:
                     seq += 1
-                    t_obs = time.monotonic_ns()
-                    gate.publish(seq, t_obs)
-                    pub.put(
-                        protocol.encode_observation(
-                            seq,
-                            t_obs,
-                            core.episode,
-                            core.observation(),
-                            stream=stream,
-                            auth=auth,
-                        )
-                    )
-                    c["observations_published"] += 1
+                    self._publish_observation(core, pub, seq)
             # 4. One control tick.
             if end is None:
                 stats = core.tick()
@@ -497,10 +477,7 @@ class Controller:
             release += TICK_NS  # this tick's deadline = the next tick's release
             lag = done - release
             if lag > 0:
-                c["missed_deadlines"] += 1
-                log.max_lag_ms = max(log.max_lag_ms, lag / 1e6)
-                if lag > TICK_NS:
-                    c["late_over_1ms"] += 1
+                log.missed_deadline(lag)
                 if lag > MAX_LAG_NS:
                     c["slips"] += 1
                     release = done
@@ -512,10 +489,7 @@ class Controller:
                 last_info_ns = done
                 query = info_q.try_recv()
                 if query is not None:
-                    with query:
-                        query.reply(
-                            self.keys["control_info"], json.dumps(self.summary(), default=float)
-                        )
+                    self._answer_info(query)
                 elif recorder is not None and slack:
                     recorder.pump()
                 if slack and release - time.monotonic_ns() > PUMP_SLACK_NS:
@@ -524,6 +498,23 @@ class Controller:
             if remaining > 0:
                 time.sleep(remaining / 1e9)
         self.loop_s = (time.monotonic_ns() - t_start) / 1e9
+
+    def _publish_observation(self, core: ControlCore, pub: Any, seq: int) -> None:
+        """Publish observation `seq` of the episode, signed, and tell the gate (once per policy
+        period)."""
+        t_obs = time.monotonic_ns()
+        self.gate.publish(seq, t_obs)
+        pub.put(
+            protocol.encode_observation(
+                seq, t_obs, core.episode, core.observation(), stream=self.stream, auth=self.auth
+            )
+        )
+        self.log.c["observations_published"] += 1
+
+    def _answer_info(self, query: Any) -> None:
+        """Reply to a live-counters query with the summary so far (in the slack)."""
+        with query:
+            query.reply(self.keys["control_info"], json.dumps(self.summary(), default=float))
 
     def _episode_end(
         self, core: ControlCore, end: str, tick: int, recorder: EnergyRecorder | None

@@ -496,12 +496,15 @@ def _info_loop(server: PolicyServer, queryable: Any, stop: threading.Event) -> N
 
 def _serve(
     server: PolicyServer,
-    session,
+    session: Any,
     stop: threading.Event,
     duration: float | None,
     reload_s: float | None,
     realtime: str = "off",
 ) -> dict[str, Any]:
+    """Serve on an open session: declare the key expressions, start the threads, say
+    ``ready``, wait for the end (``stop`` or ``duration``), end the threads and say
+    ``stopped``; the final info. A thread's failure ends the server and is raised here."""
     import zenoh
 
     deadline = None if duration is None else time.monotonic() + duration
@@ -510,49 +513,10 @@ def _serve(
     queryable = session.declare_queryable(keys["info"], zenoh.handlers.RingChannel(8))
     pub = session.declare_publisher(keys["action"], **publisher_qos())
     failures: list[BaseException] = []
-
-    def run(target: Callable[..., None], *args: Any) -> Callable[[], None]:
-        def body() -> None:
-            try:
-                target(*args)
-            except BaseException as e:  # ends the server; re-raised by the main thread
-                failures.append(e)
-                stop.set()
-
-        return body
-
-    def reloaded() -> None:
-        if server.swap():
-            print(
-                json.dumps(
-                    {
-                        "event": "reloaded",
-                        "policy_version": server.policy_version,
-                        "inference": server.served.engine,
-                    }
-                ),
-                flush=True,
-            )
-
     serving = threading.Event()
-    threads = [
-        threading.Thread(
-            target=run(_answer_loop, server, sub, pub, stop, realtime, serving),
-            daemon=True,
-            name="policy-serve",
-        ),
-        threading.Thread(
-            target=run(_info_loop, server, queryable, stop), daemon=True, name="policy-info"
-        ),
-    ]
-    if reload_s is not None:
-        threads.append(
-            threading.Thread(
-                target=run(server.watch, stop, reload_s, reloaded),
-                daemon=True,
-                name="checkpoint-watch",
-            )
-        )
+    threads = _server_threads(
+        server, sub, pub, queryable, stop, failures, serving, reload_s, realtime
+    )
     from deploy.realtime import paused_gc
 
     # What exists now (torch, the agent, Zenoh's objects) lives for the whole run: frozen, a
@@ -566,26 +530,16 @@ def _serve(
                 pass  # the ready line says how the serving thread is scheduled
             if failures:
                 raise failures[0]
-            print(
-                json.dumps(
-                    {
-                        "event": "ready",
-                        "endpoint": server.endpoint,
-                        "keys": keys,
-                        "policy_version": server.policy_version,
-                        "inference": server.served.engine,
-                        "realtime": server.realtime,
-                        "auth": server.info()["auth"],
-                    }
-                ),
-                flush=True,
+            _event(
+                "ready",
+                endpoint=server.endpoint,
+                keys=keys,
+                policy_version=server.policy_version,
+                inference=server.served.engine,
+                realtime=server.realtime,
+                auth=server.info()["auth"],
             )
-            # The main thread only waits: it must stay free to run the signal handlers.
-            while not stop.is_set():
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    break
-                stop.wait(0.5 if left is None else min(left, 0.5))
+            _wait_for_end(stop, deadline)
         finally:
             # No thread outlives the session: one left running into interpreter exit can
             # abort it.
@@ -594,18 +548,78 @@ def _serve(
     if failures:
         raise failures[0]
     info = server.info()
-    print(
-        json.dumps(
-            {
-                "event": "stopped",
-                **info["counters"],
-                "inference": info["inference"],
-                "inference_ms": server.inference_stats(),
-            }
-        ),
-        flush=True,
+    _event(
+        "stopped",
+        **info["counters"],
+        inference=info["inference"],
+        inference_ms=server.inference_stats(),
     )
     return info
+
+
+def _event(name: str, **fields: Any) -> None:
+    """One JSON line on stdout: ``{"event": name, **fields}``."""
+    print(json.dumps({"event": name, **fields}), flush=True)
+
+
+def _server_threads(
+    server: PolicyServer,
+    sub: Any,
+    pub: Any,
+    queryable: Any,
+    stop: threading.Event,
+    failures: list[BaseException],
+    serving: threading.Event,
+    reload_s: float | None,
+    realtime: str,
+) -> list[threading.Thread]:
+    """The serving, info and (with `reload_s`) checkpoint-watch threads, not started. A
+    thread that fails adds its exception to `failures` and sets `stop`; `serving` is set
+    once the serving thread runs."""
+
+    def guarded(target: Callable[..., None], *args: Any) -> Callable[[], None]:
+        def body() -> None:
+            try:
+                target(*args)
+            except BaseException as e:  # ends the server; re-raised by the main thread
+                failures.append(e)
+                stop.set()
+
+        return body
+
+    def reloaded() -> None:
+        if server.swap():
+            _event("reloaded", policy_version=server.policy_version, inference=server.served.engine)
+
+    threads = [
+        threading.Thread(
+            target=guarded(_answer_loop, server, sub, pub, stop, realtime, serving),
+            daemon=True,
+            name="policy-serve",
+        ),
+        threading.Thread(
+            target=guarded(_info_loop, server, queryable, stop), daemon=True, name="policy-info"
+        ),
+    ]
+    if reload_s is not None:
+        threads.append(
+            threading.Thread(
+                target=guarded(server.watch, stop, reload_s, reloaded),
+                daemon=True,
+                name="checkpoint-watch",
+            )
+        )
+    return threads
+
+
+def _wait_for_end(stop: threading.Event, deadline: float | None) -> None:
+    """Wait until `stop` is set or the monotonic `deadline` passes. The main thread only
+    waits: it must stay free to run the signal handlers."""
+    while not stop.is_set():
+        left = None if deadline is None else deadline - time.monotonic()
+        if left is not None and left <= 0:
+            break
+        stop.wait(0.5 if left is None else min(left, 0.5))
 
 
 def _wake(session, keys: dict[str, str], threads: list[threading.Thread]) -> None:

@@ -73,6 +73,31 @@ class TickLog:
         self.inference = array("q")
         self.obs_to_server = array("q")
 
+    def action_applied(self, action: Any, now: int, tick: int) -> None:
+        """Count an action the loop applied at `now` in `tick` (a ``protocol.Action``; once
+        per policy period, not every tick): its age, policy version and timing samples."""
+        c = self.c
+        c["actions_applied"] += 1
+        c["recoveries"] += action.recovery
+        self.versions.add(action.policy_version)
+        age_ns = now - action.t_obs_ns
+        age = age_ns / 1e6
+        self.age_sum_ms += age
+        self.age_max_ms = max(self.age_max_ms, age)
+        self.last_applied_tick = tick
+        if len(self.action_tick) < TIMING_CAP:
+            self.action_tick.append(tick)
+            self.obs_to_action.append(age_ns)
+            self.inference.append(action.t_send_ns - action.t_recv_ns)
+            self.obs_to_server.append(action.t_recv_ns - action.t_obs_ns)
+
+    def missed_deadline(self, lag_ns: int) -> None:
+        """Count a tick that ended `lag_ns` after its deadline (only such ticks call it)."""
+        self.c["missed_deadlines"] += 1
+        self.max_lag_ms = max(self.max_lag_ms, lag_ns / 1e6)
+        if lag_ns > TICK_NS:
+            self.c["late_over_1ms"] += 1
+
     def counters(self, loop_s: float, dropped: Mapping[str, int]) -> dict[str, Any]:
         """The summary's counters, from ``ticks`` to ``filter_interventions``; ``loop_s`` is
         the loop's time so far, ``dropped`` the gate's drops by reason."""
