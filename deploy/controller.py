@@ -83,7 +83,7 @@ import secrets
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -92,9 +92,9 @@ import numpy as np
 from deploy import protocol
 from deploy.core import ControlCore
 from deploy.gate import ActionGate
-from deploy.realtime import RT_CPU_LIMIT_S as RT_CPU_LIMIT_S  # re-exported (was defined here)
-from deploy.realtime import RT_PRIORITY as RT_PRIORITY  # re-exported (was defined here)
 from deploy.realtime import (
+    REALTIME_MODES,
+    RealtimeMode,
     collect_if_due,
     locked_memory,
     paused_gc,
@@ -102,8 +102,12 @@ from deploy.realtime import (
     realtime_scheduling,
     tight_timer_slack,
 )
+from deploy.realtime import RT_CPU_LIMIT_S as RT_CPU_LIMIT_S  # re-exported (was defined here)
+from deploy.realtime import RT_PRIORITY as RT_PRIORITY  # re-exported (was defined here)
 from deploy.ticklog import I32_MAX, TICK_NS, TIMING_CAP, TickLog
 from deploy.ticklog import percentiles as percentiles  # re-exported (was defined here)
+from deploy.transport import PeerSettings
+from rerun_sink import parse_sink
 
 if TYPE_CHECKING:  # the recorder (Rerun) is imported where it is built
     from deploy.recording import EnergyRecorder
@@ -122,26 +126,49 @@ DRAIN_PER_TICK = 24
 
 
 @dataclass
-class ControlSettings:
-    layer: bool = True
+class ControlSettings(PeerSettings):
+    """The options of ``passive-rl control`` (each field's docstring is its ``--help`` line),
+    with those it shares with the policy server (`deploy.transport.PeerSettings`: ``prefix``,
+    ``key``, ``insecure_no_auth``, ``allow_remote``, keyword-only)."""
+
+    layer: bool = field(default=True, metadata={"values": {"on": True, "off": False}})
+    """passivity layer: on = tank filter, off = tank monitor only"""
     policy_rate: float = 10.0
+    """observation/action rate in Hz"""
     duration: float | None = None
+    """stop after this many seconds of wall time"""
     episodes: int | None = None
-    max_action_age_ms: float | None = None  # None: 2.5 policy periods (250 ms at 10 Hz)
+    """stop after N episodes"""
+    max_action_age_ms: float | None = None
+    """an applied action older than this (from its observation) makes the controller hold
+    (default: 2.5 policy periods, 250 ms at 10 Hz)"""
     max_episode_s: float = 20.0
+    """episode time limit in seconds"""
     config: str = "eb6-ef5"
+    """experiment config of the tank: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>,
+    ad<B>-ef<F>"""
     seed: int = 0
+    """seed of the first episode's reset"""
     endpoint: str = protocol.DEFAULT_ENDPOINT
-    prefix: str = protocol.DEFAULT_PREFIX
-    listen: str | None = None  # optional endpoint of its own, e.g. for info queries
-    rerun: str | None = None
-    summary: str | None = None
-    timing: str | None = None  # .npz of the raw per-tick / per-action timing arrays
-    key: str | None = None  # the deployment key file (deploy.auth); required unless insecure
-    insecure_no_auth: bool = False  # unsigned observations, actions accepted from anyone
-    allow_remote: bool = False  # endpoints off the loopback interface
-    realtime: str = "auto"  # SCHED_FIFO for the loop: "auto" (if permitted), "on", "off"
-    cpu: int | None = None  # CPU the loop thread is pinned to (None: the last one allowed)
+    """Zenoh endpoint of the server to connect to"""
+    listen: str | None = field(default=None, metadata={"metavar": "ENDPOINT"})
+    """also listen on this endpoint (e.g. for control/info queries that do not go through the
+    server)"""
+    rerun: str | None = field(default=None, metadata={"metavar": "SINK"})
+    """record energy traces with Rerun: save:PATH (.rrd file), spawn[:PORT] (start a viewer),
+    serve[:PORT] (gRPC server on 127.0.0.1 only; view with rerun
+    rerun+http://127.0.0.1:PORT/proxy)"""
+    summary: str | None = field(default=None, metadata={"metavar": "PATH"})
+    """also write the final counters as JSON to PATH"""
+    timing: str | None = field(default=None, metadata={"metavar": "PATH"})
+    """write the raw tick periods and action latencies as .npz to PATH"""
+    realtime: RealtimeMode = "auto"
+    """run the 1 kHz loop thread under SCHED_FIFO so that other threads and processes (a flood's
+    receive work included) cannot delay it: auto = when permitted (default), on = fail if not,
+    off = never"""
+    cpu: int | None = field(default=None, metadata={"metavar": "N"})
+    """pin the loop thread to CPU N (default: the last CPU this process may use; not pinned
+    with --realtime off)"""
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.policy_rate) and 0.1 <= self.policy_rate <= 1000):
@@ -156,8 +183,11 @@ class ControlSettings:
             raise ValueError(f"--max-action-age-ms={self.max_action_age_ms} must be > 0")
         if not (np.isfinite(self.max_episode_s) and self.max_episode_s > 0):
             raise ValueError(f"--max-episode-s={self.max_episode_s} must be > 0")
-        if self.realtime not in ("auto", "on", "off"):
-            raise ValueError(f"--realtime={self.realtime!r} must be auto, on or off")
+        if self.realtime not in REALTIME_MODES:
+            raise ValueError(
+                f"--realtime={self.realtime!r} must be {', '.join(REALTIME_MODES[:-1])} or "
+                f"{REALTIME_MODES[-1]}"
+            )
         if self.cpu is not None and (isinstance(self.cpu, bool) or int(self.cpu) != self.cpu):
             raise ValueError(f"--cpu={self.cpu!r} must be a CPU number")
         if self.cpu is not None and self.realtime == "off":
@@ -173,20 +203,11 @@ class ControlSettings:
     def ticks_per_policy(self) -> int:
         return max(1, round(1000.0 / self.policy_rate))
 
-    def message_auth(self) -> protocol.MessageAuth:
-        """The signer/verifier of this run: the key of ``key``, or none with
-        ``insecure_no_auth``; ValueError when neither (or both) is given."""
-        from deploy.protocol import load_message_auth
-
-        return load_message_auth(self.key, self.insecure_no_auth, self.prefix)
-
 
 class Controller:
     """Real-time loop around :class:`ControlCore`, Zenoh I/O and the optional recorder."""
 
     def __init__(self, settings: ControlSettings, stop: threading.Event | None = None) -> None:
-        from deploy.recording import parse_sink
-
         self.s = settings
         self.keys = protocol.keys(settings.prefix)
         self.auth = settings.message_auth()  # before anything starts: a bad key file fails here
@@ -324,8 +345,13 @@ class Controller:
 
         One function, longer than the rest, on purpose: a tick's work runs on locals only. A
         call per step, with the loop's state carried in and out of it, would add calls,
-        attribute lookups and tuples to every tick; only the episode's end (once an episode)
-        is a method of its own (:meth:`_episode_end`)."""
+        attribute lookups and tuples to every tick, so what runs every tick stays inline (the
+        drain, the hold rule, the control tick and its violation checks, the recorder's
+        stores, the deadline arithmetic and the sleep). What does not run every tick is a
+        method of its own: an applied action's bookkeeping (`TickLog.action_applied`, once per
+        policy period), the observation (:meth:`_publish_observation`, once per policy
+        period), a missed deadline (`TickLog.missed_deadline`), a live-counters reply
+        (:meth:`_answer_info`) and the episode's end (:meth:`_episode_end`)."""
         from maze.config import VIOLATION_TYPES
 
         s = self.s
@@ -334,7 +360,6 @@ class Controller:
         max_ep_ticks = max(1, round(s.max_episode_s * 1000))
         enforced = env.config.enforce
         gate = self.gate
-        auth, stream = self.auth, self.stream
         max_payload = protocol.MAX_PAYLOAD
         tank = env.tank
         adaptive = core.adaptive
@@ -380,19 +405,7 @@ class Controller:
                 core.apply(newest.action)
                 current = newest
                 holding = False
-                c["actions_applied"] += 1
-                c["recoveries"] += newest.recovery
-                log.versions.add(newest.policy_version)
-                age_ns = now - newest.t_obs_ns
-                age = age_ns / 1e6
-                log.age_sum_ms += age
-                log.age_max_ms = max(log.age_max_ms, age)
-                log.last_applied_tick = tick
-                if len(log.action_tick) < TIMING_CAP:
-                    log.action_tick.append(tick)
-                    log.obs_to_action.append(age_ns)
-                    log.inference.append(newest.t_send_ns - newest.t_recv_ns)
-                    log.obs_to_server.append(newest.t_recv_ns - newest.t_obs_ns)
+                log.action_applied(newest, now, tick)
             # 2. Hold on a stale or missing action.
             if current is None or now - current.t_obs_ns > gate.max_age_ns:
                 if not holding:
@@ -412,19 +425,7 @@ class Controller:
                     end = "success"
                 else:
                     seq += 1
-                    t_obs = time.monotonic_ns()
-                    gate.publish(seq, t_obs)
-                    pub.put(
-                        protocol.encode_observation(
-                            seq,
-                            t_obs,
-                            core.episode,
-                            core.observation(),
-                            stream=stream,
-                            auth=auth,
-                        )
-                    )
-                    c["observations_published"] += 1
+                    self._publish_observation(core, pub, seq)
             # 4. One control tick.
             if end is None:
                 stats = core.tick()
@@ -476,10 +477,7 @@ class Controller:
             release += TICK_NS  # this tick's deadline = the next tick's release
             lag = done - release
             if lag > 0:
-                c["missed_deadlines"] += 1
-                log.max_lag_ms = max(log.max_lag_ms, lag / 1e6)
-                if lag > TICK_NS:
-                    c["late_over_1ms"] += 1
+                log.missed_deadline(lag)
                 if lag > MAX_LAG_NS:
                     c["slips"] += 1
                     release = done
@@ -491,10 +489,7 @@ class Controller:
                 last_info_ns = done
                 query = info_q.try_recv()
                 if query is not None:
-                    with query:
-                        query.reply(
-                            self.keys["control_info"], json.dumps(self.summary(), default=float)
-                        )
+                    self._answer_info(query)
                 elif recorder is not None and slack:
                     recorder.pump()
                 if slack and release - time.monotonic_ns() > PUMP_SLACK_NS:
@@ -503,6 +498,23 @@ class Controller:
             if remaining > 0:
                 time.sleep(remaining / 1e9)
         self.loop_s = (time.monotonic_ns() - t_start) / 1e9
+
+    def _publish_observation(self, core: ControlCore, pub: Any, seq: int) -> None:
+        """Publish observation `seq` of the episode, signed, and tell the gate (once per policy
+        period)."""
+        t_obs = time.monotonic_ns()
+        self.gate.publish(seq, t_obs)
+        pub.put(
+            protocol.encode_observation(
+                seq, t_obs, core.episode, core.observation(), stream=self.stream, auth=self.auth
+            )
+        )
+        self.log.c["observations_published"] += 1
+
+    def _answer_info(self, query: Any) -> None:
+        """Reply to a live-counters query with the summary so far (in the slack)."""
+        with query:
+            query.reply(self.keys["control_info"], json.dumps(self.summary(), default=float))
 
     def _episode_end(
         self, core: ControlCore, end: str, tick: int, recorder: EnergyRecorder | None
@@ -601,6 +613,8 @@ def control(settings: ControlSettings, stop: threading.Event | None = None) -> d
     Bad settings (a missing or open key file, an unwritable ``--summary``) raise ValueError
     before the loop starts. A run that fails still prints and writes its summary (``exit``
     ``error``), then raises."""
+    settings.check_peer(settings.endpoint, settings.listen)
+    parse_sink(settings.rerun)
     check_writable(settings.summary, "--summary")
     check_writable(settings.timing, "--timing")
     from deploy.auth import warn_insecure
