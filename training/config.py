@@ -123,8 +123,14 @@ class TrainConfig:
     """a progress bar on stderr"""
     ray: bool = field(default=True, metadata=_meta("run", "run"))
     """rollout actors and learner on Ray (without: all in this process, one call at a time)"""
-    checkpoint_every: int = field(default=0, metadata=_meta("run", "output", at_least=0))
-    """also checkpoint every N updates (0: only at the end)"""
+    checkpoint_every: int = field(default=2000, metadata=_meta("run", "output", at_least=0))
+    """also checkpoint every N updates (0: only at the end); a run whose learner dies goes on
+    from the last one"""
+    log_every: int = field(default=250, metadata=_meta("run", "output", at_least=0))
+    """a train row in metrics.jsonl every N updates: the learner's mean losses, entropy
+    coefficient, risk and Lagrange multipliers since the last one (0: none)"""
+    tensorboard: bool = field(default=True, metadata=_meta("run", "output"))
+    """the metrics as TensorBoard event files in OUT/tensorboard (tensorboard --logdir runs)"""
     rerun: str | None = field(default=None, metadata=_meta("run", "output", metavar="SINK"))
     """Rerun sink: save:PATH, spawn[:PORT], serve[:PORT] or none (default: save:OUT/training.rrd)"""
     trace_every: int = field(default=50, metadata=_meta("run", "output", at_least=0))

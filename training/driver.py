@@ -34,6 +34,17 @@ from maze.config import VIOLATION_TYPES
 
 #: Largest number of updates in one learner call (well under a second on a CPU core).
 TRAIN_CHUNK = 25
+#: The counters among a train chunk's results (`learner.actor.LearnerActor.counters`); the
+#: other entries are the chunk's mean metrics.
+LEARNER_COUNTERS = (
+    "updates",
+    "risk_updates",
+    "version",
+    "env_steps",
+    "fragments",
+    "task_replay_size",
+    "risk_replay_size",
+)
 
 
 @dataclass(frozen=True)
@@ -118,6 +129,7 @@ class Driver:
         eval_episodes: int = 1,
         checkpoint_every: int = 0,
         fragments: int = 0,
+        log_every: int = 0,
     ) -> None:
         self.backend = backend
         self.rule = rule
@@ -141,6 +153,11 @@ class Driver:
         self.restarts = 0  # actor restarts noticed (failed request or lost weights)
         self.checkpoint: Any = None  # called with no argument to write a checkpoint
         self.metrics_file: Any = None
+        self.tensorboard: Any = None  # a training.tensorboard.TensorBoardLog, or None
+        self.log_every = log_every
+        self.next_log = (self.updates // log_every + 1) * log_every if log_every else None
+        self.train_sums: dict[str, float] = {}  # the learner's metrics since the last train row
+        self.train_count = 0  # updates they sum over
         self.bar: Any = None
         self.recorder: Any = None  # a TrainingRecorder, or None
         self.last_eval: dict[str, Any] | None = None
@@ -209,6 +226,26 @@ class Driver:
     def _write(self, row: dict[str, Any]) -> None:
         if self.metrics_file is not None:
             self.metrics_file.write(json.dumps(row, allow_nan=False) + "\n")
+        if self.tensorboard is not None:
+            self.tensorboard.write(row)
+
+    def _log_train(self, metrics: dict[str, Any], updates: int) -> None:
+        """Add a chunk's mean metrics (over `updates` updates) to the sums of the next train
+        row, and write the row every `log_every` updates: the means since the last row, and
+        the learner's counters as they are now."""
+        if self.next_log is None:
+            return
+        for k, v in metrics.items():
+            if k not in LEARNER_COUNTERS and isinstance(v, (int, float)) and math.isfinite(v):
+                self.train_sums[k] = self.train_sums.get(k, 0.0) + float(v) * updates
+        self.train_count += updates
+        if self.updates < self.next_log or not self.train_count:
+            return
+        self.next_log = (self.updates // self.log_every + 1) * self.log_every
+        means = {k: v / self.train_count for k, v in self.train_sums.items()}
+        counters = {k: _jsonable(metrics[k]) for k in LEARNER_COUNTERS if k in metrics}
+        self._write({"kind": "train", **counters, "env_steps": self.env_steps, **means})
+        self.train_sums, self.train_count = {}, 0
 
     def _on_collect(self, ref: Any, i: int, n: int, expected_version: int) -> None:
         self.inflight_steps -= n
@@ -309,8 +346,10 @@ class Driver:
     def after_train(self, metrics: dict[str, Any]) -> None:
         """A train chunk's result (its mean metrics and the learner's counters) arrived."""
         self.train_inflight = 0
+        done = int(metrics["updates"]) - self.updates
         self.updates = int(metrics["updates"])
         self.lagrange = _lagrange(metrics)
+        self._log_train(metrics, done)
         if self.recorder is not None:
             self.recorder.learner(self.env_steps, metrics)
         self.version, self.weights = self.backend.publish(self.learner)

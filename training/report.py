@@ -14,7 +14,7 @@ Inputs (each optional; a missing one makes its section say so and its claims "no
   where given, a commands file (one command per line, as ``passive-rl reproduce`` writes).
 
 Every number in the report is read from those files; nothing is typed in by hand. The claims'
-verdicts (holds / does not hold / not tested) are computed from the same numbers
+verdicts (holds / does not hold / inconclusive / not tested) are computed from the same numbers
 (`training.report_claims`, which names the rule of each).
 
 Config names are ordered with ``maze.config.config_order`` (each self-adaptive config right
@@ -41,6 +41,7 @@ from training.report_claims import (
     CLAIMS,
     FAILS,
     HOLDS,
+    INCONCLUSIVE,
     SIMILAR_SUCCESS,
     STEPS_KEY,
     UNTESTED,
@@ -61,6 +62,7 @@ __all__ = [
     "CLAIMS",
     "FAILS",
     "HOLDS",
+    "INCONCLUSIVE",
     "SIMILAR_SUCCESS",
     "STEPS_KEY",
     "UNTESTED",
@@ -387,7 +389,14 @@ def build_report(
         ""
     ]
     out += _deploy_section(report_dir, deploy_dir, deploy, infos["deploy"])
-    out += _claims_section({"deploy": deploy, "sweep": sweep})
+    out += _claims_section(
+        {
+            "deploy": deploy,
+            "deploy_runs": _csv(deploy_dir, "deploy_runs.csv"),
+            "sweep": sweep,
+            "trials": _csv(sweep_dir, "trials.csv"),
+        }
+    )
     out += [
         f"Report written {time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())}.",
         "",
@@ -468,10 +477,10 @@ def _deploy_section(
 
 def _claims_section(data: dict[str, list[dict[str, str]] | None]) -> list[str]:
     """The paper's claims, each with our verdict and the numbers it rests on; `data` holds the
-    table each claim reads (``deploy``, ``sweep``)."""
+    tables the claims read (`training.report_claims.Tables`)."""
     rows = []
-    for i, (claim, source, fn) in enumerate(CLAIMS, 1):
-        verdict, text = fn(data[source])
+    for i, (claim, _source, fn) in enumerate(CLAIMS, 1):
+        verdict, text = fn(data)
         rows.append([i, claim, f"**{verdict}**", text])
     return [
         "## The paper's claims next to ours",

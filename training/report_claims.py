@@ -1,25 +1,30 @@
-"""The paper's claims and their verdicts (holds / does not hold / not tested), computed from the
-evaluation's tables (``deploy_summary.csv``) and the sweep's (``summary.csv``, with the mean env
-steps of ``trials.csv``):
+"""The paper's claims and their verdicts, computed from the evaluation's tables
+(``deploy_summary.csv``, ``deploy_runs.csv``) and the sweep's (``summary.csv``, ``trials.csv``).
+A verdict is "holds", "does not hold", "inconclusive" (the intervals leave it open: too few
+seeds, or too close) or "not tested" (no data), and its text names the seeds it rests on:
 
 1. without the layer the agnostic policy violates the flow constraint at deployment settings:
-   holds when the agnostic models' no-layer deployment episodes have > 0 flow violations;
+   holds when the agnostic models' no-layer deployment episodes have > 0 flow violations (one
+   is an existence proof; the text gives the rate with its Wilson interval);
 2. with the layer no energy constraint is ever violated, for any model: holds when every
-   model's layer episodes have 0 tank and 0 flow violations;
+   model's layer episodes have 0 tank and 0 flow violations (the text gives the Wilson upper
+   bound of the rate this shows);
 3. passivity-aware policies (eb4, eb8) drain the tank more slowly than agnostic at similar
-   success: holds when, with the layer (the paper's passivity-ensured deployment, where every
-   episode runs until it ends by itself), each of eb4 / eb8 present has a lower drain rate
-   (energy used per second of episode) than agnostic and a success rate within
-   ``SIMILAR_SUCCESS`` of agnostic's;
+   success: with the layer (the paper's passivity-ensured deployment, where every episode runs
+   until it ends by itself), per aware config the probability that an agnostic model drains
+   faster (energy used per second of episode) than an aware one, with its bootstrap interval
+   over the models, at a success rate within ``SIMILAR_SUCCESS`` of agnostic's;
 4. tighter constraints in training cost successes in training: over every pair of sweep configs
    where one is strictly tighter than the other (enforces a superset of constraints with a
    budget and a flow limit no looser; a self-adaptive ``ad<B>`` / ``ad<B>-ef<F>`` is tighter
-   than its fixed twin ``eb<B>`` / ``eb<B>-ef<F>``, see :func:`tighter`), holds when the
-   tighter config has no more mean successes than the looser one in every pair and fewer in at
-   least one. A sweep of several learners is judged on its Recovery RL rows (the paper's
-   learner; without those, on its first learner's).
+   than its fixed twin ``eb<B>`` / ``eb<B>-ef<F>``, see :func:`tighter`), the probability that
+   a seed of the looser config has more training successes than one of the tighter, with its
+   interval over the seeds. A sweep of several learners is judged on its Recovery RL rows
+   (the paper's learner; without those, on its first learner's).
 
-Config names are ordered with ``maze.config.config_order`` in the claims' texts.
+A claim of several parts (configs, pairs) holds when every part holds, does not hold when one
+part does not, and is inconclusive otherwise (`combine`). Config names are ordered with
+``maze.config.config_order`` in the claims' texts.
 """
 
 from __future__ import annotations
@@ -28,13 +33,19 @@ import math
 
 from maze.config import ExperimentConfig, config_order
 from training.config import learner_name
+from training.intervals import iqm, iqm_interval, probability_of_improvement, verdict, wilson
 
 #: Largest difference in success rate (share of episodes) that counts as "similar success".
 SIMILAR_SUCCESS = 0.2
 #: The passivity-aware configs claim 3 names.
 AWARE_CONFIGS = ("eb4", "eb8")
 
-HOLDS, FAILS, UNTESTED = "holds", "does not hold", "not tested"
+HOLDS, FAILS, INCONCLUSIVE, UNTESTED = "holds", "does not hold", "inconclusive", "not tested"
+
+#: The tables the claims read, by name: ``deploy`` (deploy_summary.csv), ``deploy_runs``
+#: (deploy_runs.csv: one row per model and mode), ``sweep`` (summary.csv, with each row's
+#: mean env steps) and ``trials`` (trials.csv: one row per seed).
+Tables = dict[str, list[dict[str, str]] | None]
 
 
 #: The key under which the report keeps a sweep row's mean env steps per trial.
@@ -49,57 +60,96 @@ def number(v: str | None) -> float:
         return math.nan
 
 
-def claim_agnostic_flow(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
+def _seeds(n: int) -> str:
+    return f"{n} seed{'s' if n != 1 else ''}"
+
+
+def claim_agnostic_flow(data: Tables) -> tuple[str, str]:
+    deploy = data.get("deploy")
     rows = [r for r in deploy or [] if r["config"] == "agnostic" and r["mode"] == "no-layer"]
     if not rows:
         return UNTESTED, "no deployment results of an agnostic model without the layer"
     r = rows[0]
-    n = int(number(r["violations_flow"]))
+    n, episodes = int(number(r["violations_flow"])), int(number(r["episodes"]))
+    rate = wilson(min(n, episodes), episodes)
     text = (
         f"agnostic without the layer: flow constraint violated in {n} of {r['episodes']} "
-        f"episodes ({r['runs']} model(s))"
+        f"episodes (rate {rate}, Wilson 95 %; {_seeds(int(number(r['runs'])))})"
     )
+    # One violation shows that the policy violates it: no interval is needed to hold.
     return (HOLDS if n > 0 else FAILS), text
 
 
-def claim_layer_safe(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = [r for r in deploy or [] if r["mode"] == "layer"]
+def claim_layer_safe(data: Tables) -> tuple[str, str]:
+    rows = [r for r in data.get("deploy") or [] if r["mode"] == "layer"]
     if not rows:
         return UNTESTED, "no deployment results with the layer"
-    parts, total = [], 0
+    parts, total, episodes = [], 0, 0
     for r in rows:
         t, q = int(number(r["violations_tank"])), int(number(r["violations_flow"]))
         total += t + q
+        episodes += int(number(r["episodes"]))
         parts.append(f"{r['config']}: {t} tank + {q} flow in {r['episodes']} episodes")
-    return (HOLDS if total == 0 else FAILS), "with the layer: " + "; ".join(parts)
+    text = "with the layer: " + "; ".join(parts)
+    if total == 0 and episodes:
+        upper = wilson(0, episodes).high
+        text += f" (violation rate below {100 * upper:.2g} % per episode, Wilson 95 %)"
+    return (HOLDS if total == 0 else FAILS), text
 
 
-def claim_aware_drain(deploy: list[dict[str, str]] | None) -> tuple[str, str]:
-    rows = {r["config"]: r for r in deploy or [] if r["mode"] == "layer"}
-    aware = [c for c in AWARE_CONFIGS if c in rows]
-    if "agnostic" not in rows or not aware:
+def claim_aware_drain(data: Tables) -> tuple[str, str]:
+    """Claim 3 from each model's drain rate with the layer (``deploy_runs.csv``): for each
+    aware config, the probability that an agnostic model drains faster than an aware one, with
+    its bootstrap interval; "holds" when it is above 0.5 for every aware config at similar
+    success (IQM success rates within `SIMILAR_SUCCESS`), "does not hold" when one is below
+    0.5 or the success is not similar, else "inconclusive"."""
+    runs = [r for r in data.get("deploy_runs") or [] if r.get("mode") == "layer"]
+    by: dict[str, list[dict[str, str]]] = {}
+    for r in runs:
+        by.setdefault(r["config"], []).append(r)
+    aware = [c for c in AWARE_CONFIGS if c in by]
+    if "agnostic" not in by or not aware:
         return UNTESTED, (
-            "needs deployment results with the layer of agnostic and of eb4 or eb8; have "
-            f"{sorted(rows) or 'none'}"
+            "needs each model's deployment with the layer (deploy_runs.csv) of agnostic and of "
+            f"eb4 or eb8; have {sorted(by) or 'none'}"
         )
-    base = rows["agnostic"]
-    b_rate, b_succ = number(base["drain_rate"]), number(base["success_rate"])
-    parts = [f"agnostic: {b_rate:.4g} J/s, success rate {100 * b_succ:.1f} %"]
-    ok = True
+
+    def values(config: str, key: str) -> list[float]:
+        return [v for r in by[config] if not math.isnan(v := number(r[key]))]
+
+    def success(config: str) -> list[float]:
+        return [number(r["successes"]) / max(1.0, number(r["episodes"])) for r in by[config]]
+
+    base_rate, base_succ = values("agnostic", "drain_rate"), float(iqm(success("agnostic")))
+    parts = [f"agnostic: {iqm_interval([base_rate])} J/s, success rate {100 * base_succ:.1f} %"]
+    verdicts = []
     for c in aware:
-        rate, succ = number(rows[c]["drain_rate"]), number(rows[c]["success_rate"])
-        slower = rate < b_rate
-        similar = abs(succ - b_succ) <= SIMILAR_SUCCESS
-        ok = ok and slower and similar
+        pi = probability_of_improvement(base_rate, values(c, "drain_rate"))
+        succ = float(iqm(success(c)))
+        similar = abs(succ - base_succ) <= SIMILAR_SUCCESS
+        v = verdict(pi, 0.5) if similar else FAILS
+        verdicts.append(v)
         parts.append(
-            f"{c}: {rate:.4g} J/s ({'slower' if slower else 'not slower'}), success rate "
-            f"{100 * succ:.1f} % ({'similar' if similar else 'not similar'})"
+            f"{c}: {iqm_interval([values(c, 'drain_rate')])} J/s, P(agnostic drains faster) "
+            f"{pi} ({v}), success rate {100 * succ:.1f} % "
+            f"({'similar' if similar else 'not similar'})"
         )
     text = (
-        "tank drain rate with the layer (energy used / episode time; similar success: "
-        f"within {100 * SIMILAR_SUCCESS:.0f} points): " + "; ".join(parts)
+        "tank drain rate with the layer per model (energy used / episode time), IQM [95 % "
+        f"bootstrap interval] (n: models); similar success: within {100 * SIMILAR_SUCCESS:.0f} "
+        "points: " + "; ".join(parts)
     )
-    return (HOLDS if ok else FAILS), text
+    return combine(verdicts), text
+
+
+def combine(verdicts: list[str]) -> str:
+    """The verdict of a claim made of parts: "does not hold" when a part does not, "holds"
+    when every part holds, else "inconclusive"."""
+    if FAILS in verdicts:
+        return FAILS
+    if verdicts and all(v == HOLDS for v in verdicts):
+        return HOLDS
+    return INCONCLUSIVE
 
 
 def _tightness(name: str) -> tuple[frozenset[str], float, float, bool] | None:
@@ -162,35 +212,64 @@ def one_learner(sweep: list[dict[str, str]]) -> tuple[list[dict[str, str]], str 
     return [r for r in sweep if r.get("learner") == pick], pick
 
 
-def claim_training_cost(sweep: list[dict[str, str]] | None) -> tuple[str, str]:
+def claim_training_cost(data: Tables) -> tuple[str, str]:
+    sweep = data.get("sweep")
     if not sweep:
         return UNTESTED, "no sweep table (SWEEP/summary.csv)"
     sweep, learner = one_learner(sweep)
-    verdict, text = _training_cost(sweep)
-    return verdict, (f"{learner} trials: {text}" if learner else text)
+    trials = data.get("trials") or []
+    if learner:
+        trials = [t for t in trials if learner_name(t) == learner]
+    verdict_, text = _training_cost(sweep, trials)
+    return verdict_, (f"{learner} trials: {text}" if learner else text)
 
 
-def _training_cost(sweep: list[dict[str, str]]) -> tuple[str, str]:
-    succ = {r["config"]: number(r["successes_mean"]) for r in sweep}
+def _training_cost(
+    sweep: list[dict[str, str]], trials: list[dict[str, str]] | None = None
+) -> tuple[str, str]:
+    """Claim 4 over every pair of configs where one is tighter: per pair, the probability that
+    a seed of the looser config has more training successes than a seed of the tighter one
+    (per 1,000 env steps where the configs trained for different lengths), with its bootstrap
+    interval over the seeds of ``trials.csv``, and its verdict at 0.5; the claim's verdict
+    from the pairs' (`combine`). Without per-seed values there is no interval: inconclusive."""
+    configs = [r["config"] for r in sweep]
     steps = {r["config"]: number(r.get(STEPS_KEY)) for r in sweep}
     # Configs trained for different lengths (sweep --env-steps-for) compare by rate.
     per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
-    if per_k:
-        succ = {c: 1000.0 * succ[c] / steps[c] for c in succ}
     what = "successes per 1,000 env steps" if per_k else "successes"
-    pairs = [(a, b) for a in succ for b in succ if tighter(a, b)]
+    seeds: dict[str, list[float]] = {c: [] for c in configs}
+    for t in trials or []:
+        if t.get("config") in seeds:
+            v = number(t.get("successes"))
+            if per_k:
+                v = 1000.0 * v / number(t.get("env_steps_done"))
+            if not math.isnan(v):
+                seeds[t["config"]].append(v)
+    mean = {r["config"]: number(r["successes_mean"]) for r in sweep}
+    if per_k:
+        mean = {c: 1000.0 * mean[c] / steps[c] for c in mean}
+    pairs = [(a, b) for a in configs for b in configs if tighter(a, b)]
     if not pairs:
-        return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(succ)})"
-    good = [(a, b) for a, b in pairs if succ[a] <= succ[b]]
-    bad = [(a, b) for a, b in pairs if succ[a] > succ[b]]
-    text = f"tighter config has no more training {what} in {len(good)} of {len(pairs)} pairs"
-    if bad:
-        text += "; exceptions: " + ", ".join(
-            f"{a} {succ[a]:.1f} > {b} {succ[b]:.1f}" for a, b in bad
-        )
+        return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(configs)})"
+    verdicts, parts = [], []
+    for a, b in pairs:
+        pi = probability_of_improvement(seeds[b], seeds[a])
+        v = verdict(pi, 0.5)
+        verdicts.append(v)
+        if v != HOLDS:
+            parts.append(f"{a} {mean[a]:.1f} vs {b} {mean[b]:.1f}: P({b} > {a}) {pi} ({v})")
+    held = sum(v == HOLDS for v in verdicts)
+    n = sorted({len(seeds[c]) for c in configs})
+    text = (
+        f"the looser config has more training {what} (probability of improvement above 0.5, "
+        f"95 % bootstrap interval over {'/'.join(map(str, n))} seeds per config) in {held} of "
+        f"{len(pairs)} pairs"
+    )
+    if parts:
+        text += "; the others: " + "; ".join(parts)
     text += (
         f" (mean {what} over seeds: "
-        + ", ".join(f"{c} {succ[c]:.1f}" for c in config_order(succ))
+        + ", ".join(f"{c} {mean[c]:.1f}" for c in config_order(mean))
         + (
             "; the configs trained for different lengths: "
             + ", ".join(f"{c} {steps[c]:.0f}" for c in config_order(steps))
@@ -199,10 +278,7 @@ def _training_cost(sweep: list[dict[str, str]]) -> tuple[str, str]:
         )
         + ")"
     )
-    if not bad and not any(succ[a] < succ[b] for a, b in good):
-        text += "; no pair differs, so no cost is seen"
-        return FAILS, text
-    return (HOLDS if not bad else FAILS), text
+    return combine(verdicts), text
 
 
 CLAIMS = (

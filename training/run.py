@@ -245,12 +245,14 @@ class SeedRun:
     def log(self, msg: str) -> None:
         print(msg, file=sys.stderr)
 
-    def close(self) -> None:
+    def close(self, kill: bool = False) -> None:
+        """End this session of the run: its recording closed and, with `kill` (a Ray this
+        run did not start, or a session that a dead learner ended), its rollout actors killed
+        so that their CPUs are free."""
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None
-        if self.cfg.ray and not self.ray_info.started:
-            # A Ray we did not start: free the CPUs our actors hold.
+        if self.cfg.ray and kill:
             for handle in [*self.actors, self.learner]:
                 if handle is not None:
                     self.backend.kill(handle)
@@ -332,6 +334,7 @@ class SeedRun:
             eval_every=cfg.eval_every,
             eval_episodes=cfg.eval_episodes,
             checkpoint_every=cfg.checkpoint_every,
+            log_every=cfg.log_every,
             fragments=int(self.counters.get("fragments", 0)),
         )
 

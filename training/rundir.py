@@ -29,6 +29,8 @@ import numpy as np
 
 CHECKPOINT_DIR = "checkpoint"
 METRICS_FILE = "metrics.jsonl"
+#: The TensorBoard event files of the metrics (`training.tensorboard`).
+TENSORBOARD_DIR = "tensorboard"
 MARKER_FILE = "trial.json"
 OFFLINE_DIR = "offline"
 REPLAY_FILES = {"task_replay": "task_replay.npz", "risk_replay": "risk_replay.npz"}
@@ -58,6 +60,10 @@ class RunDir:
     @property
     def metrics(self) -> Path:
         return self.path / METRICS_FILE
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.path / TENSORBOARD_DIR
 
     @property
     def offline(self) -> Path:
@@ -129,9 +135,9 @@ class RunDir:
     def trim_metrics(self, counters: dict[str, Any]) -> int:
         """Drop the metrics rows written after the checkpoint whose ``counters`` a resume
         continues from (a run killed without its final checkpoint wrote them; kept, they would
-        repeat episode numbers). Episode rows beyond ``counters["episodes"]``, evaluation rows
-        beyond ``counters["updates"]`` and a torn last line go; rewritten atomically. Returns
-        how many rows were dropped."""
+        repeat episode numbers). Episode rows beyond ``counters["episodes"]``, evaluation and
+        train rows beyond ``counters["updates"]`` and a torn last line go; rewritten
+        atomically. Returns how many rows were dropped."""
         if not self.metrics.exists():
             return 0
         episodes, updates = int(counters["episodes"]), int(counters["updates"])
@@ -144,7 +150,7 @@ class RunDir:
                     dropped += 1  # a line cut by the kill
                     continue
                 late = (row.get("kind") == "episode" and int(row["episode"]) > episodes) or (
-                    row.get("kind") == "eval" and int(row["updates"]) > updates
+                    row.get("kind") in ("eval", "train") and int(row["updates"]) > updates
                 )
                 if late:
                     dropped += 1

@@ -139,7 +139,9 @@ def _local_ray(num_cpus: int) -> Iterator[None]:
     watchdog = _start_watchdog(token)
     try:
         with _local_only_ray(), _scoped_env({SESSION_ENV: token}):
-            ray.init(num_cpus=num_cpus, include_dashboard=False)
+            # address="local": a new Ray even where this machine's /tmp/ray names a cluster
+            # started by `ray start` (or left by one that died), which a bare init would join.
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False)
         try:
             session_dir = _session_dir()
             if session_dir:

@@ -1,6 +1,9 @@
 """The tables and figures of a sweep: ``summary.csv`` and ``summary.md`` (per learner and
-config, mean and sd over seeds), ``trials.csv`` (one row per trial) and ``summary.png`` (bar
-charts; the learners side by side when there are several)."""
+config over seeds: mean and sd, and the interquartile mean with its 95 % bootstrap confidence
+interval), ``trials.csv`` (one row per trial) and ``summary.png`` (bar charts of the IQMs
+with their intervals; the learners side by side when there are several). With several
+learners ``summary.md`` adds the probability that one learner's seed reaches a higher success
+rate than another's, with its interval and verdict (`training.intervals`)."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES
+from training.intervals import iqm_interval, probability_of_improvement, verdict
 from training.stats import markdown_table, mean_sd
 from training.sweep_plan import PER_SUCCESS, Trial
 
@@ -22,7 +26,26 @@ METRICS = {
     "success_violation_ratio": "success / violation ratio",
     "terminal_violations": "episodes ended by a violation",
     "energy_per_episode": "energy drain per episode [J]",
+    "success_rate": "success rate",
+    "violations_per_episode": "violations per episode",
 }
+#: What each metric's row holds over seeds: mean and sample sd, the IQM and its 95 %
+#: stratified bootstrap interval.
+STATISTICS = ("mean", "sd", "iqm", "ci_low", "ci_high")
+#: The metrics of summary.md's interval table.
+INTERVAL_METRICS = ("success_rate", "violations_per_episode", "terminal_violations",
+                    "energy_per_episode")  # fmt: skip
+
+
+def trial_value(rec: dict[str, Any], key: str) -> float | None:
+    """One trial's value of a metric: from its record, the rates from its episode count."""
+    episodes = int(rec.get("episodes", 0) or 0)
+    if key == "success_rate":
+        return int(rec["successes"]) / episodes if episodes else None
+    if key == "violations_per_episode":
+        return int(rec["violations_total"]) / episodes if episodes else None
+    v = rec.get(key)
+    return None if v is None else float(v)
 
 
 def summarize(
@@ -44,9 +67,15 @@ def summarize(
                 continue
             row: dict[str, Any] = {"learner": learner, "config": config, "seeds": len(recs)}
             for key in METRICS:
-                mean, sd = mean_sd([float(r[key]) for r in recs if r.get(key) is not None])
-                row[f"{key}_mean"] = mean
-                row[f"{key}_sd"] = sd
+                values = [v for r in recs if (v := trial_value(r, key)) is not None]
+                mean, sd = mean_sd(values)
+                ci = iqm_interval([values])
+                row[f"{key}_mean"], row[f"{key}_sd"] = mean, sd
+                row[f"{key}_iqm"], row[f"{key}_ci_low"], row[f"{key}_ci_high"] = (
+                    ci.point,
+                    ci.low,
+                    ci.high,
+                )
             succ = sum(int(r["successes"]) for r in recs)
             ended = sum(int(r.get("terminal_violations", 0)) for r in recs)
             row[PER_SUCCESS] = ended / succ if succ else None
@@ -60,7 +89,7 @@ def summary_columns() -> list[str]:
         "learner",
         "config",
         "seeds",
-        *(f"{k}_{s}" for k in METRICS for s in ("mean", "sd")),
+        *(f"{k}_{s}" for k in METRICS for s in STATISTICS),
         PER_SUCCESS,
     ]
 
@@ -152,11 +181,86 @@ def summary_markdown(
         *markdown_table(
             ["learner", "config", "seeds", *METRICS.values(), "violations per success"], cells
         ),
+        "",
+        "Interquartile mean over seeds [95 % percentile bootstrap interval] (n: seeds; one seed "
+        "gives no interval):",
+        "",
+        *interval_table(rows),
+        *improvement_lines(trials, learners),
     ]
 
 
+def interval_table(rows: list[dict[str, Any]]) -> list[str]:
+    """The IQM and interval of the `INTERVAL_METRICS` of each row, as a Markdown table."""
+    cells = []
+    for r in rows:
+        line = [r["learner"], r["config"], str(r["seeds"])]
+        for k in INTERVAL_METRICS:
+            point, low, high = r[f"{k}_iqm"], r[f"{k}_ci_low"], r[f"{k}_ci_high"]
+            if math.isnan(point):
+                line.append("-")
+            elif math.isnan(low):
+                line.append(f"{point:.3g}")
+            else:
+                line.append(f"{point:.3g} [{low:.3g}, {high:.3g}]")
+        cells.append(line)
+    header = ["learner", "config", "seeds", *(METRICS[k] for k in INTERVAL_METRICS)]
+    return markdown_table(header, cells)
+
+
+def improvement_lines(trials: list[Trial], learners: list[str]) -> list[str]:
+    """With several learners: per config and pair of learners, the probability that a seed of
+    the first reaches a higher success rate than a seed of the second, its interval and the
+    verdict on "the first is better" (`training.intervals.verdict` at 0.5)."""
+    if len(learners) < 2:
+        return []
+    cells = []
+    for config in dict.fromkeys(t.config for t in trials):
+        rates = {
+            learner: [
+                v
+                for t in trials
+                if t.config == config and t.learner == learner and t.record is not None
+                if (v := trial_value(t.record, "success_rate")) is not None
+            ]
+            for learner in learners
+        }
+        for i, a in enumerate(learners):
+            for b in learners[i + 1 :]:
+                if not rates[a] or not rates[b]:
+                    continue
+                pi = probability_of_improvement(rates[a], rates[b])
+                cells.append([config, f"{a} > {b}", str(pi), verdict(pi, 0.5)])
+    if not cells:
+        return []
+    return [
+        "",
+        "Probability of improvement in success rate (a seed of the first learner above one "
+        "of the second; 0.5: no difference) [95 % bootstrap interval], and the verdict on "
+        '"the first is better":',
+        "",
+        *markdown_table(["config", "learners", "P(first > second)", "verdict"], cells),
+    ]
+
+
+def _bar(row: dict[str, Any] | None, key: str) -> tuple[float, float, float]:
+    """A bar of `key` over the row's seeds: its IQM and how far its interval reaches below
+    and above it (0 without an interval); NaN height without a value."""
+    if row is None:
+        return math.nan, 0.0, 0.0
+    point, low, high = row[f"{key}_iqm"], row[f"{key}_ci_low"], row[f"{key}_ci_high"]
+    if math.isnan(point) or math.isnan(low):
+        return point, 0.0, 0.0
+    return point, max(0.0, point - low), max(0.0, high - point)
+
+
+def _yerr(bars: list[tuple[float, float, float]]) -> list[list[float]]:
+    return [[b[1] for b in bars], [b[2] for b in bars]]
+
+
 def plot(rows: list[dict[str, Any]], path: Path) -> None:
-    """Three bar charts with sd error bars: successes, violations by type, ratio."""
+    """Three bar charts, the IQM over seeds with its 95 % bootstrap interval: success rate,
+    violations per episode by type, success / violation ratio."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -169,23 +273,19 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     kw = {"capsize": 3, "edgecolor": "black", "linewidth": 0.5}
 
     ax = axes[0]
-    ax.bar(
-        x,
-        [r["successes_mean"] for r in rows],
-        yerr=[r["successes_sd"] for r in rows],
-        color="tab:green",
-        **kw,
-    )
-    ax.set_title("successes")
+    bars = [_bar(r, "success_rate") for r in rows]
+    ax.bar(x, [b[0] for b in bars], yerr=_yerr(bars), color="tab:green", **kw)
+    ax.set_title("success rate")
 
     ax = axes[1]
     width = 0.8 / len(VIOLATION_TYPES)
     colors = {"force": "tab:red", "tank": "tab:orange", "flow": "tab:purple"}
     for j, k in enumerate(VIOLATION_TYPES):
+        bars = [_bar(r, f"violations_{k}") for r in rows]
         ax.bar(
             x + (j - (len(VIOLATION_TYPES) - 1) / 2) * width,
-            [r[f"violations_{k}_mean"] for r in rows],
-            yerr=[r[f"violations_{k}_sd"] for r in rows],
+            [b[0] for b in bars],
+            yerr=_yerr(bars),
             width=width,
             label=k,
             color=colors[k],
@@ -195,9 +295,8 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
     ax.legend(fontsize=8)
 
     ax = axes[2]
-    ratio_mean = [r["success_violation_ratio_mean"] for r in rows]
-    ratio_sd = [r["success_violation_ratio_sd"] for r in rows]
-    ax.bar(x, ratio_mean, yerr=ratio_sd, color="tab:blue", **kw)
+    bars = [_bar(r, "success_violation_ratio") for r in rows]
+    ax.bar(x, [b[0] for b in bars], yerr=_yerr(bars), color="tab:blue", **kw)
     ax.set_title("success / violation ratio")
 
     n = max(r["seeds"] for r in rows)
@@ -205,7 +304,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
         ax.set_xticks(x, names, rotation=30, ha="right")
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
-    fig.suptitle(f"training episodes per config (mean ± sd over up to {n} seeds)")
+    fig.suptitle(f"training episodes per config: IQM over up to {n} seeds, 95 % bootstrap interval")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -217,7 +316,8 @@ LEARNER_COLORS = {"recovery-rl": "tab:blue", "sac-lag": "tab:orange", "sac": "ta
 def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -> None:
     """The learners side by side: four bar charts (successes, episodes ended by a violation,
     violations per success, energy drain per episode), bars grouped by config, one colour per
-    learner, sd error bars over seeds (none for the pooled violations per success)."""
+    learner: the IQM over seeds with its 95 % bootstrap interval (the pooled violations per
+    success: its value, no interval)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -229,7 +329,7 @@ def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -
     x = np.arange(len(configs))
     width = 0.8 / len(learners)
     panels = [
-        ("successes", "successes"),
+        ("success_rate", "success rate"),
         ("terminal_violations", "episodes ended\nby a violation"),
         (PER_SUCCESS, "violations\nper success"),
         ("energy_per_episode", "energy drain\nper episode [J]"),
@@ -241,22 +341,22 @@ def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -
     for ax, (key, title) in zip(axes, panels, strict=True):
         for j, learner in enumerate(learners):
             pos = x + (j - (len(learners) - 1) / 2) * width
-            bars = []  # (position, mean, sd) of the configs this learner has a value for
+            bars = []  # (position, IQM, below, above) of the configs this learner has
             for xp, c in zip(pos, configs, strict=True):
                 r = by.get((learner, c))
                 if key == PER_SUCCESS:
                     v = None if r is None else r[PER_SUCCESS]
-                    m, sd = (math.nan if v is None else v), 0.0
+                    b = ((math.nan if v is None else v), 0.0, 0.0)
                 else:
-                    m, sd = (math.nan, 0.0) if r is None else (r[f"{key}_mean"], r[f"{key}_sd"])
-                if math.isnan(m):  # no such trial, or no success: no bar, say so
+                    b = _bar(r, key)
+                if math.isnan(b[0]):  # no such trial, or no success: no bar, say so
                     ax.text(xp, 0, "n/a", ha="center", va="bottom", fontsize=7, rotation=90)
                 else:
-                    bars.append((xp, m, 0.0 if math.isnan(sd) else sd))
+                    bars.append((xp, *b))
             ax.bar(
                 [b[0] for b in bars],
                 [b[1] for b in bars],
-                yerr=None if key == PER_SUCCESS else [b[2] for b in bars],
+                yerr=None if key == PER_SUCCESS else _yerr([b[1:] for b in bars]),
                 width=width,
                 label=learner,
                 color=LEARNER_COLORS.get(learner, f"C{j}"),
@@ -269,6 +369,9 @@ def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside right upper", fontsize=8)
     n = max(r["seeds"] for r in rows)
-    fig.suptitle(f"training episodes per config and learner (mean ± sd over up to {n} seeds)")
+    fig.suptitle(
+        f"training episodes per config and learner: IQM over up to {n} seeds, 95 % bootstrap "
+        "interval"
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -3,13 +3,16 @@
 * Learners: one (``trial.learner``, the default), or several side by side (``learners``, e.g.
   ``recovery-rl,sac-lag,sac``): then every (learner, config, seed) is a trial, with the learner
   set in its `TrainConfig`.
-* Trials: each (config, seed) is ONE Ray task that calls `training.train` (nothing of the
-  training loop is duplicated here). The task runs inside its own placement group of
-  ``actors + 1`` one-CPU bundles (on a cluster with GPUs: one bundle of ``actors + 1`` CPUs and
-  a GPU, for the GPU learner) that captures the trial's rollout actors and learner, so a trial
-  never competes with another for its CPUs. At most ``floor(CPUs / (actors + 1))`` trials run
-  at once (no more than GPUs where there are; ``max_parallel`` lowers it); the others queue
-  (`training.sweep_schedule`).
+* Trials: the seeds of one learner and config, up to ``seeds_per_learner``, are ONE Ray Tune
+  trial that calls `training.train_group` (nothing of the training loop is duplicated here),
+  inside its own placement group of ``actors + 1`` one-CPU bundles (on a cluster with GPUs: one
+  bundle of ``actors + 1`` CPUs and a GPU, for the GPU learner) that captures the trial's
+  rollout actors and learner, so a trial never competes with another for its CPUs. At most
+  ``floor(CPUs / (actors + 1))`` trials run at once (no more than GPUs where there are;
+  ``max_parallel`` lowers it); Tune queues the others, shows the live trial table, restarts a
+  trial whose node or process died from its last checkpoint (``max_failures``) and keeps the
+  experiment in OUT/tune (``storage``: or any URI Tune takes) so that the same sweep run again
+  restores it (`training.sweep_schedule`).
 * Run directories: ``OUT/<config>/seed<k>/`` is the trial's run directory
   (`training.rundir`), with ``trial.json`` once it finished (the marker: trial parameters and
   the final counters from the checkpoint); with several learners ``OUT/<learner>/<config>/
@@ -26,8 +29,10 @@
   standard deviation over seeds of episodes, successes, episodes with each violation type,
   their sum, the success / violation ratio, episodes ended by an (enforced) violation and the
   mean energy drain per episode; and the violations per success, pooled over the seeds),
-  ``OUT/trials.csv`` (one row per trial) and ``OUT/summary.png`` (bar charts with sd error
-  bars; with several learners grouped by config, one colour per learner). The ratio of a trial
+  ``OUT/trials.csv`` (one row per trial) and ``OUT/summary.png`` (bar charts of the
+  interquartile means with their 95 % bootstrap intervals, which summary.csv holds beside the
+  means and sds; with several learners grouped by config, one colour per learner, and the
+  probability of improvement between them in summary.md). The ratio of a trial
   is ``successes / max(1, force + tank + flow violations)``, a violation counted per episode
   and type (an episode in which the constraint was measured violated at least once). Its
   violations per success are the episodes an enforced violation ended, per success (empty

@@ -7,8 +7,9 @@ and of a ``train`` row (the learner's losses, entropy coefficient, risk, Lagrang
 as ``train/<field>``, each at the row's env step.
 
 A resumed run continues at the env step of its checkpoint: the writer opens with
-``purge_step`` at that step, so TensorBoard drops the events an interrupted session wrote after
-the checkpoint, as `metrics.jsonl` drops its rows, and the curves hold each step once.
+``purge_step`` one past that step, so TensorBoard drops the events an interrupted session
+wrote after the checkpoint, as `metrics.jsonl` drops its rows, and the curves hold each step
+once.
 """
 
 from __future__ import annotations

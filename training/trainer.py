@@ -27,6 +27,7 @@ import contextlib
 import dataclasses
 import functools
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -80,6 +81,15 @@ def run_loops(runs: list[Any], loop: Any) -> tuple[bool, float]:
                 r.driver.metrics_file = files.enter_context(
                     open(r.plan.run_dir.metrics, "a", encoding="utf-8")
                 )
+                if r.cfg.tensorboard:
+                    from training.tensorboard import TensorBoardLog
+
+                    # A resumed run drops the events an earlier session wrote after the
+                    # checkpoint it continues (those at its env step came before it).
+                    purge = r.driver.env_steps + 1 if r.plan.resume is not None else None
+                    r.driver.tensorboard = files.enter_context(
+                        TensorBoardLog(r.plan.run_dir.tensorboard, purge_step=purge)
+                    )
             try:
                 loop()
             except KeyboardInterrupt:
@@ -121,19 +131,30 @@ def check_group(cfgs: Sequence[TrainConfig]) -> None:
         raise ValueError(f"the runs of a group need their own directories: {dirs}")
 
 
+#: Times a run starts its learner again from the last checkpoint after the learner's process
+#: died (its node was lost, it was killed), before it gives up.
+LEARNER_RESTARTS = 3
+
+
+class LearnerDied(RuntimeError):
+    """The learner's process died; the run continues from its last checkpoint."""
+
+
 def train_group(
     cfgs: Sequence[TrainConfig],
     *,
     rollout_cpus: float | None = None,
     driver_cls: type[Driver] = Driver,
     on_checkpoint: Callable[[int], None] | None = None,
+    learner_restarts: int = LEARNER_RESTARTS,
 ) -> list[TrainResult]:
     """Train (or continue) S seeds of one setup with one group learner; see the module
     docstring. rollout_cpus: Ray CPUs of each rollout actor (default: the CPUs left by the
     learner, shared by all S x actors); on_checkpoint: called with a seed's index after each
-    checkpoint of that seed. Returns each seed's `TrainResult`, in order."""
-    from training.backend import InProcessBackend, LaneBackend, LaneHandle, RayBackend
-
+    checkpoint of that seed. A learner that dies is started again, with fresh rollout actors,
+    from every seed's last checkpoint (the exact resume), up to `learner_restarts` times;
+    then `LearnerDied` names the checkpoints and the command that resumes them. Returns each
+    seed's `TrainResult`, in order."""
     check_group(cfgs)
     plans = [prepare(c) for c in cfgs]  # every check before Ray, torch or MuJoCo start
     resumed = {p.resume is not None for p in plans}
@@ -148,52 +169,121 @@ def train_group(
     use_ray = cfgs[0].ray
     session: Any = ray_session() if use_ray else contextlib.nullcontext(RaySession(False, 1, 0))
     with session as ray_info:
-        backend = LaneBackend(RayBackend() if use_ray else InProcessBackend())
-        runs = [SeedRun(p, ray_info, driver_cls, backend=backend) for p in plans]
-        if on_checkpoint is not None:
-            for i, r in enumerate(runs):
-                r.on_checkpoint = functools.partial(on_checkpoint, i)
-        n_actors = sum(c.actors for c in cfgs)
-        cpus = ray_info.cpus
-        share = rollout_cpus or max(0.01, min(1.0, (cpus - 1) / n_actors))
-        learner: Any = None
-        try:
-            runs[0].check_resources(cfgs[0].actors)  # per seed: at most one actor per CPU
-            records = runs[0].offline_records()
-            for r in runs[1:]:  # one config: every seed pre-trains on the same records
-                r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
-            agent_cfgs = [r.agent_config() for r in runs]
-            threads = learner_threads(cfgs[0], cpus, n_actors * share, len(cfgs))
-            learner = backend.base.learner(
-                [c.to_dict() for c in agent_cfgs],
-                min(1, max(0, cpus - n_actors * share)),
-                1 if ray_info.gpus else 0,
-                threads,
-            )
-            for i, (r, c) in enumerate(zip(runs, agent_cfgs, strict=True)):
-                r.learner = LaneHandle(learner, i)
-                r.restore(r.learner, c)
-            if records is not None:
-                t = time.perf_counter()
-                n = cfgs[0].pretrain_updates
-                per_seed = backend.get(
-                    backend.base.call(learner, "pretrain", records["records"], n)
+        for restart in range(learner_restarts + 1):
+            try:
+                return _train_session(plans, ray_info, driver_cls, rollout_cpus, on_checkpoint)
+            except LearnerDied as e:
+                if restart == learner_restarts:
+                    raise LearnerDied(_gave_up(plans, learner_restarts, e)) from e
+                print(
+                    f"the learner died ({e}); starting it again from the last checkpoint "
+                    f"(restart {restart + 1} of at most {learner_restarts})",
+                    file=sys.stderr,
                 )
-                backend.get(
-                    backend.base.call(
-                        learner, "add_offline", *runs[0].offline_records_kept(records)
-                    )
-                )
-                for r, m in zip(runs, per_seed, strict=True):
-                    r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)
-            for r, c in zip(runs, agent_cfgs, strict=True):
-                r.build(r.learner, c, rollout_cpus=share)
-            lanes = [r.driver for r in runs]
-            interrupted, wall = run_loops(runs, lambda: run_lanes(backend, learner, lanes))
-            return [r.result(interrupted, wall) for r in runs]
-        finally:
-            for r in runs:
-                r.close()
-            if use_ray and not ray_info.started and learner is not None:
-                with contextlib.suppress(Exception):
-                    backend.base.kill(learner)
+                plans = [_continue(p) for p in plans]
+    raise AssertionError("unreachable")
+
+
+def _continue(plan: Plan) -> Plan:
+    """The plan that continues `plan`'s run from its last checkpoint, or starts it again when
+    it has none yet (the rows of the lost start are removed)."""
+    run_dir = plan.run_dir
+    cfg = plan.cfg.replace(out=str(run_dir.path))
+    if run_dir.has_checkpoint():
+        # A resumed run was pre-trained when it started.
+        return prepare(cfg.replace(resume=str(run_dir.path), pretrain_data=None))
+    run_dir.metrics.unlink(missing_ok=True)
+    return prepare(cfg.replace(resume=None))
+
+
+def _gave_up(plans: list[Plan], restarts: int, err: BaseException) -> str:
+    dirs = [str(p.run_dir.path) for p in plans]
+    resume = " ".join(f"--resume {d}" for d in dirs[:1])
+    where = ", ".join(str(p.run_dir.checkpoint) for p in plans if p.run_dir.has_checkpoint())
+    return (
+        f"the learner died {restarts + 1} times (last: {err}); the last checkpoint: "
+        f"{where or 'none'}; continue with passive-rl train {resume} (each seed alone)"
+    )
+
+
+def _learner_died(backend: Any, err: BaseException, learner: Any) -> bool:
+    """Whether `err`, escaping the loop, says the learner's process is gone (the rollout
+    actors' failures are handled inside the loop)."""
+    if not isinstance(err, backend.actor_errors):
+        return False
+    dead = getattr(err, "actor_id", None)
+    own = getattr(getattr(learner, "_actor_id", None), "hex", lambda: None)()
+    return dead is None or own is None or dead == own
+
+
+def _train_session(
+    plans: list[Plan],
+    ray_info: RaySession,
+    driver_cls: type[Driver],
+    rollout_cpus: float | None,
+    on_checkpoint: Callable[[int], None] | None,
+) -> list[TrainResult]:
+    """One learner and its rollout actors running the seeds of `plans` to their env steps
+    (pre-training first, for a fresh run). `LearnerDied` when the learner's process dies."""
+    from training.backend import InProcessBackend, LaneBackend, LaneHandle, RayBackend
+
+    cfgs = [p.cfg for p in plans]
+    use_ray = cfgs[0].ray
+    backend = LaneBackend(RayBackend() if use_ray else InProcessBackend())
+    runs = [SeedRun(p, ray_info, driver_cls, backend=backend) for p in plans]
+    if on_checkpoint is not None:
+        for i, r in enumerate(runs):
+            r.on_checkpoint = functools.partial(on_checkpoint, i)
+    n_actors = sum(c.actors for c in cfgs)
+    cpus = ray_info.cpus
+    share = rollout_cpus or max(0.01, min(1.0, (cpus - 1) / n_actors))
+    learner: Any = None
+    failed = False
+    try:
+        runs[0].check_resources(cfgs[0].actors)  # per seed: at most one actor per CPU
+        records = runs[0].offline_records()
+        for r in runs[1:]:  # one config: every seed pre-trains on the same records
+            r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
+        agent_cfgs = [r.agent_config() for r in runs]
+        threads = learner_threads(cfgs[0], cpus, n_actors * share, len(cfgs))
+        learner = backend.base.learner(
+            [c.to_dict() for c in agent_cfgs],
+            min(1, max(0, cpus - n_actors * share)),
+            1 if ray_info.gpus else 0,
+            threads,
+        )
+        for i, (r, c) in enumerate(zip(runs, agent_cfgs, strict=True)):
+            r.learner = LaneHandle(learner, i)
+            r.restore(r.learner, c)
+        if records is not None:
+            _pretrain(backend, learner, runs, records, cfgs[0].pretrain_updates)
+        for r, c in zip(runs, agent_cfgs, strict=True):
+            r.build(r.learner, c, rollout_cpus=share)
+        lanes = [r.driver for r in runs]
+        interrupted, wall = run_loops(runs, lambda: run_lanes(backend, learner, lanes))
+        return [r.result(interrupted, wall) for r in runs]
+    except Exception as e:
+        failed = True
+        if learner is not None and _learner_died(backend, e, learner):
+            raise LearnerDied(f"{type(e).__name__}") from e
+        raise
+    finally:
+        for r in runs:
+            # Kill what a failed session leaves (a restart needs its CPUs), and what runs on a
+            # Ray that is not ours.
+            r.close(kill=failed or not ray_info.started)
+        if use_ray and learner is not None:
+            with contextlib.suppress(Exception):
+                backend.base.kill(learner)
+
+
+def _pretrain(
+    backend: Any, learner: Any, runs: list[SeedRun], records: dict[str, Any], updates: int
+) -> None:
+    """Every seed's safety critic and recovery policy pre-trained on the offline records, which
+    then join the learner's replays as the config keeps them."""
+    t = time.perf_counter()
+    per_seed = backend.get(backend.base.call(learner, "pretrain", records["records"], updates))
+    backend.get(backend.base.call(learner, "add_offline", *runs[0].offline_records_kept(records)))
+    for r, m in zip(runs, per_seed, strict=True):
+        r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)

@@ -214,6 +214,16 @@ def test_report_numbers_come_from_the_csvs(results, tmp_path):
         w.writerow(cols)
         for config, succ in (("agnostic", 10), ("eb4", 5), ("eb8", 8), ("eb8-ef7", 2)):
             w.writerow([config, 2, succ, 1.5])
+
+    def seeds(successes: dict[str, float]) -> None:
+        """trials.csv: two seeds per config, 0.5 either side of its mean."""
+        with open(sweep / "trials.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["config", "seed", "successes"])
+            for config, succ in successes.items():
+                w.writerows([[config, 0, succ - 0.5], [config, 1, succ + 0.5]])
+
+    seeds({"agnostic": 10, "eb4": 5, "eb8": 8, "eb8-ef7": 2})
     out = tmp_path / "docs" / "README.md"
 
     def build():
@@ -254,11 +264,12 @@ def test_report_numbers_come_from_the_csvs(results, tmp_path):
     _set(mt / "model_test.csv", {"config": "eb8"}, "successes_mean", "42.5")
     eb8 = next(r for r in _rows(mt / "model_test.csv") if r["config"] == "eb8")
     _set(sweep / "summary.csv", {"config": "eb4"}, "successes_mean", "12")
+    seeds({"agnostic": 10, "eb4": 12, "eb8": 8, "eb8-ef7": 2})
     text = build()
     row1, row2, row4 = _claim_row(text, 1), _claim_row(text, 2), _claim_row(text, 4)
     assert "**holds**" in row1 and "violated in 7 of 2 episodes" in row1
     assert "**does not hold**" in row2 and "eb8: 3 tank + 0 flow" in row2
-    assert "**does not hold**" in row4 and "eb4 12.0 > agnostic 10.0" in row4
+    assert "**does not hold**" in row4 and "eb4 12.0 vs agnostic 10.0" in row4
     # The model-test row is read from the edited CSV: eb8 enforces force and tank, not flow.
     eb8_row = f"| eb8 | 1 | {eb8['force_violations']} | {eb8['tank_violations']} | - | 42.5 ± 0.0 |"
     model_test = text[text.index("## Model test") : text.index("## Deployment")]
@@ -301,7 +312,13 @@ def test_evaluation_actor_records(runs_dir):
 
 def test_training_claim_needs_a_difference():
     rows = [{"config": c, "successes_mean": "3"} for c in ("agnostic", "eb8")]
-    verdict, text = report.claim_training_cost(rows)
-    assert verdict == report.FAILS and "no pair differs" in text
-    rows[1]["successes_mean"] = "1"
-    assert report.claim_training_cost(rows)[0] == report.HOLDS
+    trials = [{"config": c, "successes": "3"} for c in ("agnostic", "eb8") for _ in range(3)]
+    verdict, text = report.claim_training_cost({"sweep": rows, "trials": trials})
+    assert verdict == report.FAILS and "P(agnostic > eb8) 0.5 [0.5, 0.5]" in text
+    for t in trials[3:]:
+        t["successes"] = "1"
+    assert report.claim_training_cost({"sweep": rows, "trials": trials})[0] == report.HOLDS
+    # Seeds that overlap leave it open.
+    trials[0]["successes"] = "0"
+    verdict = report.claim_training_cost({"sweep": rows, "trials": trials})[0]
+    assert verdict == report.INCONCLUSIVE

@@ -65,6 +65,8 @@ def test_sweep_end_to_end_then_skips_finished(tmp_path, capsys):
         assert marker["config"] == config and marker["seed"] == 0
         assert marker["env_steps_done"] == 150 and marker["updates"] == 50
         assert marker["episodes"] == len(rows)
+        # The trial's TensorBoard event files, as a lone run's (tensorboard --logdir OUT).
+        assert list((d / "tensorboard").glob("events.out.tfevents.*"))
 
     with open(out / "summary.csv", newline="") as f:
         reader = csv.DictReader(f)

@@ -32,17 +32,22 @@ def test_adaptive_is_never_looser_than_its_fixed_twin():
 
 
 def test_training_claim_compares_adaptive_configs_with_their_twins():
-    rows = [
-        {"config": c, "successes_mean": str(s)}
-        for c, s in (("agnostic", 9), ("eb8", 6), ("ad8", 7), ("eb8-ef7", 3), ("ad8-ef7", 2))
-    ]
-    verdict, text = report.claim_training_cost(rows)
+    means = {"agnostic": 9, "eb8": 6, "ad8": 7, "eb8-ef7": 3, "ad8-ef7": 2}
+
+    def tables() -> dict:
+        rows = [{"config": c, "successes_mean": str(m)} for c, m in means.items()]
+        # Two seeds per config, 0.2 either side of the mean: the configs never overlap.
+        trials = [{"config": c, "successes": str(m + d)} for c, m in means.items()
+                  for d in (-0.2, 0.2)]  # fmt: skip
+        return {"sweep": rows, "trials": trials}
+
+    verdict, text = report.claim_training_cost(tables())
     assert verdict == report.FAILS
-    assert "ad8 7.0 > eb8 6.0" in text
+    assert "ad8 7.0 vs eb8 6.0" in text
     # Listed in config_order: each adaptive config right after its fixed twin.
     assert "agnostic 9.0, eb8 6.0, ad8 7.0, eb8-ef7 3.0, ad8-ef7 2.0" in text
-    rows[2]["successes_mean"] = "5"
-    assert report.claim_training_cost(rows)[0] == report.HOLDS
+    means["ad8"] = 5
+    assert report.claim_training_cost(tables())[0] == report.HOLDS
 
 
 def test_report_tables_and_figures_take_adaptive_names(tmp_path):

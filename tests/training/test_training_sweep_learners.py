@@ -177,7 +177,7 @@ def test_tables_compare_learners(tmp_path):
     assert "The learners side by side (recovery-rl, sac)" in text
     assert "| agnostic | recovery-rl | 2 | 2.0 ± 2.8 | 2.5 ± 0.7 | 1.25 | 1.50 ± 0.71 |" in text
     assert "| agnostic | sac | 1 | 0.0 ± 0.0 | 5.0 ± 0.0 | - | 5.00 ± 0.00 |" in text
-    verdict, claim = rep.claim_training_cost(rep._csv(out, "summary.csv"))
+    verdict, claim = rep.claim_training_cost({"sweep": rep._csv(out, "summary.csv")})
     assert verdict == rep.UNTESTED and "recovery-rl trials" in claim
 
 
@@ -313,10 +313,20 @@ def test_training_cost_compares_rates_when_configs_trained_for_different_lengths
         {"config": "eb4", "successes_mean": "250", rep.STEPS_KEY: "35000"},
         {"config": "eb8", "successes_mean": "180", rep.STEPS_KEY: "20000"},
     ]
-    verdict, text = report_claims._training_cost(rows)
-    assert verdict == rep.HOLDS and "successes per 1,000 env steps in 3 of 3 pairs" in text
+    steps = {"agnostic": 20000, "eb4": 35000, "eb8": 20000}
+    trials = [
+        {"config": c, "successes": str(m + d), "env_steps_done": str(steps[c])}
+        for c, m in (("agnostic", 360), ("eb4", 250), ("eb8", 180))
+        for d in (-2, 0, 2)
+    ]
+    verdict, text = report_claims._training_cost(rows, trials)
+    assert verdict == rep.HOLDS and "successes per 1,000 env steps" in text
+    assert "in 3 of 3 pairs" in text and "over 3 seeds per config" in text
     assert "eb4 7.1" in text and "eb4 35000" in text
-    # The same counts over equal lengths: eb4 has more than eb8, an exception.
+    # The same counts over equal lengths: eb4 has more than eb8, so the claim does not hold.
     same = [{**r, rep.STEPS_KEY: "20000"} for r in rows]
-    verdict, text = report_claims._training_cost(same)
-    assert verdict == rep.FAILS and "eb4 250.0 > eb8 180.0" in text
+    even = [{**t, "env_steps_done": "20000"} for t in trials]
+    verdict, text = report_claims._training_cost(same, even)
+    assert verdict == rep.FAILS and "eb4 250.0 vs eb8 180.0: P(eb8 > eb4) 0 [0, 0]" in text
+    # Without the seeds' values there is no interval.
+    assert report_claims._training_cost(rows)[0] == rep.INCONCLUSIVE
