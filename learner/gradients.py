@@ -1,13 +1,16 @@
-"""The four update steps' losses and gradients, as functions of tensors.
+"""The update steps' losses and gradients, as functions of tensors.
 
 Shapes: S seeds, B samples, feature-major activations (S, features, B); per-seed losses
-(S,); params are a `learner.stacked._Stacked`'s tensors (twins: 2 S members, seed-major).
+(S,); params are a `learner.stacked._Stacked`'s tensors (twins: 2 S members, seed-major; a
+sac-lag agent's K cost critics: K S members, seed-major).
 The gradients are written out (stacked_mlp_backward, policy_head_backward) rather than taken
 by autograd: the same products, without a graph and its per-operation bookkeeping, which at
 these sizes costs about as much as the matrix products themselves.
 
-`STEPS` names the four steps (critic, actor, safety, recovery) for `StackedLearner`, which
-runs them, and may run them through torch.compile.
+`STEPS` names Recovery RL's four steps (critic, actor, safety, recovery) for
+`learner.stacked.StackedLearner`, `LAGRANGIAN_STEPS` SAC-Lagrangian's three (critic,
+cost_critic, actor) for `learner.stacked_lagrangian.StackedLagrangian`; the engines run them,
+and may run them through torch.compile.
 """
 
 from __future__ import annotations
@@ -55,22 +58,36 @@ def _policy_grads(
     return grads
 
 
+def _members(
+    params: Sequence[torch.Tensor], x: torch.Tensor, a: torch.Tensor, m: int
+) -> tuple[torch.Tensor, MLPCache]:
+    """All m members of every seed on cat(x, a): (S, d, B), (S, A, B) -> (S, m, B)."""
+    inp = torch.cat([x, a], dim=1)
+    out, cache = stacked_mlp_forward(inp, params, share=m)
+    return out.view(inp.shape[0], m, inp.shape[2]), cache
+
+
+def _members_backward(
+    params: Sequence[torch.Tensor], cache: MLPCache, d_out: torch.Tensor, *, want_dw: bool
+) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
+    """`_members`' backward from d_out (S, m, B); dx sums over the members."""
+    s, m, b = d_out.shape
+    return stacked_mlp_backward(
+        params, cache, d_out.reshape(m * s, 1, b), want_dw=want_dw, want_dx=not want_dw
+    )
+
+
 def _pair(
     params: Sequence[torch.Tensor], x: torch.Tensor, a: torch.Tensor
 ) -> tuple[torch.Tensor, MLPCache]:
     """Both twins of every seed on cat(x, a): (S, d, B), (S, A, B) -> (S, 2, B)."""
-    inp = torch.cat([x, a], dim=1)
-    out, cache = stacked_mlp_forward(inp, params, share=2)
-    return out.view(inp.shape[0], 2, inp.shape[2]), cache
+    return _members(params, x, a, 2)
 
 
 def _pair_backward(
     params: Sequence[torch.Tensor], cache: MLPCache, d_out: torch.Tensor, *, want_dw: bool
 ) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
-    s, _, b = d_out.shape
-    return stacked_mlp_backward(
-        params, cache, d_out.reshape(2 * s, 1, b), want_dw=want_dw, want_dx=not want_dw
-    )
+    return _members_backward(params, cache, d_out, want_dw=want_dw)
 
 
 def _picked(values: torch.Tensor, picked: torch.Tensor, grad: float) -> torch.Tensor:
@@ -182,9 +199,79 @@ def recovery_grads(
     return grads, r_max.mean(1)
 
 
+def cost_critic_grads(
+    cost: Sequence[torch.Tensor],
+    target: Sequence[torch.Tensor],
+    actor: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    x_next: torch.Tensor,
+    act: torch.Tensor,
+    cost_signal: torch.Tensor,
+    done: torch.Tensor,
+    noise: torch.Tensor,
+    gamma_safe: float,
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Gradients of the cost critics' loss (each constraint's mse, summed) and that loss;
+    cost_signal (S, K, B) holds each constraint's per-step cost."""
+    k = cost_signal.shape[1]
+    # The task policy's next action and no entropy term: Q_c_i estimates the cost of
+    # following pi from s' on.
+    next_a, _, _ = _policy(actor, x_next, noise, with_logp=False)
+    qc_next = _members(target, x_next, next_a, k)[0]
+    # done is termination only, so truncated episodes still bootstrap.
+    qc_target = cost_signal + gamma_safe * (1.0 - done).unsqueeze(1) * qc_next
+    qc, cache = _members(cost, x, act, k)
+    diff = qc - qc_target
+    loss = diff.pow(2).mean(2).sum(1)
+    grads, _ = _members_backward(cost, cache, diff * (2.0 / diff.shape[2]), want_dw=True)
+    assert grads is not None
+    return grads, loss
+
+
+def lagrangian_actor_grads(
+    actor: Sequence[torch.Tensor],
+    critic: Sequence[torch.Tensor],
+    cost: Sequence[torch.Tensor],
+    x: torch.Tensor,
+    noise: torch.Tensor,
+    alpha: torch.Tensor,
+    lam: torch.Tensor,
+) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of the SAC-Lagrangian policy loss
+
+        mean(alpha logp - min of the twins + sum_i lam_i Q_c_i) / (1 + sum_i lam_i),
+
+    the loss, the log-probabilities and the cost critics' estimates (S, K, B) of the policy's
+    actions; lam (S, K) are the multipliers. The critics are only differentiated through."""
+    a_pi, logp, cache = _policy(actor, x, noise, with_logp=True)
+    assert logp is not None
+    q, q_cache = _pair(critic, x, a_pi)
+    q_min = q.amin(1)
+    qc, qc_cache = _members(cost, x, a_pi, lam.shape[1])
+    b = q.shape[2]
+    norm = 1.0 / (1.0 + lam.sum(1, keepdim=True))  # (S, 1)
+    d_q = _picked(q, q_min, -1.0 / b) * norm.unsqueeze(2)
+    _, dx = _pair_backward(critic, q_cache, d_q, want_dw=False)
+    d_qc = (lam * (norm / b)).unsqueeze(2).expand_as(qc)
+    _, dx_cost = _members_backward(cost, qc_cache, d_qc, want_dw=False)
+    assert dx is not None and dx_cost is not None
+    d = x.shape[1]
+    d_logp = (alpha * (norm / b)).expand_as(logp)
+    grads = _policy_grads(actor, cache, dx[:, d:] + dx_cost[:, d:], d_logp)
+    weighted = (lam.unsqueeze(2) * qc).sum(1)
+    loss = (alpha * logp - q_min + weighted).mean(1) / (1.0 + lam.sum(1))
+    return grads, loss, logp, qc
+
+
 STEPS = {
     "critic": critic_grads,
     "actor": actor_grads,
     "safety": safety_grads,
     "recovery": recovery_grads,
+}
+
+LAGRANGIAN_STEPS = {
+    "critic": critic_grads,
+    "cost_critic": cost_critic_grads,
+    "actor": lagrangian_actor_grads,
 }

@@ -14,54 +14,29 @@ metrics; `train_on` does n such steps and reads the metrics once.
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Sequence
 
 import numpy as np
-import torch
 
 from learner.agent import Agent
+from learner.base import SeedGroupBase
 from learner.config import AgentConfig
 from learner.replay import RiskReplay, TaskReplay
 from learner.stacked import Batch, MetricMean, StackedLearner
 
 
-class MultiSeedAgent:
+class MultiSeedAgent(SeedGroupBase):
     """S agents of one config (seeds may differ, nothing else), updated together.
 
-    configs: one AgentConfig per seed; they must be equal apart from `seed`.
+    configs: one AgentConfig per seed; they must be equal apart from `seed`. The per-seed
+    formats (`state_dict(i)`, `load_state_dict(i, state)`, `get_weights(i)`,
+    `set_weights(i, ...)`, `counters()`) are the lone `Agent`'s (`learner.base`).
     """
 
     def __init__(self, configs: Sequence[AgentConfig]) -> None:
-        configs = list(configs)
-        if not configs:
-            raise ValueError("MultiSeedAgent needs at least one config")
-        ref = dataclasses.replace(configs[0], seed=0)
-        for i, c in enumerate(configs):
-            if dataclasses.replace(c, seed=0) != ref:
-                diff = [
-                    f.name
-                    for f in dataclasses.fields(c)
-                    if f.name != "seed" and getattr(c, f.name) != getattr(configs[0], f.name)
-                ]
-                raise ValueError(
-                    f"MultiSeedAgent: config {i} differs from config 0 in {diff}; only the "
-                    "seed may differ"
-                )
-        self.configs = configs
-        self.agents = [Agent(c) for c in configs]
+        super().__init__(configs)
+        self.agents: list[Agent] = [Agent(c) for c in self.configs]
         self._stack = StackedLearner(self.agents)
-
-    def __len__(self) -> int:
-        return len(self.agents)
-
-    @property
-    def size(self) -> int:
-        return len(self.agents)
-
-    @property
-    def device(self) -> torch.device:
-        return self._stack.device
 
     def agent(self, i: int) -> Agent:
         """Seed i as an Agent (acting, weights, `save_checkpoint`); train it via the group."""
@@ -109,35 +84,5 @@ class MultiSeedAgent:
         for name, replays in (("task_replays", task_replays), ("risk_replays", risk_replays)):
             if replays is not None and len(replays) != self.size:
                 raise ValueError(f"{len(replays)} {name} for {self.size} seeds")
-        if rngs is None:
-            rngs = [np.random.default_rng(c.seed) for c in self.configs]
+        rngs = self._default_rngs(rngs)
         return self._stack.train_on(task_replays, risk_replays, n_updates, batch_size, rngs)
-
-    # -- per-seed formats ------------------------------------------------------------------
-
-    def state_dict(self, i: int) -> dict[str, torch.Tensor]:
-        """Seed i's full state, exactly `Agent.state_dict()`."""
-        return self.agents[i].state_dict()
-
-    def load_state_dict(self, i: int, state: Mapping[str, torch.Tensor]) -> None:
-        """Put an `Agent.state_dict()` (from a group or a lone agent) into seed i.
-
-        The group shares one observation normalisation; a state with another raises
-        ValueError, as any mismatch does, before anything changes.
-        """
-        self.agents[i].load_state_dict(state)
-
-    def get_weights(self, i: int) -> dict[str, np.ndarray]:
-        """Seed i's acting weights, exactly `Agent.get_weights()`."""
-        return self.agents[i].get_weights()
-
-    def set_weights(
-        self, i: int, weights: Mapping[str, np.ndarray], version: int | None = None
-    ) -> None:
-        self.agents[i].set_weights(weights, version)
-
-    def counters(self) -> list[dict[str, int]]:
-        return [
-            {"updates": a.updates, "risk_updates": a.risk_updates, "version": a.version}
-            for a in self.agents
-        ]
