@@ -70,6 +70,42 @@ def _as_config(agent_config: AgentConfig | Mapping[str, Any]) -> AgentConfig:
     return AgentConfig.from_dict(dict(agent_config))
 
 
+@dataclasses.dataclass
+class _Fragment:
+    """The rows of a fragment being collected, and its finished episodes' records."""
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    a_task: np.ndarray
+    a_exec: np.ndarray
+    reward: np.ndarray
+    cost: np.ndarray  # (n,), or (n, constraints) for sac-lag
+    terminated: np.ndarray
+    truncated: np.ndarray
+    recovery: np.ndarray
+    risk: np.ndarray
+    episodes: dict[str, list] = dataclasses.field(
+        default_factory=lambda: {k: [] for k in EPISODE_FIELDS}
+    )
+    traces: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    episode_costs: list[np.ndarray] = dataclasses.field(default_factory=list)
+
+    @classmethod
+    def empty(cls, n: int, obs_dim: int, act_dim: int, n_costs: int) -> _Fragment:
+        return cls(
+            obs=np.zeros((n, obs_dim), np.float32),
+            next_obs=np.zeros((n, obs_dim), np.float32),
+            a_task=np.zeros((n, act_dim), np.float32),
+            a_exec=np.zeros((n, act_dim), np.float32),
+            reward=np.zeros(n, np.float32),
+            cost=np.zeros((n, n_costs) if n_costs else n, np.float32),
+            terminated=np.zeros(n, bool),
+            truncated=np.zeros(n, bool),
+            recovery=np.zeros(n, bool),
+            risk=np.zeros(n, np.float32),
+        )
+
+
 class RolloutActor:
     """Drives one maze env with the agent's Recovery RL action selection.
 
@@ -104,22 +140,12 @@ class RolloutActor:
     ) -> None:
         import torch
 
-        from learner.lagrangian import make_agent
-        from maze.env import PassiveMazeEnv
-        from maze.wrappers import NormalizedActions
-
         torch.set_num_threads(1)  # one core per actor; many actors share a machine
         self.index = int(index)
         self.seed = actor_seed(seed, index)
-        cfg = _as_config(agent_config)
-        self.agent = make_agent(dataclasses.replace(cfg, device="cpu", seed=self.seed % (2**31)))
-        # sac-lag: the constraints whose violations are its per-step costs.
-        self.cost_names = tuple(cfg.constraints) if cfg.algorithm == "sac-lag" else ()
-        unknown = sorted(set(self.cost_names) - set(VIOLATION_TYPES))
-        if unknown:
-            raise ValueError(f"constraints {unknown} are not among {list(VIOLATION_TYPES)}")
+        self._make_agent(_as_config(agent_config))
         self.version = -1  # no weights from the learner yet
-        self._env_kwargs = {
+        env_kwargs: dict[str, Any] = {
             "config": config,
             "tank_mode": tank_mode,
             "max_steps": max_steps,
@@ -129,19 +155,55 @@ class RolloutActor:
             "energy_cost": energy_cost,
         }
         if windup is not None:
-            self._env_kwargs["windup"] = float(windup)
-        # The training env ends an episode at the tightened budget; the evaluation env keeps the
-        # config's own (what a model test and a deployment hold the policy to).
-        self.env = NormalizedActions(
-            PassiveMazeEnv(**self._env_kwargs, budget_margin=budget_margin)
+            env_kwargs["windup"] = float(windup)
+        self._make_env(env_kwargs, budget_margin)
+        self.total_steps = 0
+        self.total_episodes = 0
+        self._set_exploration(
+            random_steps, warmup_switch, recovery_sample, recovery_penalty, switch_explore
         )
+        self._set_records(task_record, risk_cost)
+        # Every trace_every-th episode of this actor (0: none) also returns its tick-level
+        # tank energy and spring power (for the training recording's energy traces).
+        self.trace_every = int(trace_every)
+        self._obs, _ = self.env.reset(seed=episode_seed(self.seed, 0))
+        self._new_episode()
+
+    def _make_agent(self, cfg: AgentConfig) -> None:
+        """The actor's copy of the agent (on CPU, with this actor's seed) and, for sac-lag,
+        the constraints whose violations are its per-step costs."""
+        from learner.lagrangian import make_agent
+
+        self.agent = make_agent(dataclasses.replace(cfg, device="cpu", seed=self.seed % (2**31)))
+        self.cost_names = tuple(cfg.constraints) if cfg.algorithm == "sac-lag" else ()
+        unknown = sorted(set(self.cost_names) - set(VIOLATION_TYPES))
+        if unknown:
+            raise ValueError(f"constraints {unknown} are not among {list(VIOLATION_TYPES)}")
+
+    def _make_env(self, env_kwargs: dict[str, Any], budget_margin: float) -> None:
+        """The training env. It ends an episode at the tightened budget; the evaluation env
+        (built on first use from the same kwargs) keeps the config's own, which is what a
+        model test and a deployment hold the policy to."""
+        from maze.env import PassiveMazeEnv
+        from maze.wrappers import NormalizedActions
+
+        self._env_kwargs = env_kwargs
+        self.env = NormalizedActions(PassiveMazeEnv(**env_kwargs, budget_margin=budget_margin))
         self._base = self.env.unwrapped
         self._e_up = float(self._base.config.tank.e_up)
         adaptive = self._base.config.adaptive is not None
         self._trace_keys = TRACE_KEYS + (ADAPTIVE_TRACE_KEYS if adaptive else ())
         self._eval_env: Any = None
-        self.total_steps = 0
-        self.total_episodes = 0
+
+    def _set_exploration(
+        self,
+        random_steps: int,
+        warmup_switch: bool,
+        recovery_sample: bool,
+        recovery_penalty: float,
+        switch_explore: float,
+    ) -> None:
+        """How the actor explores in training (the module docstring's warm-up and switch)."""
         # The first random_steps of this actor explore with uniform random actions (SAC's
         # usual start, before the policy has learned anything worth following).
         self.random_steps = int(random_steps)
@@ -158,6 +220,9 @@ class RolloutActor:
         # risk replay only ever sees the recovery's action there. After the warm-up, this share
         # of the flagged proposals is executed anyway, in training only.
         self.switch_explore = float(switch_explore)
+
+    def _set_records(self, task_record: str, risk_cost: str) -> None:
+        """What the replay records of a step hold."""
         # "executed": the task record of an overridden step holds the recovery's action (what
         # was done), not the proposal, so the task critic is never told a flagged proposal
         # went well or badly; it learns about them from the explored ones only.
@@ -169,11 +234,6 @@ class RolloutActor:
             raise ValueError(f"risk_cost={risk_cost!r} is not one of ['enforced', 'force']")
         self.risk_force_only = risk_cost == "force"
         self._force_enforced = "force" in self._base.config.enforce
-        # Every trace_every-th episode of this actor (0: none) also returns its tick-level
-        # tank energy and spring power (for the training recording's energy traces).
-        self.trace_every = int(trace_every)
-        self._obs, _ = self.env.reset(seed=episode_seed(self.seed, 0))
-        self._new_episode()
 
     # -- weights -----------------------------------------------------------------------
 
@@ -235,7 +295,7 @@ class RolloutActor:
             "ep_violations": np.asarray([self._ep.violated[k] for k in VIOLATION_TYPES]),
             "ep_actions": actions,
             "obs": np.asarray(self._obs, np.float32),
-            "act_rng": self.agent._act_gen.get_state().numpy().copy(),
+            "act_rng": self.agent.act_generator.get_state().numpy().copy(),
             "warm_rng": np.frombuffer(warm, np.uint8).copy(),
         }
 
@@ -280,7 +340,7 @@ class RolloutActor:
             violated={k: bool(v) for k, v in zip(VIOLATION_TYPES, viol, strict=True)},
         )
         self._ep_actions = list(actions)
-        self.agent._act_gen.set_state(torch.from_numpy(np.array(state["act_rng"], np.uint8)))
+        self.agent.act_generator.set_state(torch.from_numpy(np.array(state["act_rng"], np.uint8)))
         self._rng.bit_generator.state = json.loads(np.asarray(state["warm_rng"]).tobytes())
         return ep_steps
 
@@ -297,77 +357,75 @@ class RolloutActor:
         in the random warm-up, in "episodes" order), and their risk records' "cost" is (n,
         constraints).
         """
-        from learner.replay import split_transition
-
         n = int(n_steps)
         if n < 1:
             raise ValueError(f"n_steps={n_steps!r} must be >= 1")
-        obs_dim, act_dim = self.agent.config.obs_dim, self.agent.config.act_dim
-        obs_buf = np.zeros((n, obs_dim), np.float32)
-        next_buf = np.zeros((n, obs_dim), np.float32)
-        a_task = np.zeros((n, act_dim), np.float32)
-        a_exec = np.zeros((n, act_dim), np.float32)
-        rew = np.zeros(n, np.float32)
-        n_costs = len(self.cost_names)
-        cost = np.zeros((n, n_costs) if n_costs else n, np.float32)
-        episode_costs: list[np.ndarray] = []
-        term = np.zeros(n, bool)
-        trunc = np.zeros(n, bool)
-        rec = np.zeros(n, bool)
-        risk = np.zeros(n, np.float32)
-        episodes: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
-        traces: list[dict[str, Any]] = []
-
+        cfg = self.agent.config
+        frag = _Fragment.empty(n, cfg.obs_dim, cfg.act_dim, len(self.cost_names))
         for i in range(n):
-            obs = self._obs
-            action, info = self._training_action(obs, deterministic)
-            next_obs, reward, terminated, truncated, env_info = self.env.step(action)
-            self._keep_trace(env_info)
-            obs_buf[i], next_buf[i] = obs, next_obs  # the real s', never the reset obs
-            a_task[i] = action if self.task_record == "executed" else info["task_action"]
-            a_exec[i] = action
-            rew[i], term[i] = reward, terminated
-            if n_costs:
-                cost[i] = self._step_costs(env_info)
-                self._ep_cost += cost[i]
-            elif self.risk_force_only:
-                cost[i] = float(self._force_enforced and bool(env_info["violations"]["force"]))
-            else:
-                cost[i] = env_info["cost"]
-            trunc[i] = truncated
-            rec[i], risk[i] = info["recovery"], info["risk"]
+            self._collect_step(frag, i, deterministic)
+        return self._fragment(frag)
 
-            self._ep.add(reward, env_info, recovery=bool(info["recovery"]))
-            self._ep_actions.append(np.array(action, np.float32))
-            self.total_steps += 1
-            if terminated or truncated:
-                if self._base.trace:
-                    traces.append(self._trace_record(len(episodes["success"])))
-                # An episode with uniform random warm-up steps says nothing of the policy's
-                # cost: it stays out of the PID rule's measurement.
-                if n_costs and self.total_steps - self._ep.steps >= self.random_steps:
-                    episode_costs.append(self._ep_cost.astype(np.float32))
-                self._finish_episode(episodes, env_info, terminated, truncated)
-                self._obs, _ = self.env.reset(seed=episode_seed(self.seed, self.total_episodes))
-            else:
-                self._obs = next_obs
+    def _collect_step(self, frag: _Fragment, i: int, deterministic: bool) -> None:
+        """One env step into row i of `frag`; at an episode's end, its records and the reset."""
+        obs = self._obs
+        action, info = self._training_action(obs, deterministic)
+        next_obs, reward, terminated, truncated, env_info = self.env.step(action)
+        self._keep_trace(env_info)
+        frag.obs[i], frag.next_obs[i] = obs, next_obs  # the real s', never the reset obs
+        frag.a_task[i] = action if self.task_record == "executed" else info["task_action"]
+        frag.a_exec[i] = action
+        frag.reward[i], frag.terminated[i] = reward, terminated
+        if self.cost_names:
+            frag.cost[i] = self._step_costs(env_info)
+            self._ep_cost += frag.cost[i]
+        elif self.risk_force_only:
+            frag.cost[i] = float(self._force_enforced and bool(env_info["violations"]["force"]))
+        else:
+            frag.cost[i] = env_info["cost"]
+        frag.truncated[i] = truncated
+        frag.recovery[i], frag.risk[i] = info["recovery"], info["risk"]
 
+        self._ep.add(reward, env_info, recovery=bool(info["recovery"]))
+        self._ep_actions.append(np.array(action, np.float32))
+        self.total_steps += 1
+        if terminated or truncated:
+            if self._base.trace:
+                frag.traces.append(self._trace_record(len(frag.episodes["success"])))
+            # An episode with uniform random warm-up steps says nothing of the policy's
+            # cost: it stays out of the PID rule's measurement.
+            if self.cost_names and self.total_steps - self._ep.steps >= self.random_steps:
+                frag.episode_costs.append(self._ep_cost.astype(np.float32))
+            self._finish_episode(frag.episodes, env_info, terminated, truncated)
+            self._obs, _ = self.env.reset(seed=episode_seed(self.seed, self.total_episodes))
+        else:
+            self._obs = next_obs
+
+    def _fragment(self, frag: _Fragment) -> dict[str, Any]:
+        """The collected rows as the fragment `collect` returns."""
+        from learner.replay import split_transition
+
+        rew, rec = frag.reward, frag.recovery
         task_rew = rew + np.float32(self.recovery_penalty) * rec if self.recovery_penalty else rew
-        task, risk_rec = split_transition(obs_buf, a_task, a_exec, task_rew, cost, next_buf, term)
+        task, risk_rec = split_transition(
+            frag.obs, frag.a_task, frag.a_exec, task_rew, frag.cost, frag.next_obs, frag.terminated
+        )
         fragment = {
             "task": task,
             "risk": risk_rec,
             "recovery": rec,
-            "risk_value": risk,
-            "truncated": trunc,
-            "episodes": {k: np.asarray(v) for k, v in episodes.items()},
-            "traces": traces,
-            "steps": n,
+            "risk_value": frag.risk,
+            "truncated": frag.truncated,
+            "episodes": {k: np.asarray(v) for k, v in frag.episodes.items()},
+            "traces": frag.traces,
+            "steps": len(rew),
             "actor": self.index,
             "version": self.version,
         }
-        if n_costs:
-            fragment["episode_costs"] = np.asarray(episode_costs, np.float32).reshape(-1, n_costs)
+        if self.cost_names:
+            n_costs = len(self.cost_names)
+            costs = np.asarray(frag.episode_costs, np.float32).reshape(-1, n_costs)
+            fragment["episode_costs"] = costs
         return fragment
 
     def _training_action(self, obs: np.ndarray, deterministic: bool) -> tuple[np.ndarray, dict]:
@@ -406,7 +464,7 @@ class RolloutActor:
         agent = self.agent
         with torch.no_grad():
             o = torch.as_tensor(np.asarray(obs, np.float32)[None], device=agent.device)
-            a, _ = agent.recovery.sample(o, agent._act_gen)
+            a, _ = agent.recovery.sample(o, agent.act_generator)
         return a[0].cpu().numpy()
 
     def _trace_record(self, position: int) -> dict[str, Any]:

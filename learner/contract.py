@@ -5,7 +5,8 @@ checkpoint code use it: act, weights in and out, its full state, its counters. `
 is S >= 1 such agents trained together, as the learner actor (`learner.actor.LearnerActor`)
 drives them. Recovery RL and plain SAC implement them with `learner.agent.Agent` and
 `learner.multi.MultiSeedAgent`, SAC-Lagrangian with `learner.lagrangian.LagrangianAgent` and
-`learner.lagrangian.LagrangianGroup`; `learner.lagrangian.make_agent` builds the agent an
+`learner.lagrangian.LagrangianGroup` (both agents on `learner.base.AgentBase`, both groups
+one stacked update of all their seeds); `learner.lagrangian.make_agent` builds the agent an
 `AgentConfig` names.
 
 A new learner is one module with an agent and a group that implement these (plus its
@@ -34,6 +35,12 @@ class ActingAgent(Protocol):
     version: int
     updates: int
     risk_updates: int
+
+    @property
+    def act_generator(self) -> torch.Generator:
+        """The acting RNG stream (the sampling noise of `act`); a rollout actor saves and
+        restores its state, so that a resumed actor draws what it would have drawn."""
+        ...
 
     def act(self, obs: np.ndarray, deterministic: bool = False) -> tuple[np.ndarray, dict]:
         """One normalised action in [-1, 1]^act_dim for one observation, and its info."""

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import inspect
 
+import numpy as np
 import pytest
+import torch
 
 from actors.agents import maze_agent_config
 from learner.actor import LearnerActor
@@ -45,6 +47,20 @@ def test_each_learner_implements_the_contract(learner):
     _same_parameters(group, SeedGroup)
     assert isinstance(group.agent(1), ActingAgent) and group.agent(1).config.seed == 1
     assert type(group.agent(0)) is type(agent)  # a seed of a group is its lone agent
+
+
+@pytest.mark.parametrize("learner", list(LEARNERS))
+def test_the_act_generator_is_the_acting_stream(learner):
+    agent = make_agent(maze_agent_config(hidden=16, **LEARNERS[learner]))
+    gen = agent.act_generator
+    assert isinstance(gen, torch.Generator) and gen is agent.act_generator
+    obs = np.zeros((3, 9), np.float32)
+    saved = gen.get_state()
+    first, _ = agent.act_batch(obs)
+    assert not torch.equal(gen.get_state(), saved)  # sampling drew from it
+    gen.set_state(saved)
+    again, _ = agent.act_batch(obs)
+    np.testing.assert_array_equal(again, first)  # restored: the same draws again
 
 
 def test_something_else_is_not_taken_for_an_agent():
