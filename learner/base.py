@@ -23,7 +23,7 @@ import dataclasses
 import math
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -32,6 +32,7 @@ from torch import nn
 from learner.config import AgentConfig
 from learner.networks import ObsView
 from learner.optim import ADAM_KEYS, StackedAdam, adam_state_tensors
+from learner.stacked import StackEngine
 
 RNG_KEYS = ("rng.act", "rng.learn")
 _VIEW_BUFFERS = ("idx", "offset", "scale")
@@ -99,7 +100,7 @@ class AgentBase:
 
     log_alpha: torch.Tensor
     _optim_params: dict[str, list[tuple[str, torch.Tensor]]]
-    _stack: Any  # the stacked engine training this agent (`learner.stacked.StackEngine`)
+    _stack: StackEngine  # the stacked engine training this agent
 
     def __init__(self, config: AgentConfig) -> None:
         name = type(self).__name__
@@ -352,8 +353,8 @@ class SeedGroupBase:
     A subclass builds `agents` (with `_agents`) and its engine, `_stack`.
     """
 
-    agents: list[Any]
-    _stack: Any
+    agents: Sequence[AgentBase]
+    _stack: StackEngine
 
     def __init__(self, configs: Sequence[AgentConfig]) -> None:
         configs = list(configs)
@@ -384,7 +385,7 @@ class SeedGroupBase:
     def device(self) -> torch.device:
         return self._stack.device
 
-    def agent(self, i: int) -> Any:
+    def agent(self, i: int) -> AgentBase:
         """Seed i as its lone agent (acting, weights, `save_checkpoint`); train it via the
         group."""
         return self.agents[i]

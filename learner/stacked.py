@@ -236,14 +236,19 @@ class StackEngine:
     def _to_device(self, rows: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(rows).to(self.device, non_blocking=True)
 
-    def _noise(self, role: str, batch_size: int, draws: int = 2) -> torch.Tensor:
-        """`draws` standard-normal draws (draws, S, B, act_dim), each seed from its own
-        stream, in the order and shapes of the policies' sample() calls."""
+    def _noise_buffer(self, role: str, batch_size: int, draws: int) -> torch.Tensor:
+        """A reused buffer (draws, S, B, act_dim) for standard-normal draws."""
         key = (role, batch_size, draws)
         buf = self._noise_bufs.get(key)
         if buf is None:
             shape = (draws, self.size, batch_size, self.config.act_dim)
             buf = self._noise_bufs[key] = torch.empty(shape, device=self.device)
+        return buf
+
+    def _noise(self, role: str, batch_size: int, draws: int = 2) -> torch.Tensor:
+        """`draws` standard-normal draws (draws, S, B, act_dim), each seed from its own
+        stream, in the order and shapes of the policies' sample() calls."""
+        buf = self._noise_buffer(role, batch_size, draws)
         for j in range(draws):
             for s, a in enumerate(self.agents):
                 buf[j, s].normal_(generator=a._learn_gen)

@@ -7,7 +7,7 @@ cost critics (`cost_critic_grads`; the K critics of a seed are K stacked members
 actor against the updated critics with the multiplier-weighted cost estimates
 (`lagrangian_actor_grads`), alpha, and the Polyak targets (rate tau, cost critics included).
 The learning stream gives three draws per seed in the order of the sequential update: the
-reward critics' next action, the cost critics' next action, the actor's action.
+reward critics' next action, the cost critics' next action, the actor's action (`_draws`).
 
 The multipliers are not trained here: the engine reads each agent's PID multipliers at every
 step (`LagrangianMember.multipliers_tensor`).
@@ -95,6 +95,17 @@ class StackedLagrangian(StackEngine):
         lam = torch.stack([a.multipliers_tensor() for a in self.agents])
         return lam.to(self.device, torch.float32)
 
+    def _draws(self, task_size: int, cost_size: int) -> tuple[torch.Tensor, ...]:
+        """The step's three standard-normal draws (S, B, act_dim), each seed from its own
+        stream in the sequential update's order and shapes: the reward critics' next action
+        (task batch), the cost critics' next action (cost batch), the actor's (task batch)."""
+        task = self._noise_buffer("task", task_size, 2)
+        cost = self._noise_buffer("cost", cost_size, 1)
+        for s, a in enumerate(self.agents):
+            for buf in (task[0, s], cost[0, s], task[1, s]):
+                buf.normal_(generator=a._learn_gen)
+        return task[0], cost[0], task[1]
+
     def _step(self, task_rows: torch.Tensor, cost_rows: torch.Tensor) -> dict[str, torch.Tensor]:
         cfg, nets, fn, opt = self.config, self.nets, self._fns, self.optimizers
         view = self.view
@@ -109,7 +120,7 @@ class StackedLagrangian(StackEngine):
         c_done = cost_rows[..., c_done_col]
         c_x = feature_major(view(cost_rows[..., c_obs]))
         c_x_next = feature_major(view(cost_rows[..., c_next_obs]))
-        noise = self._noise("task", task_rows.shape[1], draws=3)
+        noise = self._draws(task_rows.shape[1], cost_rows.shape[1])
         alpha = self.log_alpha.exp().unsqueeze(1)
 
         grads, critic_loss, q_mean = fn["critic"](

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner import AgentConfig, LagrangianAgent, make_replays
+from learner import AgentConfig, CostReplay, LagrangianAgent, TaskReplay, make_replays
 from learner.gradients import (
     cost_critic_grads,
     critic_grads,
@@ -33,7 +33,7 @@ def _configs(cfg: AgentConfig = CFG) -> list[AgentConfig]:
     return [dataclasses.replace(cfg, seed=s) for s in SEEDS]
 
 
-def _replays(cfg: AgentConfig, seed: int, n: int = 256) -> tuple:
+def _replays(cfg: AgentConfig, seed: int, n: int = 256) -> tuple[TaskReplay, CostReplay]:
     """A task replay and a cost replay of random transitions (some costs, some terminals)."""
     rng = np.random.default_rng(seed)
     k = len(cfg.constraints)
@@ -67,7 +67,9 @@ def _slice(stacked: torch.Tensor, member: int, shape: torch.Size, members: int) 
     return one.reshape(shape)
 
 
-def _check(grads: list[torch.Tensor], nets: list[torch.nn.Module], want: list[list]) -> None:
+def _check(
+    grads: list[torch.Tensor], nets: list[torch.nn.Module], want: list[tuple[torch.Tensor, ...]]
+) -> None:
     """grads: stacked gradients of the networks `nets` (seed-major members); want[m]: the
     autograd gradients of member m's parameters."""
     for m, (net, ref) in enumerate(zip(nets, want, strict=True)):
@@ -115,7 +117,9 @@ def test_the_stacked_gradients_match_autograd_of_the_same_losses(seeds: int) -> 
         cc = [ag.cost_critics[c] for c in ag.constraints]
         cct = [ag.cost_critics_target[c] for c in ag.constraints]
 
-        def sample(o: torch.Tensor, e: torch.Tensor, ag: LagrangianAgent = ag) -> tuple:
+        def sample(
+            o: torch.Tensor, e: torch.Tensor, ag: LagrangianAgent = ag
+        ) -> tuple[torch.Tensor, torch.Tensor | None]:
             mean, log_std = ag.actor(o)
             return squashed_sample(mean, log_std, e)
 
@@ -220,7 +224,7 @@ class _Sequential:
         self.log_alpha = agent.log_alpha.detach().clone().requires_grad_(True)
         n = self.nets
 
-        def adam(*params: object) -> torch.optim.Adam:
+        def adam(*params: torch.Tensor) -> torch.optim.Adam:
             return torch.optim.Adam(list(params), lr=self.cfg.lr, foreach=False, fused=False)
 
         self.opt = {
@@ -231,13 +235,15 @@ class _Sequential:
         }
         self.gen = torch.Generator().set_state(agent._learn_gen.get_state())
 
-    def _step(self, name: str, loss: torch.Tensor, params: list) -> None:
+    def _step(self, name: str, loss: torch.Tensor, params: list[torch.Tensor]) -> None:
         grads = torch.autograd.grad(loss, params)
         for p, g in zip(params, grads, strict=True):
             p.grad = g
         self.opt[name].step()
 
-    def _costs(self, critics: torch.nn.ModuleDict, o: torch.Tensor, a: torch.Tensor):
+    def _costs(
+        self, critics: torch.nn.ModuleDict, o: torch.Tensor, a: torch.Tensor
+    ) -> torch.Tensor:
         return torch.stack([critics[k](o, a) for k in self.agent.constraints], dim=1)
 
     def update(self, task: dict, cost: dict) -> dict[str, float]:
@@ -287,8 +293,8 @@ def test_the_stacked_step_equals_the_sequential_autograd_update() -> None:
     ref = _Sequential(agent)
     task, cost = _replays(CFG, 4)
     rng = np.random.default_rng(2)
-    for _ in range(3):
-        tb, cb = task.sample(16, rng), cost.sample(16, rng)
+    for cost_size in (16, 16, 8):  # the two batches need not be of one size
+        tb, cb = task.sample(16, rng), cost.sample(cost_size, rng)
         got, want = agent.update(tb, cb), ref.update(tb, cb)
         for k, v in want.items():
             assert got[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
