@@ -208,3 +208,34 @@ def _scalar(hint: Any) -> Any:
     if hint in (int, float, str):
         return hint
     raise TypeError(f"no command-line form for a field of type {hint!r}")
+
+
+def parse_value(cls: type, name: str, text: str) -> Any:
+    """The value of field `name` of dataclass `cls` written as `text`, parsed by the field's
+    type as its option would be (``none`` for an optional field's None; ``true``/``false`` for
+    a bool). ValueError naming the field, the text and what it allows."""
+    hints = typing.get_type_hints(cls)
+    if name not in hints:
+        raise ValueError(f"{name!r} is not an option")
+    hint, text = hints[name], text.strip()
+    optional = typing.get_origin(hint) in (typing.Union, types.UnionType) and type(
+        None
+    ) in typing.get_args(hint)
+    if optional and text.lower() == "none":
+        return None
+    if hint is bool:
+        if text.lower() in ("true", "1", "yes", "on"):
+            return True
+        if text.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ValueError(f"{name}={text!r}: must be true or false")
+    try:
+        value = _scalar(hint)(text)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={text!r}: must be {_scalar(hint).__name__}") from None
+    choices = _choices(hint) or _choices(
+        next((a for a in typing.get_args(hint) if a is not type(None)), None)
+    )
+    if choices is not None and value not in choices:
+        raise ValueError(f"{name}={text!r}: must be one of {choices}")
+    return value

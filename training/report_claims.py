@@ -89,7 +89,8 @@ def claim_layer_safe(data: Tables) -> tuple[str, str]:
         t, q = int(number(r["violations_tank"])), int(number(r["violations_flow"]))
         total += t + q
         episodes += int(number(r["episodes"]))
-        parts.append(f"{r['config']}: {t} tank + {q} flow in {r['episodes']} episodes")
+        models = f" ({_seeds(int(number(r['runs'])))})" if r.get("runs") else ""
+        parts.append(f"{r['config']}: {t} tank + {q} flow in {r['episodes']} episodes{models}")
     text = "with the layer: " + "; ".join(parts)
     if total == 0 and episodes:
         upper = wilson(0, episodes).high

@@ -39,6 +39,10 @@ class SweepConfig:
     seeds_per_learner: int = 5
     """seeds of one config (and learner) trained together in one learner (stacked networks);
     1: alone"""
+    grid: str = ""
+    """a grid over training options: every trial once per combination, in
+    OUT/<option=value,...>/<config>/seed<k>, e.g. eps_risk=0.5,0.65,0.8 or, over two options,
+    eps_risk=0.5,0.8;cost_limit=0,5"""
     max_failures: int = 3
     """restarts of a trial whose node or process died, each from its last checkpoint"""
     storage: str = ""
@@ -63,6 +67,7 @@ class SweepConfig:
                 "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
             )
         self.learner_list()
+        self.grid_points()
         configs = parse_configs(self.configs)
         unknown = sorted(set(self.steps_per_config()) - set(configs))
         if unknown:
@@ -120,11 +125,51 @@ class SweepConfig:
             changes["pretrain_data"] = None  # nothing to pre-train
         return self.trial.replace(**changes)
 
-    def trial_dir(self, out: Path, learner: LearnerName, config: str, seed: int) -> Path:
-        """The run directory of one trial."""
-        if self.per_learner_dirs:
-            return out / learner / config / f"seed{seed}"
-        return out / config / f"seed{seed}"
+    def grid_points(self) -> list[dict[str, Any]]:
+        """Every combination of `grid`'s values, in its order ([{}] without a grid).
+        ValueError naming a bad entry: an option that is not one of what a trial learns from
+        (``TrainConfig``'s "train" fields; the learner and config have their own sweep
+        options), a value its type does not take, an option named twice."""
+        import itertools
+
+        from training.options import parse_value
+
+        allowed = {f.name for f in TrainConfig.fields_with_role("train")} - {"learner"}
+        axes: dict[str, list[Any]] = {}
+        for item in filter(None, (x.strip() for x in str(self.grid).split(";"))):
+            name, sep, values = item.partition("=")
+            name = name.strip().replace("-", "_")
+            if not sep or not values.strip():
+                raise ValueError(f"--grid entry {item!r} must be OPTION=V1,V2,...")
+            if name not in allowed:
+                raise ValueError(
+                    f"--grid option {name!r} is not a training option a grid can vary; "
+                    f"allowed: {', '.join(sorted(allowed))}"
+                )
+            if name in axes:
+                raise ValueError(f"--grid names {name!r} twice")
+            axes[name] = [parse_value(TrainConfig, name, v) for v in values.split(",")]
+            if len(set(map(repr, axes[name]))) != len(axes[name]):
+                raise ValueError(f"--grid {name} repeats a value: {values!r}")
+        points = [
+            dict(zip(axes, combo, strict=True)) for combo in itertools.product(*axes.values())
+        ]
+        for point in points:
+            self.trial.replace(**point).validate()  # a value the option does not allow
+        return points
+
+    @staticmethod
+    def variant(point: dict[str, Any]) -> str:
+        """The name of a grid point: ``option=value,...`` ("" without a grid)."""
+        return ",".join(f"{k}={v}" for k, v in point.items())
+
+    def trial_dir(
+        self, out: Path, learner: LearnerName, config: str, seed: int, variant: str = ""
+    ) -> Path:
+        """The run directory of one trial: OUT[/<learner>][/<variant>]/<config>/seed<k>."""
+        parts = [learner] if self.per_learner_dirs else []
+        parts += [variant] if variant else []
+        return out.joinpath(*parts, config, f"seed{seed}")
 
 
 _SEED_ITEM = re.compile(r"^(\d+)(?:-(\d+))?$")

@@ -1,7 +1,6 @@
 """The plan of a sweep: its trials (one per learner, config and seed) with their state
 (finished, to resume, to start), each trial's training config, the markers of finished trials,
-and the grouping of trials into learners. The run of one trial or group, `run_trial` and
-`run_group`, is the body of a scheduled task (`training.sweep_schedule`)."""
+and the variants of a grid; `training.sweep_schedule` runs them."""
 
 from __future__ import annotations
 
@@ -18,7 +17,7 @@ from training.rundir import RunDir, read_json
 from training.sweep_config import SweepConfig
 
 if TYPE_CHECKING:
-    from training.trainer import TrainResult
+    pass
 
 #: Summary column of the violations per success, pooled over a row's seeds.
 PER_SUCCESS = "violations_per_success"
@@ -37,6 +36,7 @@ class Trial:
     record: dict[str, Any] | None = None  # set once finished (marker contents)
     learner: LearnerName = "recovery-rl"
     label: str = ""  # how progress lines name it (default: its config)
+    variant: str = ""  # its grid point, ``option=value,...`` ("" without a grid)
 
     @property
     def name(self) -> str:
@@ -123,11 +123,11 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     """Every trial with its state; checks each trial's config and files (ValueError)."""
     from training.trainer import prepare
 
-    learners = sc.learner_list()
     nested = sc.per_learner_dirs
     trials = []
-    for learner in learners:
-        lc = dataclasses.replace(sc, trial=sc.learner_trial(learner))
+    for learner, point in [(n, p) for n in sc.learner_list() for p in sc.grid_points()]:
+        lc = dataclasses.replace(sc, trial=sc.learner_trial(learner).replace(**point))
+        variant = sc.variant(point)
         for config in configs:
             steps = sc.steps_for(config)
             params = lc.trial.replace(env_steps=steps).trial_params()
@@ -139,10 +139,11 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
                 "energy_cost": (None, lc.trial.replace(config=config).effective_energy_cost),
             }
             for seed in seeds:
-                d = sc.trial_dir(out, learner, config, seed)
+                d = sc.trial_dir(out, learner, config, seed, variant)
                 run_dir = RunDir(d)
-                label = f"{learner}/{config}" if nested else ""
-                t = Trial(config, seed, d, params, learner=learner, label=label)
+                label = "/".join([*([learner] if nested else []), *filter(None, [variant])])
+                label = f"{label}/{config}" if label else ""
+                t = Trial(config, seed, d, params, learner=learner, label=label, variant=variant)
                 if run_dir.marker.is_file():
                     rec = read_json(run_dir.marker)
                     _check_params(d, rec.get("params", {}), params, same)
@@ -197,59 +198,3 @@ def _check_params(
                 f"{run_dir} was trained with {flag}={a!r}, this sweep asks for {flag}={b!r}; "
                 "use another --out (or the same options)"
             )
-
-
-def run_trial(cfg: TrainConfig, config: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
-    """One trial (runs as a Ray task): `train`, then the marker. Returns the trial's record."""
-    from training.trainer import train
-
-    return _write_marker(cfg, config, seed, params, train(cfg))
-
-
-def run_group(
-    cfgs: list[TrainConfig],
-    trials: list[tuple[str, int]],
-    params: dict[str, Any],
-    rollout_cpus: float,
-) -> list[dict[str, Any]]:
-    """Several seeds of one config in one learner (runs as a Ray task): `train_group`, then
-    each trial's marker. Returns the trials' records, in order."""
-    from training.trainer import train_group
-
-    results = train_group(cfgs, rollout_cpus=rollout_cpus)
-    return [
-        _write_marker(cfg, config, seed, params, result)
-        for cfg, (config, seed), result in zip(cfgs, trials, results, strict=True)
-    ]
-
-
-def _write_marker(
-    cfg: TrainConfig, config: str, seed: int, params: dict[str, Any], result: TrainResult
-) -> dict[str, Any]:
-    """The record of a trial that trained, from its checkpoint's counters, written as its
-    marker; RuntimeError for a run that was interrupted (it has no marker, so it resumes)."""
-    if result.interrupted:
-        raise RuntimeError(f"train {config} seed {seed} was interrupted")
-    run_dir = RunDir(cfg.out or "")
-    meta = run_dir.read_meta()
-    record = trial_record(config, seed, params, meta["extra"]["counters"], run_dir.path)
-    run_dir.write_marker(record)
-    return record
-
-
-def learner_units(todo: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
-    """The trials grouped into learners: seeds of one (learner, config) that start together
-    (all fresh, or all resumed from the same env step), at most `seeds_per_learner` per
-    learner."""
-    buckets: dict[tuple[str, str, int], list[Trial]] = {}
-    for t in todo:
-        assert t.cfg is not None
-        start = -1
-        if t.cfg.resume is not None:
-            start = int(RunDir(t.dir).read_meta()["extra"]["counters"]["env_steps"])
-        buckets.setdefault((t.learner, t.config, start), []).append(t)
-    units = []
-    for trials in buckets.values():
-        for k in range(0, len(trials), seeds_per_learner):
-            units.append(trials[k : k + seeds_per_learner])
-    return units

@@ -56,7 +56,7 @@ def run_trials(
 
     from training.session import ray_session
 
-    units = _units(trials, sc.seeds_per_learner)
+    units = learner_units(trials, sc.seeds_per_learner)
     if all(t.record is not None for u in units for t in u):
         return []
     with ray_session() as session:
@@ -80,13 +80,13 @@ def run_trials(
         return _collect(units, results, on_finished)
 
 
-def _units(trials: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
+def learner_units(trials: list[Trial], seeds_per_learner: int) -> list[list[Trial]]:
     """The trials grouped into learners: seeds of one (learner, config) in sweep order, at most
     `seeds_per_learner` per learner. Finished trials are kept in their unit, so that the units,
     and the experiment's name, are the same each time the sweep runs."""
-    buckets: dict[tuple[str, str], list[Trial]] = {}
+    buckets: dict[tuple[str, str, str], list[Trial]] = {}
     for t in trials:
-        buckets.setdefault((t.learner, t.config), []).append(t)
+        buckets.setdefault((t.learner, t.variant, t.config), []).append(t)
     return [
         ts[k : k + seeds_per_learner]
         for ts in buckets.values()
@@ -145,6 +145,7 @@ def unit_spec(unit: list[Trial]) -> dict[str, Any]:
         seeds.append(
             {
                 "learner": t.learner,
+                "variant": t.variant,
                 "config": t.config,
                 "seed": t.seed,
                 "dir": str(t.dir),
@@ -161,7 +162,7 @@ def _experiment(sc: SweepConfig, units: list[list[Trial]]) -> tuple[str, str]:
     learner, config, seed, directory and parameters."""
     storage = sc.storage or str(Path(sc.out).resolve() / "tune")
     keys = [
-        [t.learner, t.config, t.seed, str(t.dir), t.params, sc.actors_per_trial]
+        [t.learner, t.variant, t.config, t.seed, str(t.dir), t.params, sc.actors_per_trial]
         for u in units
         for t in u
     ]
@@ -360,8 +361,10 @@ def _link_or_copy(src: str, dst: str) -> None:
 
 def _key(seed: dict[str, Any] | Trial) -> str:
     if isinstance(seed, Trial):
-        return f"{seed.learner}-{seed.config}-seed{seed.seed}"
-    return f"{seed['learner']}-{seed['config']}-seed{seed['seed']}"
+        parts = [seed.learner, seed.variant, seed.config, f"seed{seed.seed}"]
+    else:
+        parts = [seed["learner"], seed["variant"], seed["config"], f"seed{seed['seed']}"]
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", "-".join(filter(None, parts)))
 
 
 def install_snapshot(root: Path, seeds: list[dict[str, Any]] | list[Trial]) -> None:

@@ -37,6 +37,16 @@ INTERVAL_METRICS = ("success_rate", "violations_per_episode", "terminal_violatio
                     "energy_per_episode")  # fmt: skip
 
 
+def arm(t: Trial) -> str:
+    """What a sweep compares: the trial's learner, with its grid point where it has one."""
+    return f"{t.learner} {t.variant}" if t.variant else t.learner
+
+
+def row_arm(row: dict[str, Any]) -> str:
+    """`arm` of a summary row."""
+    return f"{row['learner']} {row['variant']}" if row.get("variant") else row["learner"]
+
+
 def trial_value(rec: dict[str, Any], key: str) -> float | None:
     """One trial's value of a metric: from its record, the rates from its episode count."""
     episodes = int(rec.get("episodes", 0) or 0)
@@ -51,21 +61,24 @@ def trial_value(rec: dict[str, Any], key: str) -> float | None:
 def summarize(
     trials: list[Trial], configs: list[str], learners: list[str] | None = None
 ) -> list[dict[str, Any]]:
-    """One row per (learner, config): configs in `configs` order, each config's learners in
-    `learners` order (default: as the trials come), pairs without a finished trial left out."""
+    """One row per (learner, config), or (learner and grid point, config): configs in
+    `configs` order, each config's learners (`arm`s) in `learners` order (default: as the trials
+    come), pairs without a finished trial left out."""
     if learners is None:
-        learners = list(dict.fromkeys(t.learner for t in trials))
+        learners = list(dict.fromkeys(arm(t) for t in trials))
     rows = []
     for config in configs:
         for learner in learners:
-            recs = [
-                t.record
-                for t in trials
-                if t.config == config and t.learner == learner and t.record is not None
-            ]
+            mine = [t for t in trials if t.config == config and arm(t) == learner]
+            recs = [t.record for t in mine if t.record is not None]
             if not recs:
                 continue
-            row: dict[str, Any] = {"learner": learner, "config": config, "seeds": len(recs)}
+            row: dict[str, Any] = {
+                "learner": mine[0].learner,
+                "variant": mine[0].variant,
+                "config": config,
+                "seeds": len(recs),
+            }
             for key in METRICS:
                 values = [v for r in recs if (v := trial_value(r, key)) is not None]
                 mean, sd = mean_sd(values)
@@ -87,6 +100,7 @@ def summary_columns() -> list[str]:
     """The columns of ``summary.csv``."""
     return [
         "learner",
+        "variant",
         "config",
         "seeds",
         *(f"{k}_{s}" for k in METRICS for s in STATISTICS),
@@ -107,7 +121,7 @@ def write_table(
     """Write ``summary.csv``, ``trials.csv``, ``summary.md`` and ``summary.png`` of the
     finished `trials` into `out`; returns the summary rows."""
     if learners is None:
-        learners = list(dict.fromkeys(t.learner for t in trials))
+        learners = list(dict.fromkeys(arm(t) for t in trials))
     rows = summarize(trials, configs, learners)
     out.mkdir(parents=True, exist_ok=True)
     _write_summary_csv(rows, out / "summary.csv")
@@ -134,17 +148,18 @@ def _write_trials_csv(
     trials: list[Trial], configs: list[str], learners: list[str], path: Path
 ) -> None:
     """One row per trial, in the order of the configs, then the learners, then the seeds."""
-    trial_cols = ["learner", "config", "seed", "env_steps_done", "updates", *METRICS, PER_SUCCESS]
+    trial_cols = ["learner", "variant", "config", "seed", "env_steps_done", "updates", *METRICS,
+                  PER_SUCCESS]  # fmt: skip
     with open(path, "w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=trial_cols, extrasaction="ignore")
         w.writeheader()
         order = sorted(
             trials,
-            key=lambda t: (configs.index(t.config), learners.index(t.learner), t.seed),
+            key=lambda t: (configs.index(t.config), learners.index(arm(t)), t.seed),
         )
         for t in order:
             assert t.record is not None
-            w.writerow({k: _cell(t.record.get(k)) for k in trial_cols})
+            w.writerow({**{k: _cell(t.record.get(k)) for k in trial_cols}, "variant": t.variant})
 
 
 def summary_markdown(
@@ -155,7 +170,7 @@ def summary_markdown(
     digits = {"success_violation_ratio": 3, "energy_per_episode": 2}
     cells = []
     for r in rows:
-        line = [r["learner"], r["config"], str(r["seeds"])]
+        line = [row_arm(r), r["config"], str(r["seeds"])]
         for k in METRICS:
             d = digits.get(k, 1)
             mean, sd = r[f"{k}_mean"], r[f"{k}_sd"]
@@ -194,7 +209,7 @@ def interval_table(rows: list[dict[str, Any]]) -> list[str]:
     """The IQM and interval of the `INTERVAL_METRICS` of each row, as a Markdown table."""
     cells = []
     for r in rows:
-        line = [r["learner"], r["config"], str(r["seeds"])]
+        line = [row_arm(r), r["config"], str(r["seeds"])]
         for k in INTERVAL_METRICS:
             point, low, high = r[f"{k}_iqm"], r[f"{k}_ci_low"], r[f"{k}_ci_high"]
             if math.isnan(point):
@@ -220,7 +235,7 @@ def improvement_lines(trials: list[Trial], learners: list[str]) -> list[str]:
             learner: [
                 v
                 for t in trials
-                if t.config == config and t.learner == learner and t.record is not None
+                if t.config == config and arm(t) == learner and t.record is not None
                 if (v := trial_value(t.record, "success_rate")) is not None
             ]
             for learner in learners
@@ -325,7 +340,7 @@ def plot_learners(rows: list[dict[str, Any]], learners: list[str], path: Path) -
     import numpy as np
 
     configs = list(dict.fromkeys(r["config"] for r in rows))
-    by = {(r["learner"], r["config"]): r for r in rows}
+    by = {(row_arm(r), r["config"]): r for r in rows}
     x = np.arange(len(configs))
     width = 0.8 / len(learners)
     panels = [

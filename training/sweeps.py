@@ -16,7 +16,9 @@
 * Run directories: ``OUT/<config>/seed<k>/`` is the trial's run directory
   (`training.rundir`), with ``trial.json`` once it finished (the marker: trial parameters and
   the final counters from the checkpoint); with several learners ``OUT/<learner>/<config>/
-  seed<k>/``. Seeds grouped into one learner process (``seeds_per_learner``) are always of one
+  seed<k>/``; with a ``grid`` over training options, each grid point's trials in
+  ``OUT/[<learner>/]<option=value,...>/<config>/seed<k>/``, summarised apart. Seeds grouped
+  into one learner process (``seeds_per_learner``) are always of one
   learner and config.
 * Resumable: a trial with a marker whose parameters match is skipped; a trial with a
   checkpoint but no marker is resumed (or taken as finished when the checkpoint already has
@@ -66,14 +68,13 @@ from training.sweep_plan import (
     Trial,
     complete_record,
     energy_per_episode,
-    learner_units,
     plan,
-    run_group,
-    run_trial,
     trial_record,
 )
+from training.sweep_schedule import learner_units
 from training.sweep_tables import (
     METRICS,
+    arm,
     plot,
     plot_learners,
     summarize,
@@ -97,8 +98,6 @@ __all__ = [
     "plan",
     "plot",
     "plot_learners",
-    "run_group",
-    "run_trial",
     "summarize",
     "summary_columns",
     "sweep",
@@ -138,6 +137,9 @@ def sweep(sc: SweepConfig) -> SweepResult:
         trials = plan(sc, configs, seeds, out)
     todo = [t for t in trials if t.record is None]
     size = f"{len(configs)} configs x {len(seeds)} seeds"
+    points = sc.grid_points()
+    if len(points) > 1:
+        size = f"{len(points)} grid points x {size}"
     if sc.per_learner_dirs:
         size = f"{len(learners)} learners x {size}"
     print(
@@ -152,7 +154,8 @@ def sweep(sc: SweepConfig) -> SweepResult:
     # same sweep again restores it.
     failures = run_trials(sc, trials, _progress(len(todo))) if todo else []
     done = [t for t in trials if t.record is not None]
-    rows = write_table(done, configs, out, learners) if done else []
+    arms = [arm(t) for t in trials]  # learners, with their grid points, in sweep order
+    rows = write_table(done, configs, out, list(dict.fromkeys(arms))) if done else []
     return SweepResult(out, trials, rows, failures)
 
 

@@ -206,3 +206,30 @@ def test_recovery_rl_trials_share_one_offline_data_set(tmp_path, capsys):
         _, meta = load_checkpoint(out / config / "seed0" / CHECKPOINT_DIR)
         assert meta["extra"]["run"]["pretrain"]["data"] == str(out / "offline")
         assert not (out / config / "seed0" / "training.rrd").exists()  # --rerun none
+
+
+@pytest.mark.slow
+def test_a_grid_sweep_end_to_end(tmp_path, capsys):
+    import ray
+
+    out = tmp_path / "grid"
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        assert _sweep(out, "--grid", "eps_risk=0.5,0.8") == 0
+    finally:
+        ray.shutdown()
+    assert "2 grid points x 2 configs x 1 seeds = 4 trials" in capsys.readouterr().err
+    for point in ("eps_risk=0.5", "eps_risk=0.8"):
+        for config in ("agnostic", "eb8"):
+            marker = json.loads((out / point / config / "seed0" / MARKER_FILE).read_text())
+            assert marker["params"]["eps_risk"] == float(point.split("=")[1])
+            assert marker["env_steps_done"] == 150
+    with open(out / "summary.csv", newline="") as f:
+        table = list(csv.DictReader(f))
+    assert [(r["variant"], r["config"]) for r in table] == [
+        ("eps_risk=0.5", "agnostic"), ("eps_risk=0.8", "agnostic"),
+        ("eps_risk=0.5", "eb8"), ("eps_risk=0.8", "eb8"),
+    ]  # fmt: skip
+    md = (out / "summary.md").read_text()
+    assert "| recovery-rl eps_risk=0.5 | agnostic | 1 |" in md
+    assert "P(first > second)" in md  # the grid points compared, two by two

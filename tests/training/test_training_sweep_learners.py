@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from training import TrainConfig, report_claims, sweep_plan, sweeps
+from training import SweepConfig, TrainConfig, report_claims, sweep_plan, sweeps
 from training import report as rep
 from training.evaluation import model_test_markdown, model_test_table
 
@@ -330,3 +330,43 @@ def test_training_cost_compares_rates_when_configs_trained_for_different_lengths
     assert verdict == rep.FAILS and "eb4 250.0 vs eb8 180.0: P(eb8 > eb4) 0 [0, 0]" in text
     # Without the seeds' values there is no interval.
     assert report_claims._training_cost(rows)[0] == rep.INCONCLUSIVE
+
+
+def test_a_grid_gives_every_trial_once_per_combination(tmp_path):
+    """--grid eps_risk=0.5,0.8;cost_limit=0,5: four points, each its own directory and
+    trial config, named by its values."""
+    sc = _sc(tmp_path, configs="agnostic", seeds="0", grid="eps_risk=0.5,0.8; cost_limit=0,5")
+    points = sc.grid_points()
+    assert points == [
+        {"eps_risk": 0.5, "cost_limit": 0.0}, {"eps_risk": 0.5, "cost_limit": 5.0},
+        {"eps_risk": 0.8, "cost_limit": 0.0}, {"eps_risk": 0.8, "cost_limit": 5.0},
+    ]  # fmt: skip
+    trials = _plan(sc)
+    out = Path(sc.out).resolve()
+    assert [t.dir.relative_to(out).as_posix() for t in trials] == [
+        f"eps_risk={e},cost_limit={c}/agnostic/seed0" for e in (0.5, 0.8) for c in (0.0, 5.0)
+    ]
+    for t, p in zip(trials, points, strict=True):
+        assert (t.cfg.eps_risk, t.cfg.cost_limit) == (p["eps_risk"], p["cost_limit"])
+        assert t.params["eps_risk"] == p["eps_risk"] and t.variant == SweepConfig.variant(p)
+    units = sweeps.learner_units(trials, seeds_per_learner=5)
+    assert [len(u) for u in units] == [1, 1, 1, 1]  # a grid point never shares a learner
+    assert _sc(tmp_path).grid_points() == [{}]
+
+
+@pytest.mark.parametrize(
+    ("grid", "message"),
+    [
+        ("eps_risk", "must be OPTION=V1,V2"),
+        ("seed=1,2", "not a training option a grid can vary"),
+        ("learner=sac", "not a training option a grid can vary"),
+        ("eps_risk=0.5;eps_risk=0.6", "names 'eps_risk' twice"),
+        ("eps_risk=a,b", "must be float"),
+        ("eps_risk=0.5,0.5", "repeats a value"),
+        ("eps_risk=1.5", "eps.risk"),
+        ("reward=progress,fast", "must be one of"),
+    ],
+)
+def test_a_bad_grid_names_its_entry(tmp_path, grid, message):
+    with pytest.raises(ValueError, match=message):
+        _sc(tmp_path, grid=grid).validate()
