@@ -80,7 +80,7 @@ def test_two_learners_in_one_sweep_then_resume(tmp_path, capsys):
         else:
             assert r["violations_per_success"] == ""
     trials = (out / "trials.csv").read_text().splitlines()
-    assert len(trials) == 3 and trials[0].startswith("learner,config,seed,")
+    assert len(trials) == 3 and trials[0].startswith("learner,variant,config,seed,")
     md = (out / "summary.md").read_text()
     assert "| recovery-rl | agnostic | 1 |" in md and "| sac-lag | agnostic | 1 |" in md
     assert "violations per success" in md and "energy drain per episode [J]" in md
