@@ -52,6 +52,15 @@ def _from_path(run_dir: Path) -> tuple[str | None, int | None]:
     return None, None
 
 
+def _in_tune_experiment(run_dir: Path, root: Path) -> bool:
+    """Whether `run_dir` lies inside a Tune experiment's directory (one that holds its
+    ``tuner.pkl``), below `root`."""
+    for parent in run_dir.relative_to(root).parents:
+        if (root / parent / "tuner.pkl").is_file():
+            return True
+    return False
+
+
 def find_runs(root: str | Path) -> list[Run]:
     """Every run dir under `root` (see the module docstring), sorted by config and seed."""
     root = Path(root)
@@ -62,6 +71,8 @@ def find_runs(root: str | Path) -> list[Run]:
         run_dir = meta_path.parent.parent
         if any(part.startswith(".") for part in run_dir.relative_to(root).parts):
             continue  # a checkpoint being written
+        if _in_tune_experiment(run_dir, root):
+            continue  # a sweep trial's copy in Tune's storage, not a run of its own
         meta: Any = {}
         try:
             meta = json.loads(meta_path.read_text(encoding="utf-8"))
