@@ -6,7 +6,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Literal, cast
 
 from training.config import LEARNERS, LearnerName, TrainConfig
 
@@ -43,6 +43,10 @@ class SweepConfig:
     """a grid over training options: every trial once per combination, in
     OUT/<option=value,...>/<config>/seed<k>, e.g. eps_risk=0.5,0.65,0.8 or, over two options,
     eps_risk=0.5,0.8;cost_limit=0,5"""
+    logger: Literal["none", "wandb", "mlflow"] = "none"
+    """also send each trial's reported metrics to Weights & Biases (project passive-rl) or
+    MLflow (./mlruns, or MLFLOW_TRACKING_URI), through Tune's logger callbacks; needs the
+    package: pip install wandb / mlflow"""
     max_failures: int = 3
     """restarts of a trial whose node or process died, each from its last checkpoint"""
     storage: str = ""
@@ -59,6 +63,16 @@ class SweepConfig:
             raise ValueError(f"--max-parallel={self.max_parallel} must be >= 0")
         if self.seeds_per_learner < 1:
             raise ValueError(f"--seeds-per-learner={self.seeds_per_learner} must be >= 1")
+        if self.logger not in ("none", "wandb", "mlflow"):
+            raise ValueError(f"--logger={self.logger!r} must be one of none, wandb, mlflow")
+        if self.logger != "none":
+            import importlib.util
+
+            if importlib.util.find_spec(self.logger) is None:
+                raise ValueError(
+                    f"--logger {self.logger} needs the {self.logger} package: "
+                    f"pip install {self.logger}"
+                )
         if self.max_failures < 0:
             raise ValueError(f"--max-failures={self.max_failures} must be >= 0")
         if self.trial.rerun not in (None, "none"):

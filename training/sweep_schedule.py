@@ -198,6 +198,7 @@ def _tuner(
             storage_path=storage,
             failure_config=tune.FailureConfig(max_failures=sc.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+            callbacks=logger_callbacks(sc.logger, name),
             progress_reporter=tune.CLIReporter(
                 metric_columns=["env_steps", "updates", "episodes", "successes", "violations"],
                 parameter_columns=["trial"],
@@ -206,6 +207,24 @@ def _tuner(
             verbose=1,
         ),
     )
+
+
+def logger_callbacks(logger: str, experiment: str) -> list[Any]:
+    """Tune's logger callback for `logger` ("wandb", "mlflow"; none for "none"). ValueError
+    naming the package to install when it is missing."""
+    if logger == "none":
+        return []
+    import importlib.util
+
+    if importlib.util.find_spec(logger) is None:
+        raise ValueError(f"--logger {logger} needs the {logger} package: pip install {logger}")
+    if logger == "wandb":
+        from ray.air.integrations.wandb import WandbLoggerCallback
+
+        return [WandbLoggerCallback(project="passive-rl", group=experiment)]
+    from ray.air.integrations.mlflow import MLflowLoggerCallback
+
+    return [MLflowLoggerCallback(experiment_name=experiment)]
 
 
 def _collect(

@@ -370,3 +370,15 @@ def test_a_grid_gives_every_trial_once_per_combination(tmp_path):
 def test_a_bad_grid_names_its_entry(tmp_path, grid, message):
     with pytest.raises(ValueError, match=message):
         _sc(tmp_path, grid=grid).validate()
+
+
+@pytest.mark.parametrize("logger", ["wandb", "mlflow"])
+def test_a_logger_whose_package_is_missing_is_refused_before_any_work(tmp_path, logger):
+    import importlib.util
+
+    if importlib.util.find_spec(logger) is not None:
+        pytest.skip(f"{logger} is installed here")
+    with pytest.raises(ValueError, match=f"pip install {logger}"):
+        _sc(tmp_path, logger=logger).validate()
+    with pytest.raises(ValueError, match="must be one of none, wandb, mlflow"):
+        _sc(tmp_path, logger="tensorboard").validate()
