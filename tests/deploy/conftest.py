@@ -168,3 +168,54 @@ def control_args_fixture():
 def serve_args_fixture():
     """:func:`serve_args`."""
     return serve_args
+
+
+class Monitor:
+    """A Zenoh session that only queries (live counters, the server's info), opened again when
+    it has had no reply for `REOPEN_S` seconds: a link made while the process it connects to
+    is still starting up can be dropped by that process (its accept timeout, under load) and a
+    peer does not always make it again, so a test would wait on a dead link until its bound."""
+
+    REOPEN_S = 10.0
+
+    def __init__(self, connect: list[str]) -> None:
+        from deploy.transport import session_config
+
+        self._config = lambda: session_config(connect=connect)
+        self._open()
+
+    def _open(self) -> None:
+        import time
+
+        import zenoh
+
+        self.session = zenoh.open(self._config())
+        self.last_reply = time.monotonic()
+
+    def get(self, key: str, timeout: float = 1.0) -> list:
+        """The replies to a query of `key` (a list, as many as came within `timeout`)."""
+        import time
+
+        replies = list(self.session.get(key, timeout=timeout))
+        now = time.monotonic()
+        if any(r.ok is not None for r in replies):
+            self.last_reply = now
+        elif now - self.last_reply > self.REOPEN_S:
+            self.session.close()
+            self._open()
+        return replies
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> Monitor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@pytest.fixture
+def monitor():
+    """``monitor(endpoints)``: a `Monitor` connected to them (use it in a ``with``)."""
+    return Monitor

@@ -56,6 +56,7 @@ def test_serve_and_control_end_to_end(
     summary_of,
     deploy_key,
     auth,
+    monitor,
 ):
     args = serve_args(_ep(port), checkpoint=checkpoint, key=deploy_key)
     server = procs(args, tmp_path, "serve")
@@ -72,10 +73,10 @@ def test_serve_and_control_end_to_end(
     )
     ctl = procs(args, tmp_path, "control")
     # Until the spring has drawn on the tank under applied actions, however long that takes.
-    with zenoh.open(session_config(connect=[_ep(port), _ep(port2)])) as monitor:
+    with monitor([_ep(port), _ep(port2)]) as live_counters:
         end = time.monotonic() + RUN_TIMEOUT
         while True:
-            live = _query(monitor, KEYS["control_info"])
+            live = _query(live_counters, KEYS["control_info"])
             if live and live["actions_applied"] >= 10 and live["ticks"] >= 2000:
                 break
             assert ctl.p.poll() is None and time.monotonic() < end, f"{live}\n{ctl.text()}"
@@ -138,7 +139,16 @@ def test_serve_and_control_end_to_end(
 
 
 def test_hot_switch_then_server_dies(
-    tmp_path, procs, serve_args, control_args, port, port2, checkpoint, summary_of, deploy_key
+    tmp_path,
+    procs,
+    serve_args,
+    control_args,
+    port,
+    port2,
+    checkpoint,
+    summary_of,
+    deploy_key,
+    monitor,
 ):
     """The server switches checkpoints under load; killed, the controller holds and goes on."""
     from actors.agents import maze_agent_config
@@ -171,7 +181,7 @@ def test_hot_switch_then_server_dies(
             time.sleep(0.1)
         pytest.fail(f"{what} never happened:\n{server.text()}\n{ctl.text()}")
 
-    with zenoh.open(session_config(connect=[_ep(port), _ep(ctl_port)])) as session:
+    with monitor([_ep(port), _ep(ctl_port)]) as session:
         wait_for(
             session, KEYS["control_info"], lambda i: i["actions_applied"] >= 3, "3 actions applied"
         )

@@ -227,7 +227,16 @@ def _flood(
 
 
 def test_flood_neither_displaces_real_actions_nor_gets_junk_applied(
-    tmp_path, procs, control_args, serve_args, port, port2, checkpoint, deploy_key, summary_of
+    tmp_path,
+    procs,
+    control_args,
+    serve_args,
+    port,
+    port2,
+    checkpoint,
+    deploy_key,
+    summary_of,
+    monitor,
 ):
     """1 MB payloads, then forged 128-byte actions as fast as a peer can put them, on the
     controller's own endpoint; then forged observations at the server. Every real action the
@@ -257,13 +266,13 @@ def test_flood_neither_displaces_real_actions_nor_gets_junk_applied(
         "payloads_received",
         "hold_ticks",
     )
-    with zenoh.open(session_config(connect=[_ep(port2), _ep(port)])) as monitor:
-        _wait_info(monitor, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
+    with monitor([_ep(port2), _ep(port)]) as live_counters:
+        _wait_info(live_counters, ctl, lambda i: i["actions_applied"] >= 5, "5 actions applied")
 
         def server_actions() -> int:
             end = time.monotonic() + RUN_TIMEOUT
             while time.monotonic() < end:
-                for reply in monitor.get(KEYS["info"], timeout=1.0):
+                for reply in live_counters.get(KEYS["info"], timeout=1.0):
                     if reply.ok is not None:
                         return json.loads(reply.ok.payload.to_bytes())["counters"]["actions"]
             pytest.fail(f"no answer from the server:\n{server.text()}")
@@ -278,7 +287,9 @@ def test_flood_neither_displaces_real_actions_nor_gets_junk_applied(
             # The server's window nests in the controller's (controller first at the start,
             # last at the end, once every action the server counted has arrived), so how long
             # a query or a delivery takes under load does not matter.
-            before = _control_info(monitor) or _wait_info(monitor, ctl, bool, "live counters")
+            before = _control_info(live_counters) or _wait_info(
+                live_counters, ctl, bool, "live counters"
+            )
             sent_before = server_actions()
             end = time.monotonic() + RUN_TIMEOUT
             while (sent_after := server_actions()) < sent_before + 20:
@@ -288,7 +299,7 @@ def test_flood_neither_displaces_real_actions_nor_gets_junk_applied(
             # the window's start): none is pushed out of the ring by the junk. An action lost in
             # the flood never arrives, and the wait fails.
             after = _wait_info(
-                monitor,
+                live_counters,
                 ctl,
                 lambda i: genuine(i) - genuine(before) >= sent_after - sent_before - 3,
                 f"the server's actions of the {name} phase at the gate",
