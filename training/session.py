@@ -2,7 +2,7 @@
 
 * Ray already initialised in this process (a test, a notebook, a ``ray job``): used as it is
   and left running.
-* ``RAY_ADDRESS`` set: joins that cluster, and disconnects at the end.
+* ``RAY_ADDRESS`` set (other than ``local``): joins that cluster, and disconnects at the end.
 * Otherwise: starts a local, single-machine Ray on this machine's cores (or ``num_cpus``)
   without the dashboard. Every port it opens is on the loopback address, and no process it
   started is left when the session ends, nor shortly after this process is killed.
@@ -102,7 +102,7 @@ def ray_session(num_cpus: int | None = None) -> Iterator[RaySession]:
         yield _describe(started=False)
         return
     address = os.environ.get("RAY_ADDRESS")
-    if address:
+    if address and address != "local":  # "local": Ray's own word for a new local instance
         ray.init(address=address)
         try:
             yield _describe(started=True)

@@ -17,7 +17,7 @@ from training.rundir import ACTORS_FILE, CHECKPOINT_DIR, METRICS_FILE, load_repl
 
 @pytest.fixture(autouse=True)
 def _no_cluster(monkeypatch):
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ADDRESS", "local")  # a Ray of its own
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ TRAIN_ROWS = (
 
 @pytest.fixture(autouse=True)
 def _no_cluster(monkeypatch):
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ADDRESS", "local")  # a Ray of its own
 
 
 def test_bench_train_prints_every_key(capsys):

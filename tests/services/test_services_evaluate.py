@@ -46,7 +46,7 @@ def results(tmp_path_factory, runs_dir):
 
     import ray
 
-    os.environ.pop("RAY_ADDRESS", None)
+    os.environ["RAY_ADDRESS"] = "local"  # a Ray of its own
     root = tmp_path_factory.mktemp("eval")
     runs = runs_dir
     ray.init(num_cpus=2, include_dashboard=False)  # the commands use it as is

@@ -15,7 +15,7 @@ from training.rundir import CHECKPOINT_DIR, MARKER_FILE, METRICS_FILE
 
 @pytest.fixture(autouse=True)
 def _no_cluster(monkeypatch):
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ADDRESS", "local")  # a Ray of its own
 
 
 def _sweep(out, *extra):

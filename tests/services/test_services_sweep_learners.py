@@ -17,7 +17,7 @@ LEARNERS = ("recovery-rl", "sac-lag")
 
 @pytest.fixture(autouse=True)
 def _no_cluster(monkeypatch):
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ADDRESS", "local")  # a Ray of its own
 
 
 def _sweep(out):

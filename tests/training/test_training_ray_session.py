@@ -110,7 +110,7 @@ def fresh_ray(monkeypatch):
 
     if ray.is_initialized():
         pytest.skip("Ray is already initialised in this process; ray_session would reuse it")
-    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_ADDRESS", "local")  # a Ray of its own
     return ray
 
 
