@@ -176,6 +176,22 @@ class StackEngine:
         width (None: one scalar per sample)."""
         raise NotImplementedError
 
+    def _actor_alpha_step(
+        self, grads: list[torch.Tensor], logp: torch.Tensor, metrics: dict[str, torch.Tensor]
+    ) -> None:
+        """Adam on the actor's gradients and, with autotuned alpha, on log alpha's, in one
+        kernel call (alpha's step does not depend on the actor's); adds ``alpha_loss`` and
+        ``alpha`` to `metrics`."""
+        cfg, opt = self.config, self.optimizers
+        items = [(opt["actor"], grads)]
+        if cfg.autotune_alpha:
+            shifted = (logp + cfg.target_entropy).mean(1)
+            # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
+            metrics["alpha_loss"] = -self.log_alpha * shifted
+            items.append((opt["alpha"], [-shifted]))
+        adam_step(items)
+        metrics["alpha"] = self.log_alpha.exp()
+
     def compile(self) -> None:
         """Run the steps' loss-and-gradient functions through torch.compile.
 
@@ -382,16 +398,7 @@ class StackedLearner(StackEngine):
             "q_mean": q_mean,
             "entropy": -logp.mean(1),
         }
-        items = [(opt["actor"], grads)]
-        if cfg.autotune_alpha:
-            shifted = (logp + cfg.target_entropy).mean(1)
-            # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
-            # Alpha's step does not depend on the actor's, so one kernel call does both.
-            metrics["alpha_loss"] = -self.log_alpha * shifted
-            items.append((opt["alpha"], [-shifted]))
-        adam_step(items)
-        metrics["alpha"] = self.log_alpha.exp()
-
+        self._actor_alpha_step(grads, logp, metrics)
         nets["critic_target"].lerp_from(nets["critic"], cfg.tau)
         return metrics
 

@@ -154,14 +154,7 @@ class StackedLagrangian(StackEngine):
         cost_q = qc_pi.mean(2)
         for i, name in enumerate(self.constraints):
             metrics[f"cost_q_{name}"] = cost_q[:, i]
-        items = [(opt["actor"], grads)]
-        if cfg.autotune_alpha:
-            shifted = (logp + cfg.target_entropy).mean(1)
-            # alpha_loss = -mean(log_alpha * (logp + target)), so its gradient is -shifted.
-            metrics["alpha_loss"] = -self.log_alpha * shifted
-            items.append((opt["alpha"], [-shifted]))
-        adam_step(items)
-        metrics["alpha"] = self.log_alpha.exp()
+        self._actor_alpha_step(grads, logp, metrics)
 
         nets["critic_target"].lerp_from(nets["critic"], cfg.tau)
         nets["cost_target"].lerp_from(nets["cost"], cfg.tau)
