@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats
@@ -63,6 +63,24 @@ def _strata(groups: Sequence[Sequence[float]]) -> list[np.ndarray]:
     return [g for g in out if g.size]
 
 
+def _percentile_interval(
+    samples: list[np.ndarray], statistic: Any, confidence: float, resamples: int, seed: int
+) -> tuple[float, float]:
+    """The percentile bootstrap interval of `statistic` over `samples`, each resampled on its
+    own (`scipy.stats.bootstrap`, vectorised, seeded)."""
+    res = stats.bootstrap(
+        samples,
+        statistic,
+        n_resamples=resamples,
+        confidence_level=confidence,
+        method="percentile",
+        vectorized=True,
+        rng=np.random.default_rng(seed),
+    )
+    ci = res.confidence_interval
+    return float(ci.low), float(ci.high)
+
+
 def iqm_interval(
     groups: Sequence[Sequence[float]],
     *,
@@ -91,17 +109,8 @@ def iqm_interval(
     def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
         return iqm(np.concatenate(samples, axis=axis), axis=axis)
 
-    res = stats.bootstrap(
-        strata,
-        statistic,
-        n_resamples=resamples,
-        confidence_level=confidence,
-        method="percentile",
-        vectorized=True,
-        rng=np.random.default_rng(seed),
-    )
-    ci = res.confidence_interval
-    return Interval(point, float(ci.low), float(ci.high), n)
+    low, high = _percentile_interval(strata, statistic, confidence, resamples, seed)
+    return Interval(point, low, high, n)
 
 
 def wilson(successes: int, trials: int, confidence: float = CONFIDENCE) -> Interval:
@@ -151,17 +160,8 @@ def probability_of_improvement(
     def statistic(xs: np.ndarray, ys: np.ndarray, axis: int = -1) -> np.ndarray:
         return _improvement(np.moveaxis(xs, axis, -1), np.moveaxis(ys, axis, -1))
 
-    res = stats.bootstrap(
-        (xa, yb),
-        statistic,
-        n_resamples=resamples,
-        confidence_level=confidence,
-        method="percentile",
-        vectorized=True,
-        rng=np.random.default_rng(seed),
-    )
-    ci = res.confidence_interval
-    return Interval(point, float(ci.low), float(ci.high), n)
+    low, high = _percentile_interval([xa, yb], statistic, confidence, resamples, seed)
+    return Interval(point, low, high, n)
 
 
 def verdict(interval: Interval, threshold: float, *, higher_holds: bool = True) -> Verdict:
