@@ -19,6 +19,7 @@ operands from the cache). Prints nothing; services/ formats the result.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import sys
 import time
@@ -34,7 +35,6 @@ from learner.agent import Agent
 from learner.config import AgentConfig
 from learner.multi import MultiSeedAgent
 from learner.replay import RiskReplay, TaskReplay
-from learner.stacked import StackedLearner
 
 _N_SYNTHETIC = 20_000  # replay fill; about the size of the reference's offline data
 _VIOLATION_RATE = 0.034  # the paper's offline data: 1,363 violations in 40,000 tuples
@@ -103,15 +103,33 @@ def update_flops(cfg: AgentConfig, batch_size: int) -> int:
     return sum(2 * m * k * n * c for (m, k, n, _), c in update_gemms(cfg, batch_size).items())
 
 
+def is_hidden_gemm(gemm: Gemm, hidden: int) -> bool:
+    """Whether a product of `update_gemms` is one of a hidden-to-hidden layer's three (its
+    forward product, input gradient and weight gradient): those that run in bf16 under
+    ``precision="bf16"`` (`learner.precision`)."""
+    m, k, n, how = gemm
+    if how == "wgrad":  # dY (out, batch) @ X^T (batch, in)
+        return m == hidden and n == hidden
+    return m == hidden and k == hidden  # fwd W (out, in) @ X, dgrad W^T (in, out) @ dY
+
+
 def matmul_seconds(
-    cfg: AgentConfig, batch_size: int, device: torch.device, reps: int = 5, rounds: int = 3
+    cfg: AgentConfig,
+    batch_size: int,
+    device: torch.device,
+    reps: int = 5,
+    rounds: int = 3,
+    precision: str = "fp32",
 ) -> float:
     """Best-case time of one update's matrix products: each distinct GEMM timed alone as a
-    2-D matmul of its exact shape and operand layout, best of `rounds`, times its count."""
+    2-D matmul of its exact shape and operand layout, best of `rounds`, times its count; in
+    `precision` ("fp32", or "bf16": the hidden layers' products on bf16 operands, as the
+    bf16 update runs them)."""
     is_cuda = device.type == "cuda"
     total = 0.0
-    for (m, k, n, how), count in update_gemms(cfg, batch_size).items():
-        fn = _gemm(m, k, n, how, device)
+    for gemm, count in update_gemms(cfg, batch_size).items():
+        low = precision == "bf16" and is_hidden_gemm(gemm, cfg.hidden)
+        fn = _gemm(*gemm, device, torch.bfloat16 if low else torch.float32)
         for _ in range(2):
             fn()
         best = float("inf")
@@ -128,12 +146,14 @@ def matmul_seconds(
     return total
 
 
-def _gemm(m: int, k: int, n: int, how: str, device: torch.device) -> Callable[[], Any]:
+def _gemm(
+    m: int, k: int, n: int, how: str, device: torch.device, dtype: torch.dtype = torch.float32
+) -> Callable[[], Any]:
     """A matmul (m, k) @ (k, n) with the operand layouts the update's product of `how` has."""
     gen = torch.Generator().manual_seed(0)
 
     def rand(*shape: int) -> torch.Tensor:
-        return torch.randn(*shape, generator=gen).to(device)
+        return torch.randn(*shape, generator=gen).to(device, dtype)
 
     if how == "fwd":  # W (out, in) @ X (in, batch)
         lhs, rhs = rand(m, k), rand(k, n)
@@ -150,35 +170,40 @@ def bench_learner(
     batch_size: int = 256,
     hidden: int = 256,
     compile: bool = False,
+    precision: str = "fp32",
 ) -> dict[str, Any]:
-    """Full updates for about `seconds` on `device`: the rate, the matmul-bound limit measured
-    in the same run, and their ratio.
+    """Full updates for about `seconds` on `device`: the rate, the matmul-bound limits
+    measured in the same run (fp32's and bf16's), and the ratios.
 
     device: a torch device string, or "auto" for CUDA when available, else CPU.
     compile: run the update through torch.compile (StackedLearner.compile); the
     compilation happens in the untimed warm-up.
+    precision: the update's (`learner.precision`: fp32, bf16 or auto). When it resolves to
+    bf16, an fp32 agent's updates run in the same rounds, for the speed-up.
     Raises RuntimeError for a CUDA device when torch has no CUDA.
     """
     dev = _resolve(device, "bench_learner")
-    cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
-    agent = Agent(cfg)
-    if compile:
-        agent._stack.compile()
-    task, risk = _synthetic_replays(cfg, np.random.default_rng(0))
-    rng = np.random.default_rng(1)
-    out = _measure(
-        agent._stack,
-        lambda n: agent.train_on(task, risk, n, batch_size, rng),
-        lambda: (task.sample_rows(batch_size, rng), risk.sample_rows(batch_size, rng)),
-        cfg,
-        seconds,
-    )
-    out.update(_describe(agent.device, cfg), compiled=compile)
-    # One update's samples from both replays, timed alone (the timed updates include them).
+    base = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
+    task, risk = _synthetic_replays(base, np.random.default_rng(0))
+
+    def arm(p: str) -> _Arm:
+        agent = Agent(dataclasses.replace(base, precision=p))
+        if compile:
+            agent._stack.compile()
+        rng = np.random.default_rng(1)
+        return _Arm(
+            agent._stack,
+            lambda n: agent.train_on(task, risk, n, batch_size, rng),
+            lambda: (task.sample_rows(batch_size, rng), risk.sample_rows(batch_size, rng)),
+        )
+
+    out = _measure_arms(arm, precision, base, seconds)
+    out.update(_describe(dev, base), compiled=compile)
     out["updates"] = out.pop("steps")
     out["updates_per_s"] = out.pop("steps_per_s")
     out["best_updates_per_s"] = out.pop("best_steps_per_s")
     out["ms_per_update"] = 1e3 / out["updates_per_s"]
+    # One update's samples from both replays, timed alone (the timed updates include them).
     out["sample_ms_per_update"] = out.pop("sample_ms_per_step")
     return out
 
@@ -190,35 +215,36 @@ def bench_multi_learner(
     batch_size: int = 256,
     hidden: int = 256,
     compile: bool = False,
+    precision: str = "fp32",
 ) -> dict[str, Any]:
     """`seeds` agents trained at once by a MultiSeedAgent: seed-updates/s (one seed's full
-    update counts one), against the single agent's matmul-bound limit of the same run.
+    update counts one), against the single agent's matmul-bound limits of the same run.
     Arguments as bench_learner."""
     dev = _resolve(device, "bench_multi_learner")
     if seeds < 1:
         raise ValueError(f"seeds={seeds} must be >= 1")
-    cfg = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
-    group = MultiSeedAgent([AgentConfig(**{**cfg.to_dict(), "seed": s}) for s in range(seeds)])
-    if compile:
-        group._stack.compile()
-    replays = [_synthetic_replays(cfg, np.random.default_rng(s)) for s in range(seeds)]
+    base = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
+    replays = [_synthetic_replays(base, np.random.default_rng(s)) for s in range(seeds)]
     tasks, risks = [r[0] for r in replays], [r[1] for r in replays]
-    rngs = [np.random.default_rng(100 + s) for s in range(seeds)]
 
-    def sample() -> None:
-        for t, r, g in zip(tasks, risks, rngs, strict=True):
-            t.sample_rows(batch_size, g)
-            r.sample_rows(batch_size, g)
+    def arm(p: str) -> _Arm:
+        cfg = dataclasses.replace(base, precision=p)
+        group = MultiSeedAgent([dataclasses.replace(cfg, seed=s) for s in range(seeds)])
+        if compile:
+            group._stack.compile()
+        rngs = [np.random.default_rng(100 + s) for s in range(seeds)]
 
-    out = _measure(
-        group._stack,
-        lambda n: group.train_on(tasks, risks, n, batch_size, rngs),
-        sample,
-        cfg,
-        seconds,
-        seeds=seeds,
-    )
-    out.update(_describe(dev, cfg), compiled=compile)
+        def sample() -> None:
+            for t, r, g in zip(tasks, risks, rngs, strict=True):
+                t.sample_rows(batch_size, g)
+                r.sample_rows(batch_size, g)
+
+        return _Arm(
+            group._stack, lambda n: group.train_on(tasks, risks, n, batch_size, rngs), sample
+        )
+
+    out = _measure_arms(arm, precision, base, seconds, seeds=seeds)
+    out.update(_describe(dev, base), compiled=compile)
     out["seeds"] = seeds
     out["group_updates"] = out.pop("steps")
     out["group_updates_per_s"] = out.pop("steps_per_s")
@@ -228,75 +254,110 @@ def bench_multi_learner(
     return out
 
 
-def _measure(
-    stack: StackedLearner,
-    train: Callable[[int], Any],
-    sample: Callable[[], Any],
+@dataclasses.dataclass
+class _Arm:
+    """One learner under measurement: its engine, `train(n)` and one update's sampling."""
+
+    stack: Any
+    train: Callable[[int], Any]
+    sample: Callable[[], Any]
+    best_step: float = float("inf")
+    steps: int = 0
+    elapsed: float = 0.0
+    chunk: int = 1
+
+
+def _measure_arms(
+    make: Callable[[str], _Arm],
+    precision: str,
     cfg: AgentConfig,
     seconds: float,
     seeds: int = 1,
 ) -> dict[str, Any]:
-    """Interleaved rounds of (matmul limit, chunks of updates); best and overall figures."""
-    dev = stack.device
+    """Interleaved rounds of (the fp32 and bf16 matmul limits, chunks of updates of the
+    measured learner and, when it runs in bf16, of an fp32 one); best and overall figures.
+
+    Every ratio is per seed against the single agent's limit: ``ratio_to_limit`` against the
+    limit of the update's own precision, ``ratio_to_fp32_limit`` against fp32's."""
+    main = make(precision)
+    choice = main.stack.precision
+    arms = {"main": main}
+    if choice.precision == "bf16":
+        arms["fp32"] = make("fp32")
+    dev = main.stack.device
     is_cuda = dev.type == "cuda"
 
     def sync() -> None:
         if is_cuda:
             torch.cuda.synchronize(dev)
 
-    train(_WARMUP_STEPS)
-    sync()
-    # Chunk length in updates, from a first timed chunk.
-    t0 = time.perf_counter()
-    train(2)
-    sync()
     chunk_s = _CHUNK_S.get(dev.type, 0.05)
-    chunk = max(1, int(chunk_s / max((time.perf_counter() - t0) / 2, 1e-6)))
+    for a in arms.values():
+        a.train(_WARMUP_STEPS)
+        sync()
+        # Chunk length in updates, from a first timed chunk.
+        t0 = time.perf_counter()
+        a.train(2)
+        sync()
+        a.chunk = max(1, int(chunk_s / max((time.perf_counter() - t0) / 2, 1e-6)))
 
-    best_gemm, best_step = float("inf"), float("inf")
-    steps, elapsed = 0, 0.0
+    best_gemm = {"fp32": float("inf"), "bf16": float("inf")}
     per_round = seconds / _ROUNDS
     for _ in range(_ROUNDS):
-        best_gemm = min(best_gemm, matmul_seconds(cfg, cfg.batch_size, dev))
-        round_start = time.perf_counter()
-        while True:
-            t0 = time.perf_counter()
-            train(chunk)  # reads the metrics back once: on CUDA that waits for the chunk
-            sync()
-            t1 = time.perf_counter()
-            best_step = min(best_step, (t1 - t0) / chunk)
-            steps += chunk
-            if t1 - round_start >= per_round:
-                elapsed += t1 - round_start
-                break
+        for p in best_gemm:
+            best_gemm[p] = min(best_gemm[p], matmul_seconds(cfg, cfg.batch_size, dev, precision=p))
+        for a in arms.values():
+            round_start = time.perf_counter()
+            while True:
+                t0 = time.perf_counter()
+                a.train(a.chunk)  # reads the metrics back once: on CUDA that waits for the chunk
+                sync()
+                t1 = time.perf_counter()
+                a.best_step = min(a.best_step, (t1 - t0) / a.chunk)
+                a.steps += a.chunk
+                if t1 - round_start >= per_round:
+                    a.elapsed += t1 - round_start
+                    break
 
     n_sample = 50
     t0 = time.perf_counter()
     for _ in range(n_sample):
-        sample()
+        main.sample()
     sample_s = (time.perf_counter() - t0) / n_sample
 
-    limit = 1.0 / best_gemm
-    best_rate = seeds / best_step
-    share = gemm_time_share(train, _PROFILED_STEPS, cuda=is_cuda)
-    return {
-        "steps": steps,
-        "seconds": elapsed,
-        "steps_per_s": steps / elapsed,
-        "best_steps_per_s": 1.0 / best_step,
+    limits = {p: 1.0 / t for p, t in best_gemm.items()}
+    own = limits[choice.precision]
+    best_rate = seeds / main.best_step
+    share = gemm_time_share(main.train, _PROFILED_STEPS, cuda=is_cuda)
+    flops = update_flops(cfg, cfg.batch_size)
+    out = {
+        "precision": choice.to_dict(),
+        "steps": main.steps,
+        "seconds": main.elapsed,
+        "steps_per_s": main.steps / main.elapsed,
+        "best_steps_per_s": 1.0 / main.best_step,
         "sample_ms_per_step": 1e3 * sample_s,
-        "matmul_gflop_per_update": update_flops(cfg, cfg.batch_size) / 1e9,
-        "matmul_ms_per_update": 1e3 * best_gemm,
-        "matmul_gflop_per_s": update_flops(cfg, cfg.batch_size) * limit / 1e9,
-        "limit_updates_per_s": limit,
+        "matmul_gflop_per_update": flops / 1e9,
+        "matmul_ms_per_update": 1e3 / own,
+        "matmul_gflop_per_s": flops * own / 1e9,
+        "limit_updates_per_s": own,
+        "limit_fp32_updates_per_s": limits["fp32"],
+        "limit_bf16_updates_per_s": limits["bf16"],
         # Rate over limit, both from their least disturbed rounds; per seed for a group.
-        "ratio_to_limit": best_rate / limit,
+        "ratio_to_limit": best_rate / own,
+        "ratio_to_fp32_limit": best_rate / limits["fp32"],
+        "ratio_to_bf16_limit": best_rate / limits["bf16"],
         # The same from the overall rate, which also carries whatever load the machine had.
-        "ratio_to_limit_overall": seeds * steps / elapsed / limit,
+        "ratio_to_limit_overall": seeds * main.steps / main.elapsed / own,
         "gemm_share": share,
         # Speed of the products inside the update against the same products timed alone.
-        "gemm_efficiency": best_rate / limit / share if share > 0 else float("nan"),
+        "gemm_efficiency": best_rate / own / share if share > 0 else float("nan"),
     }
+    if "fp32" in arms:
+        fp32 = arms["fp32"]
+        out["fp32_best_steps_per_s"] = 1.0 / fp32.best_step
+        out["speedup_over_fp32"] = fp32.best_step / main.best_step
+    return out
 
 
 def gemm_time_share(train: Callable[[int], Any], steps: int, cuda: bool = False) -> float:
@@ -422,9 +483,10 @@ def freed_memory_page_faults(repeats: int = 3) -> dict[str, float]:
     }
 
 
-def print_bench_learner(seconds: float) -> dict[str, dict]:
-    """The learner against its matmul-bound limit, one agent and groups of 5 and 10 seeds, on
-    CPU and (when present) CUDA; then offline collection per actor."""
+def print_bench_learner(seconds: float, precision: str = "auto") -> dict[str, dict]:
+    """The learner against its matmul-bound limits, one agent and groups of 5 and 10 seeds, on
+    CPU and (when present) CUDA, in `precision` (beside fp32 when that is bf16); then
+    offline collection per actor."""
     from bench.sim import rate_of
     from learner import memory
     from offline_data.collect import WorkerStream
@@ -432,27 +494,33 @@ def print_bench_learner(seconds: float) -> dict[str, dict]:
     out: dict[str, dict] = {}
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     for dev in devices:
-        res = bench_learner(device=dev, seconds=seconds)
+        res = bench_learner(device=dev, seconds=seconds, precision=precision)
         out[f"{dev}/single"] = res
+        choice = res["precision"]
         print(
             f"bench learner [{dev}: {res['device_name']}, torch {res['torch_version']}, "
             f"{res['torch_threads']} threads, batch {res['batch_size']}, "
             f"hidden {res['hidden']}; best of interleaved rounds]"
         )
-        print(
-            f"  matmul-bound limit      {res['limit_updates_per_s']:>8,.1f} updates/s   "
-            f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
-            f"{res['matmul_gflop_per_s']:,.0f} GFLOP/s)"
-        )
+        print(f"  precision               {_precision_line(choice)}")
+        for p in ("fp32", "bf16"):
+            limit = res[f"limit_{p}_updates_per_s"]
+            print(
+                f"  matmul-bound limit {p}  {limit:>8,.1f} updates/s   "
+                f"({res['matmul_gflop_per_update']:.2f} GFLOP/update at "
+                f"{res['matmul_gflop_per_update'] * limit:,.0f} GFLOP/s"
+                f"{'; hidden layers in bf16' if p == 'bf16' else ''})"
+            )
         print(
             f"  single agent            {res['best_updates_per_s']:>8,.1f} updates/s   "
-            f"ratio {res['ratio_to_limit']:.2f}   (overall {res['updates_per_s']:,.1f}/s, "
-            f"ratio {res['ratio_to_limit_overall']:.2f}; sampling "
-            f"{res['sample_ms_per_update']:.3f} ms/update)"
+            f"ratio {res['ratio_to_limit']:.2f}   ({choice['precision']}; overall "
+            f"{res['updates_per_s']:,.1f}/s, ratio {res['ratio_to_limit_overall']:.2f}; "
+            f"sampling {res['sample_ms_per_update']:.3f} ms/update)"
         )
+        print(_ratios_line(res, 1))
         print(_gemm_line(res))
         for seeds in (5, 10):
-            m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds)
+            m = bench_multi_learner(seeds=seeds, device=dev, seconds=seconds, precision=precision)
             out[f"{dev}/seeds{seeds}"] = m
             print(
                 f"  {seeds:>2} seeds at once       {m['best_seed_updates_per_s']:>8,.1f} "
@@ -460,6 +528,7 @@ def print_bench_learner(seconds: float) -> dict[str, dict]:
                 f"{m['seed_updates_per_s']:,.1f}/s, ratio {m['ratio_to_limit_overall']:.2f}; "
                 f"limit this run {m['limit_updates_per_s']:,.1f}/s)"
             )
+            print(_ratios_line(m, seeds))
             print(_gemm_line(m))
     pf = freed_memory_page_faults()
     print(
@@ -474,6 +543,28 @@ def print_bench_learner(seconds: float) -> dict[str, dict]:
     rate = rate_of(lambda: stream.collect(50), seconds, 50)
     print(f"bench offline collection: {rate:,.1f} transitions/s per actor (behaviour policy)")
     return out
+
+
+def _precision_line(choice: dict[str, Any]) -> str:
+    line = f"{choice['precision']} (asked {choice['requested']}; bf16 units: "
+    line += choice["bf16_hardware"]
+    if choice.get("probe_speedup") is not None:
+        line += f"; start-up probe: bf16 {choice['probe_speedup']:.2f}x fp32"
+    return line + ")"
+
+
+def _ratios_line(res: dict, seeds: int) -> str:
+    """The rate against both limits and, for a bf16 update, the fp32 update of this run."""
+    line = (
+        f"{'':28}ratio to the fp32 limit {res['ratio_to_fp32_limit']:.2f}, "
+        f"to the bf16 limit {res['ratio_to_bf16_limit']:.2f}"
+    )
+    if "speedup_over_fp32" in res:
+        line += (
+            f"; {res['speedup_over_fp32']:.2f}x the fp32 update of this run "
+            f"({seeds * res['fp32_best_steps_per_s']:,.1f}/s)"
+        )
+    return line
 
 
 def _gemm_line(res: dict) -> str:

@@ -76,14 +76,19 @@ def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
 
 
 def bench_train(
-    seconds: float, config: str = "agnostic", fragment: int = 50, group: int = 5
-) -> dict[str, float]:
-    """The rates of the module docstring, each measured for about `seconds`; ValueError when
-    Ray has fewer than 2 CPUs."""
+    seconds: float,
+    config: str = "agnostic",
+    fragment: int = 50,
+    group: int = 5,
+    precision: str = "auto",
+) -> dict[str, Any]:
+    """The rates of the module docstring, each measured for about `seconds`, with the
+    learner's update in `precision` (`learner.precision`); ValueError when Ray has fewer
+    than 2 CPUs."""
     from actors.agents import maze_agent_config
     from training.session import ray_session
 
-    cfg = maze_agent_config(seed=0)
+    cfg = maze_agent_config(seed=0, precision=precision)
     max_steps = 200
     out = {"plain_loop_steps_per_s": _plain_loop_rate(cfg, config, max_steps, seconds)}
     with ray_session() as session:
@@ -92,7 +97,7 @@ def bench_train(
             raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
         frags = _collection_rates(out, cfg, config, max_steps, fragment, seconds)
         _learner_rates(out, cfg, cpus, frags, group, seconds)
-        _training_rates(out, config, fragment, max_steps, group, seconds)
+        _training_rates(out, config, fragment, max_steps, group, seconds, precision)
     out["speedup_group_to_1_seed"] = (
         out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
     )
@@ -184,12 +189,13 @@ def _learner_rates(
 
     threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
     learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
+    out["precision"] = ray.get(learner.precision.remote())
     ray.get([learner.add_fragment.remote(0, f) for f in frags])
     out["learner_updates_per_s"] = rate_of(
         lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
     )
     ray.kill(learner)
-    configs = [maze_agent_config(seed=s).to_dict() for s in range(group)]
+    configs = [maze_agent_config(seed=s, precision=cfg.precision).to_dict() for s in range(group)]
     threads = learner_threads(TrainConfig(), cpus, 1, group)
     glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
     ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
@@ -207,7 +213,13 @@ def _learner_rates(
 
 
 def _training_rates(
-    out: dict[str, float], config: str, fragment: int, max_steps: int, group: int, seconds: float
+    out: dict[str, Any],
+    config: str,
+    fragment: int,
+    max_steps: int,
+    group: int,
+    seconds: float,
+    precision: str,
 ) -> None:
     """The rates of real `train` and `train_group` runs into `out`, each run long enough for
     several train chunks at the learner rates already in `out`."""
@@ -222,6 +234,7 @@ def _training_rates(
         base = TrainConfig(
             config=config, warmup=warmup, random_warmup=warmup, fragment=fragment,
             pretrain_data="none", progress=False, rerun="none", max_steps=max_steps,
+            precision=precision,
         )  # fmt: skip
         steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
         _TimedDriver.runs = []
@@ -259,14 +272,15 @@ def _put(out: dict[str, float], key: str, unit: str, wall: float, steps: int) ->
 
 
 def print_bench_train(
-    seconds: float, config: str = "agnostic", fragment: int = 50
-) -> dict[str, float]:
+    seconds: float, config: str = "agnostic", fragment: int = 50, precision: str = "auto"
+) -> dict[str, Any]:
     """`bench_train`, printed: collection only, learner only and training end
     to end, for one seed and for a group of 5 seeds in one learner."""
-    out = bench_train(seconds, config=config, fragment=fragment)
+    out = bench_train(seconds, config=config, fragment=fragment, precision=precision)
     print(
         f"bench train [{config}, fragment {fragment}, untrained policy, {out['cpus']:.0f} Ray "
-        f"CPUs, {seconds:g} s each]"
+        f"CPUs, {seconds:g} s each; learner in {out['precision']['precision']} (asked "
+        f"{precision})]"
     )
     rows = [
         ("collection only", "plain loop in this process", "plain_loop_steps_per_s", "env steps/s"),

@@ -95,6 +95,10 @@ class LearnerActor:
     def size(self) -> int:
         return len(self.configs)
 
+    def precision(self) -> dict[str, Any]:
+        """What the update runs in on this actor's device (`learner.precision`), as a dict."""
+        return self.agent.precision.to_dict()
+
     # -- data in ---------------------------------------------------------------------------
 
     def add_fragment(self, i: int, fragment: Mapping[str, Any]) -> int:

@@ -32,6 +32,7 @@ from torch import nn
 from learner.config import AgentConfig
 from learner.networks import ObsView
 from learner.optim import ADAM_KEYS, StackedAdam, adam_state_tensors
+from learner.precision import PrecisionChoice
 from learner.stacked import StackEngine
 
 RNG_KEYS = ("rng.act", "rng.learn")
@@ -338,6 +339,11 @@ class AgentBase:
 
     # -- the stack ---------------------------------------------------------------------
 
+    @property
+    def precision(self) -> PrecisionChoice:
+        """What this agent's update runs in (`learner.precision`)."""
+        return self._stack.precision
+
     def _own_stack(self, method: str) -> None:
         if self._stack.size != 1:
             raise RuntimeError(
@@ -384,6 +390,11 @@ class SeedGroupBase:
     @property
     def device(self) -> torch.device:
         return self._stack.device
+
+    @property
+    def precision(self) -> PrecisionChoice:
+        """What the group's update runs in (`learner.precision`)."""
+        return self._stack.precision
 
     def agent(self, i: int) -> AgentBase:
         """Seed i as its lone agent (acting, weights, `save_checkpoint`); train it via the

@@ -13,6 +13,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from learner.precision import PRECISIONS
+
 # Default observation layout of the maze env: wrench [fx, fy, fz, tx, ty, tz], tool [px, py, pz].
 _DEFAULT_OBS_DIM = 9
 _WRENCH_IDX = (0, 1, 2, 3, 4, 5)
@@ -86,6 +88,10 @@ class AgentConfig:
     """Capacity of the risk replay buffer the learner builds."""
     device: str = "cpu"
     """Torch device of the networks and optimisers, e.g. "cpu" or "cuda:0"."""
+    precision: str = "fp32"
+    """The update's hidden-layer products: "fp32", "bf16" (fp32 accumulation, fp32 master
+    weights and optimiser state) or "auto" (bf16 where the device runs it faster);
+    `learner.precision`. Acting and checkpoints are fp32 in every mode."""
     seed: int = 0
     """Seed of network initialisation, action sampling and update noise."""
 
@@ -124,6 +130,8 @@ class AgentConfig:
             set_(self, "target_entropy", -float(self.act_dim))
         else:
             _check_range(self, "target_entropy", -math.inf, math.inf, "a finite number")
+        if self.precision not in PRECISIONS:
+            raise _fail("precision", self.precision, f"one of {list(PRECISIONS)}")
         if not isinstance(self.device, str) or not self.device:
             raise ValueError(
                 f"AgentConfig.device={self.device!r} is invalid; expected a torch device string "

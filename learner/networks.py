@@ -101,23 +101,43 @@ def stacked_mlp(x: torch.Tensor, params: Sequence[torch.Tensor], share: int = 1)
     return stacked_mlp_forward(x, params, share)[0]
 
 
-MLPCache = tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]
+MLPCache = tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, torch.Tensor | None]
 
 
 def stacked_mlp_forward(
     x: torch.Tensor, params: Sequence[torch.Tensor], share: int = 1
 ) -> tuple[torch.Tensor, MLPCache]:
-    """`stacked_mlp` and what `stacked_mlp_backward` needs: (input, h1, h2, share)."""
-    w0, b0, w1, b1, w2, _ = params
+    """`stacked_mlp` and what `stacked_mlp_backward` needs: (input, h1, h2, share, h1 in the
+    low precision or None).
+
+    params may carry a seventh tensor, the hidden weight w1 in a low precision (bf16, see
+    `learner.precision`): then the hidden layer's product runs on low-precision operands
+    (fp32 accumulation, the result rounded once), and so do its two backward products.
+    """
+    w0, b0, w1, b1, w2, b2 = params[:6]
+    w1_low = params[6] if len(params) > 6 else None
     g = 1 if w0.dim() == 2 else w0.shape[0]
     hidden = w0.shape[-2]
     w0, b0 = _first_layer(w0, b0, g, share)
     if w0.dim() == 2 and x.dim() == 3:
         x = x.squeeze(0)
     h1 = stacked_linear(w0, b0, x, relu=True)
-    h2 = stacked_linear(w1, b1, _hidden_view(h1, g, hidden, share), relu=True)
-    out = stacked_linear(w2, params[5], h2)
-    return (out if out.dim() == 3 else out.unsqueeze(0)), (x, h1, h2, share)
+    h1v = _hidden_view(h1, g, hidden, share)
+    h1_low = None
+    if w1_low is None:
+        h2 = stacked_linear(w1, b1, h1v, relu=True)
+    else:
+        h1_low = h1v.to(w1_low.dtype)
+        # Back to fp32, then bias and ReLU in one pass: a mixed-precision add (bf16 + fp32)
+        # would cost four times as long on CPU.
+        z2 = _mm(w1_low, h1_low).float()
+        h2 = (
+            _ADD_RELU(z2, b1)
+            if _ADD_RELU is not None and z2.device.type == "cpu"
+            else z2.add_(b1).relu_()
+        )
+    out = stacked_linear(w2, b2, h2)
+    return (out if out.dim() == 3 else out.unsqueeze(0)), (x, h1, h2, share, h1_low)
 
 
 def stacked_mlp_backward(
@@ -130,12 +150,15 @@ def stacked_mlp_backward(
 ) -> tuple[list[torch.Tensor] | None, torch.Tensor | None]:
     """Gradients of a `stacked_mlp_forward` pass given d_out = dLoss/dout (G, out, B).
 
-    Returns (gradients of the six parameter tensors in their shapes, or None unless
+    Returns (gradients of the six parameter tensors in their shapes, fp32, or None unless
     want_dw; dLoss/dx (G // share, in, B), or None unless want_dx). Only the products asked
-    for run: a pass trained on data needs no dx, one through frozen weights no dw.
+    for run: a pass trained on data needs no dx, one through frozen weights no dw. With a
+    low-precision w1 in params (as the forward pass had), the hidden layer's two backward
+    products run in that precision.
     """
-    w0, b0, w1, _, w2, _ = params
-    x, h1, h2, share = cache
+    w0, b0, w1, _, w2, _ = params[:6]
+    w1_low = params[6] if len(params) > 6 else None
+    x, h1, h2, share, h1_low = cache
     g = 1 if w0.dim() == 2 else w0.shape[0]
     hidden = w0.shape[-2]
     w0g, _ = _first_layer(w0, b0, g, share)
@@ -146,13 +169,23 @@ def stacked_mlp_backward(
     # With one output feature (the critics) this product is an outer one (K = 1), which a
     # broadcast multiply computes faster than a GEMM.
     dz2 = _relu_backward(w2t * d_out if w2.shape[-2] == 1 else _mm(w2t, d_out), h2)
-    dz1 = _relu_backward(_mm(w1.transpose(-1, -2), dz2).view(h1.shape), h1)
+    if w1_low is None:
+        dz1 = _mm(w1.transpose(-1, -2), dz2)
+        dz2_low = None
+    else:
+        dz2_low = dz2.to(w1_low.dtype)
+        dz1 = _mm(w1_low.transpose(-1, -2), dz2_low).float()
+    dz1 = _relu_backward(dz1.view(h1.shape), h1)
     grads = None
     if want_dw:
+        if dz2_low is None or h1_low is None:
+            dw1 = _mm(dz2, h1v.transpose(-1, -2))
+        else:
+            dw1 = _mm(dz2_low, h1_low.transpose(-1, -2)).float()
         grads = [
             _mm(dz1, x.transpose(-1, -2)).view(w0.shape),
             dz1.sum(-1, keepdim=True).view(b0.shape),
-            _mm(dz2, h1v.transpose(-1, -2)),
+            dw1,
             dz2.sum(-1, keepdim=True),
             _mm(d_out, h2.transpose(-1, -2)),
             d_out.sum(-1, keepdim=True),

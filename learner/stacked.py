@@ -27,6 +27,7 @@ from learner.gradients import STEPS, feature_major
 from learner.memory import keep_freed_memory
 from learner.networks import ObsView
 from learner.optim import StackedAdam, adam_step
+from learner.precision import low_dtype, resolve_precision
 from learner.replay import row_layout
 
 TASK_KEYS = ("obs", "action", "reward", "next_obs", "done")
@@ -66,8 +67,9 @@ class _Stacked:
     runs one batched matmul for all G.
     """
 
-    def __init__(self, nets: Sequence[nn.Module]) -> None:
+    def __init__(self, nets: Sequence[nn.Module], low: torch.dtype | None = None) -> None:
         names = [n for n, _ in nets[0].named_parameters()]
+        self.low = low
         self.params: list[torch.Tensor] = []
         self.members: list[list[nn.Parameter]] = []
         for name in names:
@@ -84,6 +86,14 @@ class _Stacked:
     @staticmethod
     def _split(stacked: torch.Tensor, ps: Sequence[torch.Tensor]) -> tuple[torch.Tensor, ...]:
         return stacked.view(len(ps), *ps[0].shape).unbind(0)
+
+    def operands(self) -> Sequence[torch.Tensor]:
+        """The tensors a step computes with: the parameters, and in a low precision (see
+        `learner.precision`) a copy of the hidden weight in it. Cast afresh on every call,
+        since the parameters change between the steps of one update."""
+        if self.low is None:
+            return self.params
+        return (*self.params, self.params[2].to(self.low))
 
     @torch.no_grad()
     def lerp_from(self, source: _Stacked, tau: float) -> None:
@@ -121,8 +131,10 @@ class StackEngine:
         self.views = self.agents[0]._views()
         for a in self.agents[1:]:
             a._share_views(self.views)
+        self.precision = resolve_precision(cfg.precision, self.device, cfg.hidden, cfg.batch_size)
+        low = low_dtype(self.precision.precision)
         self.nets = {
-            name: _Stacked([m for a in self.agents for m in members(a)])
+            name: _Stacked([m for a in self.agents for m in members(a)], low)
             for name, members in self.GROUPS.items()
         }
         self.log_alpha = torch.stack([a.log_alpha.detach() for a in self.agents])
@@ -382,15 +394,15 @@ class StackedLearner(StackEngine):
         alpha = self.log_alpha.exp().unsqueeze(1)
 
         grads, critic_loss, q_mean = fn["critic"](
-            nets["critic"].params,
-            nets["critic_target"].params,
-            nets["actor"].params,
+            nets["critic"].operands(),
+            nets["critic_target"].operands(),
+            nets["actor"].operands(),
             x, x_next, act, rew, done, noise[0], alpha, cfg.reward_scale, cfg.gamma,
         )  # fmt: skip
         adam_step([(opt["critic"], grads)])
         # Against the critics just updated, as the sequential SAC update does.
         grads, actor_loss, logp = fn["actor"](
-            nets["actor"].params, nets["critic"].params, x, noise[1], alpha
+            nets["actor"].operands(), nets["critic"].operands(), x, noise[1], alpha
         )
         metrics = {
             "critic_loss": critic_loss,
@@ -412,14 +424,14 @@ class StackedLearner(StackEngine):
         noise = self._noise("risk", rows.shape[1])
 
         grads, risk_loss, risk_mean, risk_target_mean = fn["safety"](
-            nets["safety"].params,
-            nets["safety_target"].params,
-            nets["actor"].params,
+            nets["safety"].operands(),
+            nets["safety_target"].operands(),
+            nets["actor"].operands(),
             x, x_next, task_next, act, cost, done, noise[0], cfg.gamma_safe,
         )  # fmt: skip
         adam_step([(opt["safety_critic"], grads)])
         grads, recovery_loss = fn["recovery"](
-            nets["recovery"].params, nets["safety"].params, x, noise[1]
+            nets["recovery"].operands(), nets["safety"].operands(), x, noise[1]
         )
         adam_step([(opt["recovery"], grads)])
 

@@ -124,24 +124,24 @@ class StackedLagrangian(StackEngine):
         alpha = self.log_alpha.exp().unsqueeze(1)
 
         grads, critic_loss, q_mean = fn["critic"](
-            nets["critic"].params,
-            nets["critic_target"].params,
-            nets["actor"].params,
+            nets["critic"].operands(),
+            nets["critic_target"].operands(),
+            nets["actor"].operands(),
             x, x_next, act, rew, done, noise[0], alpha, cfg.reward_scale, cfg.gamma,
         )  # fmt: skip
         cost_grads, cost_loss = fn["cost_critic"](
-            nets["cost"].params,
-            nets["cost_target"].params,
-            nets["actor"].params,
+            nets["cost"].operands(),
+            nets["cost_target"].operands(),
+            nets["actor"].operands(),
             c_x, c_x_next, c_act, c_cost, c_done, noise[1], cfg.gamma_safe,
         )  # fmt: skip
         # The two critic steps are independent of each other: one kernel call does both.
         adam_step([(opt["critic"], grads), (opt["cost_critic"], cost_grads)])
         # Against the critics just updated, as the sequential update does.
         grads, actor_loss, logp, qc_pi = fn["actor"](
-            nets["actor"].params,
-            nets["critic"].params,
-            nets["cost"].params,
+            nets["actor"].operands(),
+            nets["critic"].operands(),
+            nets["cost"].operands(),
             x, noise[2], alpha, self._multipliers(),
         )  # fmt: skip
         metrics = {

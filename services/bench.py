@@ -7,13 +7,18 @@ import argparse
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="benchmarks (sim, learner, train, deploy)")
-    p.add_argument("what", choices=["sim", "learner", "train", "deploy"], help="what to measure")
+    p = sub.add_parser("bench", help="benchmarks (sim, learner, train, sb3, deploy)")
+    p.add_argument(
+        "what",
+        choices=["sim", "learner", "train", "sb3", "deploy"],
+        help="what to measure (sb3: Stable-Baselines3's SAC beside this project's plain SAC; "
+        'needs pip install -e ".[bench]")',
+    )
     p.add_argument("--seconds", type=float, default=5.0, help="time per measurement")
     p.add_argument(
         "--config",
         default="agnostic",
-        help="train: experiment config of the envs: agnostic, eb<B>, eb<B>-ef<F>, or the "
+        help="train, sb3: experiment config of the envs: agnostic, eb<B>, eb<B>-ef<F>, or the "
         "self-adaptive ad<B>, ad<B>-ef<F> (default: agnostic)",
     )
     p.add_argument(
@@ -28,6 +33,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=60.0,
         help="deploy: seconds of real-time control (default: 60)",
     )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "auto"],
+        default="auto",
+        help="learner, train, sb3: the update's precision (learner: measured beside fp32 when it "
+        "is bf16; default: auto, bf16 where this machine runs it faster)",
+    )
     p.set_defaults(func=run)
 
 
@@ -41,7 +53,15 @@ def run(args: argparse.Namespace) -> int:
         from maze.config import ExperimentConfig
 
         config = ExperimentConfig.parse(args.config).name
-        print_bench_train(args.seconds, config=config, fragment=args.fragment)
+        print_bench_train(
+            args.seconds, config=config, fragment=args.fragment, precision=args.precision
+        )
+    elif args.what == "sb3":
+        from bench.sb3 import print_bench_sb3
+        from maze.config import ExperimentConfig
+
+        config = ExperimentConfig.parse(args.config).name
+        print_bench_sb3(args.seconds, config=config, precision=args.precision)
     elif args.what == "sim":
         from bench.sim import bench_sim
 
@@ -53,5 +73,5 @@ def run(args: argparse.Namespace) -> int:
     else:
         from bench.learner import print_bench_learner
 
-        print_bench_learner(args.seconds)
+        print_bench_learner(args.seconds, precision=args.precision)
     return 0

@@ -34,6 +34,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast, get_args
 
+from learner.precision import Precision
 from maze.env import RiskState, Setpoint
 from maze.reward import Reward
 
@@ -195,6 +196,10 @@ class TrainConfig:
     learner_threads: int = field(default=0, metadata=_meta("learner", "output", at_least=0))
     """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
     group of seeds every CPU of the run; at most 4)"""
+    precision: Precision = field(default="auto", metadata=_meta("learner", "train"))
+    """the update's hidden-layer products: fp32, bf16 (fp32 accumulation, master weights and
+    optimiser state) or auto (bf16 where the learner's device runs it faster); a resumed run
+    keeps its own"""
 
     # -- Recovery RL ----------------------------------------------------------------------
     risk_state: RiskState = field(default="wrench+position", metadata=_meta("recovery", "train"))

@@ -280,6 +280,7 @@ class SeedRun:
         self.stats = EpisodeStats(self.counters)
         self.resumes = int(self.counters.get("resumes", -1)) + 1
         self.pretrain_meta: dict[str, Any] | None = None
+        self.precision_meta: dict[str, Any] | None = None
         if resume:
             self._restore_learner(learner, resume, agent_cfg, self.start_steps)
             if resume.dir.parent.resolve() == self.plan.run_dir.path.resolve():
@@ -310,6 +311,7 @@ class SeedRun:
             "warmup": cfg.warmup,
             **{k: self.env[k] for k in ("tank_mode", "max_steps", "reward")},
             **{k: v for k, v in self.env.items() if k not in ("tank_mode", "max_steps", "reward")},
+            "precision": self.precision_meta,
             "pretrain": self.pretrain_meta
             if self.pretrain_meta is not None
             else (resume.run.get("pretrain") if resume else None),

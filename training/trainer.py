@@ -252,8 +252,11 @@ def _train_session(
             1 if ray_info.gpus else 0,
             threads,
         )
+        precision = backend.get(backend.base.call(learner, "precision"))
+        runs[0].log(f"learner precision: {describe_precision(precision)}")
         for i, (r, c) in enumerate(zip(runs, agent_cfgs, strict=True)):
             r.learner = LaneHandle(learner, i)
+            r.precision_meta = precision
             r.restore(r.learner, c)
         if records is not None:
             _pretrain(backend, learner, runs, records, cfgs[0].pretrain_updates)
@@ -275,6 +278,15 @@ def _train_session(
         if use_ray and learner is not None:
             with contextlib.suppress(Exception):
                 backend.base.kill(learner)
+
+
+def describe_precision(choice: dict[str, Any]) -> str:
+    """One line of what a `learner.precision.PrecisionChoice` dict resolved to, and why."""
+    line = f"{choice['precision']} on {choice['device']} (asked {choice['requested']}"
+    line += f"; bf16 units: {choice['bf16_hardware']}"
+    if choice.get("probe_speedup") is not None:
+        line += f"; a hidden-layer product ran {choice['probe_speedup']:.2f}x faster in bf16"
+    return line + ")"
 
 
 def _pretrain(

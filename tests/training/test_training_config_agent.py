@@ -66,6 +66,7 @@ def test_the_fields_shared_by_name_are_the_ones_the_run_passes():
         "lagrange_ki",
         "lagrange_kd",
         "lagrange_window",
+        "precision",
     }
     assert {f.name for f in TrainConfig.fields_in("sac_lag")} <= shared
 
