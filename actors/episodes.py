@@ -13,6 +13,7 @@ episode always count them alike.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -43,6 +44,8 @@ EPISODE_RECORD_FIELDS = (
     "steps",
     "duration_s",
     "energy_used",
+    "progress_m",  # geodesic distance to the exit at reset minus at the end [m]
+    "filtered_share",  # share of the episode's control ticks the passivity layer scaled
     "tank_energy",
 )
 
@@ -60,6 +63,10 @@ class EpisodeTally:
     ret: float = 0.0
     recovery: int = 0
     violated: dict[str, bool] = field(default_factory=_no_violations)
+    start_distance: float = math.nan  # geodesic distance to the exit at reset [m]
+    distance: float = math.nan  # ... after the latest step
+    ticks: int = 0  # control ticks run
+    filtered_ticks: int = 0  # ticks the passivity layer scaled the command
 
     def add(self, reward: float, info: Mapping[str, Any], recovery: bool = False) -> None:
         """One env step: its reward, the env's step `info` and whether recovery acted."""
@@ -68,6 +75,9 @@ class EpisodeTally:
         self.recovery += int(recovery)
         for k in VIOLATION_TYPES:
             self.violated[k] = self.violated[k] or bool(info["violations"][k])
+        self.distance = float(info.get("distance", math.nan))
+        self.ticks += int(info.get("ticks", 0))
+        self.filtered_ticks += int(info.get("filter_interventions", 0))
 
 
 def _outcome(tally: EpisodeTally, info: Mapping[str, Any], e_up: float) -> dict[str, Any]:
@@ -115,6 +125,8 @@ def evaluation_record(
         **_outcome(tally, info, e_up),
         "seed": int(seed),
         "duration_s": duration_s,
+        "progress_m": tally.start_distance - tally.distance,
+        "filtered_share": tally.filtered_ticks / tally.ticks if tally.ticks else 0.0,
         "tank_energy": list(tank_energy),
     }
     return {k: rec[k] for k in EPISODE_RECORD_FIELDS}

@@ -23,6 +23,9 @@ plain Python scalars plus one list):
   actually run times the tick ``dt`` (``steps * ticks_per_step * dt``, except that an enforced
   violation stops its last step at the violating tick);
 * ``energy_used``: ``E_up`` minus the final tank energy [J];
+* ``progress_m``: the geodesic distance to the exit at reset minus at the end [m];
+* ``filtered_share``: the share of the episode's control ticks whose command the passivity
+  layer scaled (0 without the layer);
 * ``tank_energy``: the tank energy after reset and after every step (``steps + 1`` values) [J].
 """
 
@@ -121,7 +124,7 @@ class EvaluationActor:
         for seed in seeds:
             obs, info = env.reset(seed=int(seed))
             trace = [float(info["tank_energy"])]
-            tally = EpisodeTally()
+            tally = EpisodeTally(start_distance=float(info["distance"]))
             ticks = 0
             while True:
                 action, act_info = agent.act(np.asarray(obs, np.float32), deterministic=True)

@@ -34,6 +34,8 @@
   ``deploy_outcomes.png`` (grouped bars), ``energy_progress.csv`` / ``.png`` (tank energy over
   time: mean and ± sd band over all episodes of a config that are still running at that time),
   ``durations.csv`` / ``.png`` (histogram of episode durations), ``episodes.csv``.
+* ``efficiency``: every run behind the layer over a grid of budgets and flow limits, energy
+  per metre of progress and the rest (`services.evaluate_efficiency`, `training.efficiency`).
 * Every command also writes ``OUT/run_info.json`` (its command line and library versions),
   which the report quotes.
 """
@@ -47,6 +49,8 @@ import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from services import evaluate_efficiency
 
 if TYPE_CHECKING:
     from training.evaluation import Run
@@ -92,6 +96,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     dp.add_argument("--flow", type=float, default=-0.5, help="Edot_low [W] (default -0.5)")
     dp.add_argument("--bins", type=int, default=20, help="duration histogram bins (default 20)")
     dp.set_defaults(func=run_deploy)
+
+    evaluate_efficiency.add_parser(cmds)
 
     rp = cmds.add_parser("report", help="Markdown report from the evaluation CSVs")
     rp.add_argument("--out", required=True, help="report file (e.g. docs/results/README.md)")

@@ -36,6 +36,8 @@ EPISODE_COLUMNS = (
     "steps",
     "duration_s",
     "energy_used",
+    "progress_m",
+    "filtered_share",
 )
 #: ``model_test_runs.csv`` / ``deploy_runs.csv``: one row per run (and mode).
 RUN_COLUMNS = (

@@ -1,0 +1,104 @@
+"""The efficiency experiment (`training.efficiency`, ``passive-rl evaluate efficiency``): the
+settings grid and its errors, the per-seed figures, and a real run behind the layer on tiny
+untrained checkpoints, through the command line."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+
+from services import cli
+from training.efficiency import NO_FLOW_LIMIT_W, Setting, compare_to_baseline, run_figures
+
+
+def test_setting_grid_and_its_errors() -> None:
+    grid = Setting.grid("6,10", "-0.5,none")
+    assert grid == [Setting(6, -0.5), Setting(6, None), Setting(10, -0.5), Setting(10, None)]
+    assert Setting(6, None).env_config["edot_low"] == NO_FLOW_LIMIT_W
+    assert Setting(6, -1).env_config["edot_low"] == -1 and Setting(6, -1).flow_label == "-1"
+    with pytest.raises(ValueError, match=r"--flows: 0.5 is not a flow limit"):
+        Setting.grid("6", "0.5")
+    with pytest.raises(ValueError, match=r"--budgets: -6 is not a budget"):
+        Setting.grid("-6", "none")
+    with pytest.raises(ValueError, match=r"--flows='x'"):
+        Setting.grid("6", "x")
+
+
+def _rec(success: bool, energy: float, progress: float, duration: float, share: float) -> dict:
+    return {"success": success, "energy_used": energy, "progress_m": progress,
+            "duration_s": duration, "filtered_share": share}  # fmt: skip
+
+
+def test_run_figures() -> None:
+    recs = [_rec(True, 2.0, 0.5, 4.0, 0.5), _rec(False, 1.0, 0.25, 2.0, 1.0)]
+    f = run_figures(recs)
+    assert f["energy_per_m"] == pytest.approx(3.0 / 0.75)
+    assert f["energy_per_success"] == 2.0 and f["time_to_exit_s"] == 4.0
+    assert f["filtered_share"] == 0.75 and f["success_rate"] == 0.5
+    assert f["drain_rate"] == pytest.approx(3.0 / 6.0)
+    none = run_figures([_rec(False, 1.0, 0.0, 2.0, 0.0)])
+    assert math.isnan(none["energy_per_m"]) and math.isnan(none["time_to_exit_s"])
+
+
+def test_less_energy_than_the_baseline_holds_only_when_every_pair_says_so() -> None:
+    s = Setting(6, -0.5)
+
+    def rows(config: str, values: list[float]) -> list[dict]:
+        return [{"config": config, "budget": 6.0, "flow": "-0.5", "energy_per_m": v}
+                for v in values]  # fmt: skip
+
+    clear = compare_to_baseline(rows("agnostic", [5, 6, 7]) + rows("eb8", [2, 3, 4]),
+                                ["agnostic", "eb8"], [s])  # fmt: skip
+    assert clear[0]["p_less_energy_per_m"] == 1.0 and clear[0]["verdict"] == "holds"
+    mixed = compare_to_baseline(rows("agnostic", [3, 5, 7]) + rows("eb8", [2, 4, 6, 8]),
+                                ["agnostic", "eb8"], [s])  # fmt: skip
+    assert mixed[0]["verdict"] == "inconclusive"
+
+
+def _write_runs(root) -> None:
+    from actors.agents import env_spaces_meta, maze_agent_config
+    from learner import Agent, save_checkpoint
+
+    for config, seed in (("agnostic", 0), ("agnostic", 1), ("eb8", 0), ("eb8", 1)):
+        agent = Agent(maze_agent_config(seed=seed))
+        extra = {"env": env_spaces_meta(), "run": {"env_config": config, "seed": seed}}
+        save_checkpoint(root / config / f"seed{seed}" / "checkpoint", agent, extra_meta=extra)
+
+
+def test_efficiency_command_behind_the_layer(tmp_path) -> None:
+    runs = tmp_path / "runs"
+    _write_runs(runs)
+    out = tmp_path / "eff"
+    code = cli.main(["evaluate", "efficiency", "--runs", str(runs), "--episodes", "2",
+                     "--budgets", "6", "--flows=-0.5,none", "--max-steps", "10", "--local",
+                     "--out", str(out)])  # fmt: skip
+    assert code == 0
+    with open(out / "efficiency_runs.csv", newline="", encoding="utf-8") as f:
+        per_seed = list(csv.DictReader(f))
+    assert len(per_seed) == 4 * 2  # runs x settings
+    assert {r["flow"] for r in per_seed} == {"-0.5", "none"}
+    with open(out / "efficiency_episodes.csv", newline="", encoding="utf-8") as f:
+        episodes = list(csv.DictReader(f))
+    assert len(episodes) == 4 * 2 * 2
+    for e in episodes:
+        assert 0.0 <= float(e["filtered_share"]) <= 1.0
+        assert float(e["energy_used"]) >= 0.0
+    # Paired: every model and setting ran the same episode seeds.
+    assert len({(e["episode"], e["episode_seed"]) for e in episodes}) == 2
+    # The layer holds a -0.5 W limit: no episode drains faster than the limit allows.
+    for e in episodes:
+        if e["flow"] == "-0.5":
+            assert float(e["energy_used"]) <= 0.5 * float(e["duration_s"]) + 1e-6
+    claims = (out / "efficiency_claims.csv").read_text(encoding="utf-8").splitlines()
+    assert len(claims) == 1 + 2  # eb8 against agnostic in both settings
+    assert (out / "efficiency.png").stat().st_size > 0
+    assert "energy per metre" in (out / "efficiency.md").read_text(encoding="utf-8")
+
+
+def test_efficiency_command_refuses_a_missing_directory(tmp_path, capsys) -> None:
+    code = cli.main(["evaluate", "efficiency", "--runs", str(tmp_path / "nope"),
+                     "--out", str(tmp_path / "o")])  # fmt: skip
+    assert code == 2
+    assert "is not a directory" in capsys.readouterr().err
