@@ -46,6 +46,7 @@ EPISODE_RECORD_FIELDS = (
     "energy_used",
     "progress_m",  # geodesic distance to the exit at reset minus at the end [m]
     "filtered_share",  # share of the episode's control ticks the passivity layer scaled
+    "commanded_power_w",  # mean power the commands would have drawn before the layer [W]
     "tank_energy",
 )
 
@@ -67,6 +68,8 @@ class EpisodeTally:
     distance: float = math.nan  # ... after the latest step
     ticks: int = 0  # control ticks run
     filtered_ticks: int = 0  # ticks the passivity layer scaled the command
+    commanded_work: float = 0.0  # sum over traced ticks of the commanded spring power [W]
+    commanded_ticks: int = 0  # ticks in commanded_work
 
     def add(self, reward: float, info: Mapping[str, Any], recovery: bool = False) -> None:
         """One env step: its reward, the env's step `info` and whether recovery acted."""
@@ -78,6 +81,17 @@ class EpisodeTally:
         self.distance = float(info.get("distance", math.nan))
         self.ticks += int(info.get("ticks", 0))
         self.filtered_ticks += int(info.get("filter_interventions", 0))
+
+    def add_commanded(self, trace: Mapping[str, Any]) -> None:
+        """One step's tick traces (``PassiveMazeEnv(trace=True)``): the spring power each
+        command asked for, the applied power divided by the layer's scaling alpha (a tick
+        scaled to alpha = 0 asked for an unknown power and is left out)."""
+        import numpy as np
+
+        alpha = np.asarray(trace["alpha"], dtype=float)
+        ok = alpha > 0
+        self.commanded_work += float(np.sum(np.asarray(trace["spring_power"])[ok] / alpha[ok]))
+        self.commanded_ticks += int(np.count_nonzero(ok))
 
 
 def _outcome(tally: EpisodeTally, info: Mapping[str, Any], e_up: float) -> dict[str, Any]:
@@ -127,6 +141,9 @@ def evaluation_record(
         "duration_s": duration_s,
         "progress_m": tally.start_distance - tally.distance,
         "filtered_share": tally.filtered_ticks / tally.ticks if tally.ticks else 0.0,
+        "commanded_power_w": tally.commanded_work / tally.commanded_ticks
+        if tally.commanded_ticks
+        else math.nan,
         "tank_energy": list(tank_energy),
     }
     return {k: rec[k] for k in EPISODE_RECORD_FIELDS}

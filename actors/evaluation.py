@@ -26,6 +26,9 @@ plain Python scalars plus one list):
 * ``progress_m``: the geodesic distance to the exit at reset minus at the end [m];
 * ``filtered_share``: the share of the episode's control ticks whose command the passivity
   layer scaled (0 without the layer);
+* ``commanded_power_w``: with ``evaluate(commanded=True)``, the mean over the episode's ticks
+  of the power the commanded spring would have drawn from the tank before the layer scaled it
+  [W, positive when drawing]; NaN otherwise;
 * ``tank_energy``: the tank energy after reset and after every step (``steps + 1`` values) [J].
 """
 
@@ -81,13 +84,21 @@ class EvaluationActor:
             self._agents[key] = agent
         return self._agents[key]
 
-    def _env(self, config: Any, tank_mode: str, max_steps: int, setpoint: Mapping[str, Any]) -> Any:
+    def _env(
+        self,
+        config: Any,
+        tank_mode: str,
+        max_steps: int,
+        setpoint: Mapping[str, Any],
+        trace: bool = False,
+    ) -> Any:
         key = (
             _config_key(config),
             str(tank_mode),
             int(max_steps),
             setpoint["setpoint"],
             setpoint["windup"],
+            bool(trace),
         )
         if key not in self._envs:
             from maze.env import PassiveMazeEnv
@@ -102,6 +113,7 @@ class EvaluationActor:
                     ticks_per_step=self.ticks_per_step,
                     setpoint=setpoint["setpoint"],
                     windup=setpoint["windup"],
+                    trace=bool(trace),
                 )
             )
         return self._envs[key]
@@ -113,11 +125,16 @@ class EvaluationActor:
         tank_mode: str,
         seeds: Sequence[int],
         max_steps: int = 200,
+        commanded: bool = False,
     ) -> list[dict[str, Any]]:
-        """One episode per seed in `seeds` (the env reset seed); returns their records."""
+        """One episode per seed in `seeds` (the env reset seed); returns their records.
+
+        commanded: also measure ``commanded_power_w``, the mean power the policy's commands
+        would have drawn from the tank without the layer's scaling (from the env's tick
+        traces, which cost a little time); NaN otherwise."""
         agent = self._agent(checkpoint)
         setpoint = self._setpoints[str(Path(checkpoint).resolve())]
-        env = self._env(config, tank_mode, max_steps, setpoint)
+        env = self._env(config, tank_mode, max_steps, setpoint, trace=commanded)
         base = env.unwrapped
         e_up, dt = float(base.config.tank.e_up), float(base.dt)
         records = []
@@ -130,6 +147,8 @@ class EvaluationActor:
                 action, act_info = agent.act(np.asarray(obs, np.float32), deterministic=True)
                 obs, reward, terminated, truncated, info = env.step(action)
                 tally.add(reward, info, recovery=bool(act_info["recovery"]))
+                if commanded:
+                    tally.add_commanded(info["trace"])
                 ticks += int(info["ticks"])
                 trace.append(float(info["tank_energy"]))
                 if terminated or truncated:

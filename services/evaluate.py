@@ -98,6 +98,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     dp.set_defaults(func=run_deploy)
 
     evaluate_efficiency.add_parser(cmds)
+    evaluate_efficiency.add_traces_parser(cmds)
 
     rp = cmds.add_parser("report", help="Markdown report from the evaluation CSVs")
     rp.add_argument("--out", required=True, help="report file (e.g. docs/results/README.md)")

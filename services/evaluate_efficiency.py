@@ -79,3 +79,43 @@ def run_efficiency(args: argparse.Namespace) -> int:
     write_run_info(out, command, arguments, runs, t0)
     print("\n".join(md))
     return 0
+
+
+def add_traces_parser(cmds: argparse._SubParsersAction) -> None:
+    tr = cmds.add_parser(
+        "traces", help="one deployed episode per config, tick by tick (the paper's Fig. 5)"
+    )
+    tr.add_argument("--runs", required=True, help="directories holding run dirs, comma-separated")
+    tr.add_argument("--out", required=True, help="output directory (traces.csv, traces.png)")
+    tr.add_argument("--configs", default=None, help="configs to show (default: all)")
+    tr.add_argument("--budget", type=float, default=6.0, help="tank E_up [J] (default 6)")
+    tr.add_argument("--flow", type=float, default=-0.5, help="Edot_low [W] (default -0.5)")
+    tr.add_argument("--layer", choices=["on", "off"], default="on", help="the passivity layer")
+    tr.add_argument("--episode", type=int, default=0, help="the test episode (its reset seed)")
+    tr.add_argument("--max-steps", type=int, default=200, help="episode time limit (200)")
+    tr.set_defaults(func=run_traces)
+
+
+def run_traces(args: argparse.Namespace) -> int:
+    import math
+
+    from training.deployment_tables import deploy_config
+    from training.episode_traces import write_traces
+    from training.eval_episodes import episode_seeds
+    from training.evaluation import find_runs, select_runs
+
+    if not (math.isfinite(args.budget) and args.budget > 0):
+        raise ValueError(f"--budget={args.budget} must be a finite number > 0")
+    if not (math.isfinite(args.flow) and args.flow < 0):
+        raise ValueError(f"--flow={args.flow} must be a finite number < 0 (a power limit)")
+    if args.episode < 0 or args.max_steps < 1:
+        raise ValueError(f"--episode={args.episode} must be >= 0, --max-steps >= 1")
+    roots = [Path(p) for p in args.runs.split(",") if p]
+    runs = select_runs([r for root in roots for r in find_runs(root)], 1, args.configs)
+    seed = episode_seeds(args.episode + 1)[-1]
+    path = write_traces(
+        runs, Path(args.out), deploy_config(args.budget, args.flow),
+        "filter" if args.layer == "on" else "monitor", seed, args.max_steps,
+    )  # fmt: skip
+    print(f"evaluate traces: {len(runs)} models, episode {args.episode} -> {path}")
+    return 0

@@ -13,6 +13,8 @@ measures per model (the seed is the unit):
 * ``energy_per_success``: mean energy drawn by the successful episodes (J);
 * ``time_to_exit_s``: mean duration of the successful episodes (s);
 * ``filtered_share``: the share of control ticks whose command the layer scaled;
+* ``commanded_power_w``: the mean power the policy's commands would have drawn before the
+  layer scaled them (W): what the policy asks for, whatever the limit lets through;
 * ``success_rate`` and ``drain_rate`` (J/s).
 
 Per config and setting, each figure's interquartile mean over the seeds with a stratified
@@ -47,6 +49,7 @@ METRICS = (
     "energy_per_success",
     "time_to_exit_s",
     "filtered_share",
+    "commanded_power_w",
     "success_rate",
     "drain_rate",
 )
@@ -119,6 +122,7 @@ def efficiency(
             "tank_mode": "filter",
             "seeds": seeds,
             "max_steps": max_steps,
+            "commanded": True,
         }
         for s, r in keys
     ]
@@ -160,6 +164,7 @@ def efficiency(
 
 _EPISODE_FIGURES = (
     "success", "steps", "duration_s", "energy_used", "progress_m", "filtered_share",
+    "commanded_power_w",
 )  # fmt: skip
 
 
@@ -174,6 +179,8 @@ def run_figures(records: list[dict[str, Any]]) -> dict[str, float]:
     progress = sum(float(r["progress_m"]) for r in records)
     duration = sum(float(r["duration_s"]) for r in records)
     ticks_share = [float(r["filtered_share"]) for r in records]
+    asked = [float(r["commanded_power_w"]) for r in records]
+    asked = [a for a in asked if math.isfinite(a)]
 
     def mean(values: list[float]) -> float:
         return float(np.mean(values)) if values else math.nan
@@ -181,11 +188,10 @@ def run_figures(records: list[dict[str, Any]]) -> dict[str, float]:
     return {
         "episodes": len(records),
         "energy_per_m": energy / progress if progress > 0 else math.nan,
-        "energy_per_success": float(np.mean([r["energy_used"] for r in wins]))
-        if wins
-        else math.nan,
-        "time_to_exit_s": float(np.mean([r["duration_s"] for r in wins])) if wins else math.nan,
-        "filtered_share": float(np.mean(ticks_share)) if ticks_share else math.nan,
+        "energy_per_success": mean([float(r["energy_used"]) for r in wins]),
+        "time_to_exit_s": mean([float(r["duration_s"]) for r in wins]),
+        "filtered_share": mean(ticks_share),
+        "commanded_power_w": mean(asked),
         "success_rate": len(wins) / len(records) if records else math.nan,
         "drain_rate": energy / duration if duration > 0 else math.nan,
     }
@@ -276,9 +282,9 @@ def markdown(summary: list[dict[str, Any]], claims: list[dict[str, Any]]) -> lis
         "Behind the passivity layer, paired episodes; IQM over seeds [95 % stratified bootstrap].",
         "",
         "| config | E_up [J] | flow limit [W] | seeds | energy per metre [J/m] | energy per "
-        "success [J] | time to exit [s] | ticks scaled by the layer | success rate | drain "
-        "rate [J/s] |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "success [J] | time to exit [s] | ticks scaled by the layer | commanded power [W] | "
+        "success rate | drain rate [J/s] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in summary:
         lines.append(

@@ -38,6 +38,7 @@ EPISODE_COLUMNS = (
     "energy_used",
     "progress_m",
     "filtered_share",
+    "commanded_power_w",
 )
 #: ``model_test_runs.csv`` / ``deploy_runs.csv``: one row per run (and mode).
 RUN_COLUMNS = (

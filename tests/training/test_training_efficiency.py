@@ -28,7 +28,8 @@ def test_setting_grid_and_its_errors() -> None:
 
 def _rec(success: bool, energy: float, progress: float, duration: float, share: float) -> dict:
     return {"success": success, "energy_used": energy, "progress_m": progress,
-            "duration_s": duration, "filtered_share": share}  # fmt: skip
+            "duration_s": duration, "filtered_share": share,
+            "commanded_power_w": 2 * energy / duration}  # fmt: skip
 
 
 def test_run_figures() -> None:
@@ -37,6 +38,7 @@ def test_run_figures() -> None:
     assert f["energy_per_m"] == pytest.approx(3.0 / 0.75)
     assert f["energy_per_success"] == 2.0 and f["time_to_exit_s"] == 4.0
     assert f["filtered_share"] == 0.75 and f["success_rate"] == 0.5
+    assert f["commanded_power_w"] == pytest.approx(1.0)
     assert f["drain_rate"] == pytest.approx(3.0 / 6.0)
     none = run_figures([_rec(False, 1.0, 0.0, 2.0, 0.0)])
     assert math.isnan(none["energy_per_m"]) and math.isnan(none["time_to_exit_s"])
@@ -87,10 +89,13 @@ def test_efficiency_command_behind_the_layer(tmp_path) -> None:
         assert float(e["energy_used"]) >= 0.0
     # Paired: every model and setting ran the same episode seeds.
     assert len({(e["episode"], e["episode_seed"]) for e in episodes}) == 2
-    # The layer holds a -0.5 W limit: no episode drains faster than the limit allows.
+    # The layer holds a -0.5 W limit: no episode drains faster than the limit allows, and
+    # what the commands asked for is at least what was let through.
     for e in episodes:
+        drained = float(e["energy_used"]) / float(e["duration_s"])
+        assert float(e["commanded_power_w"]) >= drained - 1e-6
         if e["flow"] == "-0.5":
-            assert float(e["energy_used"]) <= 0.5 * float(e["duration_s"]) + 1e-6
+            assert drained <= 0.5 + 1e-6
     claims = (out / "efficiency_claims.csv").read_text(encoding="utf-8").splitlines()
     assert len(claims) == 1 + 2  # eb8 against agnostic in both settings
     assert (out / "efficiency.png").stat().st_size > 0
