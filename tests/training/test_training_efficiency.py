@@ -107,3 +107,26 @@ def test_efficiency_command_refuses_a_missing_directory(tmp_path, capsys) -> Non
                      "--out", str(tmp_path / "o")])  # fmt: skip
     assert code == 2
     assert "is not a directory" in capsys.readouterr().err
+
+
+def test_traces_command_writes_one_episode_per_config(tmp_path) -> None:
+    runs = tmp_path / "runs"
+    _write_runs(runs)
+    out = tmp_path / "traces"
+    code = cli.main(["evaluate", "traces", "--runs", str(runs), "--max-steps", "5",
+                     "--out", str(out)])  # fmt: skip
+    assert code == 0
+    with open(out / "traces.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    # The lowest seed of each config; 100 ticks per env step, at most 5 steps.
+    assert {(r["config"], r["seed"]) for r in rows} == {("agnostic", "0"), ("eb8", "0")}
+    for config in ("agnostic", "eb8"):
+        mine = [r for r in rows if r["config"] == config]
+        assert 0 < len(mine) <= 500
+        for r in mine:
+            alpha, flow = float(r["alpha"]), float(r["tank_flow"])
+            assert 0.0 <= alpha <= 1.0
+            assert flow >= float(r["flow_limit"]) - 1e-6  # the layer holds the limit
+            if alpha > 0 and flow < 0:
+                assert float(r["commanded_flow"]) <= flow + 1e-9  # it asked for at least that
+    assert (out / "traces.png").stat().st_size > 0
