@@ -42,7 +42,8 @@ class SweepConfig:
     grid: str = ""
     """a grid over training options: every trial once per combination, in
     OUT/<option=value,...>/<config>/seed<k>, e.g. eps_risk=0.5,0.65,0.8 or, over two options,
-    eps_risk=0.5,0.8;cost_limit=0,5"""
+    eps_risk=0.5,0.8;cost_limit=0,5; variant=default,paper-faithful names whole settings
+    (VARIANTS), in OUT/<variant>/..."""
     logger: Literal["none", "wandb", "mlflow"] = "none"
     """also send each trial's reported metrics to Weights & Biases (project passive-rl) or
     MLflow (./mlruns, or MLFLOW_TRACKING_URI), through Tune's logger callbacks; needs the
@@ -155,6 +156,15 @@ class SweepConfig:
             name = name.strip().replace("-", "_")
             if not sep or not values.strip():
                 raise ValueError(f"--grid entry {item!r} must be OPTION=V1,V2,...")
+            if name == "variant":
+                axes[name] = [v.strip() for v in values.split(",")]
+                unknown = [v for v in axes[name] if v not in VARIANTS]
+                if unknown or len(set(axes[name])) != len(axes[name]):
+                    raise ValueError(
+                        f"--grid variant={values}: expected distinct names among "
+                        f"{', '.join(VARIANTS)}"
+                    )
+                continue
             if name not in allowed:
                 raise ValueError(
                     f"--grid option {name!r} is not a training option a grid can vary; "
@@ -169,13 +179,28 @@ class SweepConfig:
             dict(zip(axes, combo, strict=True)) for combo in itertools.product(*axes.values())
         ]
         for point in points:
-            self.trial.replace(**point).validate()  # a value the option does not allow
+            settings = self.point_settings(point)
+            clash = sorted(set(VARIANTS.get(point.get("variant", ""), {})) & set(point))
+            if clash:
+                raise ValueError(
+                    f"--grid varies {', '.join(clash)}, which variant={point['variant']} sets"
+                )
+            self.trial.replace(**settings).validate()  # a value the option does not allow
         return points
 
     @staticmethod
+    def point_settings(point: dict[str, Any]) -> dict[str, Any]:
+        """The training options of a grid point, its variant's (VARIANTS) expanded."""
+        settings = {k: v for k, v in point.items() if k != "variant"}
+        return {**VARIANTS.get(point.get("variant", ""), {}), **settings}
+
+    @staticmethod
     def variant(point: dict[str, Any]) -> str:
-        """The name of a grid point: ``option=value,...`` ("" without a grid)."""
-        return ",".join(f"{k}={v}" for k, v in point.items())
+        """The name of a grid point: ``option=value,...``, led by its variant's name where it
+        has one ("" without a grid; the variant "default" alone is "default")."""
+        parts = [str(point["variant"])] if "variant" in point else []
+        parts += [f"{k}={v}" for k, v in point.items() if k != "variant"]
+        return ",".join(parts)
 
     def trial_dir(
         self, out: Path, learner: LearnerName, config: str, seed: int, variant: str = ""
@@ -185,6 +210,22 @@ class SweepConfig:
         parts += [variant] if variant else []
         return out.joinpath(*parts, config, f"seed{seed}")
 
+
+#: Named settings a grid's ``variant`` axis takes (`SweepConfig.grid`): ``default`` is the
+#: defaults; ``paper-faithful`` the paper's own method where this project's defaults differ
+#: (docs/design/SAFE_RL.md): the safety critic on the wrench only, learning every enforced
+#: violation as its cost, the paper's distance reward without an energy cost, and episodes
+#: held to the config's own budget (no margin).
+VARIANTS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "paper-faithful": {
+        "risk_state": "wrench",
+        "risk_cost": "enforced",
+        "reward": "distance",
+        "energy_cost": 0.0,
+        "budget_margin": 0.0,
+    },
+}
 
 _SEED_ITEM = re.compile(r"^(\d+)(?:-(\d+))?$")
 

@@ -126,7 +126,9 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
     nested = sc.per_learner_dirs
     trials = []
     for learner, point in [(n, p) for n in sc.learner_list() for p in sc.grid_points()]:
-        lc = dataclasses.replace(sc, trial=sc.learner_trial(learner).replace(**point))
+        lc = dataclasses.replace(
+            sc, trial=sc.learner_trial(learner).replace(**sc.point_settings(point))
+        )
         variant = sc.variant(point)
         for config in configs:
             steps = sc.steps_for(config)

@@ -354,9 +354,33 @@ def test_a_grid_gives_every_trial_once_per_combination(tmp_path):
     assert _sc(tmp_path).grid_points() == [{}]
 
 
+def test_a_variant_names_the_papers_settings(tmp_path):
+    """--grid variant=default,paper-faithful: the paper's method beside the defaults, each in
+    a directory of its name, the paper-faithful trials with the paper's settings."""
+    sc = _sc(tmp_path, configs="eb8", seeds="0", grid="variant=default,paper-faithful")
+    trials = _plan(sc)
+    out = Path(sc.out).resolve()
+    assert [t.dir.relative_to(out).as_posix() for t in trials] == [
+        "default/eb8/seed0", "paper-faithful/eb8/seed0",
+    ]  # fmt: skip
+    default, paper = (t.cfg for t in trials)
+    assert (default.risk_state, default.risk_cost, default.reward) == (
+        "wrench+position", "force", "progress",
+    )  # fmt: skip
+    assert (paper.risk_state, paper.risk_cost, paper.reward) == ("wrench", "enforced", "distance")
+    assert (paper.energy_cost, paper.budget_margin) == (0.0, 0.0)
+    assert [t.variant for t in trials] == ["default", "paper-faithful"]
+    with_grid = _sc(tmp_path, grid="variant=paper-faithful;eps_risk=0.5,0.8").grid_points()
+    assert [SweepConfig.variant(p) for p in with_grid] == [
+        "paper-faithful,eps_risk=0.5", "paper-faithful,eps_risk=0.8",
+    ]  # fmt: skip
+
+
 @pytest.mark.parametrize(
     ("grid", "message"),
     [
+        ("variant=paper", "expected distinct names among default, paper-faithful"),
+        ("variant=paper-faithful;reward=progress", "varies reward, which variant"),
         ("eps_risk", "must be OPTION=V1,V2"),
         ("seed=1,2", "not a training option a grid can vary"),
         ("learner=sac", "not a training option a grid can vary"),
