@@ -111,7 +111,8 @@ class RolloutActor:
 
     agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
     CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
-    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost); budget_margin
+    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost, flow_cost);
+    budget_margin
     tightens an enforced budget in the training env only (not in :meth:`evaluate`).
     """
 
@@ -137,6 +138,7 @@ class RolloutActor:
         risk_cost: str = "enforced",
         energy_cost: float = 0.0,
         budget_margin: float = 0.0,
+        flow_cost: float = 0.0,
     ) -> None:
         import torch
 
@@ -153,6 +155,7 @@ class RolloutActor:
             "reward": reward,
             "setpoint": setpoint,
             "energy_cost": energy_cost,
+            "flow_cost": flow_cost,
         }
         if windup is not None:
             env_kwargs["windup"] = float(windup)

@@ -36,8 +36,11 @@ gave over the step (its net drop), so each action pays for its own energy: a bud
 the episode is otherwise felt only at the step that empties the tank, which need not be the
 step that spent the most. :func:`maze.reward.compute_reward` computes it (the offline data's
 relabelling too), and ``info`` has its parts (``reward_progress`` or ``reward_distance``,
-``reward_collision``, ``reward_goal``, ``reward_energy``). ``budget_margin`` (default 0, off)
-raises the enforced budget's lower bound by that share of the budget
+``reward_collision``, ``reward_goal``, ``reward_energy``, ``reward_flow``). ``flow_cost``
+(default 0, off) is the same for the flow limit, where one is enforced: a step whose peak
+drain reaches half the limit starts to pay, linearly up to ``flow_cost`` at the limit, so that
+the policy sees the power it commands before a violation ends the episode. ``budget_margin``
+(default 0, off) raises the enforced budget's lower bound by that share of the budget
 (:meth:`ExperimentConfig.with_budget_margin`): training against a tighter budget than the
 deployed one. Constraints are checked at every tick; an
 enforced violation stops the step at that tick and terminates the episode; the time limit
@@ -137,15 +140,18 @@ class PassiveMazeEnv(gym.Env):
         windup: float = WINDUP_MAX,
         energy_cost: float = 0.0,
         budget_margin: float = 0.0,
+        flow_cost: float = 0.0,
     ) -> None:
         self.config = ExperimentConfig.parse(config).with_budget_margin(budget_margin)
         self.tank_mode = TankMode.parse(tank_mode)
         self.reward_kind = check_options(
-            ticks_per_step, max_steps, render_mode, reward, setpoint, windup, energy_cost
-        )
+            ticks_per_step, max_steps, render_mode, reward, setpoint, windup, energy_cost,
+            flow_cost,
+        )  # fmt: skip
         self.ticks_per_step = int(ticks_per_step)
         self.max_steps = int(max_steps)
         self.energy_cost = float(energy_cost)
+        self.flow_cost = float(flow_cost)
         self.setpoint_kind = setpoint
         self.windup = float(windup)
         self.trace = bool(trace)
@@ -248,6 +254,13 @@ class PassiveMazeEnv(gym.Env):
         }
         return obs, info
 
+    def _flow_ratio(self, flow_min: float) -> float:
+        """The step's peak drain over the flow limit's magnitude, where the config enforces
+        the flow limit (else 0): what the flow cost reads (`maze.reward.compute_reward`)."""
+        if "flow" not in self.config.enforce or not np.isfinite(flow_min):
+            return 0.0
+        return max(-float(flow_min), 0.0) / -float(self.tank.params.edot_low)
+
     def _tank_info(self) -> dict[str, float]:
         """The tank's bounds in force and its parts, for ``info``."""
         t = self.tank
@@ -318,7 +331,7 @@ class PassiveMazeEnv(gym.Env):
         drawn = max(e_start - self.tank.total, 0.0)
         parts = compute_reward(
             self.reward_kind, dist, self._last_distance, stats.force, success, drawn,
-            self.energy_cost,
+            self.energy_cost, self._flow_ratio(stats.flow_min), self.flow_cost,
         )  # fmt: skip
         total = parts.pop("reward")
         self._last_distance = dist

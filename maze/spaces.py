@@ -61,6 +61,7 @@ def check_options(
     setpoint: Any,
     windup: Any,
     energy_cost: Any,
+    flow_cost: Any = 0.0,
 ) -> Reward:
     """ValueError naming the first of the env's options out of its range; returns the reward
     form (`maze.reward.check_reward`)."""
@@ -85,6 +86,12 @@ def check_options(
         or not (np.isfinite(energy_cost) and energy_cost >= 0)
     ):
         raise ValueError(f"energy_cost={energy_cost!r} must be a finite reward per joule >= 0")
+    if (
+        isinstance(flow_cost, bool)
+        or not isinstance(flow_cost, (int, float))
+        or not (np.isfinite(flow_cost) and flow_cost >= 0)
+    ):
+        raise ValueError(f"flow_cost={flow_cost!r} must be a finite reward >= 0")
     return kind
 
 

@@ -228,12 +228,15 @@ class OfflineDataset:
         config: str | ExperimentConfig | dict[str, Any],
         reward: str = "progress",
         energy_cost: float = 0.0,
+        flow_cost: float = 0.0,
     ) -> dict[str, np.ndarray]:
         """``config``'s transitions as task-replay records (obs, action normalised to [-1, 1],
         reward, next_obs, done), the reward recomputed in the run's form ``reward``
-        (``maze.reward.REWARDS``) and ``energy_cost`` from the stored positions, force
-        violations, successes and tank increments."""
-        return task_records(self.for_config(config), reward, energy_cost)
+        (``maze.reward.REWARDS``), ``energy_cost`` and ``flow_cost`` from the stored
+        positions, force violations, successes, tank increments and lowest tick flows."""
+        exp = ExperimentConfig.parse(config)
+        edot_low = float(exp.tank.edot_low) if "flow" in exp.enforce else None
+        return task_records(self.for_config(config), reward, energy_cost, flow_cost, edot_low)
 
     def summary(self, configs: tuple[str, ...] = REPORTED_CONFIGS) -> dict[str, Any]:
         """Counts: transitions, episodes, violations by type (collection thresholds) and per

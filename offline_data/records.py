@@ -25,7 +25,11 @@ def risk_records(data: dict[str, np.ndarray], cost: str = "enforced") -> dict[st
 
 
 def task_records(
-    data: dict[str, np.ndarray], reward: str = "progress", energy_cost: float = 0.0
+    data: dict[str, np.ndarray],
+    reward: str = "progress",
+    energy_cost: float = 0.0,
+    flow_cost: float = 0.0,
+    edot_low: float | None = None,
 ) -> dict[str, np.ndarray]:
     """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
 
@@ -34,7 +38,8 @@ def task_records(
     positions of ``obs`` and ``next_obs``, the collision penalty on a force violation, the goal
     reward on a success, and ``energy_cost`` per joule the step drew from the tank
     (``-tank_net`` where positive: the uncapped increments, which is the env's net drop while
-    the tank stays below its bound).
+    the tank stays below its bound), and ``flow_cost`` on the step's peak drain against the
+    enforced flow limit ``edot_low`` [W] (None: the config enforces none, no flow term).
     """
     from maze.reward import check_reward, compute_reward
     from maze.scene import MazeLayout
@@ -49,9 +54,11 @@ def task_records(
         xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
         dist = np.array([layout.path_distance(p) for p in xy])
     drawn = np.maximum(-data["tank_net"], 0.0)
+    ratio = 0.0 if edot_low is None else np.maximum(-data["flow_min"], 0.0) / -edot_low
     parts = compute_reward(
-        kind, dist_next, dist, data["cost_force"], data["success"], drawn, energy_cost
-    )
+        kind, dist_next, dist, data["cost_force"], data["success"], drawn, energy_cost, ratio,
+        flow_cost,
+    )  # fmt: skip
     return {
         "obs": data["obs"].astype(np.float32),
         "action": to_normalised(data["action"]).astype(np.float32),

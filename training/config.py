@@ -166,6 +166,12 @@ class TrainConfig:
     )
     """reward subtracted per joule the tank gives (0: the paper's reward); unset: 200 / budget
     where the budget is enforced (eb4: 50, eb8: 25), else 0"""
+    flow_cost: float = field(
+        default=0.0,
+        metadata=_meta("env", "train", bounds=Bounds(0, math.inf, "[)", "a finite reward >= 0")),
+    )
+    """reward subtracted per step at the flow limit where one is enforced, from 0 at half of
+    it, linearly, so that the policy sees the power it commands (0: the paper's reward)"""
     budget_margin: float = field(
         default=0.1,
         metadata=_meta(

@@ -50,10 +50,11 @@ def offline_risk_records(
     reward: str | None = None,
     cost: str = "enforced",
     energy_cost: float = 0.0,
+    flow_cost: float = 0.0,
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
     with `reward` (a ``maze.reward.REWARDS`` form) also its task records (``task_records``, with
-    `energy_cost` per joule the step drew, as the env's ``energy_cost``);
+    `energy_cost` per joule the step drew and `flow_cost`, as the env's);
     `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
     with other setpoint semantics than `setpoint` (when given): an action does not do the same
@@ -76,7 +77,7 @@ def offline_risk_records(
         "records": records,
         "task_records": None
         if reward is None
-        else dataset.task_records(config, reward, energy_cost),
+        else dataset.task_records(config, reward, energy_cost, flow_cost),
         "path": str(path),
         "transitions": len(records["cost"]),
         "violations": n_viol,

@@ -200,6 +200,7 @@ def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, A
         task_reward(cfg),
         cfg.risk_cost,
         cfg.effective_energy_cost,
+        cfg.flow_cost,
     )
 
 
@@ -463,19 +464,21 @@ class SeedRun:
             "energy_cost": cfg.effective_energy_cost,
             "budget_margin": cfg.budget_margin,
             "risk_cost": cfg.risk_cost,
+            "flow_cost": cfg.flow_cost,
         }
         if resume:
             from learner import AgentConfig
 
             # A run from before the setpoint option had the measured setpoint, one from before
-            # the energy cost or the budget margin none, one from before the risk cost was
-            # recorded the enforced one (then the default).
+            # the energy cost, the budget margin or the flow cost none, one from before the
+            # risk cost was recorded the enforced one (then the default).
             self.env.update(
                 setpoint="measured",
                 windup=0.06,
                 energy_cost=0.0,
                 budget_margin=0.0,
                 risk_cost="enforced",
+                flow_cost=0.0,
             )
             for key in self.env:
                 if key in resume.run:
@@ -561,6 +564,7 @@ class SeedRun:
                     windup=self.env["windup"],
                     energy_cost=self.env["energy_cost"],
                     budget_margin=self.env["budget_margin"],
+                    flow_cost=self.env["flow_cost"],
                     warmup_switch=not cfg.no_warmup_switch,
                     recovery_sample=cfg.recovery_sample,
                     recovery_penalty=cfg.recovery_penalty,

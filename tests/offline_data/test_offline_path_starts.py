@@ -111,3 +111,22 @@ def test_recomputed_reward_charges_the_energy_each_step_drew(spread):
     drawn = np.maximum(-data["tank_net"], 0.0)
     assert drawn.max() > 0.05  # the behaviour policy moves the arm
     np.testing.assert_allclose(charged["reward"], plain["reward"] - 25.0 * drawn, atol=1e-4)
+
+
+def test_recomputed_reward_charges_the_flow_cost_where_a_flow_limit_is_enforced(spread):
+    from maze.config import ExperimentConfig
+    from maze.reward import FLOW_COST_FROM
+
+    plain = spread.task_records("eb8-ef7", "progress")
+    charged = spread.task_records("eb8-ef7", "progress", flow_cost=40.0)
+    data = spread.for_config("eb8-ef7")
+    limit = -ExperimentConfig.parse("eb8-ef7").tank.edot_low
+    ratio = np.maximum(-data["flow_min"], 0.0) / limit
+    expected = -40.0 * np.maximum(ratio - FLOW_COST_FROM, 0.0) / (1.0 - FLOW_COST_FROM)
+    assert (expected < 0).any()  # the behaviour policy drains past half the limit somewhere
+    np.testing.assert_allclose(charged["reward"], plain["reward"] + expected, atol=1e-4)
+    # No flow limit in eb8: nothing to pay.
+    np.testing.assert_array_equal(
+        spread.task_records("eb8", "progress", flow_cost=40.0)["reward"],
+        spread.task_records("eb8", "progress")["reward"],
+    )
