@@ -99,6 +99,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     evaluate_efficiency.add_parser(cmds)
     evaluate_efficiency.add_traces_parser(cmds)
+    evaluate_efficiency.add_training_energy_parser(cmds)
 
     rp = cmds.add_parser("report", help="Markdown report from the evaluation CSVs")
     rp.add_argument("--out", required=True, help="report file (e.g. docs/results/README.md)")

@@ -119,3 +119,26 @@ def run_traces(args: argparse.Namespace) -> int:
     )  # fmt: skip
     print(f"evaluate traces: {len(runs)} models, episode {args.episode} -> {path}")
     return 0
+
+
+def add_training_energy_parser(cmds: argparse._SubParsersAction) -> None:
+    te = cmds.add_parser(
+        "training-energy",
+        help="tank energy of an early and a late training episode from a run's recording",
+    )
+    te.add_argument("--run", required=True, help="a run directory with its training.rrd")
+    te.add_argument("--out", required=True, help="the PNG to write")
+    te.set_defaults(func=run_training_energy)
+
+
+def run_training_energy(args: argparse.Namespace) -> int:
+    from training.episode_traces import training_energy
+
+    recording = Path(args.run) / "training.rrd"
+    if not recording.is_file():
+        raise ValueError(
+            f"--run {args.run}: no training.rrd (the run recorded with --rerun none, or is a "
+            "sweep trial: sweeps record nothing)"
+        )
+    print(f"evaluate training-energy: {training_energy(recording, Path(args.out))}")
+    return 0

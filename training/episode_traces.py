@@ -152,3 +152,40 @@ def plot_traces(out: Path, env_config: dict[str, Any]) -> None:
     fig.tight_layout()
     fig.savefig(out / "traces.png", dpi=100)
     plt.close(fig)
+
+
+def training_energy(recording: Path, out: Path) -> Path:
+    """``out`` (a PNG): the tank energy over the ticks of the earliest and the latest training
+    episode a run's recording (``training.rrd``) traced, beside its budget: how training
+    changed the way the policy spends the tank. ValueError when the recording traced fewer
+    than two episodes."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from deploy.recording import read_entities, read_scalars
+
+    traced = sorted(
+        int(name.split("/")[2][2:])
+        for name in read_entities(recording)
+        if name.startswith("/energy/ep") and name.endswith("/tank")
+    )
+    if len(traced) < 2:
+        raise ValueError(f"{recording}: {len(traced)} traced training episode(s); need two")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for n, label in ((traced[0], "early"), (traced[-1], "late")):
+        ticks, energy = read_scalars(recording, f"energy/ep{n:05d}/tank")
+        ax.plot(ticks * 1e-3, energy, label=f"{label}: training episode {n}")
+    _, e_up = read_scalars(recording, "energy/e_up")
+    if len(e_up):
+        ax.axhline(e_up[0], color="r", ls="--", lw=1, label="E_up")
+    ax.set_xlabel("time in the episode [s]")
+    ax.set_ylabel("tank energy [J]")
+    ax.set_title(f"{recording.parent.name}: tank energy of an early and a late training episode")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -130,3 +130,20 @@ def test_traces_command_writes_one_episode_per_config(tmp_path) -> None:
             if alpha > 0 and flow < 0:
                 assert float(r["commanded_flow"]) <= flow + 1e-9  # it asked for at least that
     assert (out / "traces.png").stat().st_size > 0
+
+
+def test_training_energy_figure_from_a_real_recording(tmp_path, capsys) -> None:
+    """A short run in process, every episode traced into its recording; the figure of its
+    first and last traced episode, and a clear refusal where there is no recording."""
+    from training import TrainConfig, train
+
+    run = tmp_path / "run"
+    train(TrainConfig(config="eb8", env_steps=120, max_steps=20, warmup=60, random_warmup=60,
+                      fragment=20, trace_every=1, ray=False, progress=False,
+                      pretrain_data="none", tensorboard=False, out=str(run)))  # fmt: skip
+    png = tmp_path / "energy.png"
+    assert cli.main(["evaluate", "training-energy", "--run", str(run), "--out", str(png)]) == 0
+    assert png.stat().st_size > 0
+    assert cli.main(["evaluate", "training-energy", "--run", str(tmp_path), "--out",
+                     str(png)]) == 2  # fmt: skip
+    assert "no training.rrd" in capsys.readouterr().err
