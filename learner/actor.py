@@ -82,6 +82,10 @@ class LearnerActor:
         self.agent: MultiSeedAgent | LagrangianGroup = (
             LagrangianGroup(cfgs) if self.lagrangian else MultiSeedAgent(cfgs)
         )
+        # What `auto` resolved to here is what the checkpoints record, so that a resumed run
+        # keeps its precision wherever it resumes.
+        resolved = self.agent.precision.precision
+        self.configs = [dataclasses.replace(c, precision=resolved) for c in cfgs]
         self.replays = [make_replays(c) for c in cfgs]
         # Each seed's batches come from its own stream, independent of the actors' streams.
         self.rngs = [

@@ -13,7 +13,9 @@ either mode, so a checkpoint trained in one mode loads and resumes in the other.
 ``auto`` picks bf16 where the device has bf16 units (AVX-512 BF16 or AMX on x86, bf16
 tensor cores on CUDA) and a hidden-layer product measured at start-up runs at least
 `AUTO_MIN_SPEEDUP` times faster in bf16 than in fp32; fp32 otherwise, so a machine without
-fast bf16 runs as before. The measured figures go into the run's metadata.
+fast bf16 runs as before. The measured figures go into the run's metadata, and the
+learner actor records the resolved precision in its checkpoints' config, so that a resumed run
+keeps it.
 """
 
 from __future__ import annotations

@@ -1,17 +1,26 @@
 """fp32 against bf16 learning: the model tests and training summaries of the same configs and
-seeds trained in each precision, as a Markdown table (``comparison.md``) and a CSV.
+seeds trained in each precision, as a Markdown table (``comparison.md``) and a CSV, and the
+training curves side by side (``curves.png``).
 
     python docs/results/precision/compare.py          # reads and writes next to this file
+    python docs/results/precision/compare.py --runs fp32:eb8=DIR ...   # also (re)writes
+                                                      # P/C/curves.csv from a sweep's DIR/C
 
 Inputs, per config C and precision P: ``P/C/model_test_runs.csv`` (`passive-rl evaluate
-model-test`) and ``P/C/summary.csv`` (`passive-rl sweep`).
+model-test`), ``P/C/summary.csv`` (`passive-rl sweep`) and ``P/C/curves.csv`` (each seed's
+success rate over its last 20 training episodes, every 500 env steps, from its
+``metrics.jsonl``).
 """
 
 from __future__ import annotations
 
+import argparse
 import csv
+import json
 import math
 from pathlib import Path
+
+import numpy as np
 
 from training.intervals import iqm_interval, probability_of_improvement, wilson
 
@@ -69,12 +78,79 @@ def compare(configs: list[str]) -> list[dict[str, object]]:
     return out
 
 
+CURVE_STEP = 500  # env steps between points of a curve
+WINDOW = 20  # training episodes a point's success rate is over
+
+
+def write_curves(run_root: Path, out: Path) -> None:
+    """``out``: per seed dir ``run_root/seed<k>``, the success rate of the last WINDOW
+    training episodes at every CURVE_STEP env steps."""
+    rows = []
+    for seed_dir in sorted(run_root.glob("seed*")):
+        eps = [
+            json.loads(line)
+            for line in (seed_dir / "metrics.jsonl").read_text(encoding="utf-8").splitlines()
+            if '"kind": "episode"' in line
+        ]
+        steps = np.array([e["env_steps"] for e in eps])
+        wins = np.array([float(e["success"]) for e in eps])
+        for at in range(CURVE_STEP, int(steps.max()) + 1, CURVE_STEP):
+            last = wins[steps <= at][-WINDOW:]
+            rate = float(last.mean()) if last.size else 0.0
+            rows.append({"seed": int(seed_dir.name[4:]), "env_steps": at, "success": rate})
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=["seed", "env_steps", "success"])
+        w.writeheader()
+        w.writerows(rows)
+
+
+def plot_curves(configs: list[str]) -> None:
+    """``curves.png``: per config, the mean over seeds of each precision's success curve with
+    the band between its lowest and highest seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(configs), figsize=(5.5 * len(configs), 3.8), squeeze=False)
+    for ax, config in zip(axes[0], configs, strict=True):
+        for p in PRECISIONS:
+            path = HERE / p / config / "curves.csv"
+            if not path.is_file():
+                continue
+            rows = _rows(path)
+            seeds = sorted({r["seed"] for r in rows})
+            at = sorted({int(r["env_steps"]) for r in rows})
+            grid = np.array(
+                [[next(float(r["success"]) for r in rows if r["seed"] == s and
+                       int(r["env_steps"]) == a) for a in at] for s in seeds]
+            )  # fmt: skip
+            ax.plot(at, grid.mean(0), label=f"{p} (mean of {len(seeds)} seeds)")
+            ax.fill_between(at, grid.min(0), grid.max(0), alpha=0.2)
+        ax.set_title(config)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(f"training success, last {WINDOW} episodes")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(HERE / "curves.png", dpi=110)
+    plt.close(fig)
+
+
 def _fmt(x: object) -> str:
     return "n/a" if isinstance(x, float) and math.isnan(x) else f"{x:.3f}"
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="*", default=[], metavar="P:C=DIR")
+    for spec in parser.parse_args().runs:
+        p, _, rest = spec.partition(":")
+        config, _, root = rest.partition("=")
+        write_curves(Path(root) / config, HERE / p / config / "curves.csv")
     configs = sorted(d.name for d in (HERE / "fp32").iterdir() if d.is_dir())
+    plot_curves(configs)
     rows = compare(configs)
     with (HERE / "comparison.csv").open("w", newline="", encoding="utf-8") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
