@@ -126,30 +126,40 @@ def resolve_precision(
 
 
 @functools.lru_cache(maxsize=8)
-def probe_speedup(device: str, hidden: int, batch_size: int, rounds: int = 5) -> float:
+def probe_speedup(device: str, hidden: int, batch_size: int, rounds: int = 7) -> float:
     """bf16 over fp32 speed of one hidden-layer product, (hidden, hidden) @ (hidden, batch),
-    each the best of `rounds` interleaved timings."""
+    each the best of `rounds` interleaved timings.
+
+    On CPU it runs on one thread: the question is what the cores' units do, and a product
+    split over threads on a busy machine mostly times how soon the scheduler runs the other
+    thread (measured: a 1.02x "speed-up" at a load of 7 on 2 cores with 2 threads, 3.9x with
+    one)."""
     import torch
 
     dev = torch.device(device)
-    gen = torch.Generator().manual_seed(0)
-    w = torch.randn(hidden, hidden, generator=gen).to(dev)
-    x = torch.randn(hidden, batch_size, generator=gen).to(dev)
-    w_low, x_low = w.bfloat16(), x.bfloat16()
-    reps = 10
-    best = {"fp32": float("inf"), "bf16": float("inf")}
-    operands = {"fp32": (w, x), "bf16": (w_low, x_low)}
-    for a, b in operands.values():  # warm-up: first calls pick and prepare kernels
-        for _ in range(3):
-            torch.mm(a, b)
-    for _ in range(rounds):
-        for name, (a, b) in operands.items():
-            _sync(dev)
-            t0 = time.perf_counter()
-            for _ in range(reps):
+    threads = torch.get_num_threads()
+    if dev.type == "cpu":
+        torch.set_num_threads(1)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        w = torch.randn(hidden, hidden, generator=gen).to(dev)
+        x = torch.randn(hidden, batch_size, generator=gen).to(dev)
+        operands = {"fp32": (w, x), "bf16": (w.bfloat16(), x.bfloat16())}
+        reps = 10
+        best = {"fp32": float("inf"), "bf16": float("inf")}
+        for a, b in operands.values():  # warm-up: first calls pick and prepare kernels
+            for _ in range(5):
                 torch.mm(a, b)
-            _sync(dev)
-            best[name] = min(best[name], (time.perf_counter() - t0) / reps)
+        for _ in range(rounds):
+            for name, (a, b) in operands.items():
+                _sync(dev)
+                t0 = time.perf_counter()
+                for _ in range(reps):
+                    torch.mm(a, b)
+                _sync(dev)
+                best[name] = min(best[name], (time.perf_counter() - t0) / reps)
+    finally:
+        torch.set_num_threads(threads)
     return best["fp32"] / best["bf16"]
 
 

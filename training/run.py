@@ -240,6 +240,9 @@ class SeedRun:
         self.learner: Any = None
         self.actors: list[Any] = []
         self.recorder: Any = None
+        #: What the learner's precision resolved to (`learner.precision.PrecisionChoice` as a
+        #: dict), which the checkpoints' run metadata record.
+        self.precision_meta: dict[str, Any] | None = None
         #: Called after each checkpoint this run writes (a sweep trial reports it to Tune).
         self.on_checkpoint: Callable[[], None] | None = None
 
@@ -281,7 +284,6 @@ class SeedRun:
         self.stats = EpisodeStats(self.counters)
         self.resumes = int(self.counters.get("resumes", -1)) + 1
         self.pretrain_meta: dict[str, Any] | None = None
-        self.precision_meta: dict[str, Any] | None = None
         if resume:
             self._restore_learner(learner, resume, agent_cfg, self.start_steps)
             if resume.dir.parent.resolve() == self.plan.run_dir.path.resolve():

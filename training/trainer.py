@@ -256,8 +256,8 @@ def _train_session(
         runs[0].log(f"learner precision: {describe_precision(precision)}")
         for i, (r, c) in enumerate(zip(runs, agent_cfgs, strict=True)):
             r.learner = LaneHandle(learner, i)
-            r.precision_meta = precision
             r.restore(r.learner, c)
+            r.precision_meta = precision
         if records is not None:
             _pretrain(backend, learner, runs, records, cfgs[0].pretrain_updates)
         for r, c in zip(runs, agent_cfgs, strict=True):
