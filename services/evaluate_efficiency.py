@@ -42,13 +42,25 @@ def add_parser(cmds: argparse._SubParsersAction) -> None:
     ef.add_argument("--max-steps", type=int, default=200, help="episode time limit (200)")
     ef.add_argument("--workers", type=int, default=0, help="Ray actors (0: one per CPU)")
     ef.add_argument("--local", action="store_true", help="run in this process, without Ray")
+    ef.add_argument(
+        "--redraw",
+        action="store_true",
+        help="run nothing: rebuild the tables and figure from OUT/efficiency_runs.csv",
+    )
     ef.set_defaults(func=run_efficiency)
 
 
 def run_efficiency(args: argparse.Namespace) -> int:
-    from training.efficiency import Setting, efficiency
+    from training.efficiency import Setting, efficiency, write_reports
     from training.eval_files import write_run_info
     from training.evaluation import find_runs, learners_of, select_runs
+
+    if args.redraw:
+        runs_csv = Path(args.out) / "efficiency_runs.csv"
+        if not runs_csv.is_file():
+            raise ValueError(f"--redraw: {runs_csv} does not exist; run the experiment first")
+        print("\n".join(write_reports(Path(args.out))))
+        return 0
 
     checks = [("episodes", args.episodes, 1), ("seeds", args.seeds, 1),
               ("max-steps", args.max_steps, 1), ("workers", args.workers, 0)]  # fmt: skip

@@ -19,8 +19,8 @@ measures per model (the seed is the unit):
 
 Per config and setting, each figure's interquartile mean over the seeds with a stratified
 bootstrap interval; per setting, the probability that a seed of each config draws less energy
-per metre than a seed of ``agnostic`` (with its interval) and the verdict on "config X is more
-efficient than agnostic" (holds when the interval lies above 0.5). Writes
+per metre, and that it commands less power, than a seed of ``agnostic`` (with its interval),
+and the verdict on each (holds when the interval lies above 0.5). Writes
 ``efficiency_episodes.csv``, ``efficiency_runs.csv``, ``efficiency.csv``,
 ``efficiency_claims.csv``, ``efficiency.md`` and ``efficiency.png``.
 """
@@ -147,13 +147,27 @@ def efficiency(
     ident_cols = ("learner", "config", "seed", "budget", "flow")
     write_csv(out / "efficiency_episodes.csv", ep_cols, episode_table)
     write_csv(out / "efficiency_runs.csv", (*ident_cols, "episodes", *METRICS), run_table)
-    configs = config_order(r.config for r in runs)
+    return write_reports(out)
+
+
+def write_reports(out: Path) -> list[str]:
+    """``efficiency.csv``, ``efficiency_claims.csv``, ``efficiency.md`` and ``efficiency.png``
+    from the per-seed table ``efficiency_runs.csv`` in `out` (so that they can be drawn again
+    without running an episode); returns the Markdown's lines."""
+    run_table = read_csv(out / "efficiency_runs.csv")
+    configs = config_order(r["config"] for r in run_table)
+    settings = list(
+        dict.fromkeys(
+            Setting(float(r["budget"]), None if r["flow"] == "none" else float(r["flow"]))
+            for r in run_table
+        )
+    )
     summary = summarise(run_table, configs, settings)
     sum_cols = ["config", "budget", "flow", "seeds"]
     sum_cols += [f"{m}{s}" for m in METRICS for s in ("_iqm", "_ci_low", "_ci_high")]
     write_csv(out / "efficiency.csv", sum_cols, summary)
     claims = compare_to_baseline(run_table, configs, settings)
-    claim_cols = ("config", "budget", "flow", "seeds", "baseline_seeds", "p_less_energy_per_m",
+    claim_cols = ("metric", "config", "budget", "flow", "seeds", "baseline_seeds", "p_lower",
                   "p_ci_low", "p_ci_high", "verdict")  # fmt: skip
     write_csv(out / "efficiency_claims.csv", claim_cols, claims)
     md = markdown(summary, claims)
@@ -233,37 +247,48 @@ def summarise(
     return rows
 
 
+#: The figures a claim compares with the baseline's, lower being better: the energy drawn per
+#: metre of progress, and the power the commands asked for before the layer scaled them.
+CLAIM_METRICS = {
+    "energy_per_m": "energy per metre",
+    "commanded_power_w": "commanded power",
+}
+
+
 def compare_to_baseline(
     run_table: list[dict[str, Any]], configs: list[str], settings: list[Setting]
 ) -> list[dict[str, Any]]:
-    """Per setting and config other than `BASELINE`: P(a seed of the config draws less energy
-    per metre than a seed of the baseline), its interval and the verdict."""
+    """Per CLAIM_METRICS entry, setting and config other than `BASELINE`: P(a seed of the
+    config has the lower value than a seed of the baseline), its interval and the verdict on
+    "lower than the baseline" (holds where the interval lies above 0.5)."""
     rows = []
-    for s in settings:
-        base = _values(_of(run_table, BASELINE, s), "energy_per_m")
-        if not base:
-            continue
-        for config in configs:
-            if config == BASELINE:
+    for metric in CLAIM_METRICS:
+        for s in settings:
+            base = _values(_of(run_table, BASELINE, s), metric)
+            if not base:
                 continue
-            mine = _values(_of(run_table, config, s), "energy_per_m")
-            if not mine:
-                continue
-            # Less energy is better: the improvement of -x over -y.
-            p = probability_of_improvement([-v for v in mine], [-v for v in base])
-            rows.append(
-                {
-                    "config": config,
-                    "budget": s.budget,
-                    "flow": s.flow_label,
-                    "seeds": len(mine),
-                    "baseline_seeds": len(base),
-                    "p_less_energy_per_m": p.point,
-                    "p_ci_low": p.low,
-                    "p_ci_high": p.high,
-                    "verdict": verdict(p, 0.5),
-                }
-            )
+            for config in configs:
+                if config == BASELINE:
+                    continue
+                mine = _values(_of(run_table, config, s), metric)
+                if not mine:
+                    continue
+                # Lower is better: the improvement of -x over -y.
+                p = probability_of_improvement([-v for v in mine], [-v for v in base])
+                rows.append(
+                    {
+                        "metric": metric,
+                        "config": config,
+                        "budget": s.budget,
+                        "flow": s.flow_label,
+                        "seeds": len(mine),
+                        "baseline_seeds": len(base),
+                        "p_lower": p.point,
+                        "p_ci_low": p.low,
+                        "p_ci_high": p.high,
+                        "verdict": verdict(p, 0.5),
+                    }
+                )
     return rows
 
 
@@ -295,26 +320,28 @@ def markdown(summary: list[dict[str, Any]], claims: list[dict[str, Any]]) -> lis
     if claims:
         lines += [
             "",
-            f"P(a seed of the config draws less energy per metre than a seed of {BASELINE}) "
-            "[95 % bootstrap]; the claim holds where the interval lies above 0.5.",
+            f"P(a seed of the config has the lower figure than a seed of {BASELINE}) [95 % "
+            'bootstrap]; "lower" holds where the interval lies above 0.5, does not hold where '
+            "it lies at or below 0.5.",
             "",
-            "| config | E_up [J] | flow limit [W] | seeds vs baseline | P(less energy per metre) "
-            "| verdict |",
-            "|---|---|---|---|---|---|",
+            "| figure | config | E_up [J] | flow limit [W] | seeds vs baseline | P(lower) | "
+            "verdict |",
+            "|---|---|---|---|---|---|---|",
         ]
         for c in claims:
-            p, lo, hi = (float(c[k]) for k in ("p_less_energy_per_m", "p_ci_low", "p_ci_high"))
+            p, lo, hi = (float(c[k]) for k in ("p_lower", "p_ci_low", "p_ci_high"))
             interval = f"[{lo:.2f}, {hi:.2f}]" if math.isfinite(lo) else "(no interval)"
             lines.append(
-                f"| {c['config']} | {float(c['budget']):g} | {c['flow']} | {c['seeds']} vs "
-                f"{c['baseline_seeds']} | {p:.2f} {interval} | {c['verdict']} |"
+                f"| {CLAIM_METRICS[c['metric']]} | {c['config']} | {float(c['budget']):g} | "
+                f"{c['flow']} | {c['seeds']} vs {c['baseline_seeds']} | {p:.2f} {interval} | "
+                f"{c['verdict']} |"
             )
     return lines
 
 
 def plot_efficiency(out: Path) -> None:
-    """``efficiency.png``: energy per metre and time to exit against the flow limit, one line
-    per config, one column per budget, from ``efficiency.csv``."""
+    """``efficiency.png``: energy per metre, commanded power and time to exit against the flow
+    limit, one line per config, one column per budget, from ``efficiency.csv``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -326,11 +353,16 @@ def plot_efficiency(out: Path) -> None:
     # Tightest limit on the left, no limit on the right.
     flows.sort(key=lambda f: math.inf if f == "none" else -float(f))
     configs = list(dict.fromkeys(r["config"] for r in rows))
-    fig, axes = plt.subplots(2, len(budgets), figsize=(5 * len(budgets), 7), squeeze=False)
+    panels = (
+        ("energy_per_m", "energy per metre [J/m]"),
+        ("commanded_power_w", "commanded power [W]"),
+        ("time_to_exit_s", "time to exit [s]"),
+    )
+    fig, axes = plt.subplots(
+        len(panels), len(budgets), figsize=(5 * len(budgets), 3.3 * len(panels)), squeeze=False
+    )
     for j, b in enumerate(budgets):
-        for i, (metric, label) in enumerate(
-            (("energy_per_m", "energy per metre [J/m]"), ("time_to_exit_s", "time to exit [s]"))
-        ):
+        for i, (metric, label) in enumerate(panels):
             ax = axes[i][j]
             for c in configs:
                 get = {r["flow"]: r for r in rows if r["config"] == c and float(r["budget"]) == b}

@@ -48,12 +48,13 @@ def test_less_energy_than_the_baseline_holds_only_when_every_pair_says_so() -> N
     s = Setting(6, -0.5)
 
     def rows(config: str, values: list[float]) -> list[dict]:
-        return [{"config": config, "budget": 6.0, "flow": "-0.5", "energy_per_m": v}
-                for v in values]  # fmt: skip
+        return [{"config": config, "budget": 6.0, "flow": "-0.5", "energy_per_m": v,
+                 "commanded_power_w": v} for v in values]  # fmt: skip
 
     clear = compare_to_baseline(rows("agnostic", [5, 6, 7]) + rows("eb8", [2, 3, 4]),
                                 ["agnostic", "eb8"], [s])  # fmt: skip
-    assert clear[0]["p_less_energy_per_m"] == 1.0 and clear[0]["verdict"] == "holds"
+    assert [c["metric"] for c in clear] == ["energy_per_m", "commanded_power_w"]
+    assert clear[0]["p_lower"] == 1.0 and clear[0]["verdict"] == "holds"
     mixed = compare_to_baseline(rows("agnostic", [3, 5, 7]) + rows("eb8", [2, 4, 6, 8]),
                                 ["agnostic", "eb8"], [s])  # fmt: skip
     assert mixed[0]["verdict"] == "inconclusive"
@@ -97,7 +98,7 @@ def test_efficiency_command_behind_the_layer(tmp_path) -> None:
         if e["flow"] == "-0.5":
             assert drained <= 0.5 + 1e-6
     claims = (out / "efficiency_claims.csv").read_text(encoding="utf-8").splitlines()
-    assert len(claims) == 1 + 2  # eb8 against agnostic in both settings
+    assert len(claims) == 1 + 2 * 2  # eb8 against agnostic, two figures, two settings
     assert (out / "efficiency.png").stat().st_size > 0
     assert "energy per metre" in (out / "efficiency.md").read_text(encoding="utf-8")
 
