@@ -75,7 +75,9 @@ def estimate_wall_time(
     )
     offline_s = int(scale["transitions"]) / (rates["collect_steps_per_s_per_core"] * min(cpus, 2))
     episodes = (n_configs + n_cmp) * int(scale["test_seeds"]) * int(scale["episodes"])
-    eval_s = 3 * episodes * 200 / (rates["collect_steps_per_s_per_core"] * cpus)
+    # The efficiency experiment: two configs behind the layer in 8 settings (reproduce's stage).
+    efficiency = 2 * int(scale["test_seeds"]) * 8 * int(scale.get("deploy_episodes", 100))
+    eval_s = (3 * episodes + efficiency) * 200 / (rates["collect_steps_per_s_per_core"] * cpus)
     return {
         "offline_s": offline_s,
         "pretrain_s": pre_s,

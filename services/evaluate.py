@@ -112,6 +112,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="a second sweep directory (e.g. plain SAC) set beside --sweep (optional)",
     )
     rp.add_argument("--commands", default=None, help="file listing the commands run (optional)")
+    rp.add_argument(
+        "--efficiency",
+        default=None,
+        help="efficiency experiment directory (evaluate efficiency), for claim 3 (optional)",
+    )
     rp.set_defaults(func=run_report)
 
 
@@ -234,6 +239,7 @@ def run_report(args: argparse.Namespace) -> int:
         deploy_dir=args.deploy,
         commands_file=args.commands,
         comparison_dir=args.comparison,
+        efficiency_dir=args.efficiency,
     )
     print(f"report: {path}")
     return 0

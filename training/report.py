@@ -361,9 +361,11 @@ def build_report(
     deploy_dir: str | Path | None = None,
     commands_file: str | Path | None = None,
     comparison_dir: str | Path | None = None,
+    efficiency_dir: str | Path | None = None,
 ) -> Path:
     """Write the report to `path` from the CSVs in the given directories (`comparison_dir`: a
-    second sweep, e.g. plain SAC, set beside the first); returns the path."""
+    second sweep, e.g. plain SAC, set beside the first; `efficiency_dir`: the efficiency
+    experiment, `training.efficiency`, which claim 3 then reads); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
@@ -395,6 +397,7 @@ def build_report(
             "deploy_runs": _csv(deploy_dir, "deploy_runs.csv"),
             "sweep": sweep,
             "trials": _csv(sweep_dir, "trials.csv"),
+            "efficiency_claims": _csv(efficiency_dir, "efficiency_claims.csv"),
         }
     )
     out += [

@@ -99,6 +99,49 @@ def claim_layer_safe(data: Tables) -> tuple[str, str]:
 
 
 def claim_aware_drain(data: Tables) -> tuple[str, str]:
+    """Claim 3: from the efficiency experiment where there is one (`claim_aware_efficiency`),
+    else from the drain rates of the deployment (`claim_aware_drain_rate`)."""
+    if data.get("efficiency_claims"):
+        return claim_aware_efficiency(data)
+    return claim_aware_drain_rate(data)
+
+
+def claim_aware_efficiency(data: Tables) -> tuple[str, str]:
+    """Claim 3 from the efficiency experiment (``efficiency_claims.csv``, `training.efficiency`):
+    "holds" when every aware config commands less power than agnostic in every setting,
+    "does not hold" when one commands more in one, else "inconclusive"; the energy-per-metre
+    verdicts per setting are reported beside it (behind a binding flow limit every policy
+    drains at the cap, so that figure measures speed there)."""
+    rows = data.get("efficiency_claims") or []
+    aware = [c for c in AWARE_CONFIGS if any(r["config"] == c for r in rows)]
+    if not aware:
+        return UNTESTED, f"the efficiency experiment has no aware config ({AWARE_CONFIGS})"
+    verdicts, parts = [], []
+    for c in aware:
+        mine = [r for r in rows if r["config"] == c]
+        power = [r for r in mine if r["metric"] == "commanded_power_w"]
+        v = combine([r["verdict"] for r in power])
+        verdicts.append(v)
+        p_low = min(number(r["p_ci_low"]) for r in power)
+        energy = ", ".join(
+            f"{'no flow limit' if r['flow'] == 'none' else r['flow'] + ' W'} at "
+            f"{number(r['budget']):g} J: {r['verdict']}"
+            for r in mine
+            if r["metric"] == "energy_per_m"
+        )
+        parts.append(
+            f"{c}: commands less power than agnostic in {sum(r['verdict'] == HOLDS for r in power)}"
+            f" of {len(power)} settings (lowest lower bound of P(lower) {p_low:.2f}; {v}); "
+            f"less energy per metre: {energy}"
+        )
+    text = (
+        "behind the layer over tank budgets and flow limits, paired episodes, the seed as the "
+        "unit (docs/results/efficiency): " + "; ".join(parts)
+    )
+    return combine(verdicts), text
+
+
+def claim_aware_drain_rate(data: Tables) -> tuple[str, str]:
     """Claim 3 from each model's drain rate with the layer (``deploy_runs.csv``): for each
     aware config, the probability that an agnostic model drains faster than an aware one, with
     its bootstrap interval; "holds" when it is above 0.5 for every aware config at similar

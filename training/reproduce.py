@@ -14,7 +14,10 @@ command module runs each in its own process, through ``services.cli.main``):
    ``model_test.csv`` exists);
 4. ``deploy``: ``evaluate deploy`` -> ``OUT/deploy`` (done when ``deploy_summary.csv``
    exists);
-5. ``report``: ``evaluate report`` -> ``OUT/README.md`` (or another report file), never done
+5. ``efficiency``: ``evaluate efficiency`` of agnostic and eb8 behind the layer over tank
+   budgets and flow limits -> ``OUT/efficiency`` (done when ``efficiency_claims.csv``
+   exists), which claim 3 reads;
+6. ``report``: ``evaluate report`` -> ``OUT/README.md`` (or another report file), never done
    (it only reads CSVs, and is always rebuilt).
 
 `run_stages` runs the plan: it writes ``OUT/commands.txt`` (the stage commands, which the
@@ -78,6 +81,8 @@ SCALES: dict[str, dict[str, object]] = {
     },
 }
 COMMANDS_FILE = "commands.txt"
+#: The configs the efficiency experiment compares: the agnostic baseline and one aware config.
+EFFICIENCY_CONFIGS = ("agnostic", "eb8")
 REPORT_FILE = "README.md"
 #: Training success over env steps per config, drawn from the sweep's metrics.
 CURVES_FILE = "training_curves.png"
@@ -168,8 +173,9 @@ def _offline_stage(sz: dict[str, Any], offline: Path) -> Stage:
 
 
 def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
-    """The model test and the deployment experiment on the main sweep's runs."""
-    model_test, deploy = out / "model-test", out / "deploy"
+    """The model test, the deployment experiment and, where the sweep has agnostic and an
+    aware config, the efficiency experiment (claim 3) on the main sweep's runs."""
+    model_test, deploy, efficiency = out / "model-test", out / "deploy", out / "efficiency"
     common = ["--runs", str(out / "sweep"), "--seeds", str(sz["test_seeds"])]
     test_episodes = ["--episodes", str(sz["episodes"])]
     deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
@@ -184,6 +190,23 @@ def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
             ["evaluate", "deploy", *common, *deploy_episodes, "--out", str(deploy)],
             (deploy / "deploy_summary.csv").is_file(),
         ),
+        Stage(
+            "efficiency",
+            [
+                "evaluate",
+                "efficiency",
+                *common,
+                *deploy_episodes,
+                "--configs",
+                ",".join(EFFICIENCY_CONFIGS),
+                "--budgets",
+                "6,10",
+                "--flows=-0.5,-1,-2,none",
+                "--out",
+                str(efficiency),
+            ],
+            (efficiency / "efficiency_claims.csv").is_file(),
+        ),
     ]
 
 
@@ -193,12 +216,13 @@ def _report_stage(src: Path, report: Path, comparison: bool) -> Stage:
     argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
     if comparison:
         argv += ["--comparison", str(src / "sweep-sac")]
+    argv += ["--efficiency", str(src / "efficiency")]
     argv += ["--commands", str(src / COMMANDS_FILE), "--out", str(report)]
     return Stage("report", argv, False)
 
 
 def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
-    """The stages (five; six with a plain SAC comparison); with `report` outside OUT, the
+    """The stages (six; seven with a plain SAC comparison); with `report` outside OUT, the
     report reads the copies `publish` puts next to it."""
     sz: dict[str, Any] = check_scale(scale)
     src = out if report is None or report.parent == out else report.parent
@@ -228,7 +252,7 @@ def publish(out: Path, dest: Path, draw_curves: Callable[[Path, Path], Any]) -> 
     if dest.resolve() == out.resolve():
         return
     files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
-    for sub in ("sweep", "sweep-sac", "model-test", "deploy"):
+    for sub in ("sweep", "sweep-sac", "model-test", "deploy", "efficiency"):
         shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
         if (out / sub).is_dir():
             files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]

@@ -7,7 +7,7 @@ import csv
 from services import cli, reproduce
 from training.evaluation import DEPLOY_COLUMNS
 
-STAGES = ["offline", "sweep", "sweep-sac", "model-test", "deploy", "report"]
+STAGES = ["offline", "sweep", "sweep-sac", "model-test", "deploy", "efficiency", "report"]
 
 
 def _stage_lines(out: str) -> list[str]:
@@ -42,8 +42,10 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert "--learner sac" in lines[2] and "--pretrain-data" not in lines[2]
     assert "passive-rl evaluate model-test" in lines[3] and "--episodes 100" in lines[3]
     assert "passive-rl evaluate deploy" in lines[4] and "--episodes 40" in lines[4]
-    assert "passive-rl evaluate report" in lines[5] and "--comparison" in lines[5]
-    assert lines[5].split("--comparison ")[1].split()[0].endswith("sweep-sac")
+    assert "passive-rl evaluate efficiency" in lines[5] and "--configs agnostic,eb8" in lines[5]
+    assert "passive-rl evaluate report" in lines[6] and "--comparison" in lines[6]
+    assert lines[6].split("--comparison ")[1].split()[0].endswith("sweep-sac")
+    assert lines[6].split("--efficiency ")[1].split()[0].endswith("efficiency")
     assert not out.exists()  # a dry run writes nothing
 
     assert (
@@ -68,7 +70,7 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
 
 
 def _fake_outputs(out):
-    """What the first four stages leave behind (tiny CSVs)."""
+    """What the stages before the report leave behind (tiny CSVs)."""
     sz = reproduce.SCALES["small"]
     (out / "offline").mkdir(parents=True)
     (out / "offline" / "data.npz").write_bytes(b"x")
@@ -110,6 +112,11 @@ def _fake_outputs(out):
             }
         )
         w.writerow({"config": "agnostic", "mode": "layer", "runs": 2, "episodes": 40})
+    (out / "efficiency").mkdir()
+    (out / "efficiency" / "efficiency_claims.csv").write_text(
+        "metric,config,budget,flow,seeds,baseline_seeds,p_lower,p_ci_low,p_ci_high,verdict\n"
+        "commanded_power_w,eb8,6,-0.5,3,3,1,1,1,holds\n"
+    )
 
 
 def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
@@ -117,12 +124,12 @@ def test_resume_skips_finished_stages_and_rebuilds_the_report(tmp_path, capsys):
     _fake_outputs(out)
     assert cli.main(["reproduce", "--out", str(out), "--dry-run", "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
-    assert all("done, skipped" in line for line in lines[:5])
-    assert "(to run)" in lines[5]
+    assert all("done, skipped" in line for line in lines[:6])
+    assert "(to run)" in lines[6]
 
     assert cli.main(["reproduce", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert err.count("outputs exist, skipped") == 5
+    assert err.count("outputs exist, skipped") == 6
     text = (out / "README.md").read_text()
     assert "passive-rl sweep --configs" in text  # commands.txt, quoted
     assert "violated in 5 of 40 episodes" in text

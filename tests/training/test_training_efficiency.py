@@ -148,3 +148,23 @@ def test_training_energy_figure_from_a_real_recording(tmp_path, capsys) -> None:
     assert cli.main(["evaluate", "training-energy", "--run", str(tmp_path), "--out",
                      str(png)]) == 2  # fmt: skip
     assert "no training.rrd" in capsys.readouterr().err
+
+
+def test_claim_3_reads_the_efficiency_experiment() -> None:
+    from training import report_claims as rc
+
+    def row(metric: str, flow: str, verdict: str, low: float = 0.8) -> dict:
+        return {"metric": metric, "config": "eb8", "budget": "6", "flow": flow,
+                "verdict": verdict, "p_ci_low": str(low)}  # fmt: skip
+
+    rows = [row("commanded_power_w", f, "holds") for f in ("-0.5", "none")]
+    rows += [
+        row("energy_per_m", "-0.5", "does not hold", 0.0),
+        row("energy_per_m", "none", "holds"),
+    ]
+    v, text = rc.claim_aware_drain({"efficiency_claims": rows})
+    assert v == rc.HOLDS and "2 of 2 settings" in text and "-0.5 W at 6 J: does not hold" in text
+    rows[0] = row("commanded_power_w", "-0.5", "inconclusive", 0.3)
+    assert rc.claim_aware_drain({"efficiency_claims": rows})[0] == rc.INCONCLUSIVE
+    # Without the experiment, the drain rates of the deployment decide as before.
+    assert rc.claim_aware_drain({})[0] == rc.UNTESTED
