@@ -314,7 +314,8 @@ class SeedRun:
             "warmup": cfg.warmup,
             **{k: self.env[k] for k in ("tank_mode", "max_steps", "reward")},
             **{k: v for k, v in self.env.items() if k not in ("tank_mode", "max_steps", "reward")},
-            "precision": self.precision_meta,
+            # Not "precision": that is the option (TrainConfig.precision) a sweep compares.
+            "learner_precision": self.precision_meta,
             "pretrain": self.pretrain_meta
             if self.pretrain_meta is not None
             else (resume.run.get("pretrain") if resume else None),

@@ -142,6 +142,13 @@ def test_training_energy_figure_from_a_real_recording(tmp_path, capsys) -> None:
     train(TrainConfig(config="eb8", env_steps=120, max_steps=20, warmup=60, random_warmup=60,
                       fragment=20, trace_every=1, ray=False, progress=False,
                       pretrain_data="none", tensorboard=False, out=str(run)))  # fmt: skip
+    # The checkpoint records what --precision auto resolved to, in its config and run metadata.
+    import json
+
+    meta = json.loads((run / "checkpoint" / "meta.json").read_text(encoding="utf-8"))
+    choice = meta["extra"]["run"]["learner_precision"]
+    assert choice["requested"] == "auto" and choice["precision"] in ("fp32", "bf16")
+    assert meta["config"]["precision"] == choice["precision"]
     png = tmp_path / "energy.png"
     assert cli.main(["evaluate", "training-energy", "--run", str(run), "--out", str(png)]) == 0
     assert png.stat().st_size > 0
