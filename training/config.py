@@ -202,10 +202,11 @@ class TrainConfig:
     learner_threads: int = field(default=0, metadata=_meta("learner", "output", at_least=0))
     """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
     group of seeds every CPU of the run; at most 4)"""
-    precision: Precision = field(default="auto", metadata=_meta("learner", "train"))
+    precision: Precision = field(default="fp32", metadata=_meta("learner", "train"))
     """the update's hidden-layer products: fp32, bf16 (fp32 accumulation, master weights and
-    optimiser state) or auto (bf16 where the learner's device runs it faster); a resumed run
-    keeps its own"""
+    optimiser state; about 2x faster on CPUs with bf16 units) or auto (bf16 where the
+    learner's device runs it faster); a resumed run keeps its own (fp32 by default until
+    docs/results/precision shows bf16 learning unchanged)"""
 
     # -- Recovery RL ----------------------------------------------------------------------
     risk_state: RiskState = field(default="wrench+position", metadata=_meta("recovery", "train"))

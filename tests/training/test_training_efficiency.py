@@ -141,7 +141,8 @@ def test_training_energy_figure_from_a_real_recording(tmp_path, capsys) -> None:
     run = tmp_path / "run"
     train(TrainConfig(config="eb8", env_steps=120, max_steps=20, warmup=60, random_warmup=60,
                       fragment=20, trace_every=1, ray=False, progress=False,
-                      pretrain_data="none", tensorboard=False, out=str(run)))  # fmt: skip
+                      pretrain_data="none", tensorboard=False, out=str(run),
+                      precision="auto"))  # fmt: skip
     # The checkpoint records what --precision auto resolved to, in its config and run metadata.
     import json
 
