@@ -90,23 +90,39 @@ def estimate_wall_time(
 
 def print_estimates(seconds: float, scales: dict[str, dict[str, Any]]) -> None:
     """Estimated wall time of every scale on this machine and on 16 cores, from a short
-    `bench.train.bench_train` measurement here."""
-    print(f"measuring training rates ({seconds:g} s each) for the estimate ...", file=sys.stderr)
-    rates = rates_from_bench(bench_train(seconds))
+    `bench.train.bench_train` measurement here: with the training default's precision, and
+    also with the bf16 learner where this machine runs it faster (`learner.precision`)."""
+    from learner.precision import resolve_precision
+    from training.config import TrainConfig
+
+    default = TrainConfig().precision
+    wanted = [default]
+    if default != "bf16" and resolve_precision("auto", "cpu").precision == "bf16":
+        wanted.append("bf16")
     here = os.cpu_count() or 1
-    print(
-        f"estimated wall time (1 seed: {rates['one_seed_env_steps_per_s']:.0f} env steps/s; "
-        f"5 seeds in one learner: {rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s, "
-        f"{rates['group_startup_s']:.0f} s to start, {rates['group_eval_s']:.0f} s per "
-        "evaluation):"
-    )
-    for name, scale in scales.items():
-        cells = []
-        for cpus in (here, 16):
-            est = estimate_wall_time(scale, rates, cpus)
-            cells.append(
-                f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
-                f"{est['train_s'] / 3600:.1f} h, pre-training {est['pretrain_s'] / 3600:.1f} h, "
-                f"{est['parallel_learners']:.0f} learners at once)"
-            )
-        print(f"  {name:<6} " + "; ".join(cells))
+    for precision in wanted:
+        print(
+            f"measuring training rates ({seconds:g} s each, learner in {precision}) for the "
+            "estimate ...",
+            file=sys.stderr,
+        )
+        rates = rates_from_bench(bench_train(seconds, precision=precision))
+        which = "the default" if precision == default else f"--precision {precision}"
+        print(
+            f"estimated wall time, learner in {precision} ({which}; 1 seed: "
+            f"{rates['one_seed_env_steps_per_s']:.0f} env steps/s; 5 seeds in one learner: "
+            f"{rates['group_seed_env_steps_per_s']:.0f} seed-env-steps/s, "
+            f"{rates['group_startup_s']:.0f} s to start, {rates['group_eval_s']:.0f} s per "
+            "evaluation):"
+        )
+        for name, scale in scales.items():
+            cells = []
+            for cpus in (here, 16):
+                est = estimate_wall_time(scale, rates, cpus)
+                cells.append(
+                    f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
+                    f"{est['train_s'] / 3600:.1f} h, pre-training "
+                    f"{est['pretrain_s'] / 3600:.1f} h, {est['parallel_learners']:.0f} learners "
+                    "at once)"
+                )
+            print(f"  {name:<6} " + "; ".join(cells))

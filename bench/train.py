@@ -187,7 +187,7 @@ def _learner_rates(
     from training.driver import TRAIN_CHUNK
     from training.trainer import learner_threads
 
-    threads = learner_threads(TrainConfig(), cpus, 1)  # as in training, 1 actor
+    threads = learner_threads(TrainConfig(), cpus)  # as in training
     learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
     out["precision"] = ray.get(learner.precision.remote())
     ray.get([learner.add_fragment.remote(0, f) for f in frags])
@@ -196,7 +196,7 @@ def _learner_rates(
     )
     ray.kill(learner)
     configs = [maze_agent_config(seed=s, precision=cfg.precision).to_dict() for s in range(group)]
-    threads = learner_threads(TrainConfig(), cpus, 1, group)
+    threads = learner_threads(TrainConfig(), cpus)
     glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
     ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
     out[f"group{group}_learner_seed_updates_per_s"] = rate_of(

@@ -200,8 +200,8 @@ class TrainConfig:
     gamma: float = field(default=0.9, metadata=_meta("learner", "train", bounds=_PROBABILITY_OPEN))
     """discount of the task critics (the paper's 0.9: a horizon of about 10 env steps)"""
     learner_threads: int = field(default=0, metadata=_meta("learner", "output", at_least=0))
-    """torch threads of the learner (0: for one seed the CPUs the rollout actors leave, for a
-    group of seeds every CPU of the run; at most 4)"""
+    """torch threads of the learner (0: every CPU of the run, at most 4: the rollout actors
+    mostly wait on it)"""
     precision: Precision = field(default="fp32", metadata=_meta("learner", "train"))
     """the update's hidden-layer products: fp32, bf16 (fp32 accumulation, master weights and
     optimiser state; about 2x faster on CPUs with bf16 units) or auto (bf16 where the

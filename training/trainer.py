@@ -41,18 +41,19 @@ from training.session import RaySession, ray_session
 __all__ = ["Plan", "TrainResult", "check_group", "prepare", "train", "train_group"]
 
 
-def learner_threads(cfg: TrainConfig, cpus: float, actor_cpus: float, seeds: int = 1) -> int:
-    """The learner's torch threads: as configured, else, for one seed, the CPUs the rollout
-    actors leave, and for a group of seeds every CPU of the run; at most 4.
+def learner_threads(cfg: TrainConfig, cpus: float) -> int:
+    """The learner's torch threads: as configured, else every CPU of the run, at most 4.
 
-    Measured on 2 cores (AMD EPYC): a learner of one seed in a Ray worker ran slower on 2
-    threads than on 1 (57 against 65 updates/s at batch 256; its 2-D products are too small
-    to share well), while a group of 3 seeds trained end to end 1.3 times as fast on 2
-    threads as on 1 (64 against 49 seed-env-steps/s): its batched products split across
-    threads, and the rollout actors, which wait on the learner, use a fifth of a core.
+    The rollout actors wait on the learner most of the time (an actor's env step costs about
+    1.6 ms, its act 0.2 ms), so the learner gets their CPUs too. Measured on 2 cores (AMD
+    EPYC), one seed and one actor, `passive-rl train --env-steps 5000 --pretrain-data none
+    --learner-threads N`, twice in alternated order: 102.7 and 104.6 env steps/s on 2
+    threads, 74.5 and 75.2 on 1 (the same episodes, bit for bit); a group of 5 seeds,
+    `passive-rl bench train`: 204.5 seed-env-steps/s on 2 threads, 152.1 on 1. (An earlier
+    measurement had one seed slower on 2 threads, 57 against 65 updates/s; it no longer
+    holds.)
     """
-    usable = cpus if seeds > 1 else cpus - actor_cpus
-    return cfg.learner_threads or max(1, min(int(usable), 4))
+    return cfg.learner_threads or max(1, min(int(cpus), 4))
 
 
 def train(cfg: TrainConfig, *, driver_cls: type[Driver] = Driver) -> TrainResult:
@@ -245,7 +246,7 @@ def _train_session(
         for r in runs[1:]:  # one config: every seed pre-trains on the same records
             r.plan.run_dir.path.mkdir(parents=True, exist_ok=True)
         agent_cfgs = [r.agent_config() for r in runs]
-        threads = learner_threads(cfgs[0], cpus, n_actors * share, len(cfgs))
+        threads = learner_threads(cfgs[0], cpus)
         learner = backend.base.learner(
             [c.to_dict() for c in agent_cfgs],
             min(1, max(0, cpus - n_actors * share)),

@@ -98,17 +98,17 @@ def test_flags_follow_the_field_names_and_help_comes_from_the_docstrings():
         _parser().parse_args(["--reward", "bogus"])  # choices from the Literal type
 
 
-def test_learner_threads_by_seeds_and_cpus():
-    """One seed's learner takes the CPUs the actors leave; a group's takes every CPU (its
-    batched products share well); an explicit --learner-threads wins; 1 to 4 otherwise."""
+def test_learner_threads_by_cpus():
+    """The learner takes every CPU of the run (its rollout actors mostly wait on it); an
+    explicit --learner-threads wins; 1 to 4 otherwise."""
     from training.trainer import learner_threads
 
     auto = TrainConfig()
-    assert learner_threads(auto, 2, 1) == 1
-    assert learner_threads(auto, 2, 1, seeds=3) == 2
-    assert learner_threads(auto, 16, 5, seeds=5) == 4
-    assert learner_threads(auto, 1, 1) == 1  # never fewer than one
-    assert learner_threads(auto.replace(learner_threads=3), 2, 1) == 3
+    assert learner_threads(auto, 2) == 2  # the rollout actors mostly wait on the learner
+    assert learner_threads(auto, 16) == 4
+    assert learner_threads(auto, 1) == 1
+    assert learner_threads(auto, 0.5) == 1  # never fewer than one
+    assert learner_threads(auto.replace(learner_threads=3), 2) == 3
 
 
 def test_choices_come_from_the_literal_types():
