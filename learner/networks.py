@@ -129,13 +129,11 @@ def stacked_mlp_forward(
     else:
         h1_low = h1v.to(w1_low.dtype)
         # Back to fp32, then bias and ReLU in one pass: a mixed-precision add (bf16 + fp32)
-        # would cost four times as long on CPU.
+        # would cost four times as long on CPU. The fused kernel has no autograd formula, as
+        # in stacked_linear.
         z2 = _mm(w1_low, h1_low).float()
-        h2 = (
-            _ADD_RELU(z2, b1)
-            if _ADD_RELU is not None and z2.device.type == "cpu"
-            else z2.add_(b1).relu_()
-        )
+        fused = _ADD_RELU is not None and z2.device.type == "cpu" and not _records(z2, b1)
+        h2 = _ADD_RELU(z2, b1) if fused else torch.relu(z2 + b1)
     out = stacked_linear(w2, b2, h2)
     return (out if out.dim() == 3 else out.unsqueeze(0)), (x, h1, h2, share, h1_low)
 

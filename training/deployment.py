@@ -23,6 +23,7 @@ from training.eval_episodes import (
     RUN_COLUMNS,
     episode_rows,
     episode_seeds,
+    job,
     run_jobs,
     run_row,
 )
@@ -45,16 +46,7 @@ def deploy(
     Markdown table's lines."""
     seeds = episode_seeds(episodes)
     keys = [(r, mode) for r in runs for mode in MODES]
-    jobs = [
-        {
-            "checkpoint": str(r.checkpoint.resolve()),
-            "config": env_config,
-            "tank_mode": MODES[mode],
-            "seeds": seeds,
-            "max_steps": max_steps,
-        }
-        for r, mode in keys
-    ]
+    jobs = [job(r, env_config, MODES[mode], seeds, max_steps) for r, mode in keys]
     results = run_jobs(jobs, workers, local)
 
     episode_table, run_rows, traces = [], [], []

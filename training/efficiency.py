@@ -36,7 +36,7 @@ import numpy as np
 
 from maze.config import config_order
 from training.deployment_tables import deploy_config
-from training.eval_episodes import episode_seeds, run_jobs
+from training.eval_episodes import episode_seeds, job, run_jobs
 from training.eval_files import read_csv, write_csv
 from training.eval_runs import Run
 from training.intervals import iqm_interval, probability_of_improvement, verdict
@@ -115,17 +115,7 @@ def efficiency(
         raise ValueError("the efficiency experiment needs at least one run and one setting")
     seeds = episode_seeds(episodes)
     keys = [(s, r) for s in settings for r in runs]
-    jobs = [
-        {
-            "checkpoint": str(r.checkpoint.resolve()),
-            "config": s.env_config,
-            "tank_mode": "filter",
-            "seeds": seeds,
-            "max_steps": max_steps,
-            "commanded": True,
-        }
-        for s, r in keys
-    ]
+    jobs = [job(r, s.env_config, "filter", seeds, max_steps, commanded=True) for s, r in keys]
     results = run_jobs(jobs, workers, local)
     episode_table, run_table = [], []
     for (setting, run), recs in zip(keys, results, strict=True):

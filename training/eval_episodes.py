@@ -103,6 +103,21 @@ def run_jobs(jobs: list[dict[str, Any]], workers: int = 0, local: bool = False) 
                     ray.kill(a)
 
 
+def job(
+    run: Run, config: Any, tank_mode: str, seeds: list[int], max_steps: int, **more: Any
+) -> dict[str, Any]:
+    """One `run_jobs` job: `run`'s checkpoint in env `config` and `tank_mode` on the episode
+    `seeds` (`more`: further arguments of `EvaluationActor.evaluate`)."""
+    return {
+        "checkpoint": str(run.checkpoint.resolve()),
+        "config": config,
+        "tank_mode": tank_mode,
+        "seeds": seeds,
+        "max_steps": max_steps,
+        **more,
+    }
+
+
 def episode_seeds(n: int) -> list[int]:
     """Env reset seeds of test episodes 0 .. n-1 (the same for every model and mode)."""
     return [EPISODE_SEED_BASE + i for i in range(n)]

@@ -14,6 +14,7 @@ from training.eval_episodes import (
     RUN_COLUMNS,
     episode_rows,
     episode_seeds,
+    job,
     run_jobs,
     run_row,
 )
@@ -47,16 +48,7 @@ def model_test(
     `episodes` episodes; writes ``episodes.csv``, ``model_test_runs.csv``, ``model_test.csv``
     and ``model_test.md`` to `out`. Returns the Markdown table's lines."""
     seeds = episode_seeds(episodes)
-    jobs = [
-        {
-            "checkpoint": str(r.checkpoint.resolve()),
-            "config": r.config,
-            "tank_mode": "monitor",
-            "seeds": seeds,
-            "max_steps": max_steps,
-        }
-        for r in runs
-    ]
+    jobs = [job(r, r.config, "monitor", seeds, max_steps) for r in runs]
     results = run_jobs(jobs, workers, local)
 
     episode_table = []
