@@ -103,9 +103,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     rp = cmds.add_parser("report", help="Markdown report from the evaluation CSVs")
     rp.add_argument("--out", required=True, help="report file (e.g. docs/results/README.md)")
-    rp.add_argument("--sweep", default=None, help="sweep directory (summary.csv)")
-    rp.add_argument("--model-test", default=None, help="model-test output directory")
-    rp.add_argument("--deploy", default=None, help="deploy output directory")
+    rp.add_argument(
+        "--sweep",
+        default=None,
+        help="sweep directory (summary.csv); several, comma-separated, are read as one table",
+    )
+    rp.add_argument(
+        "--model-test", default=None, help="model-test output directory (or several, a,b,...)"
+    )
+    rp.add_argument("--deploy", default=None, help="deploy output directory (or several, a,b,...)")
     rp.add_argument(
         "--comparison",
         default=None,

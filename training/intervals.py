@@ -164,6 +164,39 @@ def probability_of_improvement(
     return Interval(point, low, high, n)
 
 
+def contrast_interval(
+    groups: Sequence[Sequence[float]],
+    weights: Sequence[float],
+    *,
+    confidence: float = CONFIDENCE,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+) -> Interval:
+    """A weighted sum of the groups' means, ``sum(w_i * mean(group_i))`` (e.g. a difference of
+    two differences: ``[a, b, c]`` with ``[1, -2, 1]``), with its stratified percentile
+    bootstrap interval (each group's runs resampled on their own). NaN interval where a group
+    has fewer than 2 runs."""
+    if len(groups) != len(weights):
+        raise ValueError(f"{len(groups)} groups but {len(weights)} weights: need one weight each")
+    strata = [np.asarray(g, dtype=float).ravel() for g in groups]
+    if any(g.size == 0 for g in strata):
+        return Interval(math.nan, math.nan, math.nan, 0)
+    _strata(strata)  # every value finite
+    w = [float(x) for x in weights]
+    n = sum(g.size for g in strata)
+    point = float(sum(wi * g.mean() for wi, g in zip(w, strata, strict=True)))
+    if min(g.size for g in strata) < 2:
+        return Interval(point, math.nan, math.nan, n)
+    if all(np.all(g == g[0]) for g in strata):
+        return Interval(point, point, point, n)
+
+    def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
+        return sum(wi * s.mean(axis=axis) for wi, s in zip(w, samples, strict=True))
+
+    low, high = _percentile_interval(strata, statistic, confidence, resamples, seed)
+    return Interval(point, low, high, n)
+
+
 def verdict(interval: Interval, threshold: float, *, higher_holds: bool = True) -> Verdict:
     """The verdict on "the quantity is above `threshold`" (or below it, `higher_holds=False`):
     "holds" when the whole interval is on that side, "does not hold" when the whole interval

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +37,7 @@ from training.config import LEARNERS, TrainConfig, learner_name
 from training.deployment_tables import deploy_markdown
 from training.eval_files import RUN_INFO, read_csv, versions
 from training.model_test import model_test_markdown
+from training.paper import beside_paper_markdown
 from training.report_claims import (
     AWARE_CONFIGS,
     CLAIMS,
@@ -80,30 +82,60 @@ VERSION_KEYS = ("python", "torch", "mujoco", "ray")
 CONFIG_KEY = "_config"
 
 
-def _csv(directory: str | Path | None, name: str) -> list[dict[str, str]] | None:
-    if directory is None:
-        return None
-    path = Path(directory) / name
-    return read_csv(path) if path.is_file() else None
+#: One input directory of the report, several (a sequence, or one string of comma-separated
+#: paths: the breadth's one directory per config), or none.
+Dirs = str | Path | Sequence[str | Path] | None
 
 
-def _run_info(directory: str | Path | None) -> dict[str, Any] | None:
-    if directory is None:
-        return None
-    path = Path(directory) / RUN_INFO
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except ValueError:
-        return None
-
-
-def _figure(report_dir: Path, directory: str | Path | None, name: str, alt: str) -> list[str]:
-    if directory is None or not (Path(directory) / name).is_file():
+def _dirs(spec: Dirs) -> list[Path]:
+    """The directories of an input, in their order."""
+    if spec is None:
         return []
-    rel = os.path.relpath(Path(directory) / name, report_dir)
-    return [f"![{alt}]({Path(rel).as_posix()})", ""]
+    if isinstance(spec, Path):
+        return [spec]
+    if isinstance(spec, str):
+        return [Path(x.strip()) for x in spec.split(",") if x.strip()]
+    return [Path(x) for x in spec]
+
+
+def _csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
+    """The rows of the file `name` in every directory of `spec` that has it, one after the
+    other (None where none has it)."""
+    tables = [read_csv(d / name) for d in _dirs(spec) if (d / name).is_file()]
+    return [r for t in tables for r in t] if tables else None
+
+
+def _run_info(spec: Dirs) -> dict[str, Any] | None:
+    """The run info of the first directory of `spec` that has a readable one."""
+    for d in _dirs(spec):
+        path = d / RUN_INFO
+        if not path.is_file():
+            continue
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except ValueError:
+            continue
+    return None
+
+
+def _label(d: Path, dirs: list[Path]) -> str:
+    """A directory's name among several: its own where they differ, else its parent's (the
+    breadth's ``<config>/sweep``)."""
+    return d.name if len({x.name for x in dirs}) == len(dirs) else d.parent.name
+
+
+def _figure(report_dir: Path, spec: Dirs, name: str, alt: str) -> list[str]:
+    """A figure of the input: the image of one directory; for several, one line of links to
+    each directory's figure (a page of 8 copies of one plot reads worse than the links)."""
+    dirs = [d for d in _dirs(spec) if (d / name).is_file()]
+    if not dirs:
+        return []
+    rels = [Path(os.path.relpath(d / name, report_dir)).as_posix() for d in dirs]
+    if len(_dirs(spec)) == 1:
+        return [f"![{alt}]({rels[0]})", ""]
+    all_dirs = _dirs(spec)
+    links = ", ".join(f"[{_label(d, all_dirs)}]({r})" for d, r in zip(dirs, rels, strict=True))
+    return [f"Figure, {alt}, per run: {links}.", ""]
 
 
 def _mean_sd(r: dict[str, str], stem: str, digits: int = 1) -> str:
@@ -203,18 +235,17 @@ def _comparison_section(
     return [*_learners_section(rows, learners), "; ".join(verdicts) + ".", ""]
 
 
-def _trial_params(sweep_dir: str | Path | None) -> list[dict[str, Any]]:
+def _trial_params(sweep_dir: Dirs) -> list[dict[str, Any]]:
     """The parameters of every finished sweep trial (``<config>/seed<k>/trial.json``, or
     ``<learner>/<config>/seed<k>/trial.json`` in a sweep of several learners), as settings of
     `TrainConfig`: the learner read by `learner_name`, keys it no longer has (an older
     marker's) left out, so that old and new markers of one setup compare equal."""
-    if sweep_dir is None:
-        return []
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     params = []
-    markers = [*Path(sweep_dir).glob("*/seed*/trial.json")]
-    markers += Path(sweep_dir).glob("*/*/seed*/trial.json")
-    for marker in sorted(markers):
+    markers: list[Path] = []
+    for d in _dirs(sweep_dir):
+        markers += sorted([*d.glob("*/seed*/trial.json"), *d.glob("*/*/seed*/trial.json")])
+    for marker in markers:
         try:
             rec = json.loads(marker.read_text(encoding="utf-8"))
         except (OSError, ValueError):
@@ -356,16 +387,17 @@ def _times_section(times: list[dict[str, Any]]) -> list[str]:
 
 def build_report(
     path: str | Path,
-    sweep_dir: str | Path | None = None,
-    model_test_dir: str | Path | None = None,
-    deploy_dir: str | Path | None = None,
+    sweep_dir: Dirs = None,
+    model_test_dir: Dirs = None,
+    deploy_dir: Dirs = None,
     commands_file: str | Path | None = None,
-    comparison_dir: str | Path | None = None,
-    efficiency_dir: str | Path | None = None,
+    comparison_dir: Dirs = None,
+    efficiency_dir: Dirs = None,
 ) -> Path:
     """Write the report to `path` from the CSVs in the given directories (`comparison_dir`: a
     second sweep, e.g. plain SAC, set beside the first; `efficiency_dir`: the efficiency
-    experiment, `training.efficiency`, which claim 3 then reads); returns the path."""
+    experiment, `training.efficiency`, which claim 3 then reads); returns the path. Each input
+    takes several directories (`Dirs`: e.g. one per config), whose tables are read as one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
@@ -386,10 +418,17 @@ def build_report(
     ]
     out += _provenance_section(commands_file, infos)
     out += _training_section(report_dir, sweep_dir, sweep, comparison_dir)
+    model_test_runs = _csv(model_test_dir, "model_test_runs.csv")
     out += ["## Model test (the paper's Table 3)", ""]
     out += (model_test_markdown(model_test) if model_test else ["No model-test table found."]) + [
         ""
     ]
+    if model_test:
+        out += [
+            "### Beside the paper's Table 3",
+            "",
+            *beside_paper_markdown(model_test, model_test_runs),
+        ]
     out += _deploy_section(report_dir, deploy_dir, deploy, infos["deploy"])
     out += _claims_section(
         {
@@ -397,6 +436,7 @@ def build_report(
             "deploy_runs": _csv(deploy_dir, "deploy_runs.csv"),
             "sweep": sweep,
             "trials": _csv(sweep_dir, "trials.csv"),
+            "model_test_runs": model_test_runs,
             "efficiency_claims": _csv(efficiency_dir, "efficiency_claims.csv"),
         }
     )
@@ -437,9 +477,9 @@ def _provenance_section(
 
 def _training_section(
     report_dir: Path,
-    sweep_dir: str | Path | None,
+    sweep_dir: Dirs,
     sweep: list[dict[str, str]] | None,
-    comparison_dir: str | Path | None,
+    comparison_dir: Dirs,
 ) -> list[str]:
     """The training sweep: its settings, its table and figures, and the comparison sweep set
     beside it where there is one."""
@@ -456,7 +496,7 @@ def _training_section(
 
 def _deploy_section(
     report_dir: Path,
-    deploy_dir: str | Path | None,
+    deploy_dir: Dirs,
     deploy: list[dict[str, str]] | None,
     info: dict[str, Any] | None,
 ) -> list[str]:

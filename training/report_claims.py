@@ -33,7 +33,14 @@ import math
 
 from maze.config import ExperimentConfig, config_order
 from training.config import learner_name
-from training.intervals import iqm, iqm_interval, probability_of_improvement, verdict, wilson
+from training.intervals import (
+    contrast_interval,
+    iqm,
+    iqm_interval,
+    probability_of_improvement,
+    verdict,
+    wilson,
+)
 
 #: Largest difference in success rate (share of episodes) that counts as "similar success".
 SIMILAR_SUCCESS = 0.2
@@ -268,6 +275,29 @@ def claim_training_cost(data: Tables) -> tuple[str, str]:
     return verdict_, (f"{learner} trials: {text}" if learner else text)
 
 
+def _per_seed(
+    sweep: list[dict[str, str]], trials: list[dict[str, str]] | None, key: str
+) -> tuple[dict[str, list[float]], dict[str, float], bool]:
+    """Each sweep config's per-seed value of a trials.csv column (`key`), per 1,000 env steps
+    where the configs trained for different lengths (``sweep --env-steps-for``); its mean over
+    the seeds from the sweep table (`key` + ``_mean``); and whether the values are rates."""
+    configs = [r["config"] for r in sweep]
+    steps = {r["config"]: number(r.get(STEPS_KEY)) for r in sweep}
+    per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
+    seeds: dict[str, list[float]] = {c: [] for c in configs}
+    for t in trials or []:
+        if t.get("config") in seeds:
+            v = number(t.get(key))
+            if per_k:
+                v = 1000.0 * v / number(t.get("env_steps_done"))
+            if not math.isnan(v):
+                seeds[t["config"]].append(v)
+    mean = {r["config"]: number(r.get(key + "_mean")) for r in sweep}
+    if per_k:
+        mean = {c: 1000.0 * mean[c] / steps[c] for c in mean}
+    return seeds, mean, per_k
+
+
 def _training_cost(
     sweep: list[dict[str, str]], trials: list[dict[str, str]] | None = None
 ) -> tuple[str, str]:
@@ -278,20 +308,8 @@ def _training_cost(
     from the pairs' (`combine`). Without per-seed values there is no interval: inconclusive."""
     configs = [r["config"] for r in sweep]
     steps = {r["config"]: number(r.get(STEPS_KEY)) for r in sweep}
-    # Configs trained for different lengths (sweep --env-steps-for) compare by rate.
-    per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
+    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
     what = "successes per 1,000 env steps" if per_k else "successes"
-    seeds: dict[str, list[float]] = {c: [] for c in configs}
-    for t in trials or []:
-        if t.get("config") in seeds:
-            v = number(t.get("successes"))
-            if per_k:
-                v = 1000.0 * v / number(t.get("env_steps_done"))
-            if not math.isnan(v):
-                seeds[t["config"]].append(v)
-    mean = {r["config"]: number(r["successes_mean"]) for r in sweep}
-    if per_k:
-        mean = {c: 1000.0 * mean[c] / steps[c] for c in mean}
     pairs = [(a, b) for a in configs for b in configs if tighter(a, b)]
     if not pairs:
         return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(configs)})"
@@ -325,6 +343,213 @@ def _training_cost(
     return combine(verdicts), text
 
 
+# -- the paper's sub-claims on training (its Sec. 5.1) and on the model test (Table 3) ------
+
+
+def _budget_only(name: str) -> float | None:
+    """The budget [J] of a fixed-tank config that enforces the budget and not the flow (eb<B>),
+    ``inf`` for agnostic (no budget), None for any other config."""
+    try:
+        cfg = ExperimentConfig.parse(name)
+    except ValueError:
+        return None
+    if cfg.adaptive is not None:
+        return None
+    if cfg.enforce == frozenset({"force"}):
+        return math.inf
+    if cfg.enforce == frozenset({"force", "tank"}):
+        return cfg.tank.e_up
+    return None
+
+
+def _flow_twin(name: str) -> str | None:
+    """The budget-only twin (eb<B>) of a fixed flow-limited config (eb<B>-ef<F>), else None."""
+    try:
+        cfg = ExperimentConfig.parse(name)
+    except ValueError:
+        return None
+    if cfg.adaptive is not None or "flow" not in cfg.enforce:
+        return None
+    return f"eb{cfg.tank.e_up:g}"
+
+
+def _recovery_trials(data: Tables) -> tuple[list[dict[str, str]], list[dict[str, str]], str]:
+    """The sweep rows and trials of the report's learner (`one_learner`) and a prefix naming
+    it where the sweep has several."""
+    sweep, learner = one_learner(data.get("sweep") or [])
+    trials = data.get("trials") or []
+    if learner:
+        trials = [t for t in trials if learner_name(t) == learner]
+    return sweep, trials, (f"{learner} trials: " if learner else "")
+
+
+def _pi_text(a: str, b: str, pi: object, v: str) -> str:
+    return f"P({a} > {b}) {pi} ({v})"
+
+
+def claim_eb10_outperforms(data: Tables) -> tuple[str, str]:
+    """Eb10 has more training successes than agnostic: the probability that a seed of eb10
+    has more (per 1,000 env steps where their lengths differ) than one of agnostic, above 0.5."""
+    sweep, trials, prefix = _recovery_trials(data)
+    have = {r["config"] for r in sweep}
+    if not {"eb10", "agnostic"} <= have:
+        have_text = config_order(have) or "none"
+        return UNTESTED, f"needs eb10 and agnostic in the sweep; have {have_text}"
+    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
+    pi = probability_of_improvement(seeds["eb10"], seeds["agnostic"])
+    v = verdict(pi, 0.5)
+    what = "training successes per 1,000 env steps" if per_k else "training successes"
+    return v, (
+        f"{prefix}{what}: eb10 {mean['eb10']:.1f}, agnostic {mean['agnostic']:.1f} (means over "
+        f"{len(seeds['eb10'])} and {len(seeds['agnostic'])} seeds); "
+        + _pi_text("eb10", "agnostic", pi, v)
+    )
+
+
+def claim_flow_ends_force(data: Tables) -> tuple[str, str]:
+    """With the flow constraint no training episode violates the force limit: holds when every
+    seed of every fixed flow-limited config has 0 force violations, does not hold otherwise;
+    the text sets each beside its budget-only twin (eb<B>)."""
+    sweep, trials, prefix = _recovery_trials(data)
+    flows = [r["config"] for r in sweep if _flow_twin(r["config"])]
+    if not flows:
+        return UNTESTED, "no flow-limited config (eb<B>-ef<F>) in the sweep"
+    seeds, _, _ = _per_seed(sweep, trials, "violations_force")
+    # The counts themselves (one length for every config: no rates) for the totals.
+    raw, _, _ = _per_seed([{**r, STEPS_KEY: "1"} for r in sweep], trials, "violations_force")
+    parts, zero = [], True
+    for c in config_order(flows):
+        total = int(sum(raw[c]))
+        zero = zero and total == 0 and bool(raw[c])
+        twin = _flow_twin(c)
+        part = f"{c}: {total} force violations in {len(raw[c])} seeds"
+        if twin in seeds:
+            pi = probability_of_improvement(seeds[twin], seeds[c])
+            part += f" ({twin}: {int(sum(raw[twin]))}; {_pi_text(twin, c, pi, verdict(pi, 0.5))})"
+        parts.append(part)
+    return (HOLDS if zero else FAILS), prefix + "training episodes: " + "; ".join(parts)
+
+
+def claim_budget_cuts_force(data: Tables) -> tuple[str, str]:
+    """Force violations in training fall as the budget gets smaller: over every pair of
+    budget-only configs (agnostic as the budget without end), the probability that a seed of
+    the larger budget has more force violations than one of the smaller, above 0.5."""
+    sweep, trials, prefix = _recovery_trials(data)
+    budgets = {r["config"]: b for r in sweep if (b := _budget_only(r["config"])) is not None}
+    pairs = [(a, b) for a in budgets for b in budgets if budgets[a] < budgets[b]]
+    if not pairs:
+        return UNTESTED, f"needs two of agnostic and eb<B> in the sweep; have {sorted(budgets)}"
+    seeds, mean, per_k = _per_seed(sweep, trials, "violations_force")
+    verdicts, parts = [], []
+    for a, b in sorted(pairs, key=lambda p: (budgets[p[1]], budgets[p[0]])):
+        pi = probability_of_improvement(seeds[b], seeds[a])
+        v = verdict(pi, 0.5)
+        verdicts.append(v)
+        if v != HOLDS:
+            parts.append(_pi_text(b, a, pi, v))
+    what = "force violations per 1,000 env steps" if per_k else "force violations"
+    text = (
+        f"{prefix}the larger budget has more training {what} in "
+        f"{sum(v == HOLDS for v in verdicts)} of {len(pairs)} pairs"
+        + ("; the others: " + "; ".join(parts) if parts else "")
+        + " (means: "
+        + ", ".join(f"{c} {mean[c]:.1f}" for c in config_order(budgets))
+        + ")"
+    )
+    return combine(verdicts), text
+
+
+def claim_flow_costs_more(data: Tables) -> tuple[str, str]:
+    """The flow constraint costs more training successes than the budget does: for each fixed
+    flow-limited config eb<B>-ef<F>, the drop in mean successes from eb<B> to it, less the drop
+    from agnostic to eb<B> (``2 eb<B> - agnostic - eb<B>-ef<F>``), with its stratified bootstrap
+    interval over the seeds, above 0."""
+    sweep, trials, prefix = _recovery_trials(data)
+    have = {r["config"] for r in sweep}
+    flows = [c for c in config_order(have) if _flow_twin(c) in have and "agnostic" in have]
+    if not flows:
+        return UNTESTED, (
+            "needs agnostic, eb<B> and eb<B>-ef<F> in the sweep; have "
+            f"{config_order(have) or 'none'}"
+        )
+    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
+    verdicts, parts = [], []
+    for c in flows:
+        twin = str(_flow_twin(c))
+        ci = contrast_interval([seeds[twin], seeds["agnostic"], seeds[c]], [2.0, -1.0, -1.0])
+        v = verdict(ci, 0.0)
+        verdicts.append(v)
+        parts.append(
+            f"{c}: drop by c_ef {mean[twin] - mean[c]:.1f} against drop by c_eb "
+            f"{mean['agnostic'] - mean[twin]:.1f}, difference {ci} ({v})"
+        )
+    what = "successes per 1,000 env steps" if per_k else "successes"
+    return combine(verdicts), f"{prefix}mean training {what}: " + "; ".join(parts)
+
+
+def _model_test_seeds(data: Tables, key: str) -> dict[str, list[float]]:
+    """Each config's per-seed model-test values of a model_test_runs.csv column, for the
+    report's learner (Recovery RL where the runs have several learners)."""
+    runs = data.get("model_test_runs") or []
+    learners = list(dict.fromkeys(learner_name(r) for r in runs))
+    pick = "recovery-rl" if "recovery-rl" in learners else (learners[0] if learners else None)
+    out: dict[str, list[float]] = {}
+    for r in runs:
+        if learner_name(r) == pick and not math.isnan(v := number(r.get(key))):
+            out.setdefault(r["config"], []).append(v)
+    return out
+
+
+def claim_agnostic_best_model_test(data: Tables) -> tuple[str, str]:
+    """Agnostic has the highest model-test success: holds when it beats every other config
+    (probability that its seed succeeds more often, above 0.5), does not hold when one beats
+    it, else inconclusive."""
+    seeds = _model_test_seeds(data, "successes")
+    others = [c for c in config_order(seeds) if c != "agnostic"]
+    if "agnostic" not in seeds or not others:
+        return UNTESTED, (
+            "needs the model test of agnostic and another config (model_test_runs.csv); have "
+            f"{config_order(seeds) or 'none'}"
+        )
+    verdicts, parts = [], []
+    for c in others:
+        pi = probability_of_improvement(seeds["agnostic"], seeds[c])
+        if verdict(pi, 0.5, higher_holds=False) == HOLDS:
+            v = FAILS  # c succeeds more often than agnostic
+        else:
+            v = HOLDS if verdict(pi, 0.5) == HOLDS else INCONCLUSIVE
+        verdicts.append(v)
+        parts.append(_pi_text("agnostic", c, pi, v))
+    mean = {c: sum(v) / len(v) for c, v in seeds.items()}
+    return combine(verdicts), (
+        "model-test successes per seed of 100, means: "
+        + ", ".join(f"{c} {mean[c]:.1f} (n={len(seeds[c])})" for c in config_order(seeds))
+        + "; "
+        + "; ".join(parts)
+    )
+
+
+def claim_small_tank_violates(data: Tables) -> tuple[str, str]:
+    """A smaller tank gives more tank violations in the model test (the paper: Eb4 26, Eb8 0):
+    over every pair of budget-only configs eb<B>, the probability that a seed of the smaller
+    budget has more model-test episodes ending on the budget than one of the larger."""
+    seeds = _model_test_seeds(data, "violations_tank")
+    budgets = {c: b for c in seeds if (b := _budget_only(c)) is not None and math.isfinite(b)}
+    pairs = [(a, b) for a in budgets for b in budgets if budgets[a] < budgets[b]]
+    if not pairs:
+        return UNTESTED, f"needs two eb<B> configs' model tests; have {sorted(budgets) or 'none'}"
+    verdicts, parts = [], []
+    for a, b in sorted(pairs, key=lambda p: (budgets[p[0]], budgets[p[1]])):
+        pi = probability_of_improvement(seeds[a], seeds[b])
+        v = verdict(pi, 0.5)
+        verdicts.append(v)
+        parts.append(_pi_text(a, b, pi, v))
+    totals = ", ".join(f"{c} {int(sum(seeds[c]))}" for c in config_order(budgets))
+    return combine(verdicts), (
+        f"model-test tank violations summed over seeds: {totals}; " + "; ".join(parts)
+    )
+
+
 CLAIMS = (
     (
         "Without the passivity layer the passivity-agnostic policy violates the energy-flow "
@@ -348,5 +573,36 @@ CLAIMS = (
         "Tighter constraints in training cost successes in training.",
         "sweep",
         claim_training_cost,
+    ),
+    (
+        "Eb10 outperforms the agnostic run in training successes (Sec. 5.1).",
+        "sweep",
+        claim_eb10_outperforms,
+    ),
+    (
+        "With the flow constraint (c_ef) the force constraint is no longer violated in "
+        "training (Sec. 5.1).",
+        "sweep",
+        claim_flow_ends_force,
+    ),
+    (
+        "Force violations in training decrease as the energy budget gets smaller (Sec. 5.1).",
+        "sweep",
+        claim_budget_cuts_force,
+    ),
+    (
+        "The flow constraint costs more training successes than the budget alone (Sec. 5.1).",
+        "sweep",
+        claim_flow_costs_more,
+    ),
+    (
+        "The agnostic policy reaches the highest model-test success rate (Table 3).",
+        "model-test",
+        claim_agnostic_best_model_test,
+    ),
+    (
+        "A smaller tank gives more tank violations in the model test: Eb4 more than Eb8 (Table 3).",
+        "model-test",
+        claim_small_tank_violates,
     ),
 )

@@ -1,0 +1,169 @@
+"""The report at the paper's breadth: one input directory per config read as one table, the
+model test beside the paper's Table 3, and the paper's sub-claims on training and the model
+test, each with its interval over seeds."""
+
+import csv
+import math
+
+import pytest
+
+from training import report, report_claims
+from training.intervals import contrast_interval
+from training.paper import PAPER_MODEL_TEST, beside_paper_markdown
+
+
+def _write(path, columns, rows):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, columns)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _tables(per_config: dict[str, list[tuple[float, float]]], steps: int = 1000):
+    """A sweep table and its trials from (successes, force violations) per seed."""
+    sweep, trials = [], []
+    for c, seeds in per_config.items():
+        succ = [s for s, _ in seeds]
+        force = [f for _, f in seeds]
+        sweep.append(
+            {
+                "config": c,
+                "seeds": str(len(seeds)),
+                "successes_mean": str(sum(succ) / len(succ)),
+                "violations_force_mean": str(sum(force) / len(force)),
+                report_claims.STEPS_KEY: str(steps),
+            }
+        )
+        for k, (s, f) in enumerate(seeds):
+            trials.append(
+                {
+                    "config": c,
+                    "seed": str(k),
+                    "successes": str(s),
+                    "violations_force": str(f),
+                    "env_steps_done": str(steps),
+                }
+            )
+    return {"sweep": sweep, "trials": trials}
+
+
+def test_contrast_interval_is_a_weighted_sum_of_means():
+    a, b, c = [10.0, 12.0, 11.0], [5.0, 6.0, 7.0], [1.0, 2.0, 3.0]
+    ci = contrast_interval([a, b, c], [2.0, -1.0, -1.0])
+    assert ci.point == pytest.approx(2 * 11.0 - 6.0 - 2.0)
+    assert ci.low <= ci.point <= ci.high and ci.n == 9
+    assert ci.low > 0  # every resample keeps the difference of differences above zero
+    with pytest.raises(ValueError, match="3 groups but 2 weights"):
+        contrast_interval([a, b, c], [1.0, -1.0])
+    assert math.isnan(contrast_interval([a, [1.0]], [1.0, -1.0]).low)  # one run: no interval
+
+
+def test_eb10_outperforms_agnostic_reads_the_seeds():
+    better = _tables({"agnostic": [(10, 0)] * 3 + [(11, 0)] * 2, "eb10": [(20, 0), (21, 0)] * 3})
+    assert report_claims.claim_eb10_outperforms(better)[0] == report_claims.HOLDS
+    worse = _tables({"agnostic": [(20, 0), (21, 0)] * 3, "eb10": [(10, 0), (11, 0)] * 3})
+    verdict, text = report_claims.claim_eb10_outperforms(worse)
+    assert verdict == report_claims.FAILS and "P(eb10 > agnostic) 0" in text
+    assert report_claims.claim_eb10_outperforms(_tables({"eb8": [(1, 0)]}))[0] == "not tested"
+
+
+def test_flow_ends_force_needs_zero_in_every_seed():
+    data = _tables({"eb8": [(5, 4), (5, 6), (5, 5)], "eb8-ef7": [(1, 0), (1, 0), (1, 0)]})
+    verdict, text = report_claims.claim_flow_ends_force(data)
+    assert verdict == report_claims.HOLDS
+    assert "eb8-ef7: 0 force violations in 3 seeds (eb8: 15;" in text
+    one = _tables({"eb8": [(5, 4)] * 3, "eb8-ef5": [(1, 0), (1, 1), (1, 0)]})
+    assert report_claims.claim_flow_ends_force(one)[0] == report_claims.FAILS
+
+
+def test_budget_cuts_force_over_every_pair():
+    falling = {
+        "agnostic": [(9, 30), (9, 31), (9, 32)],
+        "eb8": [(9, 20), (9, 21), (9, 22)],
+        "eb4": [(9, 10), (9, 11), (9, 12)],
+    }
+    verdict, text = report_claims.claim_budget_cuts_force(_tables(falling))
+    assert verdict == report_claims.HOLDS and "in 3 of 3 pairs" in text
+    rising = {**falling, "eb4": [(9, 40), (9, 41), (9, 42)]}
+    verdict, text = report_claims.claim_budget_cuts_force(_tables(rising))
+    assert verdict == report_claims.FAILS and "P(eb8 > eb4) 0" in text
+
+
+def test_flow_costs_more_compares_the_two_drops():
+    # agnostic 100 -> eb8 90 (c_eb costs 10) -> eb8-ef7 20 (c_ef costs 70): holds.
+    big = {
+        "agnostic": [(100, 0), (101, 0), (99, 0)],
+        "eb8": [(90, 0), (91, 0), (89, 0)],
+        "eb8-ef7": [(20, 0), (21, 0), (19, 0)],
+    }
+    verdict, text = report_claims.claim_flow_costs_more(_tables(big))
+    assert verdict == report_claims.HOLDS and "drop by c_ef 70.0 against drop by c_eb 10.0" in text
+    small = {**big, "eb8-ef7": [(88, 0), (89, 0), (87, 0)]}
+    assert report_claims.claim_flow_costs_more(_tables(small))[0] == report_claims.FAILS
+
+
+def _runs(per_config: dict[str, list[tuple[int, int]]]):
+    """model_test_runs.csv rows from (successes, tank violations) per seed."""
+    return [
+        {
+            "learner": "recovery-rl",
+            "config": c,
+            "seed": str(k),
+            "episodes": "100",
+            "successes": str(s),
+            "violations_tank": str(t),
+        }
+        for c, seeds in per_config.items()
+        for k, (s, t) in enumerate(seeds)
+    ]
+
+
+def test_model_test_claims_read_the_seeds():
+    beaten = {"model_test_runs": _runs({"agnostic": [(80, 0)] * 3, "eb8": [(99, 0), (100, 0)] * 2})}
+    assert report_claims.claim_agnostic_best_model_test(beaten)[0] == report_claims.FAILS
+    best = {"model_test_runs": _runs({"agnostic": [(99, 0), (100, 0)] * 2, "eb8": [(80, 0)] * 3})}
+    assert report_claims.claim_agnostic_best_model_test(best)[0] == report_claims.HOLDS
+    tanks = {"model_test_runs": _runs({"eb4": [(90, 8), (90, 9)] * 2, "eb8": [(99, 0)] * 3})}
+    verdict, text = report_claims.claim_small_tank_violates(tanks)
+    assert verdict == report_claims.HOLDS and "eb4 34, eb8 0" in text
+
+
+def test_beside_paper_places_the_papers_mean_against_our_interval():
+    mt = [
+        {"config": "agnostic", "seeds": "2", "episodes_per_seed": "100", "successes_mean": "80",
+         "successes_sd": "1", "force_violations": "20", "tank_violations": "-",
+         "flow_violations": "-"},
+        {"config": "eb8", "seeds": "2", "episodes_per_seed": "100", "successes_mean": "99.5",
+         "successes_sd": "0.7", "force_violations": "1", "tank_violations": "0",
+         "flow_violations": "-"},
+    ]  # fmt: skip
+    runs = _runs({"agnostic": [(79, 0), (81, 0)], "eb8": [(99, 0), (100, 0)]})
+    lines = beside_paper_markdown(mt, runs)
+    rows = {ln.split("|")[1].strip(): ln for ln in lines if ln.startswith("| ")}
+    assert rows["agnostic"].rstrip(" |").endswith("below the paper")  # 160/200 < 100 %
+    assert "0.8 [" in rows["agnostic"] and "(n=200)" in rows["agnostic"]
+    assert rows["eb8"].rstrip(" |").endswith("as the paper")  # 99.3 % within [0.97, 1]
+    assert "not trained here" in rows["eb4"] and "91.3 ± 3.9 (3)" in rows["eb4"]
+    assert set(PAPER_MODEL_TEST) <= set(rows)
+
+
+def test_report_reads_one_directory_per_config(tmp_path):
+    cols = ["config", "seeds", "episodes_per_seed", "successes_mean", "successes_sd"]
+    cols += [f"{k}_violations" for k in ("force", "tank", "flow")]
+    run_cols = ["learner", "config", "seed", "episodes", "successes", "violations_tank"]
+    dirs = []
+    for c, succ in (("agnostic", (99, 100)), ("eb8", (90, 92))):
+        d = tmp_path / c / "model-test"
+        row = {**dict.fromkeys(cols, 0), "config": c, "seeds": 2, "episodes_per_seed": 100}
+        _write(d / "model_test.csv", cols, [{**row, "successes_mean": sum(succ) / 2}])
+        _write(d / "model_test_runs.csv", run_cols, _runs({c: [(s, 0) for s in succ]}))
+        dirs.append(d)
+    text = report.build_report(
+        tmp_path / "docs" / "README.md", model_test_dir=",".join(map(str, dirs))
+    ).read_text()
+    table = text[text.index("## Model test") : text.index("### Beside")]
+    assert "| agnostic | 2 |" in table and "| eb8 | 2 |" in table
+    claims = text[text.index("claims next to ours") :]
+    row9 = next(ln for ln in claims.splitlines() if ln.startswith("| 9 |"))
+    assert "agnostic 99.5 (n=2), eb8 91.0 (n=2)" in row9
