@@ -266,7 +266,8 @@ class TrainConfig:
     pretrain_data: str | None = field(
         default=None, metadata=_meta("pretrain", "train", metavar="DIR")
     )
-    """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl"""
+    """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl
+    (plain SAC: the data only seed its task replay, without pre-training)"""
     offline_replay: Literal["auto", "none", "risk", "task", "both"] = field(
         default="auto", metadata=_meta("pretrain", "train")
     )
@@ -323,10 +324,10 @@ class TrainConfig:
                     "--pretrain-data cannot be combined with --resume (the resumed "
                     "agent was already trained)"
                 )
-            if self.learner == "sac":
+            if self.learner == "sac" and self.offline_replay not in ("auto", "task"):
                 raise ValueError(
-                    "--pretrain-data with --learner sac: plain SAC never uses the safety "
-                    "critic the pre-training trains"
+                    f"--offline-replay={self.offline_replay} with --learner sac: plain SAC "
+                    "has no risk replay; its offline data seed the task replay (auto or task)"
                 )
             if self.learner == "sac-lag":
                 raise ValueError(
@@ -361,7 +362,10 @@ class TrainConfig:
         resolved (both when the run pre-trains on offline data, else none)."""
         if self.offline_replay != "auto":
             return self.offline_replay
-        return "both" if self.pretrain_source != "none" else "none"
+        if self.pretrain_source == "none":
+            return "none"
+        # Plain SAC has no risk replay and nothing to pre-train: the data seed its task replay.
+        return "task" if self.learner == "sac" else "both"
 
     @property
     def effective_energy_cost(self) -> float:

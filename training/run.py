@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -507,17 +506,6 @@ class SeedRun:
             )
         )
 
-    def _pretrain(self, learner: Any, pretrain: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.cfg
-        t = time.perf_counter()
-        m = self.backend.get(
-            self.backend.call(learner, "pretrain", pretrain["records"], cfg.pretrain_updates)
-        )
-        self.backend.get(
-            self.backend.call(learner, "add_offline", *self.offline_records_kept(pretrain))
-        )
-        return self.pretrain_record(pretrain, m, time.perf_counter() - t)
-
     def offline_records_kept(self, pretrain: dict[str, Any]) -> tuple[Any, Any]:
         """(task records, risk records) of the offline data that stay in the online replays
         after the pre-training (``--offline-replay``); None for what does not."""
@@ -531,15 +519,22 @@ class SeedRun:
     ) -> dict[str, Any]:
         """The run metadata of a pre-training (and its log line)."""
         cfg = self.cfg
+        sac = cfg.learner == "sac"  # the data only seed its task replay
         meta = {
             "data": pretrain["path"],
             "transitions": pretrain["transitions"],
             "violations": pretrain["violations"],
-            "updates": cfg.pretrain_updates,
+            "updates": 0 if sac else cfg.pretrain_updates,
             "kept_in_replay": cfg.offline_kept,
-            "risk_loss": m["risk_loss"],
+            "risk_loss": None if sac else m["risk_loss"],
             "seconds": round(seconds, 2),
         }
+        if sac:
+            self.log(
+                f"seeded the task replay with {pretrain['transitions']} offline transitions "
+                f"({pretrain['violations']} violations), {meta['seconds']} s"
+            )
+            return meta
         self.log(
             f"pretrained safety critic + recovery on {pretrain['transitions']} offline "
             f"transitions ({pretrain['violations']} violations): {cfg.pretrain_updates} "

@@ -26,6 +26,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import math
 import signal
 import sys
 import threading
@@ -296,7 +297,11 @@ def _pretrain(
     """Every seed's safety critic and recovery policy pre-trained on the offline records, which
     then join the learner's replays as the config keeps them."""
     t = time.perf_counter()
-    per_seed = backend.get(backend.base.call(learner, "pretrain", records["records"], updates))
+    if runs[0].cfg.learner == "sac":
+        # Plain SAC has no safety critic to pre-train: the data only seed its task replay.
+        per_seed = [{"risk_loss": math.nan} for _ in runs]
+    else:
+        per_seed = backend.get(backend.base.call(learner, "pretrain", records["records"], updates))
     backend.get(backend.base.call(learner, "add_offline", *runs[0].offline_records_kept(records)))
     for r, m in zip(runs, per_seed, strict=True):
         r.pretrain_meta = r.pretrain_record(records, m, time.perf_counter() - t)

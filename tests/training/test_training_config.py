@@ -31,7 +31,7 @@ from training.options import add_options, field_docs, from_namespace, option_fla
         ({"budget_margin": -0.1}, "--budget-margin=-0.1"),
         ({"task_record": "both"}, "--task-record"),
         ({"tank_mode": "on"}, "--tank-mode='on' is not one of ['off', 'monitor', 'filter']"),
-        ({"pretrain_data": "d", "learner": "sac"}, "plain SAC never uses"),
+        ({"pretrain_data": "d", "learner": "sac", "offline_replay": "both"}, "no risk replay"),
         ({"pretrain_data": "d", "resume": "r"}, "cannot be combined with --resume"),
         ({"ray": False, "actors": 2}, "without Ray"),
         ({"setpoint": "absolute"}, "--setpoint='absolute' is not one of"),

@@ -3,6 +3,8 @@ process, real MuJoCo and torch)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -60,3 +62,28 @@ def test_offline_replay_needs_offline_data():
         TrainConfig(offline_replay="task", learner="sac").validate()
     with pytest.raises(ValueError, match="--offline-replay='all'"):
         TrainConfig(offline_replay="all").validate()
+
+
+@pytest.mark.slow
+def test_plain_sac_with_offline_data_seeds_its_task_replay(data, tmp_path):
+    out = tmp_path / "sac"
+    cfg = TrainConfig(
+        learner="sac", ray=False, env_steps=60, warmup=30, random_warmup=30, max_steps=30,
+        pretrain_data=str(data), progress=False, out=str(out), rerun="none", eval_every=0,
+    )  # fmt: skip
+    assert cfg.validate().offline_kept == "task"  # auto: plain SAC has no risk replay
+    result = train(cfg)
+    assert result.env_steps == 60
+    task_n, task = _replay_rows(out, "task_replay")
+    assert task_n == 60 + 400
+    expected = load(data).task_records("agnostic", "progress")["reward"]
+    np.testing.assert_allclose(task["reward"][:400], expected, rtol=1e-6)
+    meta = json.loads((out / "checkpoint" / "meta.json").read_text())
+    pretrain = meta["extra"]["run"]["pretrain"]
+    assert (pretrain["updates"], pretrain["kept_in_replay"], pretrain["risk_loss"]) == (
+        0,
+        "task",
+        None,
+    )
+    with pytest.raises(ValueError, match="no risk replay"):
+        cfg.replace(offline_replay="both").validate()

@@ -134,7 +134,7 @@ def test_the_learner_option_and_its_checks():
         from_namespace(TrainConfig, p.parse_args(["--no-recovery", "--learner", "sac-lag"]))
     for changes, message in [
         ({"learner": "sac-lag", "pretrain_data": "d"}, "nothing|no safety critic"),
-        ({"learner": "sac", "pretrain_data": "d"}, "plain SAC never uses"),
+        ({"learner": "sac", "pretrain_data": "d", "offline_replay": "risk"}, "no risk replay"),
         ({"cost_limit": -0.1}, "--cost-limit=-0.1"),
         ({"lagrange_kd": float("inf")}, "--lagrange-kd=inf"),
         ({"lagrange_window": 0}, "--lagrange-window=0 must be >= 1"),
