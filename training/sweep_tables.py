@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES
+from training.grid_ranking import rank, ranking_markdown, write_ranking
 from training.intervals import iqm_interval, probability_of_improvement, verdict
 from training.stats import markdown_table, mean_sd
 from training.sweep_plan import PER_SUCCESS, Trial
@@ -126,8 +127,11 @@ def write_table(
     out.mkdir(parents=True, exist_ok=True)
     _write_summary_csv(rows, out / "summary.csv")
     _write_trials_csv(trials, configs, learners, out / "trials.csv")
+    ranking = rank(trials)  # a grid of two points or more: its pick
+    write_ranking(ranking, out / "grid_ranking.csv")
     (out / "summary.md").write_text(
-        "\n".join(summary_markdown(rows, trials, learners)) + "\n", encoding="utf-8"
+        "\n".join([*summary_markdown(rows, trials, learners), *ranking_markdown(ranking)]) + "\n",
+        encoding="utf-8",
     )
     if len(learners) > 1:
         plot_learners(rows, learners, out / "summary.png")
