@@ -115,13 +115,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     rp.add_argument(
         "--comparison",
         default=None,
-        help="a second sweep directory (e.g. plain SAC) set beside --sweep (optional)",
+        help="comparison sweep directories (e.g. plain SAC, SAC-Lagrangian: a,b,...) set beside "
+        "--sweep (optional)",
     )
     rp.add_argument("--commands", default=None, help="file listing the commands run (optional)")
     rp.add_argument(
         "--efficiency",
         default=None,
         help="efficiency experiment directory (evaluate efficiency), for claim 3 (optional)",
+    )
+    rp.add_argument(
+        "--paper-faithful",
+        default=None,
+        help="directory with sweep/, model-test/ and deploy/ of the paper's own settings "
+        "(sweep --grid variant=paper-faithful), set beside the defaults (optional)",
     )
     rp.set_defaults(func=run_report)
 
@@ -246,6 +253,7 @@ def run_report(args: argparse.Namespace) -> int:
         commands_file=args.commands,
         comparison_dir=args.comparison,
         efficiency_dir=args.efficiency,
+        paper_faithful_dir=args.paper_faithful,
     )
     print(f"report: {path}")
     return 0

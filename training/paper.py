@@ -120,3 +120,75 @@ def beside_paper_markdown(
         *markdown_table(header, cells),
         "",
     ]
+
+
+def _rates(rows: list[dict[str, str]] | None, config: str, num: str, den: str) -> list[float]:
+    """Per seed, ``num / den`` of the rows of one config (Recovery RL's where rows of several
+    learners are mixed), seeds without episodes left out."""
+    out = []
+    for r in rows or []:
+        if r.get("config") != config or learner_name(r) != "recovery-rl":
+            continue
+        n, d = number(r.get(num)), number(r.get(den))
+        if d > 0 and not math.isnan(n):
+            out.append(n / d)
+    return out
+
+
+#: The verdict on "the defaults are better", in the table's words.
+VERDICT_TEXT = {
+    "holds": "defaults better",
+    "does not hold": "defaults not better",
+    "inconclusive": "inconclusive",
+}
+
+
+def paper_faithful_markdown(
+    default: dict[str, list[dict[str, str]] | None],
+    faithful: dict[str, list[dict[str, str]] | None],
+) -> list[str]:
+    """The paper's own settings (``--grid variant=paper-faithful``) beside the defaults, per
+    config both trained: the training success rate and violations per episode, the model-test
+    success rate (per seed) and the success rate with the layer at deployment, each as the IQM
+    over seeds with its interval, and the probability that a default seed beats a
+    paper-faithful one. `default` and `faithful` hold the tables ``trials`` (trials.csv),
+    ``model_test_runs`` and ``deploy_runs``."""
+    from training.intervals import probability_of_improvement, verdict
+
+    configs = config_order(
+        {r["config"] for r in default.get("trials") or []}
+        & {r["config"] for r in faithful.get("trials") or []}
+    )
+    if not configs:
+        return ["No config was trained both with the defaults and paper-faithful.", ""]
+    measures = (
+        ("training success rate", "trials", "successes", "episodes", True),
+        ("training violations per episode", "trials", "violations_total", "episodes", False),
+        ("model-test success rate", "model_test_runs", "successes", "episodes", True),
+        ("deployment with the layer: success rate", "deploy_runs", "successes", "episodes", True),
+    )
+    cells = []
+    for c in configs:
+        for label, table, num, den, higher in measures:
+            rows_d, rows_f = default.get(table), faithful.get(table)
+            if table == "deploy_runs":
+                rows_d = [r for r in rows_d or [] if r.get("mode") == "layer"]
+                rows_f = [r for r in rows_f or [] if r.get("mode") == "layer"]
+            d, f = _rates(rows_d, c, num, den), _rates(rows_f, c, num, den)
+            if not d or not f:
+                cells.append([c, label, "-" if not d else iqm_interval([d]), "-", "-", "-"])
+                continue
+            pi = probability_of_improvement(d, f)
+            v = verdict(pi, 0.5, higher_holds=higher)
+            cells.append([c, label, iqm_interval([d]), iqm_interval([f]), pi, VERDICT_TEXT[v]])
+    header = ["config", "measure", "defaults: IQM [95 %] (n)", "paper-faithful: IQM [95 %] (n)",
+              "P(a default seed higher) [95 %]", "verdict"]  # fmt: skip
+    return [
+        "The paper's own settings (`--grid variant=paper-faithful`: safety critic on the "
+        "wrench alone, every enforced violation its cost, the distance reward, no energy cost, "
+        "no budget margin) beside this project's defaults, same configs, seeds, steps and "
+        'offline data. Verdicts on "the defaults are better" (for violations: lower).',
+        "",
+        *markdown_table(header, cells),
+        "",
+    ]

@@ -37,7 +37,7 @@ from training.config import LEARNERS, TrainConfig, learner_name
 from training.deployment_tables import deploy_markdown
 from training.eval_files import RUN_INFO, read_csv, versions
 from training.model_test import model_test_markdown
-from training.paper import beside_paper_markdown
+from training.paper import beside_paper_markdown, paper_faithful_markdown
 from training.report_claims import (
     AWARE_CONFIGS,
     CLAIMS,
@@ -103,6 +103,24 @@ def _csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
     other (None where none has it)."""
     tables = [read_csv(d / name) for d in _dirs(spec) if (d / name).is_file()]
     return [r for t in tables for r in t] if tables else None
+
+
+#: The key under which `_tagged_csv` keeps each row's source directory.
+SOURCE_KEY = "_source"
+
+
+def _tagged_csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
+    """`_csv` with each row tagged with its directory's name among the others (`_label`),
+    so that two sweeps of one learner (e.g. plain SAC with and without offline data) stay
+    apart."""
+    dirs = _dirs(spec)
+    rows = [
+        {**r, SOURCE_KEY: _label(d, dirs)}
+        for d in dirs
+        if (d / name).is_file()
+        for r in read_csv(d / name)
+    ]
+    return rows or None
 
 
 def _run_info(spec: Dirs) -> dict[str, Any] | None:
@@ -211,28 +229,43 @@ def _learners_section(rows: list[dict[str, str]], learners: list[str]) -> list[s
 def _comparison_section(
     sweep: list[dict[str, str]] | None, comparison: list[dict[str, str]] | None
 ) -> list[str]:
-    """The sweep's learner next to a comparison sweep's (e.g. plain SAC) on the configs both
-    trained, with a verdict per config on the violations per success."""
+    """The sweep's learner next to each learner of the comparison sweeps (e.g. plain SAC, with
+    and without offline data, and SAC-Lagrangian) on the configs both trained, with a verdict
+    per config and learner on the violations per success."""
     if not comparison:
         return ["No comparison sweep table found.", ""]
-    theirs = {r["config"]: r for r in comparison}
+    theirs: dict[str, list[dict[str, str]]] = {}
+    for r in comparison:
+        theirs.setdefault(r["config"], []).append(r)
     ours = {r["config"]: r for r in one_learner(sweep or [])[0] if r["config"] in theirs}
     if not ours:
         return [f"The sweep has none of the comparison's configs ({sorted(theirs)}).", ""]
+    several = len({r.get(SOURCE_KEY) for r in comparison}) > 1
     rows, verdicts = [], []
     for c in config_order(ours):
         a = {"learner": "recovery-rl", **ours[c]}
-        b = {"learner": "comparison", **theirs[c]}
-        rows += [a, b]
-        va, vb = number(a.get("violations_per_success")), number(b.get("violations_per_success"))
-        fewer = not math.isnan(va) and (math.isnan(vb) or va < vb)
-        verdicts.append(
-            f"{c}: {a['learner']} {'-' if math.isnan(va) else f'{va:.2f}'} against "
-            f"{b['learner']} {'-' if math.isnan(vb) else f'{vb:.2f}'} violations per success "
-            f"({'fewer' if fewer else 'not fewer'})"
-        )
+        rows.append(a)
+        va = number(a.get("violations_per_success"))
+        for r in theirs[c]:
+            b = {**r, "learner": _arm_name(r, several)}
+            rows.append(b)
+            vb = number(b.get("violations_per_success"))
+            fewer = not math.isnan(va) and (math.isnan(vb) or va < vb)
+            verdicts.append(
+                f"{c}: {a['learner']} {'-' if math.isnan(va) else f'{va:.2f}'} against "
+                f"{b['learner']} {'-' if math.isnan(vb) else f'{vb:.2f}'} violations per "
+                f"success ({'fewer' if fewer else 'not fewer'})"
+            )
     learners = list(dict.fromkeys(r["learner"] for r in rows))
     return [*_learners_section(rows, learners), "; ".join(verdicts) + ".", ""]
+
+
+def _arm_name(row: dict[str, str], several: bool) -> str:
+    """A comparison row's learner, with its grid point where it has one, and its sweep's
+    directory where there are several."""
+    name = learner_name(row)
+    name = f"{name} {row['variant']}" if row.get("variant") else name
+    return f"{name} ({row[SOURCE_KEY]})" if several and row.get(SOURCE_KEY) else name
 
 
 def _trial_params(sweep_dir: Dirs) -> list[dict[str, Any]]:
@@ -393,11 +426,14 @@ def build_report(
     commands_file: str | Path | None = None,
     comparison_dir: Dirs = None,
     efficiency_dir: Dirs = None,
+    paper_faithful_dir: str | Path | None = None,
 ) -> Path:
     """Write the report to `path` from the CSVs in the given directories (`comparison_dir`: a
     second sweep, e.g. plain SAC, set beside the first; `efficiency_dir`: the efficiency
     experiment, `training.efficiency`, which claim 3 then reads); returns the path. Each input
-    takes several directories (`Dirs`: e.g. one per config), whose tables are read as one."""
+    takes several directories (`Dirs`: e.g. one per config), whose tables are read as one.
+    `paper_faithful_dir` holds ``sweep/``, ``model-test/`` and ``deploy/`` of the paper's own
+    settings (``--grid variant=paper-faithful``), set beside the defaults."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
@@ -430,6 +466,21 @@ def build_report(
             *beside_paper_markdown(model_test, model_test_runs),
         ]
     out += _deploy_section(report_dir, deploy_dir, deploy, infos["deploy"])
+    if paper_faithful_dir is not None:
+        pf = Path(paper_faithful_dir)
+        out += ["## The paper's own settings beside the defaults", ""]
+        out += paper_faithful_markdown(
+            {
+                "trials": _csv(sweep_dir, "trials.csv"),
+                "model_test_runs": model_test_runs,
+                "deploy_runs": _csv(deploy_dir, "deploy_runs.csv"),
+            },
+            {
+                "trials": _csv(pf / "sweep", "trials.csv"),
+                "model_test_runs": _csv(pf / "model-test", "model_test_runs.csv"),
+                "deploy_runs": _csv(pf / "deploy", "deploy_runs.csv"),
+            },
+        )
     out += _claims_section(
         {
             "deploy": deploy,
@@ -488,7 +539,7 @@ def _training_section(
     out += _figure(report_dir, sweep_dir, "summary.png", "training sweep")
     out += _figure(report_dir, sweep_dir, "training_curves.png", "training success over steps")
     if comparison_dir is not None:
-        comparison = _csv(comparison_dir, "summary.csv")
+        comparison = _tagged_csv(comparison_dir, "summary.csv")
         out += ["## Training violations against a comparison learner", ""]
         out += _comparison_section(sweep, comparison)
     return out

@@ -9,7 +9,7 @@ import pytest
 
 from training import report, report_claims
 from training.intervals import contrast_interval
-from training.paper import PAPER_MODEL_TEST, beside_paper_markdown
+from training.paper import PAPER_MODEL_TEST, beside_paper_markdown, paper_faithful_markdown
 
 
 def _write(path, columns, rows):
@@ -167,3 +167,63 @@ def test_report_reads_one_directory_per_config(tmp_path):
     claims = text[text.index("claims next to ours") :]
     row9 = next(ln for ln in claims.splitlines() if ln.startswith("| 9 |"))
     assert "agnostic 99.5 (n=2), eb8 91.0 (n=2)" in row9
+
+
+def _seed_rows(config, values, **extra):
+    """trials/model_test_runs/deploy_runs-style rows: successes per seed of 100 episodes."""
+    return [
+        {
+            "learner": "recovery-rl",
+            "config": config,
+            "seed": str(k),
+            "episodes": "100",
+            "successes": str(s),
+            "violations_total": str(100 - s),
+            **extra,
+        }
+        for k, s in enumerate(values)
+    ]
+
+
+def test_paper_faithful_beside_the_defaults(tmp_path):
+    default = {
+        "trials": _seed_rows("eb8", (80, 82, 84)),
+        "model_test_runs": _seed_rows("eb8", (99, 100, 100)),
+        "deploy_runs": _seed_rows("eb8", (100, 100, 100), mode="layer")
+        + _seed_rows("eb8", (0, 0, 0), mode="no-layer"),
+    }
+    faithful = {
+        "trials": _seed_rows("eb8", (10, 12, 14)) + _seed_rows("agnostic", (50, 51)),
+        "model_test_runs": _seed_rows("eb8", (40, 0, 60)),
+        "deploy_runs": _seed_rows("eb8", (90, 0, 70), mode="layer"),
+    }
+    lines = paper_faithful_markdown(default, faithful)
+    rows = [ln for ln in lines if ln.startswith("| eb8 |")]
+    assert len(rows) == 4  # agnostic has no default run: left out
+    by = {ln.split("|")[2].strip(): ln for ln in rows}
+    assert by["training success rate"].rstrip(" |").endswith("defaults better")
+    assert "0.82" in by["training success rate"] and "0.12" in by["training success rate"]
+    # Fewer violations is better: the defaults' 16-20 against 86-90 per 100 episodes.
+    assert by["training violations per episode"].rstrip(" |").endswith("defaults better")
+    assert by["deployment with the layer: success rate"].rstrip(" |").endswith("defaults better")
+    none = paper_faithful_markdown(default, {"trials": _seed_rows("agnostic", (1, 2))})
+    assert none[0].startswith("No config was trained both")
+
+
+def test_report_sets_every_comparison_sweep_beside_ours(tmp_path):
+    cols = ["learner", "variant", "config", "seeds", "successes_mean", "successes_sd",
+            "violations_per_success"]  # fmt: skip
+    _write(tmp_path / "ours" / "summary.csv", cols,
+           [{"learner": "recovery-rl", "config": "eb8", "seeds": 5, "successes_mean": 200,
+             "successes_sd": 1, "violations_per_success": 0.5}])  # fmt: skip
+    for name, per in (("sac", 4.0), ("sac-offline", 2.0)):
+        _write(tmp_path / name / "summary.csv", cols,
+               [{"learner": "sac", "config": "eb8", "seeds": 5, "successes_mean": 50,
+                 "successes_sd": 1, "violations_per_success": per}])  # fmt: skip
+    text = report.build_report(
+        tmp_path / "docs" / "README.md",
+        sweep_dir=tmp_path / "ours",
+        comparison_dir=f"{tmp_path / 'sac'},{tmp_path / 'sac-offline'}",
+    ).read_text()
+    assert "| eb8 | sac (sac) | 5 |" in text and "| eb8 | sac (sac-offline) | 5 |" in text
+    assert "recovery-rl 0.50 against sac (sac-offline) 2.00 violations per success (fewer)" in text
