@@ -59,6 +59,9 @@ def episode_seed(actor_seed_: int, episode: int) -> int:
 TRACE_KEYS = ("tank_energy", "spring_power")
 #: Also traced where the tank adapts (ad* configs): its level and flow limit per tick.
 ADAPTIVE_TRACE_KEYS = ("tank_level", "tank_flow_limit")
+#: Per env step of a traced episode: the joint positions (``qpos`` after the step) and the
+#: measured external force on the tool [N], from which the recording poses the robot in 3-D.
+STEP_TRACE_KEYS = ("step_qpos", "step_force")
 
 #: Arrays of `RolloutActor.get_state` (all NumPy, so a checkpoint stores them without pickle).
 STATE_KEYS = ("counters", "ep_return", "ep_violations", "ep_actions", "obs", "act_rng", "warm_rng")
@@ -282,7 +285,12 @@ class RolloutActor:
     def _keep_trace(self, info: Mapping[str, Any]) -> None:
         if self._base.trace and "trace" in info:
             t = info["trace"]
-            self._ep_trace.append({k: t[k].astype(np.float32) for k in self._trace_keys})
+            step = {k: t[k].astype(np.float32) for k in self._trace_keys}
+            # Per env step, for the recording's 3-D view: the joint positions after the step
+            # and the measured external force on the tool.
+            step["step_qpos"] = self._base.data.qpos.astype(np.float32)[None]
+            step["step_force"] = np.asarray(info["wrench"][:3], np.float32)[None]
+            self._ep_trace.append(step)
 
     # -- state (exact resume) ----------------------------------------------------------
 
@@ -473,7 +481,7 @@ class RolloutActor:
     def _trace_record(self, position: int) -> dict[str, Any]:
         """The finished episode's trace; `position`: its index in the fragment's episodes."""
         record: dict[str, Any] = {"position": position, "episode": self.total_episodes}
-        for k in self._trace_keys:
+        for k in (*self._trace_keys, *STEP_TRACE_KEYS):
             record[k] = (
                 np.concatenate([t[k] for t in self._ep_trace])
                 if self._ep_trace

@@ -280,6 +280,7 @@ class Controller:
             e_up=cfg.tank.e_up,
             e_low=cfg.tank.e_low,
             adaptive=core.adaptive,
+            scene=core.env.model,
         )
 
     def _open_session(self) -> Any:
@@ -363,6 +364,7 @@ class Controller:
         max_payload = protocol.MAX_PAYLOAD
         tank = env.tank
         adaptive = core.adaptive
+        wrench = np.zeros(6)  # the 3-D view's force sample, measured into one buffer
         log = self.log
         c = log.c
         seq = 0
@@ -458,6 +460,13 @@ class Controller:
                         recorder.record(*values, p.e_up, p.edot_low, tank.total)
                     else:
                         recorder.record(*values)
+                    if tick % recorder.pose_every == 0:  # the robot in 3-D, at 50 Hz
+                        recorder.record_pose(
+                            tick,
+                            env.data,
+                            env.data.site_xpos[env.scene.tip_site],
+                            env.external_wrench(wrench)[:3],
+                        )
             # 5. Episode end: reset, forget the action, re-anchor the clock.
             if end is not None:
                 if self._episode_end(core, end, tick, recorder):

@@ -22,6 +22,11 @@ Entities (timeline ``tick``, one row per 1 ms control tick unless noted):
 * ``maze`` and ``tool``: static ``Transform3D`` (:data:`TOP_VIEW`, for the 2-D view);
 * ``maze/walls`` (static ``Boxes2D``: the wall boxes of ``maze.scene.MazeLayout().walls()``,
   world x, y [m]), ``maze/start`` (static box) and ``maze/goal`` (static point);
+* with ``scene`` (the env's ``mujoco.MjModel``), the robot in 3-D (`rerun_sink.scene3d`):
+  ``world/<body>/geoms`` (static shapes), ``world/<body>`` (``Transform3D`` of each body every
+  ``pose_every`` ticks, 20 by default: 50 Hz), ``world/tool_path`` (``Points3D``) and
+  ``world/contact_force`` (``Arrows3D``), sampled by the caller (:meth:`record_pose`) and sent
+  with the chunks like the scalars;
 * ``episode/index`` (scalar at each episode start) and ``events`` (``TextLog``: episode start
   and end with its outcome).
 
@@ -29,7 +34,8 @@ Each scalar entity gets a static ``SeriesLines`` (name, colour). The recording c
 default blueprint (:func:`default_blueprint`): five plots on the left (tank energy with E_up
 and E_low, tank flow with its limit, alpha, stiffness k1/k2, force with its limit), the top
 view of the maze with the tool path (all ticks up to the time cursor) and the episode log on
-the right. A self-adaptive tank's recording has six plots: the working tank with the level and
+the right, with the robot in 3-D above them where the recorder has the scene. A
+self-adaptive tank's recording has six plots: the working tank with the level and
 E_low, the budget left with E_up, and the tank flow with the adapted and the outer flow limit
 in place of the first two. The top view shows the maze from above with the robot base at the
 bottom (world +x up the screen, +y to the left): static ``Transform3D`` on ``maze`` and
@@ -44,6 +50,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -53,6 +60,9 @@ from rerun_sink import LOOPBACK as LOOPBACK
 from rerun_sink import RerunSink
 from rerun_sink import open_stream as open_stream
 from rerun_sink import parse_sink as parse_sink
+
+if TYPE_CHECKING:
+    from rerun_sink.scene3d import BodyPoses
 
 SCALARS = (
     "tank/energy",
@@ -94,9 +104,9 @@ _ADAPTIVE_STYLE = {
 TOP_VIEW = ((0.0, -1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
 
-def default_blueprint(adaptive: bool = False):
+def default_blueprint(adaptive: bool = False, scene3d: bool = False):
     """The layout a recording opens with (see the module docstring); ``adaptive``: with the
-    self-adaptive tank's series."""
+    self-adaptive tank's series; ``scene3d``: with the robot in 3-D above the top view."""
     import rerun.blueprint as rrb
 
     from maze.scene import MazeLayout
@@ -147,10 +157,13 @@ def default_blueprint(adaptive: bool = False):
         ),
     )
     events = rrb.TextLogView(name="Episodes", origin="/events")
-    return rrb.Blueprint(
-        rrb.Horizontal(plots, rrb.Vertical(top, events, row_shares=[3, 1]), column_shares=[3, 2]),
-        collapse_panels=True,
-    )
+    if scene3d:
+        from rerun_sink.scene3d import scene_view
+
+        right = rrb.Vertical(scene_view(), top, events, row_shares=[4, 3, 1])
+    else:
+        right = rrb.Vertical(top, events, row_shares=[3, 1])
+    return rrb.Blueprint(rrb.Horizontal(plots, right, column_shares=[3, 2]), collapse_panels=True)
 
 
 def log_maze(rec, layout=None) -> None:
@@ -214,6 +227,8 @@ class EnergyRecorder:
         application_id: str = "passive_rl_control",
         blueprint: bool = True,
         adaptive: bool = False,
+        scene: Any = None,
+        pose_every: int = 20,
     ) -> None:
         import rerun as rr
 
@@ -226,7 +241,9 @@ class EnergyRecorder:
         self.adaptive = bool(adaptive)
         self.scalars = SCALARS + ADAPTIVE_SCALARS if self.adaptive else SCALARS
         self.rec, self.uri = open_stream(
-            sink, application_id, default_blueprint(self.adaptive) if blueprint else None
+            sink,
+            application_id,
+            default_blueprint(self.adaptive, scene is not None) if blueprint else None,
         )
         self.flow_limit, self.force_limit = float(flow_limit), float(force_limit)
         self.limits = {
@@ -248,6 +265,14 @@ class EnergyRecorder:
         for name, (label, color) in styles.items():
             self.rec.log(name, rr.SeriesLines(names=label, colors=color), static=True)
         log_maze(self.rec)
+        # The robot in 3-D: the scene's geoms once, then body poses every pose_every ticks.
+        self.pose_every = int(pose_every)
+        self.poses: BodyPoses | None = None
+        if scene is not None:
+            from rerun_sink.scene3d import BodyPoses, log_geoms
+
+            log_geoms(self.rec, scene)
+            self.poses = BodyPoses(scene, capacity=max(1, self.chunk // self.pose_every + 1))
         # The first send_columns of a kind costs tens of ms: pay it now, not in the loop.
         for name, value in self.limits.items():
             self._send(("scalars", name, np.array([0], np.int64), np.array([value])))
@@ -291,6 +316,23 @@ class EnergyRecorder:
         if self._n == self.chunk:
             self.seal()
 
+    def record_pose(self, tick: int, data: Any, tip: Any, force: Any) -> None:
+        """The scene's state at `tick` for the 3-D view (a recorder made with ``scene``; the
+        caller samples every `pose_every` ticks): copies of the bodies' poses in `data`
+        (``mujoco.MjData``), the tool tip [m] and the external force on the tool [N]."""
+        if self.poses is not None:
+            if self.poses.full:
+                self._push_poses()
+            self.poses.add(tick, data, tip, force)
+
+    def _push_poses(self) -> None:
+        """The buffered poses as send jobs, one per entity (each one ``send_columns``)."""
+        assert self.poses is not None
+        batch = self.poses.take()
+        if batch is not None:
+            for job in self.poses.jobs(batch):
+                self._push(("scene", job))
+
     def marker(self, tick: int, text: str, episode: int | None = None) -> None:
         """An episode marker (text event, and the episode index at an episode start)."""
         self._push(("text", "events", tick, text))
@@ -320,6 +362,8 @@ class EnergyRecorder:
                 )
             )
             self._path_ticks, self._path_xy = [], []
+        if self.poses is not None:
+            self._push_poses()
 
     def _push(self, job) -> None:
         self.jobs.append(job)
@@ -338,7 +382,11 @@ class EnergyRecorder:
     def _send(self, job) -> None:
         rr = self._rr
         kind, entity = job[0], job[1]
-        if kind == "text":
+        if kind == "scene":
+            from rerun_sink.scene3d import send_job
+
+            send_job(self.rec, entity)
+        elif kind == "text":
             self.rec.set_time("tick", sequence=int(job[2]))
             self.rec.log(entity, rr.TextLog(job[3]))
         elif kind == "points":
@@ -388,6 +436,37 @@ def read_blueprint(path: str | Path) -> dict[str, int]:
     return rows
 
 
+def read_views(path: str | Path) -> list[tuple[str, str, str]]:
+    """(class, name, origin) of every view in the blueprint of an .rrd ([] without one): e.g.
+    ``("3D", "Robot (3-D)", "/world")``."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    views = []
+    for store in reader.blueprints():
+        for chunk in reader.stream(store=store):
+            if chunk.entity_path.count("/") != 2 or not chunk.entity_path.startswith("/view/"):
+                continue
+            batch = chunk.to_record_batch()
+            cols = {
+                n: batch.column(i).to_pylist()
+                for i, n in enumerate(batch.schema.names)
+                if n.startswith("ViewBlueprint:")
+            }
+            if "ViewBlueprint:class_identifier" not in cols:
+                continue
+            for row in range(batch.num_rows):
+                views.append(
+                    tuple(
+                        str(v[0])
+                        if (v := cols.get(f"ViewBlueprint:{k}", [None] * (row + 1))[row])
+                        else ""
+                        for k in ("class_identifier", "display_name", "space_origin")
+                    )
+                )
+    return views
+
+
 def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]:
     """(ticks, values) of a scalar entity of a recording, sorted by tick."""
     from rerun.chunk import RrdReader
@@ -404,3 +483,28 @@ def read_scalars(path: str | Path, entity: str) -> tuple[np.ndarray, np.ndarray]
         values.extend(float(np.asarray(v).reshape(-1)[0]) for v in col.to_pylist())
     order = np.argsort(ticks, kind="stable")
     return np.asarray(ticks)[order], np.asarray(values)[order]
+
+
+def read_column(path: str | Path, entity: str, component: str) -> tuple[np.ndarray, list[Any]]:
+    """(ticks, values) of one component of a temporal entity (e.g. ``world/link7``,
+    ``Transform3D:translation``), sorted by tick; each value as the recording holds it (a list
+    of the row's instances). For a static entity the ticks are empty and the values its rows."""
+    from rerun.chunk import RrdReader
+
+    entity = "/" + entity.strip("/")
+    ticks: list[int] = []
+    values: list[Any] = []
+    for chunk in RrdReader(str(path)).stream():
+        if chunk.entity_path != entity:
+            continue
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        if component not in names:
+            continue
+        if not chunk.is_static:
+            ticks.extend(batch.column(names.index("tick")).to_pylist())
+        values.extend(batch.column(names.index(component)).to_pylist())
+    if not ticks:
+        return np.zeros(0, np.int64), values
+    order = np.argsort(ticks, kind="stable")
+    return np.asarray(ticks)[order], [values[i] for i in order]

@@ -46,8 +46,9 @@ RANK = {name: i for i, name in enumerate(LAYERS)}
 
 #: Third-party packages ``passivity`` may import besides the standard library.
 PASSIVITY_ALLOWED = frozenset({"numpy", "__future__"})
-#: Third-party packages ``rerun_sink`` may import besides the standard library.
-RERUN_SINK_ALLOWED = frozenset({"rerun", "__future__"})
+#: Third-party packages ``rerun_sink`` may import besides the standard library (NumPy: Rerun
+#: is built on it, so it adds nothing; the 3-D scene's arrays are NumPy's).
+RERUN_SINK_ALLOWED = frozenset({"rerun", "numpy", "__future__"})
 #: What ``learner`` may not import (outside ``LEARNER_RAY_MODULE``), with the reason.
 LEARNER_FORBIDDEN = {
     "mujoco": "MuJoCo in the learning code",
@@ -134,7 +135,8 @@ def _violations(path: Path) -> list[str]:
             and top not in RERUN_SINK_ALLOWED
         ):
             out.append(
-                f"{where}: import {name} (rerun_sink imports only Rerun and the standard library)"
+                f"{where}: import {name} (rerun_sink imports only Rerun, NumPy and the "
+                "standard library)"
             )
         if own == "learner" and rel != LEARNER_RAY_MODULE and top in LEARNER_FORBIDDEN:
             out.append(f"{where}: import {name} ({LEARNER_FORBIDDEN[top]})")

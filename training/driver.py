@@ -292,6 +292,9 @@ class Driver:
                     tr["spring_power"],
                     tank_level=tr.get("tank_level"),
                     tank_flow_limit=tr.get("tank_flow_limit"),
+                    step_qpos=tr.get("step_qpos"),
+                    step_force=tr.get("step_force"),
+                    env_steps=self.env_steps,
                 )
         if self.bar is not None:
             self.bar.update(frag["steps"])

@@ -38,8 +38,11 @@ from rerun_sink import RerunSink, open_stream
 APPLICATION_ID = "passive_rl_training"
 
 
-def training_blueprint():
+def training_blueprint(scene3d: bool = False):
+    """The layout a training recording opens with; ``scene3d``: with the robot in 3-D."""
     import rerun.blueprint as rrb
+
+    from rerun_sink.scene3d import scene_view
 
     def plot(name: str, *contents: str):
         return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ /{c}" for c in contents])
@@ -56,6 +59,15 @@ def training_blueprint():
             plot("Energy used per episode [J]", "training/energy_used"),
             plot("Learner", "learner/critic_loss", "learner/actor_loss", "learner/risk_loss"),
             plot("Tank energy of sampled episodes [J] (timeline: tick)", "energy/**"),
+            *(
+                [
+                    scene_view(
+                        "Robot in the sampled episodes (3-D; timeline: env_steps)", "env_steps"
+                    )
+                ]
+                if scene3d
+                else []
+            ),
         ),
         collapse_panels=True,
     )
@@ -72,14 +84,26 @@ class TrainingRecorder:
         e_low: float,
         window: int = 20,
         blueprint: bool = True,
+        scene: Any = None,
     ) -> None:
         import rerun as rr
 
         self._rr = rr
         self.sink = sink
         self.rec, self.uri = open_stream(
-            sink, APPLICATION_ID, training_blueprint() if blueprint else None
+            sink, APPLICATION_ID, training_blueprint(scene is not None) if blueprint else None
         )
+        # The robot in 3-D (`scene`: a `maze.scene.SceneModel`): its geoms once, then the
+        # sampled episodes' poses on the env_steps timeline (`trace`).
+        self.scene = scene
+        if scene is not None:
+            import mujoco
+
+            from rerun_sink.scene3d import BodyPoses, log_geoms
+
+            log_geoms(self.rec, scene.model)
+            self._poses = BodyPoses(scene.model, capacity=1000, timeline="env_steps")
+            self._scratch = mujoco.MjData(scene.model)
         self.e_up, self.e_low = float(e_up), float(e_low)
         self._recent: deque[dict[str, Any]] = deque(maxlen=int(window))
         self.traces = 0
@@ -123,10 +147,17 @@ class TrainingRecorder:
         spring_power: np.ndarray,
         tank_level: np.ndarray | None = None,
         tank_flow_limit: np.ndarray | None = None,
+        step_qpos: np.ndarray | None = None,
+        step_force: np.ndarray | None = None,
+        env_steps: int | None = None,
     ) -> None:
         """The tick-level energy trace of training episode `episode` (1-based); a self-adaptive
         tank's trace may add its adapted level [J] and flow limit [W] per tick, each plotted as
-        its own series (``None``: not recorded)."""
+        its own series (``None``: not recorded). With the scene, the episode's joint positions
+        and tool forces per env step (`step_qpos`, `step_force`) pose the robot in 3-D on the
+        env_steps timeline, its last step at `env_steps` (the run's count when it arrived)."""
+        if self.scene is not None and step_qpos is not None and len(step_qpos) and env_steps:
+            self._pose_episode(np.asarray(step_qpos), np.asarray(step_force), int(env_steps))
         rr = self._rr
         energy = np.asarray(tank_energy, np.float64)
         if energy.size == 0:
@@ -170,6 +201,19 @@ class TrainingRecorder:
                 columns=rr.Scalars.columns(scalars=np.full(2, value)),
             )
         self.traces += 1
+
+    def _pose_episode(self, qpos: np.ndarray, force: np.ndarray, end: int) -> None:
+        """The episode's bodies posed by forward kinematics from its joint positions (in a
+        scratch MjData), the last at env step `end`, sent as columns."""
+        import mujoco
+
+        n = min(len(qpos), self._poses.capacity)
+        model, data, tip = self.scene.model, self._scratch, self.scene.tip_site
+        for i, step in enumerate(range(end - n + 1, end + 1)):
+            data.qpos[:] = qpos[len(qpos) - n + i]
+            mujoco.mj_kinematics(model, data)
+            self._poses.add(step, data, data.site_xpos[tip], force[len(force) - n + i])
+        self._poses.send(self.rec)
 
     def close(self) -> None:
         self.rec.flush()

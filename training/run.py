@@ -348,9 +348,12 @@ class SeedRun:
         plan, exp = self.plan, self.plan.experiment
         if plan.rerun is None:
             return
+        from maze.scene import build_scene
         from training.recording import TrainingRecorder
 
-        self.recorder = TrainingRecorder(plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low)
+        self.recorder = TrainingRecorder(
+            plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low, scene=build_scene()
+        )
         driver.recorder = self.recorder
         if self.recorder.uri:
             self.log(f"training recording: {self.recorder.uri}")

@@ -118,6 +118,10 @@ def test_train_end_to_end_then_resume(tmp_path, capsys, request):
         ticks = rows_of[f"/energy/ep{r['episode']:05d}/tank"]
         assert 100 * (r["steps"] - 1) < ticks <= 100 * r["steps"]
     assert sum(k.startswith("/energy/ep") and k.endswith("/tank") for k in rows_of) == 2
+    # The robot in 3-D: each traced episode's poses, one per env step, on env_steps.
+    traced = sum(r["steps"] for r in first.values())
+    assert rows_of["/world/link7"] == rows_of["/world/tool_path"] == traced
+    assert read_entities(out / "training.rrd", static=True)["/world/tool/geoms/capsules"] == 1
 
     assert not ray.is_initialized()
 

@@ -54,6 +54,9 @@ def test_episodes_without_server_hold_and_end_by_time_limit(tmp_path, deploy_key
     assert rows["/episode/index"] == 2  # episodes 0 and 1 started
     assert rows["/events"] == 5  # started; episode 0 start, end; episode 1 start, end
     assert read_entities(rrd, static=True)["/maze/walls"] == 1
+    # The robot in 3-D at 50 Hz: every body's pose, the tool path and the contact force.
+    assert rows["/world/link7"] == rows["/world/tool_path"] == rows["/world/contact_force"] == 30
+    assert read_entities(rrd, static=True)["/world/link7/geoms/capsules"] == 1
 
 
 def test_paused_gc_collects_only_when_asked():

@@ -16,6 +16,7 @@ from deploy.recording import (
     read_blueprint,
     read_entities,
     read_scalars,
+    read_views,
 )
 
 
@@ -148,3 +149,60 @@ def test_cli_accepts_the_sinks():
         assert parse_sink(args.rerun).kind == spec.split(":")[0]
     # A refused sink is an error before anything starts (exit code 2).
     assert deploy_cli.main(["control", "--rerun", "serve:0.0.0.0:9876"]) == 2
+
+
+def test_robot_in_3d_reads_back_as_the_physics_posed_it(tmp_path):
+    """The scene's geoms once, then every body's pose every pose_every ticks: the transforms
+    read back are MuJoCo's xpos / xquat at those ticks, the capsules are placed as MuJoCo's,
+    and the blueprint has the 3-D view."""
+    import gymnasium as gym
+
+    import maze  # noqa: F401  (registers the env)
+    from deploy.recording import read_column
+
+    env = gym.make("PassiveMaze-v0").unwrapped
+    env.reset(seed=3)
+    path = tmp_path / "arm.rrd"
+    rec = EnergyRecorder(path, flow_limit=-0.5, force_limit=40.0, chunk=50, scene=env.model)
+    link7 = env.model.body("link7").id
+    expected = {}
+    env.command(np.array([0.03, 0.02, 800.0, 400.0]))
+    for t in range(1, 121):
+        env.run_ticks(1)
+        rec.record(t, 5.0, -0.1, 1.0, 800.0, 400.0, 1.0, env.data.site_xpos[env.scene.tip_site])
+        if t % rec.pose_every == 0:
+            tip = env.data.site_xpos[env.scene.tip_site]
+            rec.record_pose(t, env.data, tip, env.external_wrench()[:3])
+            expected[t] = (env.data.xpos[link7].copy(), env.data.xquat[link7].copy(), tip.copy())
+        rec.pump()
+    rec.close()
+    ticks, pos = read_column(path, "world/link7", "Transform3D:translation")
+    _, quat = read_column(path, "world/link7", "Transform3D:quaternion")
+    assert list(ticks) == sorted(expected) == [20, 40, 60, 80, 100, 120]
+    for t, p, q in zip(ticks, pos, quat, strict=True):
+        xpos, xquat, _ = expected[int(t)]
+        np.testing.assert_allclose(p[0], xpos, atol=1e-6)
+        np.testing.assert_allclose(q[0], [*xquat[1:], xquat[0]], atol=1e-6)  # (x, y, z, w)
+    assert not np.allclose(pos[0][0], pos[-1][0])  # the arm moved
+    ticks, tips = read_column(path, "world/tool_path", "Points3D:positions")
+    np.testing.assert_allclose(tips[-1][0], expected[120][2], atol=1e-6)
+    # A capsule runs from its translation along its +z by its length: MuJoCo's ends.
+    _, starts = read_column(path, "world/link7/geoms/capsules", "Capsules3D:translations")
+    _, lengths = read_column(path, "world/link7/geoms/capsules", "Capsules3D:lengths")
+    g = next(g for g in range(env.model.ngeom) if env.model.geom_bodyid[g] == link7)
+    half = env.model.geom_size[g][1]
+    rot = np.zeros(9)
+    import mujoco
+
+    mujoco.mju_quat2Mat(rot, env.model.geom_quat[g])
+    axis = rot.reshape(3, 3)[:, 2]
+    np.testing.assert_allclose(starts[0][0], env.model.geom_pos[g] - half * axis, atol=1e-6)
+    assert lengths[0][0] == pytest.approx(2 * half)
+    static = read_entities(path, static=True)
+    assert static["/world/table/geoms/boxes"] == 1 and static["/world/tool/geoms/cylinders"] == 1
+    views = read_views(path)
+    assert ("3D", "Robot (3-D)", "/world") in views, views
+    assert sum(v[0] == "TimeSeries" for v in views) == 5 and any(v[0] == "2D" for v in views)
+    plain = tmp_path / "plain.rrd"
+    EnergyRecorder(plain, flow_limit=-0.5, force_limit=40.0).close()  # no scene: no 3-D view
+    assert not any(v[0] == "3D" for v in read_views(plain)) and read_views(plain)
