@@ -101,6 +101,17 @@ def log_geoms(rec: Any, model: Any, root: str = ROOT) -> list[int]:
                     fill_mode="solid",
                 )  # fmt: skip
                 rec.log(f"{path}/ellipsoids", shape, static=True)
+    # The sampled series' looks, static beside their temporal positions.
+    rec.log(
+        f"{root}/tool_path",
+        rr.Points3D.from_fields(radii=[0.002], colors=[(148, 103, 189)]),
+        static=True,
+    )
+    rec.log(
+        f"{root}/contact_force",
+        rr.Arrows3D.from_fields(radii=[0.003], colors=[(214, 39, 40)]),
+        static=True,
+    )
     return sorted(bodies)
 
 
