@@ -13,7 +13,7 @@ visual (contype 0), which keeps ``mj_step`` fast and matches the task (only the 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
@@ -187,11 +187,11 @@ SENSOR_HEIGHT = 0.03
 """Height of the F/T sensor body between flange and tool [m]."""
 
 
-def build_spec(layout: MazeLayout | None = None) -> mujoco.MjSpec:
-    """The full scene as an editable spec."""
-    layout = layout or MazeLayout()
+def arm_spec(name: str) -> mujoco.MjSpec:
+    """The arm with its F/T sensor and stick tool, a light and the floor, as an editable spec
+    named `name`: what every task's scene starts from."""
     spec = mujoco.MjSpec.from_file(str(ASSETS / "panda.xml"))
-    spec.modelname = "passive_maze"
+    spec.modelname = name
     spec.option.timestep = 0.001
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
@@ -209,6 +209,14 @@ def build_spec(layout: MazeLayout | None = None) -> mujoco.MjSpec:
         conaffinity=0,
     )
     _add_tool(spec)
+    return spec
+
+
+def build_spec(layout: MazeLayout | None = None) -> mujoco.MjSpec:
+    """The full maze scene as an editable spec."""
+    layout = layout or MazeLayout()
+    spec = arm_spec("passive_maze")
+    world = spec.worldbody
     _add_maze(spec, layout)
     world.add_camera(
         name="overview",
@@ -327,11 +335,11 @@ def _add_maze(spec: mujoco.MjSpec, layout: MazeLayout) -> None:
 
 
 @dataclass
-class SceneModel:
-    """A compiled scene with the indices the controller needs."""
+class ArmScene:
+    """A compiled scene of the arm with its F/T sensor and tool (`build_spec`'s, or a task's
+    built on `arm_spec`), with the indices the controller needs."""
 
     model: mujoco.MjModel
-    layout: MazeLayout
 
     def __post_init__(self) -> None:
         m = self.model
@@ -343,11 +351,22 @@ class SceneModel:
         self.tool_body = m.body("tool").id
         self.force_adr = m.sensor_adr[m.sensor("ft_force").id]
         self.torque_adr = m.sensor_adr[m.sensor("ft_torque").id]
+        self.tool_mass = float(m.body_subtreemass[self.tool_body])
+        self.torque_limit = m.actuator_ctrlrange[self.actuators, 1].copy()
+
+
+@dataclass
+class SceneModel(ArmScene):
+    """The compiled maze scene: the arm's indices and the free spheres'."""
+
+    layout: MazeLayout = field(default_factory=MazeLayout)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        m = self.model
         n_spheres = len(self.layout.sphere_regions())
         self.sphere_qpos = [m.jnt_qposadr[m.joint(f"sphere{i}").id] for i in range(n_spheres)]
         self.sphere_dof = [m.jnt_dofadr[m.joint(f"sphere{i}").id] for i in range(n_spheres)]
-        self.tool_mass = float(m.body_subtreemass[self.tool_body])
-        self.torque_limit = m.actuator_ctrlrange[self.actuators, 1].copy()
 
 
 def build_scene(layout: MazeLayout | None = None) -> SceneModel:
