@@ -160,6 +160,16 @@ class PassiveMazeEnv(ImpedanceTaskEnv):
         self._q_ready = self._solve_ik(self._start_center(), Q_READY)
 
     # ------------------------------------------------------------------ reset
+    def _ik_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """The maze keeps the bounds its published runs were made with: each joint within the
+        range of the joint after it (``jnt_range[1:8]``; the last gets the first sphere's
+        empty range, which pins joint 7, the tool's roll about its own axis, on which the
+        tip's position and the tool's tilt do not depend, at -0.05 rad). The reset posture,
+        and with it every recorded trajectory, stays what it was; other tasks use the arm's
+        own ranges (`ImpedanceTaskEnv._ik_ranges`)."""
+        ranges = self.model.jnt_range[1:8]
+        return ranges[:, 0] + 0.05, ranges[:, 1] - 0.05
+
     def _start_center(self) -> np.ndarray:
         x0, x1, y0, y1 = self.layout.start_box
         return np.array([*self.layout.to_world([(x0 + x1) / 2, (y0 + y1) / 2]), self.layout.tip_z])

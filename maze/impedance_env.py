@@ -61,6 +61,7 @@ class ImpedanceTaskEnv(gym.Env):
         self.model = scene.model
         self.data = mujoco.MjData(self.model)
         self.dt = float(self.model.opt.timestep)
+        self._arm_joints = np.array([self.model.joint(f"joint{i}").id for i in range(1, 8)])
         self.tank = make_tank(self.config, self.tank_mode)
         # Largest contact force [N] measured since the last command (adaptive tank only).
         self._force_peak = 0.0
@@ -80,9 +81,15 @@ class ImpedanceTaskEnv(gym.Env):
         self._rot_des = np.eye(3)
         self._x_des = np.zeros(3)
 
+    def _ik_ranges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper bound of each arm joint in the reset IK: its range, 0.05 rad in."""
+        ranges = self.model.jnt_range[self._arm_joints]
+        return ranges[:, 0] + 0.05, ranges[:, 1] - 0.05
+
     def _solve_ik(self, target: np.ndarray, q_init: np.ndarray, iters: int = 200) -> np.ndarray:
         """Tip at ``target`` with the tool pointing straight down (damped least squares)."""
         m, d, s = self.model, mujoco.MjData(self.model), self.scene
+        low, high = self._ik_ranges()
         q = q_init.copy()
         jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
         z_down = np.array([0.0, 0.0, -1.0])
@@ -102,7 +109,7 @@ class ImpedanceTaskEnv(gym.Env):
             # Stay near the nominal posture in the null space.
             null = np.eye(7) - np.linalg.pinv(jac) @ jac
             dq += 0.1 * null @ (Q_READY - q)
-            q = np.clip(q + dq, m.jnt_range[1:8, 0] + 0.05, m.jnt_range[1:8, 1] - 0.05)
+            q = np.clip(q + dq, low, high)
         return q
 
     def _reset_tank(self) -> None:

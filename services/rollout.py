@@ -1,4 +1,5 @@
-"""``passive-rl rollout``: scripted wall-following episodes through the maze, with energy use."""
+"""``passive-rl rollout``: scripted episodes of a task (the maze's wall follower, the peg's
+spiral search and insertion) or random ones, with energy use."""
 
 from __future__ import annotations
 
@@ -9,7 +10,13 @@ import numpy as np
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("rollout", help="run the scripted wall follower through the maze")
+    p = sub.add_parser("rollout", help="run a task's scripted policy (or random actions)")
+    p.add_argument(
+        "--task",
+        default="maze",
+        choices=["maze", "peg-in-hole"],
+        help="maze (the wall follower) or peg-in-hole (spiral search and insertion); default: maze",
+    )
     p.add_argument(
         "--config",
         default="eb6-ef5",
@@ -28,7 +35,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--policy",
         default="scripted",
         choices=["scripted", "random"],
-        help="scripted wall follower or uniformly random actions",
+        help="the task's scripted policy or uniformly random actions",
     )
     p.add_argument("--max-steps", type=int, default=300, help="time limit in env steps")
     p.set_defaults(func=run)
@@ -37,16 +44,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
-    import maze
-    from maze.scripted import WallFollower
+    import maze  # noqa: F401  (registers the envs)
+    from maze.tasks import task
 
     if args.episodes < 1:
         raise ValueError(f"--episodes={args.episodes} must be >= 1")
+    spec = task(args.task)
     env = gym.make(
-        maze.ENV_ID, config=args.config, tank_mode=args.tank_mode, max_steps=args.max_steps
+        spec.env_id, config=args.config, tank_mode=args.tank_mode, max_steps=args.max_steps
     )
     base = env.unwrapped
-    policy = WallFollower(base.layout)
+    policy = spec.scripted(base)
     env.action_space.seed(args.seed)
     rule = base.config.adaptive
     adaptive = (
@@ -56,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         f"{rule.edot_free:g} W in free space)"
     )
     print(
-        f"PassiveMaze-v0  config={base.config.name}  tank_mode={base.tank_mode.value}  "
+        f"{spec.env_id}  config={base.config.name}  tank_mode={base.tank_mode.value}  "
         f"E_up={base.config.tank.e_up} J  Edot_low={base.config.tank.edot_low} W{adaptive}  "
         f"policy={args.policy}  {base.ticks_per_step} ticks/step"
     )
@@ -69,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     for ep in range(args.episodes):
         t0 = time.perf_counter()
         obs, info = env.reset(seed=args.seed + ep)
+        if hasattr(policy, "reset"):
+            policy.reset()
         flow_min, f_max, used = np.inf, 0.0, 0.0
         # Energy left of the (outer) budget: the tank, plus an adaptive tank's reserve.
         e_left = float(info["tank_energy"])

@@ -57,3 +57,13 @@ def test_energy_used_is_drawn_from_the_outer_budget(config, capsys):
     else:
         assert used_working == pytest.approx(used, abs=1e-12)  # unchanged for a fixed tank
         assert "adaptive" not in out
+
+
+def test_rollout_of_the_peg_task_inserts(capsys):
+    assert main(["rollout", "--task", "peg-in-hole", "--episodes", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("PassivePegInHole-v0  config=eb6-ef5  tank_mode=filter")
+    assert out.rstrip().endswith("success 3/3")
+    assert len(_rows(out)) == 3
+    with pytest.raises(SystemExit):
+        main(["rollout", "--task", "cube"])
