@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from learner import AgentConfig
-from maze import OBS_SCALE, RISK_SLICE, MazeLayout
+from maze import RISK_SLICE
 from maze.env import RISK_STATES, RiskState
 
 #: Reward scale for the maze: its rewards are O(100) per step and O(1000) at the goal.
@@ -23,23 +23,29 @@ RISK_OBS_IDX: dict[RiskState, tuple[int, ...]] = {
 
 
 def maze_agent_config(
-    seed: int = 0, risk_state: RiskState = "wrench+position", **overrides: Any
+    seed: int = 0,
+    risk_state: RiskState = "wrench+position",
+    task: str = "maze",
+    **overrides: Any,
 ) -> AgentConfig:
-    """Paper hyperparameters, with the observation normalised by the maze's typical scales
-    (wrench by 40 N / 4 Nm, position relative to the maze centre by 15 cm) and the rewards
-    scaled by :data:`MAZE_REWARD_SCALE` in the critic targets."""
+    """Paper hyperparameters, with the observation normalised by the task's typical scales
+    (`maze.tasks.Task`: for the maze the wrench by 40 N / 4 Nm and the position relative to
+    the maze centre by 15 cm; for the peg the position relative to the hole by 2 cm) and the
+    rewards scaled by :data:`MAZE_REWARD_SCALE` in the critic targets (both tasks pay in the
+    paper's units)."""
+    from maze.tasks import task as task_named
+
     overrides.setdefault("reward_scale", MAZE_REWARD_SCALE)
     if risk_state not in RISK_STATES:
         raise ValueError(f"risk state {risk_state!r} is not one of {sorted(RISK_STATES)}")
-    lay = MazeLayout()
-    offset = np.zeros(9)
-    offset[6:] = (*lay.center, lay.tip_z)
+    spec = task_named(task)
     return AgentConfig(
         obs_dim=9,
         act_dim=4,
         risk_obs_idx=RISK_OBS_IDX[risk_state],
-        obs_offset=tuple(float(v) for v in offset),
-        obs_scale=tuple(float(v) for v in OBS_SCALE),
+        obs_offset=tuple(float(v) for v in spec.obs_offset()),
+        # float32 as the env's observation (and as checkpoints have always recorded it).
+        obs_scale=tuple(float(v) for v in np.asarray(spec.obs_scale, dtype=np.float32)),
         seed=seed,
         **overrides,
     )

@@ -98,21 +98,23 @@ class EvaluationActor:
             int(max_steps),
             setpoint["setpoint"],
             setpoint["windup"],
+            setpoint.get("task", "maze"),
             bool(trace),
         )
         if key not in self._envs:
-            from maze.env import PassiveMazeEnv
+            from maze.tasks import task
             from maze.wrappers import NormalizedActions
 
             cfg = dict(config) if isinstance(config, Mapping) else config
+            windup = setpoint["windup"] if setpoint.get("task", "maze") == "maze" else None
             self._envs[key] = NormalizedActions(
-                PassiveMazeEnv(
+                task(setpoint.get("task", "maze")).make_env(
                     config=cfg,
                     tank_mode=tank_mode,
                     max_steps=int(max_steps),
                     ticks_per_step=self.ticks_per_step,
                     setpoint=setpoint["setpoint"],
-                    windup=setpoint["windup"],
+                    windup=windup,
                     trace=bool(trace),
                 )
             )
@@ -174,15 +176,16 @@ class EvaluationActor:
 
 
 def setpoint_settings(meta: Mapping[str, Any]) -> dict[str, Any]:
-    """The setpoint semantics a checkpoint's policy was trained with, from its metadata
-    (``load_checkpoint``'s meta): ``{"setpoint": ..., "windup": ...}``, the measured setpoint
-    for a checkpoint that does not say."""
+    """The task and setpoint semantics a checkpoint's policy was trained with, from its
+    metadata (``load_checkpoint``'s meta): ``{"setpoint": ..., "windup": ..., "task": ...}``,
+    the maze with the measured setpoint for a checkpoint that does not say."""
     from maze.env import WINDUP_MAX
 
     run = (meta.get("extra") or {}).get("run") or {}
     return {
         "setpoint": str(run.get("setpoint", "measured")),
         "windup": float(run.get("windup", WINDUP_MAX)),
+        "task": str(run.get("task", "maze")),
     }
 
 

@@ -1,4 +1,5 @@
-"""Rollout actors: one ``PassiveMazeEnv`` plus a local inference copy of the agent.
+"""Rollout actors: one task env (the maze's ``PassiveMazeEnv`` by default) plus a local
+inference copy of the agent.
 
 `RolloutActor` is a plain class (testable without Ray); `remote_rollout_actor()` builds its Ray
 actor class. An actor keeps its episode running across `collect` calls, so fragments of any
@@ -113,8 +114,9 @@ class RolloutActor:
     """Drives one maze env with the agent's Recovery RL action selection.
 
     agent_config: the learner's AgentConfig (or its to_dict()); the actor's copy always runs on
-    CPU with a seed derived from (seed, index). env_kwargs go to PassiveMazeEnv (config,
-    tank_mode, max_steps, ticks_per_step, reward, setpoint, windup, energy_cost, flow_cost);
+    CPU with a seed derived from (seed, index). env_kwargs go to the task's env (`task`: the
+    maze's PassiveMazeEnv by default; config, tank_mode, max_steps, ticks_per_step, reward,
+    setpoint, windup, energy_cost, flow_cost);
     budget_margin
     tightens an enforced budget in the training env only (not in :meth:`evaluate`).
     """
@@ -133,6 +135,7 @@ class RolloutActor:
         trace_every: int = 0,
         setpoint: str = "measured",
         windup: float | None = None,
+        task: str = "maze",
         warmup_switch: bool = False,
         recovery_sample: bool = False,
         recovery_penalty: float = 0.0,
@@ -151,6 +154,7 @@ class RolloutActor:
         self._make_agent(_as_config(agent_config))
         self.version = -1  # no weights from the learner yet
         env_kwargs: dict[str, Any] = {
+            "task": task,
             "config": config,
             "tank_mode": tank_mode,
             "max_steps": max_steps,
@@ -190,11 +194,10 @@ class RolloutActor:
         """The training env. It ends an episode at the tightened budget; the evaluation env
         (built on first use from the same kwargs) keeps the config's own, which is what a
         model test and a deployment hold the policy to."""
-        from maze.env import PassiveMazeEnv
         from maze.wrappers import NormalizedActions
 
         self._env_kwargs = env_kwargs
-        self.env = NormalizedActions(PassiveMazeEnv(**env_kwargs, budget_margin=budget_margin))
+        self.env = NormalizedActions(_task_env(env_kwargs, budget_margin=budget_margin))
         self._base = self.env.unwrapped
         self._e_up = float(self._base.config.tank.e_up)
         adaptive = self._base.config.adaptive is not None
@@ -503,11 +506,10 @@ class RolloutActor:
     def evaluate(self, n_episodes: int, seed: int = 0) -> dict[str, np.ndarray]:
         """`n_episodes` full episodes on a separate env with the deterministic task policy
         (the safety switch still applies); the training stream is left untouched."""
-        from maze.env import PassiveMazeEnv
         from maze.wrappers import NormalizedActions
 
         if self._eval_env is None:
-            self._eval_env = NormalizedActions(PassiveMazeEnv(**self._env_kwargs))
+            self._eval_env = NormalizedActions(_task_env(self._env_kwargs))
         env = self._eval_env
         rows: dict[str, list] = {k: [] for k in EPISODE_FIELDS}
         for ep in range(int(n_episodes)):
@@ -537,3 +539,12 @@ def remote_rollout_actor(num_cpus: float = 1, max_restarts: int = 3) -> Any:
     return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0)(
         RolloutActor
     )
+
+
+def _task_env(env_kwargs: Mapping[str, Any], **more: Any) -> Any:
+    """The env of ``env_kwargs["task"]`` (the maze where it is missing) with the other
+    kwargs (`maze.tasks.Task.make_env`)."""
+    from maze.tasks import task
+
+    kwargs = dict(env_kwargs)
+    return task(kwargs.pop("task", "maze")).make_env(**kwargs, **more)

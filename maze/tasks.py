@@ -16,7 +16,8 @@ TASKS: tuple[TaskName, ...] = get_args(TaskName)
 
 @dataclass(frozen=True)
 class Task:
-    """A task: its Gymnasium id, what it is in a line, and its scripted policy."""
+    """A task: its Gymnasium id, what it is in a line, its scripted policy, and what the
+    learner needs to know of its observation."""
 
     name: TaskName
     env_id: str
@@ -24,6 +25,34 @@ class Task:
     scripted: Callable[[Any], Callable[[np.ndarray], np.ndarray]]
     """The scripted policy for an env of the task (its unwrapped env); a policy with a
     ``reset()`` is reset at every episode start."""
+    entry_point: str
+    """``module:Class`` of the env."""
+    obs_offset: Callable[[], tuple[float, ...]]
+    """What the learner subtracts from an observation (the tip's typical position)."""
+    obs_scale: tuple[float, ...]
+    """What it then divides by (typical magnitudes: 40 N, 4 Nm, the workspace's size)."""
+    scene: Callable[[], Any]
+    """The task's compiled scene (an `maze.scene.ArmScene`), e.g. for a recording."""
+
+    def env_class(self) -> type:
+        import importlib
+
+        module, name = self.entry_point.split(":")
+        return getattr(importlib.import_module(module), name)
+
+    def make_env(self, setpoint: str = "measured", windup: float | None = None, **kwargs: Any):
+        """An env of the task with `kwargs` (config, tank_mode, max_steps, reward, ...). The
+        setpoint semantics are the maze's option; the peg knows the measured setpoint only
+        (ValueError for another), and no wind-up."""
+        if self.name == "maze":
+            if windup is not None:
+                kwargs["windup"] = float(windup)
+            return self.env_class()(setpoint=setpoint, **kwargs)
+        if setpoint != "measured":
+            raise ValueError(
+                f"--setpoint={setpoint!r}: the {self.name} task has the measured setpoint only"
+            )
+        return self.env_class()(**kwargs)
 
 
 def _wall_follower(env: Any) -> Callable[[np.ndarray], np.ndarray]:
@@ -38,15 +67,44 @@ def _spiral_insert(env: Any) -> Callable[[np.ndarray], np.ndarray]:
     return SpiralInsert()
 
 
+def _maze_offset() -> tuple[float, ...]:
+    from maze.scene import MazeLayout
+
+    lay = MazeLayout()
+    return (0.0,) * 6 + (*lay.center, lay.tip_z)
+
+
+def _peg_offset() -> tuple[float, ...]:
+    from maze.peg import PegLayout
+
+    lay = PegLayout()
+    return (0.0,) * 6 + (*lay.center, lay.top_z + lay.peg_radius)
+
+
+def _maze_scene() -> Any:
+    from maze.scene import build_scene
+
+    return build_scene()
+
+
+def _peg_scene() -> Any:
+    from maze.peg import build_peg_scene
+
+    return build_peg_scene()
+
+
+_WRENCH_SCALE = (40.0, 40.0, 40.0, 4.0, 4.0, 4.0)
 _TASKS = {
-    "maze": Task("maze", "PassiveMaze-v0", "blind maze exploration by touch", _wall_follower),
-    "peg-in-hole": Task(
-        "peg-in-hole",
-        "PassivePegInHole-v0",
-        "peg insertion into a chamfered hole, 1.5 mm clearance",
-        _spiral_insert,
+    "maze": Task(
+        "maze", "PassiveMaze-v0", "blind maze exploration by touch", _wall_follower,
+        "maze.env:PassiveMazeEnv", _maze_offset, _WRENCH_SCALE + (0.15,) * 3, _maze_scene,
     ),
-}
+    "peg-in-hole": Task(
+        "peg-in-hole", "PassivePegInHole-v0",
+        "peg insertion into a chamfered hole, 1.5 mm clearance", _spiral_insert,
+        "maze.peg:PassivePegInHoleEnv", _peg_offset, _WRENCH_SCALE + (0.02,) * 3, _peg_scene,
+    ),
+}  # fmt: skip
 
 
 def task(name: str) -> Task:

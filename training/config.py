@@ -37,6 +37,7 @@ from typing import Any, Literal, cast, get_args
 from learner.precision import Precision
 from maze.env import RiskState, Setpoint
 from maze.reward import Reward
+from maze.tasks import TaskName
 
 #: What a sweep does with a field (see the module docstring).
 Role = Literal["run", "train", "output"]
@@ -141,6 +142,9 @@ class TrainConfig:
     config: str = field(default="agnostic", metadata=_meta("env", "run"))
     """experiment: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>, ad<B>-ef<F> (no
     offline pre-training for these: --pretrain-data none)"""
+    task: TaskName = field(default="maze", metadata=_meta("env", "train"))
+    """the task: maze (PassiveMaze-v0) or peg-in-hole (PassivePegInHole-v0, which has no
+    offline data yet: it trains without pre-training)"""
     tank_mode: Literal["off", "monitor", "filter"] = field(
         default="monitor", metadata=_meta("env", "train")
     )
@@ -318,6 +322,16 @@ class TrainConfig:
 
     def _check_pretraining(self) -> None:
         """The offline data and the learner, the resume and the offline replay together."""
+        if self.task != "maze" and self.pretrain_data not in (None, "none"):
+            raise ValueError(
+                f"--pretrain-data={self.pretrain_data} with --task {self.task}: offline data "
+                "are collected on the maze only (use --pretrain-data none)"
+            )
+        if self.task != "maze" and self.setpoint != "measured":
+            raise ValueError(
+                f"--setpoint={self.setpoint} with --task {self.task}: that task has the "
+                "measured setpoint only"
+            )
         if self.pretrain_data not in (None, "none"):
             if self.resume is not None:
                 raise ValueError(
@@ -352,7 +366,7 @@ class TrainConfig:
         do not)."""
         if self.pretrain_data is not None:
             return self.pretrain_data
-        if self.learner != "recovery-rl" or self.resume is not None:
+        if self.learner != "recovery-rl" or self.resume is not None or self.task != "maze":
             return "none"
         return "auto"
 

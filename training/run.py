@@ -44,6 +44,7 @@ class TrainResult:
     interrupted: bool = False
     last_eval: dict[str, Any] | None = None
     counters: dict[str, Any] = field(default_factory=dict)
+    task: str = "maze"
 
     @property
     def env_steps_per_s(self) -> float:
@@ -55,7 +56,8 @@ class TrainResult:
 
     def summary(self) -> str:
         """The one-line summary ``passive-rl train`` prints."""
-        name = f"train {self.config} seed {self.seed}"
+        task = "" if self.task == "maze" else f"{self.task} "
+        name = f"train {task}{self.config} seed {self.seed}"
         if self.interrupted:
             return (
                 f"{name}: interrupted at {self.env_steps} env steps, {self.updates} updates; "
@@ -124,7 +126,7 @@ def agent_config(cfg: TrainConfig, experiment: Any) -> Any:
         enforced = experiment.enforce
         derived["algorithm"] = "sac-lag"
         derived["constraints"] = tuple(k for k in VIOLATION_TYPES if k in enforced)
-    return maze_agent_config(risk_state=cfg.risk_state, **shared, **derived)
+    return maze_agent_config(risk_state=cfg.risk_state, task=cfg.task, **shared, **derived)
 
 
 def prepare(cfg: TrainConfig) -> Plan:
@@ -148,7 +150,8 @@ def prepare(cfg: TrainConfig) -> Plan:
                 f"{cfg.resume} already has (--env-steps is the total)"
             )
     else:
-        run_dir = RunDir(cfg.out or Path("runs") / f"{exp.name}-s{cfg.seed}")
+        prefix = "" if cfg.task == "maze" else f"{cfg.task}-"
+        run_dir = RunDir(cfg.out or Path("runs") / f"{prefix}{exp.name}-s{cfg.seed}")
         if run_dir.checkpoint.exists():
             raise ValueError(
                 f"{run_dir.path} already holds a run ({run_dir.checkpoint}); "
@@ -412,6 +415,7 @@ class SeedRun:
         cfg, out, driver, stats = self.cfg, self.plan.run_dir, self.driver, self.stats
         return TrainResult(
             config=self.plan.experiment.name,
+            task=self.env["task"],
             seed=cfg.seed,
             out=out.path,
             checkpoint=out.checkpoint,
@@ -461,6 +465,7 @@ class SeedRun:
         the config (`agent_config`); also sets the env settings of the run (``self.env``)."""
         cfg, resume = self.cfg, self.plan.resume
         self.env = {
+            "task": cfg.task,
             "reward": cfg.reward,
             "tank_mode": cfg.tank_mode,
             "max_steps": cfg.max_steps,
@@ -478,6 +483,7 @@ class SeedRun:
             # the energy cost, the budget margin or the flow cost none, one from before the
             # risk cost was recorded the enforced one (then the default).
             self.env.update(
+                task="maze",
                 setpoint="measured",
                 windup=0.06,
                 energy_cost=0.0,
@@ -561,6 +567,7 @@ class SeedRun:
                     self.env["tank_mode"],
                     self.env["max_steps"],
                     reward=self.env["reward"],
+                    task=self.env["task"],
                     setpoint=self.env["setpoint"],
                     windup=self.env["windup"],
                     energy_cost=self.env["energy_cost"],

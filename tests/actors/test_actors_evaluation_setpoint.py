@@ -17,9 +17,11 @@ def _checkpoint(path, run):
 
 
 def test_setpoint_settings_default_to_the_measured_setpoint():
-    assert setpoint_settings({}) == {"setpoint": "measured", "windup": 0.06}
+    assert setpoint_settings({}) == {"setpoint": "measured", "windup": 0.06, "task": "maze"}
     meta = {"extra": {"run": {"setpoint": "integrated", "windup": 0.04}}}
-    assert setpoint_settings(meta) == {"setpoint": "integrated", "windup": 0.04}
+    assert setpoint_settings(meta) == {"setpoint": "integrated", "windup": 0.04, "task": "maze"}
+    peg = {"extra": {"run": {"task": "peg-in-hole"}}}
+    assert setpoint_settings(peg)["task"] == "peg-in-hole"
 
 
 def test_each_checkpoint_gets_an_env_with_its_own_setpoint(tmp_path):
