@@ -85,7 +85,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -147,6 +147,9 @@ class ControlSettings(PeerSettings):
     config: str = "eb6-ef5"
     """experiment config of the tank: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>,
     ad<B>-ef<F>"""
+    task: Literal["maze", "peg-in-hole"] = "maze"
+    """the task the simulated robot runs: maze (PassiveMaze-v0) or peg-in-hole
+    (PassivePegInHole-v0); the served policy must have been trained on it"""
     seed: int = 0
     """seed of the first episode's reset"""
     endpoint: str = protocol.DEFAULT_ENDPOINT
@@ -245,7 +248,7 @@ class Controller:
         from deploy.transport import publisher_qos
 
         s = self.s
-        core = ControlCore(s.config, s.layer, s.seed, s.ticks_per_policy)
+        core = ControlCore(s.config, s.layer, s.seed, s.ticks_per_policy, task=s.task)
         self.core = core
         recorder = self._recorder(core)
         t_wall0 = time.monotonic()
@@ -281,6 +284,7 @@ class Controller:
             e_low=cfg.tank.e_low,
             adaptive=core.adaptive,
             scene=core.env.model,
+            maze=core.task.name == "maze",
         )
 
     def _open_session(self) -> Any:

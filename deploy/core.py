@@ -1,6 +1,7 @@
-"""The control process's simulated robot (``deploy.controller``): a
-:class:`maze.env.PassiveMazeEnv` and its impedance/tank loop, one tick at a time, with the
-controller's action, hold and episode semantics; no clock and no I/O.
+"""The control process's simulated robot (``deploy.controller``): a task's env (the maze's
+:class:`maze.env.PassiveMazeEnv` by default, or the peg-in-hole's) and its impedance/tank
+loop, one tick at a time, with the controller's action, hold and episode semantics; no clock
+and no I/O.
 """
 
 from __future__ import annotations
@@ -24,12 +25,18 @@ class ControlCore:
         layer: bool = True,
         seed: int = 0,
         ticks_per_policy: int = 100,
+        task: str = "maze",
     ) -> None:
-        from maze.env import PassiveMazeEnv
+        from maze.tasks import task as task_named
         from passivity import TankMode
 
         mode = TankMode.FILTER if layer else TankMode.MONITOR
-        self.env = PassiveMazeEnv(config, tank_mode=mode, ticks_per_step=ticks_per_policy)
+        self.task = task_named(task)
+        self.env = self.task.make_env(
+            config=config, tank_mode=mode, ticks_per_step=ticks_per_policy
+        )
+        self._low = np.asarray(self.env.action_space.low, dtype=np.float64)
+        self._high = np.asarray(self.env.action_space.high, dtype=np.float64)
         self.adaptive = self.env.config.adaptive is not None
         # A self-adaptive tank's decisions (reset and fresh actions: where it adapts) and the
         # range of its level [J] and flow limit [W] over them.
@@ -57,7 +64,7 @@ class ControlCore:
         self-adaptive tank adapts its level and flow limit here)."""
         from maze.wrappers import to_physical
 
-        self.env.command(to_physical(action))
+        self.env.command(to_physical(action, self._low, self._high))
         self._decided()
 
     def _decided(self) -> None:
@@ -110,5 +117,8 @@ class ControlCore:
         return self.env.data.site_xpos[self.env.scene.tip_site][:2]
 
     def in_goal(self) -> bool:
-        lay = self.env.layout
-        return bool(lay.in_goal(lay.to_maze(self.env.data.site_xpos[self.env.scene.tip_site])))
+        """The task's success: the tip through the maze's exit, or the peg inserted."""
+        lay, tip = self.env.layout, self.env.data.site_xpos[self.env.scene.tip_site]
+        if self.task.name == "maze":
+            return bool(lay.in_goal(lay.to_maze(tip)))
+        return bool(lay.inserted(tip))

@@ -229,6 +229,7 @@ class EnergyRecorder:
         adaptive: bool = False,
         scene: Any = None,
         pose_every: int = 20,
+        maze: bool = True,
     ) -> None:
         import rerun as rr
 
@@ -264,7 +265,8 @@ class EnergyRecorder:
         styles = {**_STYLE, **_ADAPTIVE_STYLE} if self.adaptive else _STYLE
         for name, (label, color) in styles.items():
             self.rec.log(name, rr.SeriesLines(names=label, colors=color), static=True)
-        log_maze(self.rec)
+        if maze:  # the maze's walls under the top view (another task has the 3-D view)
+            log_maze(self.rec)
         # The robot in 3-D: the scene's geoms once, then body poses every pose_every ticks.
         self.pose_every = int(pose_every)
         self.poses: BodyPoses | None = None

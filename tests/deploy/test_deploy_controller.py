@@ -166,3 +166,48 @@ def test_a_loop_without_slack_still_answers_its_live_counters(tmp_path, deploy_k
         runner.join(timeout=60)
     assert live is not None and live["running"] and live["ticks"] > 0, out
     assert out["exit"] == "stopped", out
+
+
+def test_the_peg_task_in_the_control_core():
+    """--task peg-in-hole: the core runs the peg's env, a normalised action maps to the
+    peg's bounds (1 cm steps, not the maze's 3 cm), success is the insertion."""
+    from deploy.core import ControlCore
+
+    core = ControlCore("eb6-ef5", layer=True, task="peg-in-hole")
+    assert type(core.env).__name__ == "PassivePegInHoleEnv"
+    tip = core.env.data.site_xpos[core.env.scene.tip_site].copy()
+    core.apply(np.array([1.0, -1.0, -1.0, 1.0]))
+    np.testing.assert_allclose(core.env.setpoint - tip, [0.01, -0.01, -0.01], atol=1e-9)
+    assert core.env.commanded_gains.k_action == (1000.0, 1000.0, 1000.0)
+    assert not core.in_goal()
+    lay = core.env.layout
+    core.env.reset(seed=0, options={"start": np.array([*lay.center, lay.top_z + 0.008])})
+    for _ in range(3000):  # pressed straight down on the axis: in
+        core.apply(np.array([0.0, 0.0, -0.6, 0.5]))
+        for _ in range(10):
+            core.tick()
+        if core.in_goal():
+            break
+    assert core.in_goal()
+
+
+@pytest.mark.slow
+def test_control_runs_the_peg_task_without_the_maze_in_the_recording(tmp_path, deploy_key):
+    port = free_port()
+    rrd = tmp_path / "peg.rrd"
+    s = control(
+        ControlSettings(
+            task="peg-in-hole",
+            episodes=1,
+            max_episode_s=0.2,
+            endpoint=f"tcp/127.0.0.1:{port}",
+            rerun=f"save:{rrd}",
+            duration=60,
+            key=str(deploy_key),
+        )
+    )
+    assert s["exit"] == "episodes" and s["error"] is None and s["settings"]["task"] == "peg-in-hole"
+    assert s["episode_end"] == {"time_limit": 1} and s["ticks"] == 200
+    static = read_entities(rrd, static=True)
+    assert "/maze/walls" not in static and "/world/table/geoms/boxes" in static
+    assert read_entities(rrd)["/world/tool"] == 10  # 200 ticks at 50 Hz
