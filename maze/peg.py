@@ -16,7 +16,8 @@ Observation ``Box(9)`` float32, as the maze's: the external wrench on the tool
 position ``[px, py, pz]`` (m, world; the centre of its rounded end).
 
 Action ``Box(4)`` float32 in physical units: ``dp_x, dp_y, dp_z`` in [-0.01, 0.01] m, the
-setpoint's displacement from the measured tip, and ``k`` in [300, 1000] N/m, the translational
+setpoint's displacement from the measured tip (kept within a workspace box: 30 mm of the
+hole's axis in the plane, 40 mm above the block), and ``k`` in [300, 1000] N/m, the translational
 stiffness on all three axes (``K_t = k I``; the rotational stiffness holds the peg upright as in
 the maze). Finite actions outside the bounds are clipped; NaN or infinite ones raise ValueError
 before anything reaches the physics. The step is a third of the maze's: insertion needs
@@ -82,6 +83,20 @@ class PegLayout:
     """Height of the peg's end above the block's top at the start."""
     peg_radius: float = TOOL_RADIUS
     """Radius of the peg (the stick tool)."""
+    workspace_half: float = 0.03
+    """The setpoint stays within this distance of the hole's axis along x and y [m]."""
+    workspace_height: float = 0.04
+    """... and at most this high above the block's top (tip height) [m]."""
+
+    def clip_setpoint(self, x: np.ndarray) -> np.ndarray:
+        """`x` (a tip setpoint, world) within the workspace box over the hole: a policy
+        exploring far from the block learns nothing, and a real cell has such limits too.
+        The box has no floor: pressing down is what the block answers."""
+        cx, cy = self.center
+        w, top = self.workspace_half, self.top_z + self.peg_radius + self.workspace_height
+        return np.array(
+            [min(max(x[0], cx - w), cx + w), min(max(x[1], cy - w), cy + w), min(x[2], top)]
+        )
 
     @property
     def top_z(self) -> float:
@@ -300,11 +315,12 @@ class PassivePegInHoleEnv(ImpedanceTaskEnv):
         physics, as ``step`` does before its ticks: the setpoint moves to the measured tip plus
         the displacement (orientation held), the commanded stiffness becomes ``k`` on every
         translational axis. A self-adaptive tank adapts to the largest contact force since the
-        last command. Clipped to the action space; ValueError for a wrong size or a NaN /
-        infinite entry, and nothing changes. Returns the commanded gains."""
+        last command. Clipped to the action space, and the setpoint to the workspace box
+        (`PegLayout.clip_setpoint`); ValueError for a wrong size or a NaN / infinite entry,
+        and nothing changes. Returns the commanded gains."""
         self._require_reset("command")
         a = validate_action(action)
-        self._x_des = self.data.site_xpos[self.scene.tip_site] + a[:3]
+        self._x_des = self.layout.clip_setpoint(self.data.site_xpos[self.scene.tip_site] + a[:3])
         k = float(a[3])
         self._commanded = impedance_gains(k, k, np.eye(3), kz=k)
         if isinstance(self.tank, AdaptiveEnergyTank):

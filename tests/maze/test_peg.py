@@ -209,3 +209,17 @@ def test_monitor_mode_same_sequence_fires_the_constraints():
             fired[k] |= bool(info["violations"][k])
     assert fired == {"tank": True, "flow": True}
     assert env.tank.energy < 0  # nothing protects the tank in monitor mode
+
+
+def test_the_setpoint_stays_in_the_workspace_over_the_hole():
+    env = PassivePegInHoleEnv()
+    lay = env.layout
+    env.reset(seed=0)
+    for _ in range(30):  # up and sideways as far as the actions go
+        env.step(np.array([0.01, -0.01, 0.01, 1000.0]))
+    x = env.setpoint
+    assert x[0] == pytest.approx(lay.center[0] + lay.workspace_half)
+    assert x[1] == pytest.approx(lay.center[1] - lay.workspace_half)
+    assert x[2] == pytest.approx(lay.top_z + lay.peg_radius + lay.workspace_height)
+    tip = env.data.site_xpos[env.scene.tip_site]
+    assert np.all(np.abs(tip - x) < 0.005)  # and the tip followed it there
