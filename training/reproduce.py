@@ -44,7 +44,7 @@ from typing import Any
 from training.config import LearnerName
 
 #: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on four configs, plain SAC
-#: on two); paper: the paper's sizes.
+#: on two); breadth: every config of the paper at 5 seeds; paper: the paper's sizes.
 SCALES: dict[str, dict[str, object]] = {
     "small": {
         "transitions": 40_000,
@@ -63,6 +63,22 @@ SCALES: dict[str, dict[str, object]] = {
         "pretrain_updates": 3_000,
         "train_args": [],  # Recovery RL with its defaults, pre-trained on the offline data
         # Plain SAC beside it, without and with a budget: what Recovery RL is for.
+        "comparison_configs": "agnostic,eb8",
+        "comparison_args": ["--learner", "sac"],
+    },
+    # The paper's configs at 5 seeds with this project's step counts (docs/results/breadth):
+    # about 3.6 h of training on 2 cores, one config's 5 seeds at a time.
+    "breadth": {
+        "transitions": 40_000,
+        "configs": "agnostic,eb4,eb6,eb8,eb10,eb8-ef3,eb8-ef5,eb8-ef7",
+        "seeds": 5,
+        "env_steps": 20_000,
+        "env_steps_for": {c: 35_000 for c in ("eb4", "eb6", "eb8-ef3", "eb8-ef5", "eb8-ef7")},
+        "episodes": 100,
+        "deploy_episodes": 100,
+        "test_seeds": 5,
+        "pretrain_updates": 3_000,
+        "train_args": [],
         "comparison_configs": "agnostic,eb8",
         "comparison_args": ["--learner", "sac"],
     },

@@ -68,6 +68,18 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert "--transitions 40000" in lines[0] and "--seeds 0-9" in lines[1]
     assert "--episodes 100" in lines[2] and "--seeds 3" in lines[2]
 
+    # The breadth: every config of the paper at 5 seeds, 35,000 steps where a config needs them.
+    args = ["reproduce", "--scale", "breadth", "--out", str(out), "--dry-run"]
+    assert cli.main([*args, "--estimate-seconds", "0"]) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert [line.split()[1] for line in lines] == STAGES
+    assert "--configs agnostic,eb4,eb6,eb8,eb10,eb8-ef3,eb8-ef5,eb8-ef7 --seeds 0-4" in lines[1]
+    assert (
+        "--env-steps-for eb4=35000,eb6=35000,eb8-ef3=35000,eb8-ef5=35000,eb8-ef7=35000"
+        in (lines[1])
+    )
+    assert "--episodes 100" in lines[4] and "--seeds 5" in lines[4]  # the deployment
+
 
 def _fake_outputs(out):
     """What the stages before the report leave behind (tiny CSVs)."""
