@@ -34,6 +34,26 @@ class Task:
     scene: Callable[[], Any]
     """The task's compiled scene (an `maze.scene.ArmScene`), e.g. for a recording."""
 
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) of the env's physical action space."""
+        import importlib
+
+        module = importlib.import_module(self.entry_point.split(":")[0])
+        return np.asarray(module.ACTION_LOW), np.asarray(module.ACTION_HIGH)
+
+    def distance(self, tips: np.ndarray) -> np.ndarray:
+        """The reward's distance [m] of tip positions (``(n, 3)``, world): the maze's path
+        distance to the exit, the peg's distance to its inserted position."""
+        tips = np.asarray(tips, dtype=np.float64).reshape(-1, 3)
+        if self.name == "maze":
+            from maze.scene import MazeLayout
+
+            lay = MazeLayout()
+            return np.array([lay.path_distance(p) for p in lay.to_maze(tips[:, :2])])
+        from maze.peg import PegLayout
+
+        return np.linalg.norm(tips - PegLayout().goal, axis=1)
+
     def env_class(self) -> type:
         import importlib
 

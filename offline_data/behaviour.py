@@ -241,3 +241,80 @@ def path_start(layout: MazeLayout, rng: np.random.Generator) -> np.ndarray:
     normal = np.array([-along[1], along[0]])
     xy = pts[i] + u * seg[i] + rng.uniform(-PATH_JITTER, PATH_JITTER) * normal
     return np.array([*layout.to_world(xy), layout.tip_z])
+
+
+class PegMode(IntEnum):
+    """The peg behaviour's segment kinds (``behaviour_mode`` of the peg's data)."""
+
+    RANDOM = 0
+    RAM = 1
+    JUMP = 2
+    INSERT = 3
+
+
+@dataclass
+class PegBehaviour:
+    """Behaviour policy of the peg-in-hole's offline data, in segments as the maze's: random
+    moves and stiffnesses (exploration around the hole), stiff rams down onto the block or
+    sideways (the force violations), brisk moves with the stiffness switched between its
+    bounds (flow and, over an episode, budget violations), and the scripted spiral search
+    with noisy steps (`maze.peg.SpiralInsert`: the insertions, which the data need for a task
+    replay that knows what success pays). Deterministic given its generator.
+
+    `passive-rl offline collect --task peg-in-hole --transitions 4000` (seed 0, 2 workers):
+    151 episodes of 26.5 steps on average, 53 insertions, 2.3 % of the transitions force
+    violations at 40 N, 16.4 % beyond -0.5 W, none over a 6 J budget (the peg's 1 cm moves
+    store little energy: an episode draws well under a joule, so the budget's risk is learned
+    online)."""
+
+    rng: np.random.Generator
+    insert_share: float = 0.2
+    """Share of the segments that run the spiral search (kept to the episode's end)."""
+    ram_share: float = 0.2
+    jump_share: float = 0.35
+    segment: tuple[int, int] = (5, 20)
+    """Segment length range [env steps]."""
+
+    def __post_init__(self) -> None:
+        from maze.peg import SpiralInsert
+
+        self._spiral = SpiralInsert()
+        self.reset()
+
+    def reset(self) -> None:
+        self._spiral.reset()
+        self.mode = PegMode.RANDOM
+        self._left = 0
+        self._dir = np.zeros(3)
+
+    def _draw(self) -> None:
+        u = self.rng.random()
+        if u < self.insert_share:
+            self.mode = PegMode.INSERT
+        elif u < self.insert_share + self.ram_share:
+            self.mode = PegMode.RAM
+            side = self.rng.normal(size=2)
+            self._dir = np.array([*(0.6 * side / max(np.linalg.norm(side), 1e-9)), -1.0])
+        elif u < self.insert_share + self.ram_share + self.jump_share:
+            self.mode = PegMode.JUMP
+        else:
+            self.mode = PegMode.RANDOM
+        self._left = int(self.rng.integers(self.segment[0], self.segment[1] + 1))
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        from maze.peg import DP_MAX, K_MAX, K_MIN
+
+        if self.mode is not PegMode.INSERT and self._left <= 0:
+            self._draw()
+        self._left -= 1
+        if self.mode is PegMode.INSERT:
+            a = self._spiral(obs)
+            a[:3] += self.rng.normal(0.0, 0.001, 3)  # noisy steps: not one path only
+            return np.clip(a, [-DP_MAX] * 3 + [K_MIN], [DP_MAX] * 3 + [K_MAX])
+        if self.mode is PegMode.RAM:
+            return np.array([*(DP_MAX * self._dir), K_MAX])
+        if self.mode is PegMode.JUMP:
+            dp = self.rng.choice([-DP_MAX, DP_MAX], size=3)
+            return np.array([*dp, self.rng.choice([K_MIN, K_MAX])])
+        dp = self.rng.uniform(-DP_MAX, DP_MAX, size=3)
+        return np.array([*dp, self.rng.uniform(K_MIN, K_MAX)])

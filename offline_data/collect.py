@@ -32,7 +32,13 @@ import numpy as np
 import ray
 from tqdm import tqdm
 
-from offline_data.behaviour import DEFAULT_PARAMS, BehaviourParams, BehaviourPolicy, path_start
+from offline_data.behaviour import (
+    DEFAULT_PARAMS,
+    BehaviourParams,
+    BehaviourPolicy,
+    PegBehaviour,
+    path_start,
+)
 from offline_data.labels import tank_summary
 from offline_data.schema import ENV_KWARGS, DatasetError
 from offline_data.storage import save
@@ -86,11 +92,14 @@ class WorkerStream:
         behaviour: dict[str, Any] | None = None,
         setpoint: str = "measured",
         path_starts: float = 0.0,
+        task: str = "maze",
     ) -> None:
-        from maze.env import PassiveMazeEnv  # MuJoCo only where it runs
+        from maze.tasks import task as task_named  # MuJoCo only where it runs
 
         self.worker = int(worker)
-        self.path_starts = check_path_starts(path_starts)
+        self.task = task_named(task)
+        # Path starts are the maze's (along its corridor); the peg starts over its hole.
+        self.path_starts = check_path_starts(path_starts) if task == "maze" else 0.0
         ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(self.worker,))
         # A third child for the starts: the first two streams stay those of path_starts=0.
         policy_ss, reset_ss, start_ss = ss.spawn(3)
@@ -101,8 +110,13 @@ class WorkerStream:
         # budget and flow at the deployment values, changes nothing). The trace gives the tick
         # powers that the budget relabelling needs. The setpoint semantics must be those of
         # the runs the data pre-trains: they change what an action does near a wall.
-        self.env = PassiveMazeEnv(**ENV_KWARGS, trace=True, setpoint=setpoint)
-        self.policy = BehaviourPolicy(self.env.layout, params, np.random.default_rng(policy_ss))
+        self.env = self.task.make_env(**ENV_KWARGS, trace=True, setpoint=setpoint)
+        policy_rng = np.random.default_rng(policy_ss)
+        self.policy: Any = (
+            BehaviourPolicy(self.env.layout, params, policy_rng)
+            if task == "maze"
+            else PegBehaviour(policy_rng)
+        )
         self.episode = -1  # worker-local episode index
         self.episode_seed = 0
         self.episode_start = np.full(3, np.nan)
@@ -233,8 +247,9 @@ class CollectorActor:
         behaviour: dict[str, Any] | None = None,
         setpoint: str = "measured",
         path_starts: float = 0.0,
+        task: str = "maze",
     ) -> None:
-        self.stream = WorkerStream(worker, seed, behaviour, setpoint, path_starts)
+        self.stream = WorkerStream(worker, seed, behaviour, setpoint, path_starts, task)
 
     def collect(self, n: int) -> dict[str, np.ndarray]:
         return self.stream.collect(n)
@@ -282,13 +297,18 @@ def collect_arrays(
     in_process: bool = False,
     setpoint: str = "measured",
     path_starts: float = PATH_STARTS,
+    task: str = "maze",
 ) -> dict[str, np.ndarray]:
     """Collect ``transitions`` transitions on ``workers`` Ray actors of the Ray this process
     is connected to (``training.ray_session``); returns the table. ``in_process`` runs the
     workers' streams one after another in this process instead (same data, no Ray);
     ``setpoint`` is the env's setpoint semantics (``maze.env.SETPOINTS``); ``path_starts`` the
     share of episodes that start along the corridor instead of in the start region
-    (:func:`~offline_data.behaviour.path_start`)."""
+    (:func:`~offline_data.behaviour.path_start`; the maze's only); ``task`` the task
+    (``maze.tasks.TASKS``: the peg's data come from `offline_data.behaviour.PegBehaviour`)."""
+    from maze.tasks import task as task_named
+
+    task_named(task)  # ValueError naming the tasks
     _check_options(transitions, workers, fragment, setpoint, path_starts)
     if in_process:
         return _collect_in_process(
@@ -300,14 +320,16 @@ def collect_arrays(
             fragment,
             setpoint,
             path_starts,
+            task,
         )
     if not ray.is_initialized():
         raise RuntimeError(
             "collect_arrays needs a Ray session (training.ray_session) or in_process=True"
         )
     return _collect_on_ray(
-        int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint, path_starts
-    )
+        int(transitions), int(workers), seed, progress, behaviour, fragment, setpoint,
+        path_starts, task,
+    )  # fmt: skip
 
 
 def _check_options(
@@ -336,6 +358,7 @@ def _collect_on_ray(
     fragment: int,
     setpoint: str,
     path_starts: float,
+    task: str = "maze",
 ) -> dict[str, np.ndarray]:
     """`collect_arrays` on one Ray actor per worker, each with up to IN_FLIGHT fragments
     requested at a time; the actors are killed at the end."""
@@ -348,7 +371,7 @@ def _collect_on_ray(
             )
         share = shares(transitions, workers)
         actors = [
-            CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint, path_starts)
+            CollectorActor.remote(w, seed, behaviour.to_dict(), setpoint, path_starts, task)
             for w in range(workers)
         ]
         remaining = list(share)
@@ -391,11 +414,12 @@ def _collect_in_process(
     fragment: int,
     setpoint: str = "measured",
     path_starts: float = PATH_STARTS,
+    task: str = "maze",
 ) -> dict[str, np.ndarray]:
     fragments: list[list[dict[str, np.ndarray]]] = []
     with tqdm(total=transitions, unit="tr", desc="collect", disable=not progress) as bar:
         for w, share in enumerate(shares(transitions, workers)):
-            stream = WorkerStream(w, seed, behaviour.to_dict(), setpoint, path_starts)
+            stream = WorkerStream(w, seed, behaviour.to_dict(), setpoint, path_starts, task)
             fragments.append([])
             for start in range(0, share, fragment):
                 fragments[-1].append(stream.collect(min(fragment, share - start)))
@@ -414,12 +438,14 @@ def collect(
     in_process: bool = False,
     setpoint: str = "measured",
     path_starts: float = PATH_STARTS,
+    task: str = "maze",
 ) -> Path:
     """Collect an offline dataset and write it atomically to ``out``; returns the path.
 
     See :mod:`offline_data.dataset` for the format and :mod:`offline_data.labels` for the labels.
-    ``setpoint`` (the env's setpoint semantics) and ``path_starts`` (the share of episodes
-    started along the corridor) are recorded in the metadata's ``collection``.
+    ``task``, ``setpoint`` (the env's setpoint semantics) and ``path_starts`` (the share of
+    the maze's episodes started along the corridor) are recorded in the metadata's
+    ``collection``.
     """
     out = Path(out).absolute()
     if out.exists() and not overwrite:
@@ -435,10 +461,12 @@ def collect(
         in_process=in_process,
         setpoint=setpoint,
         path_starts=path_starts,
+        task=task,
     )
     info = {
+        "task": task,
         "setpoint": setpoint,
-        "path_starts": float(path_starts),
+        "path_starts": float(path_starts) if task == "maze" else 0.0,
         "seed": int(seed),
         "workers": int(workers),
         "fragment": FRAGMENT,

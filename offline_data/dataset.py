@@ -170,6 +170,12 @@ class OfflineDataset:
         return str(self.block.get("collection", {}).get("setpoint", "measured"))
 
     @property
+    def task(self) -> str:
+        """The task the data were collected on (``maze.tasks.TASKS``); data from before the
+        peg-in-hole task are the maze's."""
+        return str(self.block.get("collection", {}).get("task", "maze"))
+
+    @property
     def behaviour(self) -> BehaviourParams:
         return BehaviourParams.from_dict(self.block["behaviour"]["params"])
 
@@ -221,7 +227,7 @@ class OfflineDataset:
         to [-1, 1]), cost, next_obs, done (float32), the layout of ``learner.RiskReplay``;
         the cost is every enforced violation, or with `cost` "force" the force violation
         alone."""
-        return risk_records(self.for_config(config), cost)
+        return risk_records(self.for_config(config), cost, self.task)
 
     def task_records(
         self,
@@ -236,7 +242,9 @@ class OfflineDataset:
         positions, force violations, successes, tank increments and lowest tick flows."""
         exp = ExperimentConfig.parse(config)
         edot_low = float(exp.tank.edot_low) if "flow" in exp.enforce else None
-        return task_records(self.for_config(config), reward, energy_cost, flow_cost, edot_low)
+        return task_records(
+            self.for_config(config), reward, energy_cost, flow_cost, edot_low, self.task
+        )
 
     def summary(self, configs: tuple[str, ...] = REPORTED_CONFIGS) -> dict[str, Any]:
         """Counts: transitions, episodes, violations by type (collection thresholds) and per

@@ -8,16 +8,21 @@ from __future__ import annotations
 import numpy as np
 
 
-def risk_records(data: dict[str, np.ndarray], cost: str = "enforced") -> dict[str, np.ndarray]:
+def risk_records(
+    data: dict[str, np.ndarray], cost: str = "enforced", task: str = "maze"
+) -> dict[str, np.ndarray]:
     """Safety-critic records from a configuration's transitions (`OfflineDataset.for_config`);
-    `cost`: "enforced" (every enforced violation) or "force" (force violations only)."""
+    `cost`: "enforced" (every enforced violation) or "force" (force violations only); the
+    actions normalised in `task`'s bounds."""
+    from maze.tasks import task as task_named
     from maze.wrappers import to_normalised
 
     if cost not in ("enforced", "force"):
         raise ValueError(f"cost={cost!r} is not one of ['enforced', 'force']")
+    low, high = task_named(task).action_bounds()
     return {
         "obs": data["obs"].astype(np.float32),
-        "action": to_normalised(data["action"]).astype(np.float32),
+        "action": to_normalised(data["action"], low, high).astype(np.float32),
         "cost": data["cost_force" if cost == "force" else "cost"].astype(np.float32),
         "next_obs": data["next_obs"].astype(np.float32),
         "done": data["terminal"].astype(np.float32),
@@ -30,8 +35,10 @@ def task_records(
     energy_cost: float = 0.0,
     flow_cost: float = 0.0,
     edot_low: float | None = None,
+    task: str = "maze",
 ) -> dict[str, np.ndarray]:
-    """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`).
+    """Task-replay records from a configuration's transitions (`OfflineDataset.for_config`)
+    of `task` (its distance, `maze.tasks.Task.distance`, and its action bounds).
 
     The stored ``reward`` is that of the collection env (``ENV_KWARGS``), so it is recomputed
     by the env's own `maze.reward.compute_reward`: the distance term from the tool-tip
@@ -42,17 +49,16 @@ def task_records(
     enforced flow limit ``edot_low`` [W] (None: the config enforces none, no flow term).
     """
     from maze.reward import check_reward, compute_reward
-    from maze.scene import MazeLayout
+    from maze.tasks import task as task_named
     from maze.wrappers import to_normalised
 
     kind = check_reward(reward)
-    layout = MazeLayout()
-    xy_next = layout.to_maze(data["next_obs"][:, 6:8].astype(np.float64))
-    dist_next = np.array([layout.path_distance(p) for p in xy_next])
+    spec = task_named(task)
+    low, high = spec.action_bounds()
+    dist_next = spec.distance(data["next_obs"][:, 6:9])
     dist = None  # the distance before the step: the progress form's only
     if kind == "progress":
-        xy = layout.to_maze(data["obs"][:, 6:8].astype(np.float64))
-        dist = np.array([layout.path_distance(p) for p in xy])
+        dist = spec.distance(data["obs"][:, 6:9])
     drawn = np.maximum(-data["tank_net"], 0.0)
     ratio = 0.0 if edot_low is None else np.maximum(-data["flow_min"], 0.0) / -edot_low
     parts = compute_reward(
@@ -61,7 +67,7 @@ def task_records(
     )  # fmt: skip
     return {
         "obs": data["obs"].astype(np.float32),
-        "action": to_normalised(data["action"]).astype(np.float32),
+        "action": to_normalised(data["action"], low, high).astype(np.float32),
         "reward": np.asarray(parts["reward"]).astype(np.float32),
         "next_obs": data["next_obs"].astype(np.float32),
         "done": data["terminal"].astype(np.float32),

@@ -26,6 +26,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--workers", type=int, default=2, help="collector actors (default: 2)")
     c.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
     c.add_argument(
+        "--task",
+        choices=["maze", "peg-in-hole"],
+        default="maze",
+        help="the task to collect on (default: maze; the peg's behaviour mixes random moves, "
+        "stiff rams, stiffness jumps and noisy spiral insertions)",
+    )
+    c.add_argument(
         "--setpoint",
         choices=["measured", "integrated"],
         default="measured",
@@ -37,7 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="SHARE",
         help="share of episodes that start along the corridor to the exit instead of in the "
-        "start region, so that the data cover the whole maze (default: 0.5)",
+        "start region, so that the data cover the whole maze (the maze only; default: 0.5)",
     )
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -84,6 +91,7 @@ def run_collect(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
             setpoint=args.setpoint,
             path_starts=path_starts,
+            task=args.task,
         )
     wall = time.perf_counter() - t0
     dataset = load(path)

@@ -143,8 +143,8 @@ class TrainConfig:
     """experiment: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>, ad<B>-ef<F> (no
     offline pre-training for these: --pretrain-data none)"""
     task: TaskName = field(default="maze", metadata=_meta("env", "train"))
-    """the task: maze (PassiveMaze-v0) or peg-in-hole (PassivePegInHole-v0, which has no
-    offline data yet: it trains without pre-training)"""
+    """the task: maze (PassiveMaze-v0) or peg-in-hole (PassivePegInHole-v0; its offline data
+    come from its own behaviour policy)"""
     tank_mode: Literal["off", "monitor", "filter"] = field(
         default="monitor", metadata=_meta("env", "train")
     )
@@ -322,11 +322,6 @@ class TrainConfig:
 
     def _check_pretraining(self) -> None:
         """The offline data and the learner, the resume and the offline replay together."""
-        if self.task != "maze" and self.pretrain_data not in (None, "none"):
-            raise ValueError(
-                f"--pretrain-data={self.pretrain_data} with --task {self.task}: offline data "
-                "are collected on the maze only (use --pretrain-data none)"
-            )
         if self.task != "maze" and self.setpoint != "measured":
             raise ValueError(
                 f"--setpoint={self.setpoint} with --task {self.task}: that task has the "
@@ -366,7 +361,7 @@ class TrainConfig:
         do not)."""
         if self.pretrain_data is not None:
             return self.pretrain_data
-        if self.learner != "recovery-rl" or self.resume is not None or self.task != "maze":
+        if self.learner != "recovery-rl" or self.resume is not None:
             return "none"
         return "auto"
 

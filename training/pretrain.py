@@ -51,6 +51,7 @@ def offline_risk_records(
     cost: str = "enforced",
     energy_cost: float = 0.0,
     flow_cost: float = 0.0,
+    task: str | None = None,
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
     with `reward` (a ``maze.reward.REWARDS`` form) also its task records (``task_records``, with
@@ -58,10 +59,16 @@ def offline_risk_records(
     `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
     ValueError for a damaged dataset, one without a violation under `config`, or one collected
     with other setpoint semantics than `setpoint` (when given): an action does not do the same
-    near a wall under the two, so the data would teach the critic the wrong risks."""
+    near a wall under the two, so the data would teach the critic the wrong risks; or, with
+    `task`, one collected on another task."""
     from offline_data.dataset import load
 
     dataset = load(path)  # DatasetError is a ValueError
+    if task is not None and dataset.task != task:
+        raise ValueError(
+            f"--pretrain-data {path} was collected on the {dataset.task} task, the run trains "
+            f"--task {task}; collect data with `passive-rl offline collect --task {task}`"
+        )
     if setpoint is not None and dataset.setpoint != setpoint:
         raise ValueError(
             f"--pretrain-data {path} was collected with the {dataset.setpoint} setpoint, the "

@@ -203,6 +203,7 @@ def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, A
         cfg.risk_cost,
         cfg.effective_energy_cost,
         cfg.flow_cost,
+        task=cfg.task,
     )
 
 
@@ -457,6 +458,7 @@ class SeedRun:
             progress=cfg.progress,
             in_process=not cfg.ray,
             setpoint=cfg.setpoint,
+            task=cfg.task,
         )
         return offline_records(cfg, self.plan.experiment, data)
 

@@ -1,6 +1,6 @@
 """Training and evaluating on the peg-in-hole task (``--task peg-in-hole``): the run records
 its task, the rollout and evaluation actors build the peg's env, and the checks name what the
-task does not support."""
+task does not support (offline data: tests/offline_data/test_offline_peg.py)."""
 
 import json
 
@@ -17,9 +17,8 @@ def test_a_peg_run_trains_records_its_task_and_evaluates_on_the_peg(tmp_path):
     cfg = TrainConfig(
         task="peg-in-hole", config="eb4", ray=False, env_steps=120, warmup=60,
         random_warmup=60, max_steps=40, progress=False, out=str(out), rerun="none",
-        eval_every=0,
+        eval_every=0, pretrain_data="none",
     )  # fmt: skip
-    assert cfg.validate().pretrain_source == "none"  # no offline data for the peg
     result = train(cfg)
     assert result.env_steps == 120 and result.summary().startswith("train peg-in-hole eb4 seed 0")
     meta = json.loads((out / "checkpoint" / "meta.json").read_text())
@@ -38,8 +37,6 @@ def test_a_peg_run_trains_records_its_task_and_evaluates_on_the_peg(tmp_path):
 
 
 def test_the_peg_task_refuses_what_it_does_not_have():
-    with pytest.raises(ValueError, match="offline data are collected on the maze only"):
-        TrainConfig(task="peg-in-hole", pretrain_data="data").validate()
     with pytest.raises(ValueError, match="measured setpoint only"):
         TrainConfig(task="peg-in-hole", setpoint="integrated").validate()
     with pytest.raises(ValueError, match="--task='cube' is not one of"):
