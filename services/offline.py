@@ -44,7 +44,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="SHARE",
         help="share of episodes that start along the corridor to the exit instead of in the "
-        "start region, so that the data cover the whole maze (the maze only; default: 0.5)",
+        "start region, so that the data cover the whole maze (default: 0.5); the maze only",
     )
     c.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
