@@ -175,7 +175,10 @@ def _offline_data(out: Path, sc: SweepConfig) -> Path:
         )
         with ray_session():
             workers = max(1, min(2, os.cpu_count() or 1))
-            collect(n, data, workers=workers, seed=0, progress=True, setpoint=sc.trial.setpoint)
+            collect(
+                n, data, workers=workers, seed=0, progress=True, setpoint=sc.trial.setpoint,
+                task=sc.trial.task,
+            )  # fmt: skip
     return data
 
 
