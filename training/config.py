@@ -62,6 +62,10 @@ LEARNERS: tuple[LearnerName, ...] = get_args(LearnerName)
 #: The default energy cost of a budgeted config times its budget [reward units]: spending the
 #: whole budget costs as much as 0.5 m of distance in the progress reward (400 per metre), a
 #: little less than the path from start to exit (docs/results/recovery_rl/README.md, round 4).
+#: The flow cost of a config that enforces a flow limit, unless given (docs/results/breadth:
+#: eb8-ef7 reached the exit in 100 of 100 model-test episodes in 5 of 5 seeds with it, and in
+#: 1, 57, 97, 0 and 29 without).
+FLOW_COST_DEFAULT = 10.0
 ENERGY_COST_PER_BUDGET = 200.0
 
 
@@ -170,12 +174,14 @@ class TrainConfig:
     )
     """reward subtracted per joule the tank gives (0: the paper's reward); unset: 200 / budget
     where the budget is enforced (eb4: 50, eb8: 25), else 0"""
-    flow_cost: float = field(
-        default=0.0,
+    flow_cost: float | None = field(
+        default=None,
         metadata=_meta("env", "train", bounds=Bounds(0, math.inf, "[)", "a finite reward >= 0")),
     )
     """reward subtracted per step at the flow limit where one is enforced, from 0 at half of
-    it, linearly, so that the policy sees the power it commands (0: the paper's reward)"""
+    it, linearly, so that the policy sees the power it commands (0: the paper's reward);
+    unset: 10 where the flow limit is enforced (eb8-ef7 learns with it in 5 of 5 seeds, 2 of
+    5 without), else 0"""
     budget_margin: float = field(
         default=0.1,
         metadata=_meta(
@@ -388,6 +394,16 @@ class TrainConfig:
         if "tank" not in exp.enforce:
             return 0.0
         return ENERGY_COST_PER_BUDGET / (exp.tank.e_up - exp.tank.e_low)
+
+    @property
+    def effective_flow_cost(self) -> float:
+        """The flow cost this config trains with: 0 where it enforces no flow limit (the term
+        has nothing to measure against), else `flow_cost`, unset ``FLOW_COST_DEFAULT``."""
+        from maze.config import ExperimentConfig
+
+        if "flow" not in ExperimentConfig.parse(self.config).enforce:
+            return 0.0
+        return FLOW_COST_DEFAULT if self.flow_cost is None else float(self.flow_cost)
 
     # -- views ----------------------------------------------------------------------------
 

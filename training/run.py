@@ -202,7 +202,7 @@ def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, A
         task_reward(cfg),
         cfg.risk_cost,
         cfg.effective_energy_cost,
-        cfg.flow_cost,
+        cfg.effective_flow_cost,
         task=cfg.task,
     )
 
@@ -476,7 +476,7 @@ class SeedRun:
             "energy_cost": cfg.effective_energy_cost,
             "budget_margin": cfg.budget_margin,
             "risk_cost": cfg.risk_cost,
-            "flow_cost": cfg.flow_cost,
+            "flow_cost": cfg.effective_flow_cost,
         }
         if resume:
             from learner import AgentConfig

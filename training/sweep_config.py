@@ -214,8 +214,8 @@ class SweepConfig:
 #: Named settings a grid's ``variant`` axis takes (`SweepConfig.grid`): ``default`` is the
 #: defaults; ``paper-faithful`` the paper's own method where this project's defaults differ
 #: (docs/design/SAFE_RL.md): the safety critic on the wrench only, learning every enforced
-#: violation as its cost, the paper's distance reward without an energy cost, and episodes
-#: held to the config's own budget (no margin).
+#: violation as its cost, the paper's distance reward without an energy or flow cost, and
+#: episodes held to the config's own budget (no margin).
 VARIANTS: dict[str, dict[str, Any]] = {
     "default": {},
     "paper-faithful": {
@@ -223,6 +223,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
         "risk_cost": "enforced",
         "reward": "distance",
         "energy_cost": 0.0,
+        "flow_cost": 0.0,
         "budget_margin": 0.0,
     },
 }

@@ -136,10 +136,14 @@ def plan(sc: SweepConfig, configs: list[str], seeds: list[int], out: Path) -> li
             # `auto` and what it stands for in this sweep train the same run; so do an unset
             # energy cost and the one it resolves to for this config (a checkpoint records
             # the resolved one).
+            here = lc.trial.replace(config=config)
             same = {
                 "offline_replay": ("auto", lc.trial.offline_kept),
-                "energy_cost": (None, lc.trial.replace(config=config).effective_energy_cost),
+                "energy_cost": (None, here.effective_energy_cost),
             }
+            # A flow cost has no effect where no flow limit is enforced: the run records the
+            # one it trains with (0 there), and so does the trial.
+            params["flow_cost"] = here.effective_flow_cost
             for seed in seeds:
                 d = sc.trial_dir(out, learner, config, seed, variant)
                 run_dir = RunDir(d)

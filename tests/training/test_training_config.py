@@ -225,3 +225,17 @@ def test_bounds_name_the_interval_and_refuse_what_is_not_a_finite_number():
     assert not any(share.admits(v) for v in (True, "0.5", None, float("nan")))
     with pytest.raises(ValueError, match=r"Bounds.ends='\[\[' is not one of"):
         Bounds(0, 1, "[[")
+
+
+def test_flow_cost_defaults_to_10_where_the_flow_limit_is_enforced():
+    from training.config import FLOW_COST_DEFAULT
+
+    assert FLOW_COST_DEFAULT == 10.0
+    assert TrainConfig(config="eb8-ef7").effective_flow_cost == 10.0
+    assert TrainConfig(config="eb8-ef3", flow_cost=2.5).effective_flow_cost == 2.5
+    assert TrainConfig(config="eb8-ef7", flow_cost=0.0).effective_flow_cost == 0.0  # the paper's
+    # Without a flow limit the term has nothing to measure against: 0, given or not.
+    assert TrainConfig(config="eb8").effective_flow_cost == 0.0
+    assert TrainConfig(config="agnostic", flow_cost=10.0).effective_flow_cost == 0.0
+    with pytest.raises(ValueError, match=r"--flow-cost=-1\.0"):
+        TrainConfig(flow_cost=-1.0).validate()
