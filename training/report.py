@@ -327,10 +327,13 @@ def _settings_section(params: list[dict[str, Any]]) -> list[str]:
         "reward": "reward form",
         "risk_cost": "safety critic's cost (Recovery RL only)",
         "energy_cost": "energy cost per joule (unset: 200 / enforced budget)",
+        "flow_cost": "flow cost at the flow limit (unset: 10 where one is enforced)",
         "budget_margin": "share of an enforced budget training may not use",
         "pretrain_updates": "offline pre-training updates (Recovery RL only)",
     }
-    rows += [[label, _setting(params, k)] for k, label in labels.items() if k in first]
+    rows += [
+        [label, _setting(params, k)] for k, label in labels.items() if any(k in p for p in params)
+    ]
     note = "" if same else " (where the trials differ, each value with its configs)"
     return [
         f"{len(params)} trials, all with these settings{note}:",
@@ -345,7 +348,10 @@ def _setting(params: list[dict[str, Any]], key: str) -> str:
     by_value: dict[str, list[str]] = {}
     for p in params:
         value = p.get(key)
-        configs = by_value.setdefault("unset" if value is None else f"{value}", [])
+        # A trial from before the option has no value for it: it trained as the option's
+        # first default did (the paper's, for the reward terms).
+        shown = "not recorded" if key not in p else "unset" if value is None else f"{value}"
+        configs = by_value.setdefault(shown, [])
         if p.get(CONFIG_KEY) not in configs:
             configs.append(str(p.get(CONFIG_KEY)))
     if len(by_value) == 1:
