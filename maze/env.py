@@ -69,9 +69,9 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from maze.config import CONSTRAINTS, ExperimentConfig
+from maze.config import ExperimentConfig
 from maze.impedance_env import ImpedanceTaskEnv
-from maze.reward import Reward, compute_reward
+from maze.reward import Reward
 from maze.scene import Q_READY, MazeLayout, SceneModel, build_scene
 from maze.spaces import (
     ACTION_HIGH,
@@ -215,51 +215,10 @@ class PassiveMazeEnv(ImpedanceTaskEnv):
         return self.layout.path_distance(self.layout.to_maze(tip))
 
     # ------------------------------------------------------------------ step
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        self._require_reset("step")
-        self.command(action)
-        e_start = self.tank.total
-        stats = self.run_ticks(self.ticks_per_step)
-        self._steps += 1
-
-        obs = self.observation()
+    def _outcome(self, obs: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        """The maze's distance (around the centre wall) and success (through the exit)."""
         xy = self.layout.to_maze(obs[6:])
-        dist = self.layout.path_distance(xy)
-        success = self.layout.in_goal(xy)
-        enforced = self.config.enforce
-        fired = {k for k in CONSTRAINTS if getattr(stats, k) and k in enforced}
-        drawn = max(e_start - self.tank.total, 0.0)
-        parts = compute_reward(
-            self.reward_kind, dist, self._last_distance, stats.force, success, drawn,
-            self.energy_cost, self._flow_ratio(stats.flow_min), self.flow_cost,
-        )  # fmt: skip
-        total = parts.pop("reward")
-        self._last_distance = dist
-        terminated = bool(success or fired)
-        truncated = bool(not terminated and self._steps >= self.max_steps)
-        self._energy_used += drawn
-        info: dict[str, Any] = {
-            "wrench": obs[:6].copy(),
-            "tool_pos": obs[6:].copy(),
-            "tank_energy": self.tank.total,
-            "tank_flow_min": stats.flow_min,
-            "alpha_min": stats.alpha_min,
-            "stiffness": np.array(self._gains.k_action[:2]),
-            "force_max": stats.force_max,
-            "spring_work": stats.spring_work,
-            "energy_drawn": drawn,
-            **parts,  # reward_progress or reward_distance, _collision, _goal, _energy
-            "filter_interventions": stats.interventions,
-            "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
-            "cost": 1.0 if fired else 0.0,
-            "success": success,
-            "distance": dist,
-            "ticks": stats.ticks,
-            **self._tank_info(),
-        }
-        if stats.trace is not None:
-            info["trace"] = stats.trace
-        return obs, float(total), terminated, truncated, info
+        return self.layout.path_distance(xy), self.layout.in_goal(xy), {}
 
     def command(self, action: Any) -> ImpedanceGains:
         """Apply a physical action ``(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])`` without

@@ -19,7 +19,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from maze.config import ExperimentConfig
+from maze.config import CONSTRAINTS, ExperimentConfig
+from maze.reward import compute_reward
 from maze.scene import Q_READY, ArmScene
 from maze.ticks import StepStats, TickLoop
 from passivity import (
@@ -119,6 +120,60 @@ class ImpedanceTaskEnv(gym.Env):
             self.tank.reset(self._contact_force())
         else:
             self.tank.reset()
+
+    # ------------------------------------------------------------------ step
+    def _outcome(self, obs: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        """The task's reward distance [m], whether `obs` is a success, and its own ``info``
+        entries."""
+        raise NotImplementedError
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One decision: `command`, ``ticks_per_step`` ticks, then the reward
+        (`maze.reward.compute_reward` with the task's `_outcome`) and the episode's end: a
+        success or an enforced violation terminates, the time limit truncates."""
+        self._require_reset("step")
+        self.command(action)
+        e_start = self.tank.total
+        stats = self.run_ticks(self.ticks_per_step)
+        self._steps += 1
+
+        obs = self.observation()
+        dist, success, extra = self._outcome(obs)
+        enforced = self.config.enforce
+        fired = {k for k in CONSTRAINTS if getattr(stats, k) and k in enforced}
+        drawn = max(e_start - self.tank.total, 0.0)
+        parts = compute_reward(
+            self.reward_kind, dist, self._last_distance, stats.force, success, drawn,
+            self.energy_cost, self._flow_ratio(stats.flow_min), self.flow_cost,
+        )  # fmt: skip
+        total = parts.pop("reward")
+        self._last_distance = dist
+        terminated = bool(success or fired)
+        truncated = bool(not terminated and self._steps >= self.max_steps)
+        self._energy_used += drawn
+        info: dict[str, Any] = {
+            "wrench": obs[:6].copy(),
+            "tool_pos": obs[6:].copy(),
+            "tank_energy": self.tank.total,
+            "tank_flow_min": stats.flow_min,
+            "alpha_min": stats.alpha_min,
+            "stiffness": np.array(self._gains.k_action[:2]),
+            "force_max": stats.force_max,
+            "spring_work": stats.spring_work,
+            "energy_drawn": drawn,
+            **parts,  # reward_progress or reward_distance, _collision, _goal, _energy
+            "filter_interventions": stats.interventions,
+            "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
+            "cost": 1.0 if fired else 0.0,
+            "success": success,
+            "distance": dist,
+            **extra,
+            "ticks": stats.ticks,
+            **self._tank_info(),
+        }
+        if stats.trace is not None:
+            info["trace"] = stats.trace
+        return obs, float(total), terminated, truncated, info
 
     # ------------------------------------------------------------------ sensing
     def _flow_ratio(self, flow_min: float) -> float:

@@ -44,9 +44,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
-from maze.config import CONSTRAINTS, ExperimentConfig
+from maze.config import ExperimentConfig
 from maze.impedance_env import ImpedanceTaskEnv
-from maze.reward import Reward, compute_reward
+from maze.reward import Reward
 from maze.scene import Q_READY, TOOL_RADIUS, ArmScene, arm_spec
 from maze.spaces import K_MAX, K_MIN, WINDUP_MAX, check_options
 from passivity import AdaptiveEnergyTank, ImpedanceGains, TankMode, impedance_gains
@@ -328,51 +328,11 @@ class PassivePegInHoleEnv(ImpedanceTaskEnv):
             self._force_peak = 0.0
         return self._commanded
 
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        self._require_reset("step")
-        self.command(action)
-        e_start = self.tank.total
-        stats = self.run_ticks(self.ticks_per_step)
-        self._steps += 1
-        obs = self.observation()
+    def _outcome(self, obs: np.ndarray) -> tuple[float, bool, dict[str, Any]]:
+        """The distance to the inserted position, the insertion, and depth and lateral."""
         tip = obs[6:].astype(np.float64)
-        dist = self._distance(tip)
-        success = self.layout.inserted(tip)
-        fired = {k for k in CONSTRAINTS if getattr(stats, k) and k in self.config.enforce}
-        drawn = max(e_start - self.tank.total, 0.0)
-        parts = compute_reward(
-            self.reward_kind, dist, self._last_distance, stats.force, success, drawn,
-            self.energy_cost, self._flow_ratio(stats.flow_min), self.flow_cost,
-        )  # fmt: skip
-        total = parts.pop("reward")
-        self._last_distance = dist
-        terminated = bool(success or fired)
-        truncated = bool(not terminated and self._steps >= self.max_steps)
-        self._energy_used += drawn
-        info: dict[str, Any] = {
-            "wrench": obs[:6].copy(),
-            "tool_pos": obs[6:].copy(),
-            "tank_energy": self.tank.total,
-            "tank_flow_min": stats.flow_min,
-            "alpha_min": stats.alpha_min,
-            "stiffness": np.array(self._gains.k_action[:2]),
-            "force_max": stats.force_max,
-            "spring_work": stats.spring_work,
-            "energy_drawn": drawn,
-            **parts,
-            "filter_interventions": stats.interventions,
-            "violations": {"force": stats.force, "tank": stats.tank, "flow": stats.flow},
-            "cost": 1.0 if fired else 0.0,
-            "success": success,
-            "distance": dist,
-            "depth": self.layout.depth(tip),
-            "lateral": self.layout.lateral(tip),
-            "ticks": stats.ticks,
-            **self._tank_info(),
-        }
-        if stats.trace is not None:
-            info["trace"] = stats.trace
-        return obs, float(total), terminated, truncated, info
+        extra = {"depth": self.layout.depth(tip), "lateral": self.layout.lateral(tip)}
+        return self._distance(tip), self.layout.inserted(tip), extra
 
 
 @dataclass
