@@ -48,7 +48,7 @@ from maze.config import ExperimentConfig
 from maze.impedance_env import ImpedanceTaskEnv
 from maze.reward import Reward
 from maze.scene import Q_READY, TOOL_RADIUS, ArmScene, arm_spec
-from maze.spaces import K_MAX, K_MIN, WINDUP_MAX, check_options
+from maze.spaces import K_MAX, K_MIN, WINDUP_MAX, check_action, check_options
 from passivity import AdaptiveEnergyTank, ImpedanceGains, TankMode, impedance_gains
 
 ENV_ID = "PassivePegInHole-v0"
@@ -218,19 +218,14 @@ def observation_space(layout: PegLayout) -> gym.spaces.Box:
 
 def validate_action(action: Any) -> np.ndarray:
     """The action as float64 ``(4,)`` clipped to the action space; ValueError naming it when it
-    has the wrong size or a NaN / infinite entry."""
-    a = np.asarray(action, dtype=np.float64).reshape(-1)
-    if a.shape != (4,):
-        raise ValueError(
-            f"action={np.asarray(action).tolist()!r} has shape {np.shape(action)}; expected "
-            "(4,) = (dp_x [m], dp_y [m], dp_z [m], k [N/m])"
-        )
-    if not np.all(np.isfinite(a)):
-        raise ValueError(
-            f"action={a.tolist()} contains NaN or inf; allowed: dp_x, dp_y, dp_z in "
-            f"[{-DP_MAX}, {DP_MAX}] m, k in [{K_MIN}, {K_MAX}] N/m"
-        )
-    return np.clip(a, ACTION_LOW, ACTION_HIGH)
+    has the wrong size or a NaN / infinite entry (`maze.spaces.check_action`)."""
+    return check_action(
+        action,
+        ACTION_LOW,
+        ACTION_HIGH,
+        "dp_x [m], dp_y [m], dp_z [m], k [N/m]",
+        f"dp_x, dp_y, dp_z in [{-DP_MAX}, {DP_MAX}] m, k in [{K_MIN}, {K_MAX}] N/m",
+    )
 
 
 class PassivePegInHoleEnv(ImpedanceTaskEnv):

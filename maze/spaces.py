@@ -95,19 +95,30 @@ def check_options(
     return kind
 
 
-def validate_action(action: Any) -> np.ndarray:
-    """The action as float64 ``(4,)`` clipped to the action space; ValueError if it has the
-    wrong size or a NaN / infinite entry."""
+def check_action(
+    action: Any, low: np.ndarray, high: np.ndarray, fields: str, allowed: str
+) -> np.ndarray:
+    """`action` as float64 clipped to [`low`, `high`]; ValueError naming it when its size is
+    not theirs (`fields`: what the entries are) or an entry is NaN or infinite (`allowed`:
+    the bounds in words). Every task's actions go through here."""
     a = np.asarray(action, dtype=np.float64).reshape(-1)
-    if a.shape != (4,):
+    if a.shape != np.shape(low):
         raise ValueError(
             f"action={np.asarray(action).tolist()!r} has shape "
-            f"{np.shape(action)}; expected (4,) = "
-            "(dp_x [m], dp_y [m], k1 [N/m], k2 [N/m])"
+            f"{np.shape(action)}; expected {np.shape(low)} = ({fields})"
         )
     if not np.all(np.isfinite(a)):
-        raise ValueError(
-            f"action={a.tolist()} contains NaN or inf; allowed: dp_x, dp_y in "
-            f"[{-DP_MAX}, {DP_MAX}] m, k1, k2 in [{K_MIN}, {K_MAX}] N/m"
-        )
-    return np.clip(a, ACTION_LOW, ACTION_HIGH)
+        raise ValueError(f"action={a.tolist()} contains NaN or inf; allowed: {allowed}")
+    return np.clip(a, low, high)
+
+
+def validate_action(action: Any) -> np.ndarray:
+    """The maze's action as float64 ``(4,)`` clipped to the action space; ValueError if it has
+    the wrong size or a NaN / infinite entry."""
+    return check_action(
+        action,
+        ACTION_LOW,
+        ACTION_HIGH,
+        "dp_x [m], dp_y [m], k1 [N/m], k2 [N/m]",
+        f"dp_x, dp_y in [{-DP_MAX}, {DP_MAX}] m, k1, k2 in [{K_MIN}, {K_MAX}] N/m",
+    )
