@@ -106,7 +106,6 @@ class EvaluationActor:
             from maze.wrappers import NormalizedActions
 
             cfg = dict(config) if isinstance(config, Mapping) else config
-            windup = setpoint["windup"] if setpoint.get("task", "maze") == "maze" else None
             self._envs[key] = NormalizedActions(
                 task(setpoint.get("task", "maze")).make_env(
                     config=cfg,
@@ -114,7 +113,7 @@ class EvaluationActor:
                     max_steps=int(max_steps),
                     ticks_per_step=self.ticks_per_step,
                     setpoint=setpoint["setpoint"],
-                    windup=windup,
+                    windup=setpoint["windup"],
                     trace=bool(trace),
                 )
             )

@@ -1,11 +1,10 @@
 """The 1 kHz control process (``passive-rl control``).
 
-A :class:`maze.env.PassiveMazeEnv` (config ``eb6-ef5`` by default: ``E_up`` 6 J,
-``Edot_low`` -0.5 W) stands in for the robot and advances in real time: one
-``env.run_ticks(1)`` per 1 ms deadline (``time.sleep`` to the deadline, never a busy
-wait). ``--layer on`` runs the tank as the passivity layer (``filter``), ``--layer off`` only
-monitors it (``monitor``): the same impedance law, tank rules and constraint checks as
-training.
+A task env (``--task``: the maze's :class:`maze.env.PassiveMazeEnv` by default, or the peg's;
+config ``eb6-ef5``: ``E_up`` 6 J, ``Edot_low`` -0.5 W) stands in for the robot, in real time:
+one ``env.run_ticks(1)`` per 1 ms deadline (``time.sleep`` to it, never a busy wait). ``--layer
+on`` runs the tank as the passivity layer (``filter``), ``--layer off`` only monitors it
+(``monitor``): the same impedance law, tank rules and constraint checks as training.
 
 Per policy period (``--policy-rate``, default 10 Hz = 100 ticks) the controller publishes the
 observation, signed with the deployment key (``--key FILE``, see ``deploy.protocol``); it never
@@ -148,8 +147,7 @@ class ControlSettings(PeerSettings):
     """experiment config of the tank: agnostic, eb<B>, eb<B>-ef<F>, or the self-adaptive ad<B>,
     ad<B>-ef<F>"""
     task: Literal["maze", "peg-in-hole"] = "maze"
-    """the task the simulated robot runs: maze (PassiveMaze-v0) or peg-in-hole
-    (PassivePegInHole-v0); the served policy must have been trained on it"""
+    """the simulated robot's task (maze or peg-in-hole); serve a policy trained on it"""
     seed: int = 0
     """seed of the first episode's reset"""
     endpoint: str = protocol.DEFAULT_ENDPOINT
@@ -368,7 +366,6 @@ class Controller:
         max_payload = protocol.MAX_PAYLOAD
         tank = env.tank
         adaptive = core.adaptive
-        wrench = np.zeros(6)  # the 3-D view's force sample, measured into one buffer
         log = self.log
         c = log.c
         seq = 0
@@ -464,13 +461,7 @@ class Controller:
                         recorder.record(*values, p.e_up, p.edot_low, tank.total)
                     else:
                         recorder.record(*values)
-                    if tick % recorder.pose_every == 0:  # the robot in 3-D, at 50 Hz
-                        recorder.record_pose(
-                            tick,
-                            env.data,
-                            env.data.site_xpos[env.scene.tip_site],
-                            env.external_wrench(wrench)[:3],
-                        )
+                    recorder.sample_scene(tick, env)  # the robot in 3-D, every pose_every
             # 5. Episode end: reset, forget the action, re-anchor the clock.
             if end is not None:
                 if self._episode_end(core, end, tick, recorder):

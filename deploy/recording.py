@@ -269,6 +269,7 @@ class EnergyRecorder:
             log_maze(self.rec)
         # The robot in 3-D: the scene's geoms once, then body poses every pose_every ticks.
         self.pose_every = int(pose_every)
+        self._wrench = np.zeros(6)
         self.poses: BodyPoses | None = None
         if scene is not None:
             from rerun_sink.scene3d import BodyPoses, log_geoms
@@ -326,6 +327,14 @@ class EnergyRecorder:
             if self.poses.full:
                 self._push_poses()
             self.poses.add(tick, data, tip, force)
+
+    def sample_scene(self, tick: int, env: Any) -> None:
+        """Every `pose_every` ticks, `record_pose` from a task env: its bodies, tool tip and
+        measured external force (into one buffer; nothing without the scene)."""
+        if self.poses is None or tick % self.pose_every:
+            return
+        tip = env.data.site_xpos[env.scene.tip_site]
+        self.record_pose(tick, env.data, tip, env.external_wrench(self._wrench)[:3])
 
     def _push_poses(self) -> None:
         """The buffered poses as send jobs, one per entity (each one ``send_columns``)."""

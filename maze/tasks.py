@@ -63,7 +63,7 @@ class Task:
     def make_env(self, setpoint: str = "measured", windup: float | None = None, **kwargs: Any):
         """An env of the task with `kwargs` (config, tank_mode, max_steps, reward, ...). The
         setpoint semantics are the maze's option; the peg knows the measured setpoint only
-        (ValueError for another), and no wind-up."""
+        (ValueError for another) and no wind-up (`windup` is the maze's alone, ignored)."""
         if self.name == "maze":
             if windup is not None:
                 kwargs["windup"] = float(windup)
