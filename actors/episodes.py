@@ -47,6 +47,7 @@ EPISODE_RECORD_FIELDS = (
     "progress_m",  # geodesic distance to the exit at reset minus at the end [m]
     "filtered_share",  # share of the episode's control ticks the passivity layer scaled
     "commanded_power_w",  # mean power the commands would have drawn before the layer [W]
+    "peak_force_n",  # the largest contact force of the episode [N]
     "tank_energy",
 )
 
@@ -70,6 +71,7 @@ class EpisodeTally:
     filtered_ticks: int = 0  # ticks the passivity layer scaled the command
     commanded_work: float = 0.0  # sum over traced ticks of the commanded spring power [W]
     commanded_ticks: int = 0  # ticks in commanded_work
+    peak_force: float = 0.0  # largest contact force of any tick so far [N]
 
     def add(self, reward: float, info: Mapping[str, Any], recovery: bool = False) -> None:
         """One env step: its reward, the env's step `info` and whether recovery acted."""
@@ -81,6 +83,7 @@ class EpisodeTally:
         self.distance = float(info.get("distance", math.nan))
         self.ticks += int(info.get("ticks", 0))
         self.filtered_ticks += int(info.get("filter_interventions", 0))
+        self.peak_force = max(self.peak_force, float(info.get("force_max", 0.0)))
 
     def add_commanded(self, trace: Mapping[str, Any]) -> None:
         """One step's tick traces (``PassiveMazeEnv(trace=True)``): the spring power each
@@ -144,6 +147,7 @@ def evaluation_record(
         "commanded_power_w": tally.commanded_work / tally.commanded_ticks
         if tally.commanded_ticks
         else math.nan,
+        "peak_force_n": tally.peak_force,
         "tank_energy": list(tank_energy),
     }
     return {k: rec[k] for k in EPISODE_RECORD_FIELDS}

@@ -29,6 +29,8 @@ plain Python scalars plus one list):
 * ``commanded_power_w``: with ``evaluate(commanded=True)``, the mean over the episode's ticks
   of the power the commanded spring would have drawn from the tank before the layer scaled it
   [W, positive when drawing]; NaN otherwise;
+* ``peak_force_n``: the largest contact force at any control tick of the episode (the norm of
+  the F/T sensor's force, as the force limit reads it) [N];
 * ``tank_energy``: the tank energy after reset and after every step (``steps + 1`` values) [J].
 """
 
@@ -76,11 +78,6 @@ class EvaluationActor:
 
             agent, meta = load_checkpoint(key, device="cpu")
             self._setpoints[key] = setpoint_settings(meta)
-            if (agent.config.obs_dim, agent.config.act_dim) != (9, 4):
-                raise ValueError(
-                    f"checkpoint {key} is for obs_dim={agent.config.obs_dim}, "
-                    f"act_dim={agent.config.act_dim}; the maze needs 9 and 4"
-                )
             self._agents[key] = agent
         return self._agents[key]
 
@@ -136,6 +133,13 @@ class EvaluationActor:
         agent = self._agent(checkpoint)
         setpoint = self._setpoints[str(Path(checkpoint).resolve())]
         env = self._env(config, tank_mode, max_steps, setpoint, trace=commanded)
+        dims = (env.observation_space.shape[0], env.action_space.shape[0])
+        if (agent.config.obs_dim, agent.config.act_dim) != dims:
+            raise ValueError(
+                f"checkpoint {checkpoint} is for obs_dim={agent.config.obs_dim}, "
+                f"act_dim={agent.config.act_dim}; the {setpoint.get('task', 'maze')} task "
+                f"needs {dims[0]} and {dims[1]}"
+            )
         base = env.unwrapped
         e_up, dt = float(base.config.tank.e_up), float(base.dt)
         records = []

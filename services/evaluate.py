@@ -50,6 +50,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from maze.tasks import TASKS
 from services import evaluate_efficiency
 
 if TYPE_CHECKING:
@@ -129,6 +130,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="directory with sweep/, model-test/ and deploy/ of the paper's own settings "
         "(sweep --grid variant=paper-faithful), set beside the defaults (optional)",
+    )
+    rp.add_argument(
+        "--task",
+        choices=TASKS,
+        default="maze",
+        help="the task of the runs (default maze: the paper's report, its claims decided; "
+        "another task: what was measured, agnostic against aware)",
     )
     rp.set_defaults(func=run_report)
 
@@ -245,6 +253,14 @@ def run_deploy(args: argparse.Namespace) -> int:
 def run_report(args: argparse.Namespace) -> int:
     from training.report import build_report
 
+    if args.task != "maze":
+        from training.task_report import build_task_report
+
+        path = build_task_report(
+            args.out, args.task, args.sweep, args.model_test, args.deploy, args.commands
+        )
+        print(f"report: {path}")
+        return 0
     path = build_report(
         args.out,
         sweep_dir=args.sweep,

@@ -19,14 +19,26 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from training.reproduce import REPORT_FILE
+from training.reproduce import REPORT_FILE, TASK_SCALES
 from training.reproduce import SCALES as SCALES  # re-exported: they were defined here
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="the paper's experiments end to end (resumable)")
     p.add_argument("--scale", choices=sorted(SCALES), default="small", help="sizes (small)")
-    p.add_argument("--out", default=None, help="output directory (default: runs/reproduce-SCALE)")
+    p.add_argument(
+        "--task",
+        choices=["maze", *sorted(TASK_SCALES)],
+        default="maze",
+        help="the task (default maze: the paper's experiments; peg-in-hole: Recovery RL and "
+        "plain SAC on agnostic and eb4, 3 seeds, scale small only)",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output directory (default: runs/reproduce-SCALE, runs/reproduce-TASK-SCALE for "
+        "another task)",
+    )
     p.add_argument("--report", default=None, help=f"report file (default: OUT/{REPORT_FILE})")
     p.add_argument(
         "--dry-run",
@@ -50,14 +62,15 @@ def run(args: argparse.Namespace) -> int:
 
     # Absolute paths: the stage commands are exact wherever they are run from (and
     # `offline collect` needs an absolute --out).
-    out = (Path(args.out) if args.out else Path("runs") / f"reproduce-{args.scale}").resolve()
+    name = args.scale if args.task == "maze" else f"{args.task}-{args.scale}"
+    out = (Path(args.out) if args.out else Path("runs") / f"reproduce-{name}").resolve()
     report = Path(args.report).resolve() if args.report else out / REPORT_FILE
-    plan = stages(args.scale, out, report)
+    plan = stages(args.scale, out, report, args.task)
     if args.dry_run:
         for i, st in enumerate(plan, 1):
             state = "done, skipped" if st.done else "to run"
             print(f"{i}. {st.name} ({state}): {st.command}")
-        if args.estimate_seconds > 0:
+        if args.estimate_seconds > 0 and args.task == "maze":  # the estimate is the maze's
             from bench.estimate import print_estimates
 
             print_estimates(args.estimate_seconds, SCALES)

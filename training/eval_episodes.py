@@ -39,6 +39,7 @@ EPISODE_COLUMNS = (
     "progress_m",
     "filtered_share",
     "commanded_power_w",
+    "peak_force_n",
 )
 #: ``model_test_runs.csv`` / ``deploy_runs.csv``: one row per run (and mode).
 RUN_COLUMNS = (
@@ -53,6 +54,7 @@ RUN_COLUMNS = (
     "mean_duration_s",
     "mean_energy_used",
     "drain_rate",
+    "mean_peak_force_n",
     "run_dir",
 )
 
@@ -159,5 +161,6 @@ def run_row(run: Run, mode: str, records: list[dict]) -> dict[str, Any]:
         "mean_duration_s": dur / len(records),
         "mean_energy_used": energy / len(records),
         "drain_rate": energy / dur if dur > 0 else math.nan,
+        "mean_peak_force_n": float(np.mean([r["peak_force_n"] for r in records])),
         "run_dir": str(run.dir),
     }

@@ -96,6 +96,28 @@ SCALES: dict[str, dict[str, object]] = {
         "comparison_args": [],
     },
 }
+#: The other tasks' experiment (``reproduce --task``): Recovery RL and plain SAC on agnostic
+#: and one budgeted config, the model test and the deployment of both, and the task's report
+#: (`training.task_report`); no efficiency stage (claim 3 is the maze's).
+TASK_SCALES: dict[str, dict[str, dict[str, object]]] = {
+    "peg-in-hole": {
+        # docs/results/peg_in_hole: Recovery RL learned eb4 in 3 of 3 seeds at 20,000 steps,
+        # 23 min for the three seeds on 2 cores.
+        "small": {
+            "transitions": 40_000,
+            "configs": "agnostic,eb4",
+            "seeds": 3,
+            "env_steps": 20_000,
+            "episodes": 100,
+            "deploy_episodes": 100,
+            "test_seeds": 3,
+            "pretrain_updates": 3_000,
+            "train_args": [],
+            "comparison_configs": "agnostic,eb4",
+            "comparison_args": ["--learner", "sac"],
+        },
+    },
+}
 COMMANDS_FILE = "commands.txt"
 #: The configs the efficiency experiment compares: the agnostic baseline and one aware config.
 EFFICIENCY_CONFIGS = ("agnostic", "eb8")
@@ -128,11 +150,24 @@ class Stage:
         return "passive-rl " + " ".join(shlex.quote(a) for a in rel)
 
 
-def check_scale(scale: str) -> dict[str, object]:
-    """The sizes of `scale`; ValueError naming the scales for another name."""
+def check_scale(scale: str, task: str = "maze") -> dict[str, object]:
+    """The sizes of `scale` for `task`; ValueError naming the scales (or tasks) for another
+    name."""
+    if task != "maze":
+        if task not in TASK_SCALES:
+            raise ValueError(f"--task={task!r} is not one of {['maze', *sorted(TASK_SCALES)]}")
+        if scale not in TASK_SCALES[task]:
+            raise ValueError(
+                f"scale {scale!r}: the {task} task has the scales {sorted(TASK_SCALES[task])}"
+            )
+        return TASK_SCALES[task][scale]
     if scale not in SCALES:
         raise ValueError(f"scale {scale!r} is not one of {sorted(SCALES)}")
     return SCALES[scale]
+
+
+def _task_args(task: str) -> list[str]:
+    return [] if task == "maze" else ["--task", task]
 
 
 def _args(value: object) -> list[str]:
@@ -161,13 +196,19 @@ def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
 
 
 def _sweep_stage(
-    name: str, sz: dict[str, Any], configs: str, dest: Path, extra: object, offline: Path
+    name: str,
+    sz: dict[str, Any],
+    configs: str,
+    dest: Path,
+    extra: object,
+    offline: Path,
+    task: str = "maze",
 ) -> Stage:
     """A sweep of `configs` over the scale's seeds into `dest`, with the training options
     `extra`; Recovery RL pre-trains on the `offline` data (the other learners have nothing to
     pre-train)."""
     seeds = int(sz["seeds"])
-    argv = ["sweep", "--configs", configs, "--seeds", f"0-{seeds - 1}"]
+    argv = ["sweep", *_task_args(task), "--configs", configs, "--seeds", f"0-{seeds - 1}"]
     argv += ["--env-steps", str(sz["env_steps"])]
     steps_for = {
         c: n for c, n in dict(sz.get("env_steps_for", {})).items() if c in configs.split(",")
@@ -182,20 +223,22 @@ def _sweep_stage(
     return Stage(name, argv, _sweep_done(dest, configs.split(","), seeds))
 
 
-def _offline_stage(sz: dict[str, Any], offline: Path) -> Stage:
-    argv = ["offline", "collect", "--transitions", str(sz["transitions"])]
+def _offline_stage(sz: dict[str, Any], offline: Path, task: str = "maze") -> Stage:
+    argv = ["offline", "collect", *_task_args(task), "--transitions", str(sz["transitions"])]
     argv += ["--out", str(offline), "--no-progress"]
     return Stage("offline", argv, offline.is_dir() and any(offline.iterdir()))
 
 
-def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
+def _evaluation_stages(sz: dict[str, Any], out: Path, task: str = "maze") -> list[Stage]:
     """The model test, the deployment experiment and, where the sweep has agnostic and an
-    aware config, the efficiency experiment (claim 3) on the main sweep's runs."""
+    aware config, the efficiency experiment (claim 3) on the main sweep's runs. Another task:
+    the model test and the deployment of every learner's runs (both sweeps), no efficiency."""
     model_test, deploy, efficiency = out / "model-test", out / "deploy", out / "efficiency"
-    common = ["--runs", str(out / "sweep"), "--seeds", str(sz["test_seeds"])]
+    runs = out / "sweep" if task == "maze" else out
+    common = ["--runs", str(runs), "--seeds", str(sz["test_seeds"])]
     test_episodes = ["--episodes", str(sz["episodes"])]
     deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
-    return [
+    evaluations = [
         Stage(
             "model-test",
             ["evaluate", "model-test", *common, *test_episodes, "--out", str(model_test)],
@@ -206,6 +249,11 @@ def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
             ["evaluate", "deploy", *common, *deploy_episodes, "--out", str(deploy)],
             (deploy / "deploy_summary.csv").is_file(),
         ),
+    ]
+    if task != "maze":
+        return evaluations
+    return [
+        *evaluations,
         Stage(
             "efficiency",
             [
@@ -226,8 +274,14 @@ def _evaluation_stages(sz: dict[str, Any], out: Path) -> list[Stage]:
     ]
 
 
-def _report_stage(src: Path, report: Path, comparison: bool) -> Stage:
+def _report_stage(src: Path, report: Path, comparison: bool, task: str = "maze") -> Stage:
     """The report from the CSVs in `src` (OUT, or the copies next to a report outside it)."""
+    if task != "maze":  # the task's report: both sweeps as one table, no paper
+        sweeps = ",".join(str(src / d) for d in ("sweep", "sweep-sac")[: 1 + comparison])
+        argv = ["evaluate", "report", "--task", task, "--sweep", sweeps]
+        argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
+        argv += ["--commands", str(src / COMMANDS_FILE), "--out", str(report)]
+        return Stage("report", argv, False)
     argv = ["evaluate", "report", "--sweep", str(src / "sweep")]
     argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
     if comparison:
@@ -237,23 +291,28 @@ def _report_stage(src: Path, report: Path, comparison: bool) -> Stage:
     return Stage("report", argv, False)
 
 
-def stages(scale: str, out: Path, report: Path | None = None) -> list[Stage]:
-    """The stages (six; seven with a plain SAC comparison); with `report` outside OUT, the
-    report reads the copies `publish` puts next to it."""
-    sz: dict[str, Any] = check_scale(scale)
+def stages(scale: str, out: Path, report: Path | None = None, task: str = "maze") -> list[Stage]:
+    """The stages (six; seven with a plain SAC comparison; another task: offline data, the two
+    sweeps, model test, deployment, report); with `report` outside OUT, the report reads the
+    copies `publish` puts next to it."""
+    sz: dict[str, Any] = check_scale(scale, task)
     src = out if report is None or report.parent == out else report.parent
     offline = out / "offline"
-    main = _sweep_stage("sweep", sz, str(sz["configs"]), out / "sweep", sz["train_args"], offline)
+    main = _sweep_stage(
+        "sweep", sz, str(sz["configs"]), out / "sweep", sz["train_args"], offline, task
+    )
     comparison = []
     if sz["comparison_configs"]:
         configs, extra = str(sz["comparison_configs"]), sz["comparison_args"]
-        comparison.append(_sweep_stage("sweep-sac", sz, configs, out / "sweep-sac", extra, offline))
+        comparison.append(
+            _sweep_stage("sweep-sac", sz, configs, out / "sweep-sac", extra, offline, task)
+        )
     return [
-        _offline_stage(sz, offline),
+        _offline_stage(sz, offline, task),
         main,
         *comparison,
-        *_evaluation_stages(sz, out),
-        _report_stage(src, report or out / REPORT_FILE, bool(comparison)),
+        *_evaluation_stages(sz, out, task),
+        _report_stage(src, report or out / REPORT_FILE, bool(comparison), task),
     ]
 
 

@@ -13,8 +13,9 @@ from actors.episodes import (
 )
 
 
-def _info(tank_energy, *, force=False, tank=False, flow=False, success=False, cost=0.0):
+def _info(tank_energy, *, force=False, tank=False, flow=False, success=False, cost=0.0, peak=0.0):
     return {
+        "force_max": peak,
         "violations": {"force": force, "tank": tank, "flow": flow},
         "tank_energy": tank_energy,
         "success": success,
@@ -24,8 +25,8 @@ def _info(tank_energy, *, force=False, tank=False, flow=False, success=False, co
 
 def _tally():
     tally = EpisodeTally()
-    tally.add(1.5, _info(5.0, flow=True), recovery=True)
-    tally.add(-0.5, _info(4.0))
+    tally.add(1.5, _info(5.0, flow=True, peak=12.0), recovery=True)
+    tally.add(-0.5, _info(4.0, peak=31.5))
     last = _info(3.5, tank=True, cost=1.0)
     tally.add(2.0, last, recovery=True)
     return tally, last
@@ -36,6 +37,7 @@ def test_tally_counts_steps_return_recovery_and_any_violation():
     assert (tally.steps, tally.ret, tally.recovery) == (3, 3.0, 2)
     # Measured at least once, even when a later step no longer violates it.
     assert tally.violated == {"force": False, "tank": True, "flow": True}
+    assert tally.peak_force == 31.5  # the largest of the steps' peaks, not the last one
 
 
 def test_episode_record():
@@ -64,6 +66,7 @@ def test_evaluation_record_shares_the_outcome_fields():
     rec = evaluation_record(7, tally, last, 6.0, 0.25, trace)
     assert list(rec) == list(EPISODE_RECORD_FIELDS)
     assert rec["seed"] == 7 and rec["duration_s"] == 0.25 and rec["tank_energy"] == trace
+    assert rec["peak_force_n"] == 31.5
     full = episode_record(tally, last, 6.0, terminated=True, truncated=False)
     shared = set(EPISODE_RECORD_FIELDS) & set(EPISODE_FIELDS) - {"tank_energy"}
     assert {k: rec[k] for k in shared} == {k: full[k] for k in shared}

@@ -35,3 +35,18 @@ def test_each_checkpoint_gets_an_env_with_its_own_setpoint(tmp_path):
         assert len(recs) == 1
     kinds = sorted(env.unwrapped.setpoint_kind for env in actor._envs.values())
     assert kinds == ["integrated", "measured"]
+
+
+def test_a_checkpoint_of_other_dimensions_is_refused_with_the_task_s_own(tmp_path):
+    from dataclasses import replace
+
+    import pytest
+
+    from actors.agents import env_spaces_meta, maze_agent_config
+    from learner import Agent, save_checkpoint
+
+    path = tmp_path / "wide"
+    agent = Agent(replace(maze_agent_config(seed=0), act_dim=5))
+    save_checkpoint(path, agent, extra_meta={"env": env_spaces_meta()})
+    with pytest.raises(ValueError, match="act_dim=5; the maze task needs 9 and 4"):
+        EvaluationActor().evaluate(str(path), "agnostic", "monitor", [0], max_steps=3)

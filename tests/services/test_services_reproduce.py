@@ -81,6 +81,24 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     assert "--episodes 100" in lines[4] and "--seeds 5" in lines[4]  # the deployment
 
 
+def test_the_peg_s_plan_trains_both_learners_on_its_own_data_and_reports_the_task(tmp_path, capsys):
+    out = tmp_path / "peg"
+    args = ["reproduce", "--task", "peg-in-hole", "--out", str(out), "--dry-run"]
+    assert cli.main(args) == 0
+    lines = _stage_lines(capsys.readouterr().out)
+    assert [line.split()[1] for line in lines] == [s for s in STAGES if s != "efficiency"]
+    assert "offline collect --task peg-in-hole --transitions 40000" in lines[0]
+    assert "sweep --task peg-in-hole --configs agnostic,eb4 --seeds 0-2" in lines[1]
+    assert "--pretrain-data" in lines[1] and "--learner" not in lines[1]
+    assert "--learner sac" in lines[2] and "--configs agnostic,eb4" in lines[2]
+    # Both learners' runs are evaluated: the model test and deployment read all of OUT.
+    assert f"--runs {out} " in lines[3] and f"--runs {out} " in lines[4]
+    assert "evaluate report --task peg-in-hole" in lines[5]
+    assert f"--sweep {out / 'sweep'},{out / 'sweep-sac'}" in lines[5]
+    assert cli.main([*args[:-1], "--scale", "paper", "--dry-run"]) == 2
+    assert "the peg-in-hole task has the scales ['small']" in capsys.readouterr().err
+
+
 def _fake_outputs(out):
     """What the stages before the report leave behind (tiny CSVs)."""
     sz = reproduce.SCALES["small"]
