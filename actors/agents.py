@@ -51,14 +51,17 @@ def maze_agent_config(
     )
 
 
-def env_spaces_meta() -> dict[str, Any]:
-    """Description of the spaces a maze checkpoint was trained for (stored in its metadata)."""
-    from maze.env import ACTION_HIGH, ACTION_LOW
+def env_spaces_meta(task: str = "maze") -> dict[str, Any]:
+    """Description of the spaces a checkpoint of `task` was trained for (stored in its
+    metadata)."""
+    from maze.tasks import task as task_named
 
+    spec = task_named(task)
+    low, high = spec.action_bounds()
     return {
-        "env_id": "PassiveMaze-v0",
-        "observation": "wrench fx fy fz [N] tx ty tz [Nm] (world), tool tip px py pz [m]",
-        "action": "normalised [-1, 1]^4 -> dp_x, dp_y [m], k1, k2 [N/m]",
-        "action_low": ACTION_LOW.tolist(),
-        "action_high": ACTION_HIGH.tolist(),
+        "env_id": spec.env_id,
+        "observation": spec.observation_words,
+        "action": spec.action_words,
+        "action_low": low.tolist(),
+        "action_high": high.tolist(),
     }

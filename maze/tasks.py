@@ -33,6 +33,10 @@ class Task:
     """What it then divides by (typical magnitudes: 40 N, 4 Nm, the workspace's size)."""
     scene: Callable[[], Any]
     """The task's compiled scene (an `maze.scene.ArmScene`), e.g. for a recording."""
+    observation_words: str = ""
+    """The observation in words, with units (what a checkpoint's metadata records)."""
+    action_words: str = ""
+    """The normalised action in words, with units."""
 
     def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) of the env's physical action space."""
@@ -118,11 +122,15 @@ _TASKS = {
     "maze": Task(
         "maze", "PassiveMaze-v0", "blind maze exploration by touch", _wall_follower,
         "maze.env:PassiveMazeEnv", _maze_offset, _WRENCH_SCALE + (0.15,) * 3, _maze_scene,
+        "wrench fx fy fz [N] tx ty tz [Nm] (world), tool tip px py pz [m]",
+        "normalised [-1, 1]^4 -> dp_x, dp_y [m], k1, k2 [N/m]",
     ),
     "peg-in-hole": Task(
         "peg-in-hole", "PassivePegInHole-v0",
         "peg insertion into a chamfered hole, 1.5 mm clearance", _spiral_insert,
         "maze.peg:PassivePegInHoleEnv", _peg_offset, _WRENCH_SCALE + (0.02,) * 3, _peg_scene,
+        "wrench fx fy fz [N] tx ty tz [Nm] (world), peg tip px py pz [m]",
+        "normalised [-1, 1]^4 -> dp_x, dp_y, dp_z [m], k [N/m] (isotropic)",
     ),
 }  # fmt: skip
 

@@ -115,14 +115,16 @@ def pretrain(
     # One generator for the held-out episodes, the batches and the random proposals, in
     # that order, so that a seed gives the same figures.
     rng = np.random.default_rng(seed)
-    records, test = _records_with_holdout(data_path, exp, holdout, rng)
+    records, test, task = _records_with_holdout(data_path, exp, holdout, rng)
     train = {k: v[~test] for k, v in records.items()}
     if not np.any(train["cost"] > 0):
         raise ValueError(f"dataset {data_path} has no violations under config {exp.name!r}")
 
     torch.manual_seed(seed)
     agent = Agent(
-        maze_agent_config(seed=seed, risk_state=risk_state, violation_fraction=violation_fraction)
+        maze_agent_config(
+            seed=seed, risk_state=risk_state, task=task, violation_fraction=violation_fraction
+        )
     )
     replay = RiskReplay(
         9, 4, capacity=len(train["cost"]), violation_fraction=agent.config.violation_fraction
@@ -141,7 +143,7 @@ def pretrain(
     if test.any():
         result.update(_holdout_figures(agent, {k: v[test] for k, v in records.items()}, rng))
     meta = {
-        "spaces": env_spaces_meta(),
+        "spaces": env_spaces_meta(task),
         "experiment": exp.to_dict(),
         "pretrain": {**result, "data": str(data_path), "seed": seed},
     }
@@ -166,9 +168,10 @@ def _check_options(
 
 def _records_with_holdout(
     data_path: str, exp: ExperimentConfig, holdout: float, rng: np.random.Generator
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """The risk records of `exp` in the dataset and the mask of those in the held-out share
-    `holdout` of its episodes (drawn from `rng`)."""
+) -> tuple[dict[str, np.ndarray], np.ndarray, str]:
+    """The risk records of `exp` in the dataset, the mask of those in the held-out share
+    `holdout` of its episodes (drawn from `rng`) and the task the data are of (whose
+    observation scales the agent takes)."""
     from offline_data.dataset import load
 
     dataset = load(data_path)
@@ -176,7 +179,7 @@ def _records_with_holdout(
     episodes = np.unique(data["episode"])
     held = rng.choice(episodes, size=round(holdout * len(episodes)), replace=False)
     test = np.isin(data["episode"], held)
-    return dataset.risk_records(exp), test
+    return dataset.risk_records(exp), test, dataset.task
 
 
 def _train(

@@ -386,7 +386,7 @@ class SeedRun:
                     "steps_per_actor": driver.steps_per_actor,
                     **stats.to_dict(),
                 },
-                "env": env_spaces_meta(),
+                "env": env_spaces_meta(run_meta.get("task", "maze")),
                 "replay_files": dict(REPLAY_FILES),
             }
             if driver.metrics_file is not None:

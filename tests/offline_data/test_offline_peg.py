@@ -2,6 +2,8 @@
 normalised in the peg's bounds with its reward recomputed, and a peg run pre-trained on them
 (a maze dataset is refused for it)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -43,7 +45,21 @@ def test_a_peg_run_pretrains_on_peg_data_and_refuses_maze_data(peg_data, tmp_pat
     assert TrainConfig(task="peg-in-hole").pretrain_source == "auto"
     result = train(cfg)
     assert result.env_steps == 60
+    meta = json.loads((tmp_path / "run" / "checkpoint" / "meta.json").read_text())
+    assert meta["extra"]["env"]["env_id"] == "PassivePegInHole-v0"
+    assert meta["extra"]["env"]["action_high"][:3] == pytest.approx([0.01] * 3)
     maze = tmp_path / "maze"
     collect(50, maze, workers=1, seed=0, progress=False, in_process=True)
     with pytest.raises(ValueError, match="collected on the maze task, the run trains --task peg"):
         train(cfg.replace(pretrain_data=str(maze), out=str(tmp_path / "run2")))
+
+
+def test_pretraining_alone_on_peg_data_takes_the_peg_s_scales(peg_data, tmp_path):
+    from learner import load_checkpoint
+    from training.pretrain import pretrain
+
+    pretrain(str(peg_data), "agnostic", str(tmp_path / "ckpt"), updates=5, batch_size=32,
+             progress=False)  # fmt: skip
+    agent, meta = load_checkpoint(tmp_path / "ckpt")
+    assert meta["extra"]["spaces"]["env_id"] == "PassivePegInHole-v0"
+    assert agent.config.obs_scale[6] == pytest.approx(0.02)  # the peg's 2 cm, not the maze's
