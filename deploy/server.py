@@ -127,6 +127,12 @@ class Served:
     def version(self) -> int:
         return int(self.agent.version)
 
+    @property
+    def task(self) -> str:
+        """The task the policy was trained on (its run's metadata; older checkpoints: the
+        maze). The control process must simulate the same one (``--task``)."""
+        return str(((self.meta.get("extra") or {}).get("run") or {}).get("task", "maze"))
+
 
 class PolicyServer:
     """Holds the agent and the counters; :meth:`handle` turns one payload into an action."""
@@ -323,6 +329,7 @@ class PolicyServer:
             "protocol_version": protocol.PROTOCOL_VERSION,
             "checkpoint": self.checkpoint,
             "config": served.meta.get("config"),
+            "task": served.task,
             "checkpoint_counters": served.meta.get("counters"),
             "weights_sha256": served.meta.get("weights_sha256"),
             "policy_version": served.version,
@@ -535,6 +542,7 @@ def _serve(
                 endpoint=server.endpoint,
                 keys=keys,
                 policy_version=server.policy_version,
+                task=server.served.task,
                 inference=server.served.engine,
                 realtime=server.realtime,
                 auth=server.info()["auth"],

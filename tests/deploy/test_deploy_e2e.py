@@ -134,7 +134,7 @@ def test_serve_and_control_end_to_end(
     assert info["protocol_version"] == P.PROTOCOL_VERSION
     assert info["auth"] == s["auth"] and info["counters"]["dropped_total"] == 0
     assert info["policy_version"] == 0 and info["checkpoint"].endswith("ckpt")
-    assert info["config"]["obs_dim"] == 9
+    assert info["config"]["obs_dim"] == 9 and info["task"] == "maze"
     assert info["counters"]["actions"] >= s["actions_applied"]
 
 
