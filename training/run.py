@@ -352,11 +352,11 @@ class SeedRun:
         plan, exp = self.plan, self.plan.experiment
         if plan.rerun is None:
             return
-        from maze.scene import build_scene
+        from maze.tasks import task
         from training.recording import TrainingRecorder
 
         self.recorder = TrainingRecorder(
-            plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low, scene=build_scene()
+            plan.rerun, e_up=exp.tank.e_up, e_low=exp.tank.e_low, scene=task(self.cfg.task).scene()
         )
         driver.recorder = self.recorder
         if self.recorder.uri:

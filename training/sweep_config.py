@@ -53,6 +53,9 @@ class SweepConfig:
     storage: str = ""
     """where Ray Tune keeps the experiment and each trial's checkpoints: a directory, an NFS
     path or a URI Tune takes, e.g. s3://bucket/sweeps (default: OUT/tune)"""
+    record: bool = False
+    """record each trial's training in Rerun, to OUT/<config>/seed<k>/training.rrd (the tank
+    energy of its traced episodes, e.g. for evaluate training-energy)"""
     trial: TrainConfig = field(default_factory=TrainConfig)
     """the training options every trial gets (its run fields are set per trial)"""
 
@@ -78,8 +81,8 @@ class SweepConfig:
             raise ValueError(f"--max-failures={self.max_failures} must be >= 0")
         if self.trial.rerun not in (None, "none"):
             raise ValueError(
-                f"--rerun={self.trial.rerun!r}: each trial records to "
-                "OUT/<config>/seed<k>/training.rrd; a sweep takes --rerun none only"
+                f"--rerun={self.trial.rerun!r}: a sweep records with --record (each "
+                "trial to OUT/<config>/seed<k>/training.rrd) and takes --rerun none only"
             )
         self.learner_list()
         self.grid_points()

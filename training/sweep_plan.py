@@ -111,7 +111,7 @@ def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool
         "env_steps": sc.steps_for(config),
         "out": str(d),
         "progress": False,
-        "rerun": "none",
+        "rerun": None if sc.record else "none",  # None: the run's own training.rrd
         "resume": str(d) if resume else None,
     }
     if resume:

@@ -233,3 +233,24 @@ def test_a_grid_sweep_end_to_end(tmp_path, capsys):
     md = (out / "summary.md").read_text()
     assert "| recovery-rl eps_risk=0.5 | agnostic | 1 |" in md
     assert "P(first > second)" in md  # the grid points compared, two by two
+
+
+@pytest.mark.slow
+def test_a_recorded_sweep_gives_every_seed_of_a_group_its_own_recording(tmp_path, capsys):
+    """--record: each trial's seed records its traced episodes to its own training.rrd, which
+    the early/late tank-energy figure reads."""
+    out = tmp_path / "rec"
+    argv = ["sweep", "--configs", "eb8", "--seeds", "0-1", "--env-steps", "80", "--warmup",
+            "40", "--random-warmup", "40", "--max-steps", "20", "--fragment", "20",
+            "--trace-every", "1", "--learner", "sac", "--record", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    for seed in (0, 1):
+        assert (out / "eb8" / f"seed{seed}" / "training.rrd").stat().st_size > 0
+    png = tmp_path / "energy.png"
+    run = out / "eb8" / "seed1"
+    assert cli.main(["evaluate", "training-energy", "--run", str(run), "--out", str(png)]) == 0
+    assert png.stat().st_size > 0
+    with pytest.raises(ValueError, match="a sweep records with --record"):
+        from training import SweepConfig, TrainConfig
+
+        SweepConfig(trial=TrainConfig(rerun="save:x.rrd")).validate()
