@@ -132,6 +132,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "(sweep --grid variant=paper-faithful), set beside the defaults (optional)",
     )
     rp.add_argument(
+        "--shaping",
+        default=None,
+        help="efficiency experiment directories of the 2 x 2 of constraint and reward shaping "
+        "(agnostic and an aware config, each trained with and without the energy cost; a,b,...) "
+        "(optional)",
+    )
+    rp.add_argument(
         "--task",
         choices=TASKS,
         default="maze",
@@ -270,6 +277,7 @@ def run_report(args: argparse.Namespace) -> int:
         comparison_dir=args.comparison,
         efficiency_dir=args.efficiency,
         paper_faithful_dir=args.paper_faithful,
+        shaping_dir=args.shaping,
     )
     print(f"report: {path}")
     return 0

@@ -113,6 +113,16 @@ def efficiency(
     files of the module docstring to `out` and returns the Markdown table's lines."""
     if not runs or not settings:
         raise ValueError("the efficiency experiment needs at least one run and one setting")
+    costs: dict[str, set[float | None]] = {}
+    for r in runs:
+        costs.setdefault(r.config, set()).add(r.energy_cost)
+    mixed = {c: v for c, v in costs.items() if len(v) > 1}
+    if mixed:  # its tables are per config: two trainings of one config would be pooled
+        raise ValueError(
+            f"runs of {sorted(mixed)} were trained with different energy costs "
+            f"({ {c: sorted(v, key=str) for c, v in mixed.items()} }); evaluate each training "
+            "in its own efficiency run (the 2 x 2 of the report reads them side by side)"
+        )
     seeds = episode_seeds(episodes)
     keys = [(s, r) for s in settings for r in runs]
     jobs = [job(r, s.env_config, "filter", seeds, max_steps, commanded=True) for s, r in keys]
@@ -125,6 +135,7 @@ def efficiency(
             "seed": run.seed,
             "budget": setting.budget,
             "flow": setting.flow_label,
+            "energy_cost": "" if run.energy_cost is None else run.energy_cost,
         }
         for i, r in enumerate(recs):
             episode_table.append(
@@ -134,7 +145,7 @@ def efficiency(
     out.mkdir(parents=True, exist_ok=True)
     ep_cols = ("learner", "config", "seed", "budget", "flow", "episode", "episode_seed",
                *_EPISODE_FIGURES)  # fmt: skip
-    ident_cols = ("learner", "config", "seed", "budget", "flow")
+    ident_cols = ("learner", "config", "seed", "budget", "flow", "energy_cost")
     write_csv(out / "efficiency_episodes.csv", ep_cols, episode_table)
     write_csv(out / "efficiency_runs.csv", (*ident_cols, "episodes", *METRICS), run_table)
     return write_reports(out)

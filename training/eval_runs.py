@@ -31,6 +31,8 @@ class Run:
     seed: int
     dir: Path
     learner: LearnerName = "recovery-rl"
+    energy_cost: float | None = None
+    """the energy cost per joule its training reward paid (None: not recorded)"""
 
     @property
     def checkpoint(self) -> Path:
@@ -88,7 +90,16 @@ def find_runs(root: str | Path) -> list[Run]:
             continue
         # The run's own record, else (a checkpoint without one) what its agent config trains.
         learner = learner_name({**(agent if isinstance(agent, dict) else {}), **run_meta})
-        runs.append(Run(str(config), int(seed if seed is not None else 0), run_dir, learner))
+        cost = run_meta.get("energy_cost")
+        runs.append(
+            Run(
+                str(config),
+                int(seed if seed is not None else 0),
+                run_dir,
+                learner,
+                None if cost is None else float(cost),
+            )
+        )
     if not runs:
         raise ValueError(f"--runs {root}: no run directories with a checkpoint/meta.json")
     return sorted(runs, key=lambda r: (r.config, r.learner, r.seed, str(r.dir)))

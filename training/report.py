@@ -433,13 +433,15 @@ def build_report(
     comparison_dir: Dirs = None,
     efficiency_dir: Dirs = None,
     paper_faithful_dir: str | Path | None = None,
+    shaping_dir: Dirs = None,
 ) -> Path:
     """Write the report to `path` from the CSVs in the given directories (`comparison_dir`: a
     second sweep, e.g. plain SAC, set beside the first; `efficiency_dir`: the efficiency
     experiment, `training.efficiency`, which claim 3 then reads); returns the path. Each input
     takes several directories (`Dirs`: e.g. one per config), whose tables are read as one.
     `paper_faithful_dir` holds ``sweep/``, ``model-test/`` and ``deploy/`` of the paper's own
-    settings (``--grid variant=paper-faithful``), set beside the defaults."""
+    settings (``--grid variant=paper-faithful``), set beside the defaults. `shaping_dir`: the
+    efficiency runs of the 2 x 2 of constraint and reward shaping (`training.shaping`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     report_dir = path.parent.resolve()
@@ -487,6 +489,7 @@ def build_report(
                 "deploy_runs": _csv(pf / "deploy", "deploy_runs.csv"),
             },
         )
+    out += _efficiency_section(report_dir, efficiency_dir, shaping_dir)
     out += _claims_section(
         {
             "deploy": deploy,
@@ -503,6 +506,36 @@ def build_report(
     ]
     path.write_text("\n".join(out), encoding="utf-8")
     return path
+
+
+def _efficiency_section(report_dir: Path, efficiency_dir: Dirs, shaping_dir: Dirs) -> list[str]:
+    """Claim 3's experiments: the efficiency figure, one deployed episode tick by tick (the
+    paper's Fig. 5, ``traces/``), the tank energy of an early and a late training episode
+    (``training_energy.png``), each where the efficiency directory holds it, and the 2 x 2 of
+    constraint and reward shaping."""
+    from training.shaping import shaping_markdown
+
+    out: list[str] = []
+    for name, alt in (
+        ("efficiency.png", "energy per metre, commanded power and time to exit behind the layer"),
+        ("traces/traces.png", "one deployed episode per config, tick by tick (Fig. 5)"),
+        ("training_energy.png", "tank energy of an early and a late training episode"),
+    ):
+        out += _figure(report_dir, efficiency_dir, name, alt)
+    for d in _dirs(efficiency_dir):
+        if (d / "efficiency.md").is_file():
+            rel = Path(os.path.relpath(d / "efficiency.md", report_dir)).as_posix()
+            out += [f"Every figure per config and setting: [{rel}]({rel}).", ""]
+    if shaping_dir is not None:
+        out += [
+            "### Constraint or reward shaping (2 x 2)",
+            "",
+            *shaping_markdown(_dirs(shaping_dir)),
+            "",
+        ]
+    if not out:
+        return []
+    return ["## Efficiency apart from speed (claim 3)", "", *out]
 
 
 def _provenance_section(
