@@ -1,17 +1,15 @@
 """``PassivePegInHole-v0``: the second task on the same arm, controller, tank and layer. Its
 spaces, the scene's hole and chamfer, the scripted spiral search that inserts, the reward and
-constraints in the paper's form, and the passivity guarantee from the applied joint torques
-(random and adversarial action sequences)."""
+constraints in the paper's form, and the workspace box (its passivity guarantee:
+tests/maze/test_passivity_guarantee.py, with the maze's)."""
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 import maze
-from maze.peg import ACTION_HIGH, ACTION_LOW, PassivePegInHoleEnv, PegLayout, SpiralInsert
+from maze.peg import PassivePegInHoleEnv, PegLayout, SpiralInsert
 from maze.tasks import task
 
 TOL = 2e-3  # J: integration tolerance of the net work
@@ -126,89 +124,6 @@ def test_reward_in_the_papers_form():
     _, info0 = progress.reset(seed=1)
     _, r, *_, info = progress.step(np.array([0.0, 0.0, -0.005, 600.0]))
     assert r == pytest.approx(400.0 * (info0["distance"] - info["distance"]), rel=1e-6)
-
-
-# -- the guarantee -------------------------------------------------------------------------
-
-action = st.tuples(
-    st.floats(-0.01, 0.01), st.floats(-0.01, 0.01), st.floats(-0.01, 0.01), st.floats(300, 1000)
-).map(np.array)
-corner = st.tuples(
-    *(st.sampled_from([lo, hi]) for lo, hi in zip(ACTION_LOW, ACTION_HIGH, strict=True))
-).map(np.array)
-sequences = st.lists(st.one_of(action, corner), min_size=3, max_size=25)
-
-_ENVS: dict = {}
-
-
-def _env(mode: str) -> PassivePegInHoleEnv:
-    if mode not in _ENVS:
-        # A small budget so that sequences reach the empty tank; nothing ends an episode.
-        cfg = {"e_up": 0.3, "edot_low": -0.5, "enforce": []}
-        _ENVS[mode] = PassivePegInHoleEnv(
-            cfg, tank_mode=mode, trace=True, ticks_per_step=60, max_steps=10_000
-        )
-    return _ENVS[mode]
-
-
-def _run(mode, actions, seed):
-    env = _env(mode)
-    env.reset(seed=seed)
-    e0 = env.tank.energy
-    traces = []
-    for a in actions:
-        *_, terminated, _, info = env.step(a)
-        traces.append(info["trace"])
-        if terminated:
-            break
-    return env, e0, {k: np.concatenate([t[k] for t in traces]) for k in traces[0]}
-
-
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(sequences, st.integers(0, 1000))
-def test_filter_mode_guarantee_on_the_peg(actions, seed):
-    env, e0, tr = _run("filter", actions, seed)
-    p = env.config.tank
-    assert np.all(tr["tank_energy"] >= p.e_low - 1e-12)
-    assert np.all(tr["tank_energy"] <= p.e_up + 1e-12)
-    assert np.all(tr["spring_power"] <= -p.edot_low + 1e-9)
-    work = np.cumsum(np.einsum("ij,ij->i", tr["tau"], tr["qvel"])) * env.dt
-    assert work.max() <= e0 - p.e_low + TOL
-
-
-def _ram(n: int = 60) -> list[np.ndarray]:
-    """Down into the block and back, stiff and soft in turn: jams the peg and drains."""
-    return [
-        np.array(
-            [
-                0.01 * (-1) ** i,
-                0.01 * (-1) ** (i // 2),
-                -0.01 if i % 3 else 0.01,
-                1000.0 if i % 2 else 300.0,
-            ]
-        )
-        for i in range(n)
-    ]
-
-
-def test_adversarial_ramming_empties_the_tank_but_stays_passive():
-    env, e0, tr = _run("filter", _ram(), 0)
-    assert tr["tank_energy"].min() < 0.05  # the sequence really drains the tank
-    assert tr["alpha"].min() < 1.0  # and the layer really acted
-    work = np.cumsum(np.einsum("ij,ij->i", tr["tau"], tr["qvel"])) * env.dt
-    assert work.max() <= e0 + TOL
-
-
-def test_monitor_mode_same_sequence_fires_the_constraints():
-    env = _env("monitor")
-    env.reset(seed=0)
-    fired = {"tank": False, "flow": False}
-    for a in _ram():
-        *_, info = env.step(a)
-        for k in fired:
-            fired[k] |= bool(info["violations"][k])
-    assert fired == {"tank": True, "flow": True}
-    assert env.tank.energy < 0  # nothing protects the tank in monitor mode
 
 
 def test_the_setpoint_stays_in_the_workspace_over_the_hole():
