@@ -184,7 +184,7 @@ def bench_learner(
     """
     dev = _resolve(device, "bench_learner")
     base = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
-    task, risk = _synthetic_replays(base, np.random.default_rng(0))
+    task, risk = synthetic_replays(base, np.random.default_rng(0))
 
     def arm(p: str) -> _Arm:
         agent = Agent(dataclasses.replace(base, precision=p))
@@ -224,7 +224,7 @@ def bench_multi_learner(
     if seeds < 1:
         raise ValueError(f"seeds={seeds} must be >= 1")
     base = AgentConfig(hidden=hidden, batch_size=batch_size, device=str(dev))
-    replays = [_synthetic_replays(base, np.random.default_rng(s)) for s in range(seeds)]
+    replays = [synthetic_replays(base, np.random.default_rng(s)) for s in range(seeds)]
     tasks, risks = [r[0] for r in replays], [r[1] for r in replays]
 
     def arm(p: str) -> _Arm:
@@ -414,7 +414,9 @@ def _describe(dev: torch.device, cfg: AgentConfig) -> dict[str, Any]:
     }
 
 
-def _synthetic_replays(cfg: AgentConfig, rng: np.random.Generator) -> tuple[TaskReplay, RiskReplay]:
+def synthetic_replays(cfg: AgentConfig, rng: np.random.Generator) -> tuple[TaskReplay, RiskReplay]:
+    """A task and a risk replay of random transitions for `cfg`'s shapes (the benchmarks' and
+    the learner tests' data: the update's cost does not depend on what the numbers are)."""
     task = TaskReplay(cfg.obs_dim, cfg.act_dim, _N_SYNTHETIC)
     risk = RiskReplay(cfg.obs_dim, cfg.act_dim, _N_SYNTHETIC, cfg.violation_fraction)
     obs = rng.normal(size=(_N_SYNTHETIC, cfg.obs_dim)).astype(np.float32)

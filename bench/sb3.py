@@ -76,8 +76,8 @@ def _own_rates(
     import numpy as np
 
     from actors.agents import maze_agent_config
-    from bench.learner import _synthetic_replays
-    from bench.train import _put, _TimedDriver
+    from bench.learner import synthetic_replays
+    from bench.train import TimedDriver, record_rate
     from learner import Agent
     from training.config import TrainConfig
     from training.driver import TRAIN_CHUNK
@@ -86,7 +86,7 @@ def _own_rates(
 
     cfg = maze_agent_config(seed=0, use_recovery=False, precision=precision)
     agent = Agent(cfg)
-    task, _ = _synthetic_replays(cfg, np.random.default_rng(0))
+    task, _ = synthetic_replays(cfg, np.random.default_rng(0))
     rng = np.random.default_rng(1)
     agent.train_on(task, None, 5, _BATCH, rng)
     n = max(50, int(seconds * sb3_updates_per_s))
@@ -106,14 +106,14 @@ def _own_rates(
             tensorboard=False, precision=precision, env_steps=steps,
         )  # fmt: skip
         for key, use_ray in (("no_ray", False), ("ray", True)):
-            _TimedDriver.runs = []
+            TimedDriver.runs = []
             run_cfg = base.replace(ray=use_ray, out=str(Path(tmp) / key))
             if use_ray:
                 with ray_session():
-                    result = train(run_cfg, driver_cls=_TimedDriver)
+                    result = train(run_cfg, driver_cls=TimedDriver)
             else:
-                result = train(run_cfg, driver_cls=_TimedDriver)
-            _put(out, f"own_{key}", "env_steps_per_s", result.wall_s, result.new_env_steps)
+                result = train(run_cfg, driver_cls=TimedDriver)
+            record_rate(out, f"own_{key}", "env_steps_per_s", result.wall_s, result.new_env_steps)
     return out
 
 

@@ -31,17 +31,17 @@ if TYPE_CHECKING:
     from learner import AgentConfig
 
 
-class _TimedDriver(Driver):
+class TimedDriver(Driver):
     """A `Driver` that notes when each train chunk's result arrives (with the env steps then)
     and when its final evaluation starts and ends; every instance is kept in `runs`."""
 
-    runs: ClassVar[list[_TimedDriver]] = []
+    runs: ClassVar[list[TimedDriver]] = []
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.marks: list[tuple[float, int]] = []
         self.eval_span: list[float] = []
-        _TimedDriver.runs.append(self)
+        TimedDriver.runs.append(self)
 
     def after_train(self, metrics: dict[str, Any]) -> None:
         super().after_train(metrics)
@@ -58,7 +58,7 @@ class _TimedDriver(Driver):
 
 
 def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
-    """From the `_TimedDriver`s of one run (one lane per seed): seed-env-steps/s between the
+    """From the `TimedDriver`s of one run (one lane per seed): seed-env-steps/s between the
     first and the last train chunk's result, the final evaluation's seconds (all lanes
     together) and the rest of the run's wall time (start-up and random warm-up)."""
     first = min(d.marks[0][0] for d in lanes)
@@ -237,34 +237,34 @@ def _training_rates(
             precision=precision,
         )  # fmt: skip
         steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
-        _TimedDriver.runs = []
+        TimedDriver.runs = []
         one = train(
-            base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=_TimedDriver
+            base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=TimedDriver
         )
-        _put(out, "train_1_seed", "env_steps_per_s", one.wall_s, one.new_env_steps)
+        record_rate(out, "train_1_seed", "env_steps_per_s", one.wall_s, one.new_env_steps)
         steps = warmup + max(
             least, int(seconds * out[f"group{group}_learner_seed_updates_per_s"] / group)
         )
         # The group as training runs it (its learner on every CPU), then with its learner
         # on one thread, as it ran before: what the threads give, side by side.
         for key, threads in (("", 0), ("_1_thread", 1)):
-            _TimedDriver.runs = []
+            TimedDriver.runs = []
             results = train_group(
                 [base.replace(seed=s, env_steps=steps, learner_threads=threads,
                               out=str(Path(tmp) / f"g{key}{s}"))
                  for s in range(group)],
-                driver_cls=_TimedDriver,
+                driver_cls=TimedDriver,
             )  # fmt: skip
             steps_done = sum(r.new_env_steps for r in results)
             run = f"train_group{group}{key}"
-            _put(out, run, "seed_env_steps_per_s", results[0].wall_s, steps_done)
+            record_rate(out, run, "seed_env_steps_per_s", results[0].wall_s, steps_done)
 
 
-def _put(out: dict[str, float], key: str, unit: str, wall: float, steps: int) -> None:
-    """The figures of the run just timed (`_TimedDriver.runs`) under `key`: the steady rate as
+def record_rate(out: dict[str, float], key: str, unit: str, wall: float, steps: int) -> None:
+    """The figures of the run just timed (`TimedDriver.runs`) under `key`: the steady rate as
     `<key>_<unit>`, the overall one (every second of the run) as `<key>_overall_<unit>`,
     start-up and final evaluation seconds."""
-    steady = steady_rates(_TimedDriver.runs, wall)
+    steady = steady_rates(TimedDriver.runs, wall)
     out[f"{key}_{unit}"] = steady["steps_per_s"]
     out[f"{key}_overall_{unit}"] = steps / max(wall, 1e-9)
     out[f"{key}_startup_s"] = steady["startup_s"]
@@ -292,7 +292,7 @@ def print_bench_train(
     ]  # fmt: skip
     for part, what, key, unit in rows:
         print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
-    # Training runs: (label, the run's key prefix as _put writes it, rate).
+    # Training runs: (label, the run's key prefix as record_rate writes it, rate).
     runs = [
         ("1 seed", "train_1_seed", "env_steps_per_s", "env steps/s"),
         ("5 seeds in one learner", "train_group5", "seed_env_steps_per_s", "seed-env-steps/s"),

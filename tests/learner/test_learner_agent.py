@@ -374,10 +374,10 @@ def test_stacked_update_matches_separate_networks() -> None:
 
 
 def test_update_many_and_train_on_equal_single_updates() -> None:
-    from bench.learner import _synthetic_replays
+    from bench.learner import synthetic_replays
 
     cfg = SMALL
-    task_rb, risk_rb = _synthetic_replays(cfg, np.random.default_rng(3))
+    task_rb, risk_rb = synthetic_replays(cfg, np.random.default_rng(3))
     a, b, c = Agent(cfg), Agent(cfg), Agent(cfg)
     rng_a, rng_b, rng_c = (np.random.default_rng(9) for _ in range(3))
     singles = [a.update(task_rb.sample(16, rng_a), risk_rb.sample(16, rng_a)) for _ in range(4)]

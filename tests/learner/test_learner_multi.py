@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from bench.learner import _synthetic_replays
+from bench.learner import synthetic_replays
 from learner import Agent, AgentConfig, MultiSeedAgent, load_checkpoint, save_checkpoint
 
 SMALL = AgentConfig(hidden=32, batch_size=16)
@@ -21,7 +21,7 @@ def _configs(cfg: AgentConfig = SMALL) -> list[AgentConfig]:
 
 
 def _replays(cfg: AgentConfig = SMALL) -> list[tuple]:
-    return [_synthetic_replays(cfg, np.random.default_rng(50 + i)) for i in range(len(SEEDS))]
+    return [synthetic_replays(cfg, np.random.default_rng(50 + i)) for i in range(len(SEEDS))]
 
 
 def _assert_states_close(got: dict, want: dict) -> None:
