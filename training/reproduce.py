@@ -229,19 +229,23 @@ def _offline_stage(sz: dict[str, Any], offline: Path, task: str = "maze") -> Sta
     return Stage("offline", argv, offline.is_dir() and any(offline.iterdir()))
 
 
-def _evaluation_stages(sz: dict[str, Any], out: Path, task: str = "maze") -> list[Stage]:
+def _evaluation_stages(
+    sz: dict[str, Any], out: Path, task: str = "maze", comparison: bool = False
+) -> list[Stage]:
     """The model test, the deployment experiment and, where the sweep has agnostic and an
     aware config, the efficiency experiment (claim 3) on the main sweep's runs. Another task:
-    the model test and the deployment of every learner's runs (both sweeps), no efficiency."""
+    the model test of every learner's runs (both sweeps), the deployment of each sweep (one
+    learner each: ``deploy``, ``deploy-sac``), no efficiency."""
     model_test, deploy, efficiency = out / "model-test", out / "deploy", out / "efficiency"
-    runs = out / "sweep" if task == "maze" else out
-    common = ["--runs", str(runs), "--seeds", str(sz["test_seeds"])]
+    seeds = ["--seeds", str(sz["test_seeds"])]
+    common = ["--runs", str(out / "sweep"), *seeds]
     test_episodes = ["--episodes", str(sz["episodes"])]
     deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
+    tested = common if task == "maze" else ["--runs", str(out), *seeds]
     evaluations = [
         Stage(
             "model-test",
-            ["evaluate", "model-test", *common, *test_episodes, "--out", str(model_test)],
+            ["evaluate", "model-test", *tested, *test_episodes, "--out", str(model_test)],
             (model_test / "model_test.csv").is_file(),
         ),
         Stage(
@@ -251,6 +255,11 @@ def _evaluation_stages(sz: dict[str, Any], out: Path, task: str = "maze") -> lis
         ),
     ]
     if task != "maze":
+        if comparison:
+            other = out / "deploy-sac"
+            argv = ["evaluate", "deploy", "--runs", str(out / "sweep-sac"), *seeds]
+            argv += [*deploy_episodes, "--out", str(other)]
+            evaluations.append(Stage("deploy-sac", argv, (other / "deploy_summary.csv").is_file()))
         return evaluations
     return [
         *evaluations,
@@ -279,7 +288,8 @@ def _report_stage(src: Path, report: Path, comparison: bool, task: str = "maze")
     if task != "maze":  # the task's report: both sweeps as one table, no paper
         sweeps = ",".join(str(src / d) for d in ("sweep", "sweep-sac")[: 1 + comparison])
         argv = ["evaluate", "report", "--task", task, "--sweep", sweeps]
-        argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
+        deploys = ",".join(str(src / d) for d in ("deploy", "deploy-sac")[: 1 + comparison])
+        argv += ["--model-test", str(src / "model-test"), "--deploy", deploys]
         argv += ["--commands", str(src / COMMANDS_FILE), "--out", str(report)]
         return Stage("report", argv, False)
     argv = ["evaluate", "report", "--sweep", str(src / "sweep")]
@@ -311,7 +321,7 @@ def stages(scale: str, out: Path, report: Path | None = None, task: str = "maze"
         _offline_stage(sz, offline, task),
         main,
         *comparison,
-        *_evaluation_stages(sz, out, task),
+        *_evaluation_stages(sz, out, task, bool(comparison)),
         _report_stage(src, report or out / REPORT_FILE, bool(comparison), task),
     ]
 
@@ -327,7 +337,7 @@ def publish(out: Path, dest: Path, draw_curves: Callable[[Path, Path], Any]) -> 
     if dest.resolve() == out.resolve():
         return
     files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
-    for sub in ("sweep", "sweep-sac", "model-test", "deploy", "efficiency"):
+    for sub in ("sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "efficiency"):
         shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
         if (out / sub).is_dir():
             files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]

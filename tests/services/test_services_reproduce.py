@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 
+import pytest
+
 from services import cli, reproduce
 from training.evaluation import DEPLOY_COLUMNS
 
@@ -86,15 +88,19 @@ def test_the_peg_s_plan_trains_both_learners_on_its_own_data_and_reports_the_tas
     args = ["reproduce", "--task", "peg-in-hole", "--out", str(out), "--dry-run"]
     assert cli.main(args) == 0
     lines = _stage_lines(capsys.readouterr().out)
-    assert [line.split()[1] for line in lines] == [s for s in STAGES if s != "efficiency"]
+    names = ["offline", "sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "report"]
+    assert [line.split()[1] for line in lines] == names
     assert "offline collect --task peg-in-hole --transitions 40000" in lines[0]
     assert "sweep --task peg-in-hole --configs agnostic,eb4 --seeds 0-2" in lines[1]
     assert "--pretrain-data" in lines[1] and "--learner" not in lines[1]
     assert "--learner sac" in lines[2] and "--configs agnostic,eb4" in lines[2]
-    # Both learners' runs are evaluated: the model test and deployment read all of OUT.
-    assert f"--runs {out} " in lines[3] and f"--runs {out} " in lines[4]
-    assert "evaluate report --task peg-in-hole" in lines[5]
-    assert f"--sweep {out / 'sweep'},{out / 'sweep-sac'}" in lines[5]
+    # Both learners' runs are evaluated: the model test reads all of OUT, the deployment
+    # (one learner at a time) each sweep.
+    assert f"--runs {out} " in lines[3]
+    assert f"--runs {out / 'sweep'} " in lines[4] and f"--runs {out / 'sweep-sac'} " in lines[5]
+    assert "evaluate report --task peg-in-hole" in lines[6]
+    assert f"--sweep {out / 'sweep'},{out / 'sweep-sac'}" in lines[6]
+    assert f"--deploy {out / 'deploy'},{out / 'deploy-sac'}" in lines[6]
     assert cli.main([*args[:-1], "--scale", "paper", "--dry-run"]) == 2
     assert "the peg-in-hole task has the scales ['small']" in capsys.readouterr().err
 
@@ -231,3 +237,30 @@ def test_run_stages_stops_at_the_first_failing_stage_and_records_its_time(tmp_pa
     times = json.loads((out / "stage_times.json").read_text())
     assert [(t["stage"], t["rc"]) for t in times] == [("sweep", 0), ("model-test", 3)]
     assert (out / "commands.txt").read_text().splitlines()[0] == "passive-rl offline"
+
+
+@pytest.mark.slow
+def test_the_peg_s_experiment_runs_end_to_end_at_a_tiny_scale(tmp_path, monkeypatch, capsys):
+    """Every stage of ``reproduce --task peg-in-hole`` for real (offline data, both learners'
+    sweeps on Ray, model test, both deployments, the report), at a few dozen steps."""
+    from training import reproduce as plan
+
+    short = ["--warmup", "20", "--random-warmup", "20", "--max-steps", "15"]
+    tiny = {
+        **plan.TASK_SCALES["peg-in-hole"]["small"],
+        "transitions": 300, "seeds": 1, "env_steps": 40, "episodes": 2, "deploy_episodes": 2,
+        "test_seeds": 1, "pretrain_updates": 5, "train_args": short,
+        "comparison_args": ["--learner", "sac", *short],
+    }  # fmt: skip
+    monkeypatch.setitem(plan.TASK_SCALES["peg-in-hole"], "small", tiny)
+    out = tmp_path / "peg"
+    assert cli.main(["reproduce", "--task", "peg-in-hole", "--out", str(out)]) == 0
+    text = (out / "README.md").read_text()
+    assert text.startswith("# PassivePegInHole-v0")
+    for learner in ("recovery-rl", "sac"):
+        for config in ("agnostic", "eb4"):
+            assert f"| {learner} | {config} | 1 |" in text.split("## Model test")[1]
+    deployment = text.split("## Deployment")[1]
+    assert "| recovery-rl | eb4 |" in deployment and "| sac | eb4 |" in deployment
+    assert "| recovery-rl | eb4 - agnostic |" in text and "| sac | eb4 - agnostic |" in text
+    assert "passive-rl offline collect --task peg-in-hole" in text  # the commands, quoted
