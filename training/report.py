@@ -496,6 +496,7 @@ def build_report(
             "deploy_runs": _csv(deploy_dir, "deploy_runs.csv"),
             "sweep": sweep,
             "trials": _csv(sweep_dir, "trials.csv"),
+            "counts": _csv(sweep_dir, "counts.csv"),
             "model_test_runs": model_test_runs,
             "efficiency_claims": _csv(efficiency_dir, "efficiency_claims.csv"),
         }

@@ -31,6 +31,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from maze.config import ExperimentConfig, config_order
 from training.config import learner_name
 from training.intervals import (
@@ -271,35 +273,76 @@ def claim_training_cost(data: Tables) -> tuple[str, str]:
     trials = data.get("trials") or []
     if learner:
         trials = [t for t in trials if learner_name(t) == learner]
-    verdict_, text = _training_cost(sweep, trials)
+    verdict_, text = _training_cost(sweep, trials, data.get("counts"))
     return verdict_, (f"{learner} trials: {text}" if learner else text)
 
 
 def _per_seed(
-    sweep: list[dict[str, str]], trials: list[dict[str, str]] | None, key: str
-) -> tuple[dict[str, list[float]], dict[str, float], bool]:
-    """Each sweep config's per-seed value of a trials.csv column (`key`), per 1,000 env steps
-    where the configs trained for different lengths (``sweep --env-steps-for``); its mean over
-    the seeds from the sweep table (`key` + ``_mean``); and whether the values are rates."""
+    sweep: list[dict[str, str]],
+    trials: list[dict[str, str]] | None,
+    key: str,
+    counts: list[dict[str, str]] | None = None,
+) -> tuple[dict[str, list[float]], dict[str, float], str]:
+    """Each sweep config's per-seed value of a trials.csv column (`key`), its mean over the
+    seeds, and the words for the unit after the quantity's name ("" for whole trials).
+
+    Where the configs trained for different lengths (``sweep --env-steps-for``), a longer one
+    has had more steps to succeed (or to violate) in: with the sweep's cumulative counts
+    (``counts.csv``) each seed's value is its count within the first L env steps, L the
+    shortest config's length ("in the first L env steps"); without them, per 1,000 env steps
+    of the whole trial ("per 1,000 env steps", which favours the configs that trained past
+    their learning phase)."""
     configs = [r["config"] for r in sweep]
     steps = {r["config"]: number(r.get(STEPS_KEY)) for r in sweep}
-    per_k = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
+    differ = len(set(steps.values())) > 1 and not any(math.isnan(v) for v in steps.values())
+    if differ:
+        common = _at_common_length(configs, trials or [], counts or [], key)
+        if common is not None:
+            return common
     seeds: dict[str, list[float]] = {c: [] for c in configs}
     for t in trials or []:
         if t.get("config") in seeds:
             v = number(t.get(key))
-            if per_k:
+            if differ:
                 v = 1000.0 * v / number(t.get("env_steps_done"))
             if not math.isnan(v):
                 seeds[t["config"]].append(v)
     mean = {r["config"]: number(r.get(key + "_mean")) for r in sweep}
-    if per_k:
+    if differ:
         mean = {c: 1000.0 * mean[c] / steps[c] for c in mean}
-    return seeds, mean, per_k
+    return seeds, mean, " per 1,000 env steps" if differ else ""
+
+
+def _at_common_length(
+    configs: list[str], trials: list[dict[str, str]], counts: list[dict[str, str]], key: str
+) -> tuple[dict[str, list[float]], dict[str, float], str] | None:
+    """`_per_seed` within the first L env steps of every trial (L: the shortest trial's last
+    count), from the cumulative counts; None where a trial has none."""
+
+    def ident(r: dict[str, str]) -> tuple[str, str, str, str]:
+        return (learner_name(r), r.get("variant", ""), r.get("config", ""), str(r.get("seed")))
+
+    wanted = [ident(t) for t in trials if t.get("config") in configs]
+    rows: dict[tuple[str, str, str, str], list[dict[str, str]]] = {}
+    for r in counts:
+        if key in r:
+            rows.setdefault(ident(r), []).append(r)
+    if not wanted or any(w not in rows for w in wanted):
+        return None
+    length = min(max(int(float(r["env_steps"])) for r in rows[w]) for w in wanted)
+    seeds: dict[str, list[float]] = {c: [] for c in configs}
+    for w in wanted:
+        within = [r for r in rows[w] if int(float(r["env_steps"])) <= length]
+        last = max(within, key=lambda r: int(float(r["env_steps"])))
+        seeds[w[2]].append(float(last[key]))
+    mean = {c: float(np.mean(v)) if v else math.nan for c, v in seeds.items()}
+    return seeds, mean, f" in the first {length:,} env steps"
 
 
 def _training_cost(
-    sweep: list[dict[str, str]], trials: list[dict[str, str]] | None = None
+    sweep: list[dict[str, str]],
+    trials: list[dict[str, str]] | None = None,
+    counts: list[dict[str, str]] | None = None,
 ) -> tuple[str, str]:
     """Claim 4 over every pair of configs where one is tighter: per pair, the probability that
     a seed of the looser config has more training successes than a seed of the tighter one
@@ -308,8 +351,9 @@ def _training_cost(
     from the pairs' (`combine`). Without per-seed values there is no interval: inconclusive."""
     configs = [r["config"] for r in sweep]
     steps = {r["config"]: number(r.get(STEPS_KEY)) for r in sweep}
-    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
-    what = "successes per 1,000 env steps" if per_k else "successes"
+    seeds, mean, unit = _per_seed(sweep, trials, "successes", counts)
+    what = "successes" + unit
+    per_k = unit != ""
     pairs = [(a, b) for a in configs for b in configs if tighter(a, b)]
     if not pairs:
         return UNTESTED, f"no pair of sweep configs where one is tighter ({sorted(configs)})"
@@ -395,10 +439,10 @@ def claim_eb10_outperforms(data: Tables) -> tuple[str, str]:
     if not {"eb10", "agnostic"} <= have:
         have_text = config_order(have) or "none"
         return UNTESTED, f"needs eb10 and agnostic in the sweep; have {have_text}"
-    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
+    seeds, mean, unit = _per_seed(sweep, trials, "successes", data.get("counts"))
     pi = probability_of_improvement(seeds["eb10"], seeds["agnostic"])
     v = verdict(pi, 0.5)
-    what = "training successes per 1,000 env steps" if per_k else "training successes"
+    what = "training successes" + unit
     return v, (
         f"{prefix}{what}: eb10 {mean['eb10']:.1f}, agnostic {mean['agnostic']:.1f} (means over "
         f"{len(seeds['eb10'])} and {len(seeds['agnostic'])} seeds); "
@@ -414,7 +458,7 @@ def claim_flow_ends_force(data: Tables) -> tuple[str, str]:
     flows = [r["config"] for r in sweep if _flow_twin(r["config"])]
     if not flows:
         return UNTESTED, "no flow-limited config (eb<B>-ef<F>) in the sweep"
-    seeds, _, _ = _per_seed(sweep, trials, "violations_force")
+    seeds, _, _ = _per_seed(sweep, trials, "violations_force", data.get("counts"))
     # The counts themselves (one length for every config: no rates) for the totals.
     raw, _, _ = _per_seed([{**r, STEPS_KEY: "1"} for r in sweep], trials, "violations_force")
     parts, zero = [], True
@@ -439,7 +483,7 @@ def claim_budget_cuts_force(data: Tables) -> tuple[str, str]:
     pairs = [(a, b) for a in budgets for b in budgets if budgets[a] < budgets[b]]
     if not pairs:
         return UNTESTED, f"needs two of agnostic and eb<B> in the sweep; have {sorted(budgets)}"
-    seeds, mean, per_k = _per_seed(sweep, trials, "violations_force")
+    seeds, mean, unit = _per_seed(sweep, trials, "violations_force", data.get("counts"))
     verdicts, parts = [], []
     for a, b in sorted(pairs, key=lambda p: (budgets[p[1]], budgets[p[0]])):
         pi = probability_of_improvement(seeds[b], seeds[a])
@@ -447,7 +491,7 @@ def claim_budget_cuts_force(data: Tables) -> tuple[str, str]:
         verdicts.append(v)
         if v != HOLDS:
             parts.append(_pi_text(b, a, pi, v))
-    what = "force violations per 1,000 env steps" if per_k else "force violations"
+    what = "force violations" + unit
     text = (
         f"{prefix}the larger budget has more training {what} in "
         f"{sum(v == HOLDS for v in verdicts)} of {len(pairs)} pairs"
@@ -472,7 +516,7 @@ def claim_flow_costs_more(data: Tables) -> tuple[str, str]:
             "needs agnostic, eb<B> and eb<B>-ef<F> in the sweep; have "
             f"{config_order(have) or 'none'}"
         )
-    seeds, mean, per_k = _per_seed(sweep, trials, "successes")
+    seeds, mean, unit = _per_seed(sweep, trials, "successes", data.get("counts"))
     verdicts, parts = [], []
     for c in flows:
         twin = str(_flow_twin(c))
@@ -483,7 +527,7 @@ def claim_flow_costs_more(data: Tables) -> tuple[str, str]:
             f"{c}: drop by c_ef {mean[twin] - mean[c]:.1f} against drop by c_eb "
             f"{mean['agnostic'] - mean[twin]:.1f}, difference {ci} ({v})"
         )
-    what = "successes per 1,000 env steps" if per_k else "successes"
+    what = "successes" + unit
     return combine(verdicts), f"{prefix}mean training {what}: " + "; ".join(parts)
 
 

@@ -63,6 +63,51 @@ def energy_per_episode(run_dir: Path) -> float | None:
     return total / n if n else None
 
 
+#: The env steps between two rows of a trial's cumulative training counts (``counts.csv``).
+COUNTS_EVERY = 1000
+#: What the counts add up, per episode row of ``metrics.jsonl``.
+COUNTED = ("episodes", "successes", *(f"violations_{k}" for k in VIOLATION_TYPES))
+
+
+def training_counts(run_dir: Path, every: int = COUNTS_EVERY) -> list[dict[str, int]]:
+    """A run's training episodes, successes and violations (measured, per type) added up
+    over its ``metrics.jsonl`` episode rows, at every `every` env steps up to its last episode
+    ([] without any). Configs trained for different lengths compare at a common length with
+    them."""
+    eps = []
+    try:
+        with open(RunDir(run_dir).metrics, encoding="utf-8") as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if (
+                    isinstance(row, dict)
+                    and row.get("kind") == "episode"
+                    and isinstance(row.get("env_steps"), (int, float))
+                ):
+                    eps.append(row)
+    except OSError:
+        return []
+    if not eps:
+        return []
+    eps.sort(key=lambda r: int(r["env_steps"]))
+    out, i = [], 0
+    total = dict.fromkeys(COUNTED, 0)
+    last = int(eps[-1]["env_steps"])
+    for mark in range(every, last + every, every):
+        while i < len(eps) and int(eps[i]["env_steps"]) <= mark:
+            e = eps[i]
+            total["episodes"] += 1
+            total["successes"] += int(bool(e.get("success")))
+            for k in VIOLATION_TYPES:
+                total[f"violations_{k}"] += int(bool(e.get(f"violation_{k}")))
+            i += 1
+        out.append({"env_steps": mark, **total})
+    return out
+
+
 def trial_record(
     config: str,
     seed: int,

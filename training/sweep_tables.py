@@ -16,7 +16,7 @@ from maze.config import VIOLATION_TYPES
 from training.grid_ranking import rank, ranking_markdown, write_ranking
 from training.intervals import iqm_interval, probability_of_improvement, verdict
 from training.stats import markdown_table, mean_sd
-from training.sweep_plan import PER_SUCCESS, Trial
+from training.sweep_plan import COUNTED, PER_SUCCESS, Trial, training_counts
 
 #: Per-trial quantities summarised over seeds (column stem -> label).
 METRICS = {
@@ -127,6 +127,7 @@ def write_table(
     out.mkdir(parents=True, exist_ok=True)
     _write_summary_csv(rows, out / "summary.csv")
     _write_trials_csv(trials, configs, learners, out / "trials.csv")
+    write_counts(trials, out / "counts.csv")
     ranking = rank(trials)  # a grid of two points or more: its pick
     write_ranking(ranking, out / "grid_ranking.csv")
     (out / "summary.md").write_text(
@@ -164,6 +165,22 @@ def _write_trials_csv(
         for t in order:
             assert t.record is not None
             w.writerow({**{k: _cell(t.record.get(k)) for k in trial_cols}, "variant": t.variant})
+
+
+COUNTS_COLUMNS = ("learner", "variant", "config", "seed", "env_steps", *COUNTED)
+
+
+def write_counts(trials: list[Trial], path: Path) -> None:
+    """``counts.csv``: every trial's cumulative training counts (`training_counts`), one row
+    per COUNTS_EVERY env steps, from its run directory's metrics."""
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=COUNTS_COLUMNS)
+        w.writeheader()
+        for t in trials:
+            ident = {"learner": t.learner, "variant": t.variant, "config": t.config,
+                     "seed": t.seed}  # fmt: skip
+            for row in training_counts(t.dir):
+                w.writerow({**ident, **row})
 
 
 def summary_markdown(

@@ -406,3 +406,57 @@ def test_a_logger_whose_package_is_missing_is_refused_before_any_work(tmp_path, 
         _sc(tmp_path, logger=logger).validate()
     with pytest.raises(ValueError, match="must be one of none, wandb, mlflow"):
         _sc(tmp_path, logger="tensorboard").validate()
+
+
+def test_training_cost_compares_counts_at_the_common_length_where_the_sweep_has_them():
+    """The same sweep with its cumulative counts: eb4 succeeded mostly after 20,000 steps, so
+    within the first 20,000 it has fewer than eb8 (the claim holds), although per 1,000 steps
+    of its whole trial it would have more."""
+    rows = [
+        {"config": "eb4", "successes_mean": "400", rep.STEPS_KEY: "35000"},
+        {"config": "eb8", "successes_mean": "180", rep.STEPS_KEY: "20000"},
+    ]
+    steps = {"eb4": 35000, "eb8": 20000}
+    trials = [{"learner": "recovery-rl", "config": c, "seed": str(s), "successes": str(n),
+               "env_steps_done": str(steps[c])}
+              for c, n in (("eb4", 400), ("eb8", 180)) for s in range(3)]  # fmt: skip
+    per_k = report_claims._training_cost(rows, trials)
+    assert per_k[0] == rep.FAILS and "per 1,000 env steps" in per_k[1]  # 11.4 > 9.0
+
+    def counts(config, seed, at_20k, end):
+        last = steps[config]
+        return [{"learner": "recovery-rl", "variant": "", "config": config, "seed": str(seed),
+                 "env_steps": str(m), "successes": str(at_20k if m <= 20000 else end)}
+                for m in range(10000, last + 1, 10000 if last == 20000 else 5000)]  # fmt: skip
+
+    table = [
+        r for s in range(3) for r in counts("eb4", s, 50 + s, 400) + counts("eb8", s, 180, 180)
+    ]
+    verdict, text = report_claims._training_cost(rows, trials, table)
+    assert verdict == rep.HOLDS and "successes in the first 20,000 env steps" in text
+    assert "eb4 51.0" in text and "eb8 180.0" in text
+    # A trial without counts (eb8 seed 2): back to rates, with their words.
+    partial = [r for r in table if (r["config"], r["seed"]) != ("eb8", "2")]
+    verdict, text = report_claims._training_cost(rows, trials, partial)
+    assert verdict == rep.FAILS and "per 1,000 env steps" in text
+
+
+def test_training_counts_add_up_the_episodes_at_every_mark(tmp_path):
+    import json
+
+    from training.sweep_plan import training_counts
+
+    eps = [(80, True, False), (150, False, True), (200, True, False), (420, True, True)]
+    lines = [json.dumps({"kind": "train", "env_steps": 100})]  # other rows are left out
+    lines += [
+        json.dumps({"kind": "episode", "env_steps": s, "success": w, "violation_force": f,
+                    "violation_tank": False, "violation_flow": f})
+        for s, w, f in eps
+    ]  # fmt: skip
+    (tmp_path / "metrics.jsonl").write_text("\n".join(lines) + "\n{broken\n")
+    got = training_counts(tmp_path, every=100)
+    assert [r["env_steps"] for r in got] == [100, 200, 300, 400, 500]
+    assert [r["successes"] for r in got] == [1, 2, 2, 2, 3]
+    assert [r["violations_force"] for r in got] == [0, 1, 1, 1, 2]
+    assert got[-1]["episodes"] == 4 and got[-1]["violations_tank"] == 0
+    assert training_counts(tmp_path / "none") == []
