@@ -439,7 +439,8 @@ def claim_eb10_outperforms(data: Tables) -> tuple[str, str]:
     if not {"eb10", "agnostic"} <= have:
         have_text = config_order(have) or "none"
         return UNTESTED, f"needs eb10 and agnostic in the sweep; have {have_text}"
-    seeds, mean, unit = _per_seed(sweep, trials, "successes", data.get("counts"))
+    pair = [r for r in sweep if r["config"] in ("eb10", "agnostic")]  # at their own length
+    seeds, mean, unit = _per_seed(pair, trials, "successes", data.get("counts"))
     pi = probability_of_improvement(seeds["eb10"], seeds["agnostic"])
     v = verdict(pi, 0.5)
     what = "training successes" + unit
@@ -594,6 +595,72 @@ def claim_small_tank_violates(data: Tables) -> tuple[str, str]:
     )
 
 
+def claim_eb4_fewer_than_flow(data: Tables) -> tuple[str, str]:
+    """Eb4 had fewer training successes than Eb8-Ef7 (the paper's Sec. 5.2, on its model
+    test): the probability that a seed of eb8-ef7 has more training successes than one of
+    eb4, above 0.5."""
+    sweep, trials, prefix = _recovery_trials(data)
+    have = {r["config"] for r in sweep}
+    if not {"eb4", "eb8-ef7"} <= have:
+        return UNTESTED, f"needs eb4 and eb8-ef7 in the sweep; have {config_order(have) or 'none'}"
+    pair = [r for r in sweep if r["config"] in ("eb4", "eb8-ef7")]  # at their own length
+    seeds, mean, unit = _per_seed(pair, trials, "successes", data.get("counts"))
+    pi = probability_of_improvement(seeds["eb8-ef7"], seeds["eb4"])
+    v = verdict(pi, 0.5)
+    return v, (
+        f"{prefix}training successes{unit}: eb4 {mean['eb4']:.1f}, eb8-ef7 "
+        f"{mean['eb8-ef7']:.1f} (means over {len(seeds['eb4'])} and {len(seeds['eb8-ef7'])} "
+        "seeds); " + _pi_text("eb8-ef7", "eb4", pi, v)
+    )
+
+
+def _layer_seeds(data: Tables, key: str) -> dict[str, list[float]]:
+    """Each config's per-seed values of a deploy_runs.csv column with the layer."""
+    out: dict[str, list[float]] = {}
+    for r in data.get("deploy_runs") or []:
+        if r.get("mode") == "layer" and not math.isnan(v := number(r.get(key))):
+            out.setdefault(r["config"], []).append(v)
+    return out
+
+
+def claim_eb4_most_efficient(data: Tables) -> tuple[str, str]:
+    """Eb4 is the most energy-efficient policy in deployment (Sec. 5.3): behind the layer at
+    the deployment settings, for every other config the probability that an eb4 seed uses less
+    energy per episode than one of it, above 0.5 (every episode of these models ends at the
+    exit, so this is the energy per success)."""
+    seeds = _layer_seeds(data, "mean_energy_used")
+    if "eb4" not in seeds or len(seeds) < 2:
+        return UNTESTED, f"needs eb4 and another config deployed; have {sorted(seeds) or 'none'}"
+    verdicts, parts = [], []
+    for c in config_order(seeds):
+        if c == "eb4":
+            continue
+        pi = probability_of_improvement([-x for x in seeds["eb4"]], [-x for x in seeds[c]])
+        v = verdict(pi, 0.5)
+        verdicts.append(v)
+        parts.append(f"P(eb4 uses less than {c}) {pi} ({v})")
+    means = ", ".join(f"{c} {np.mean(seeds[c]):.2f}" for c in config_order(seeds))
+    return combine(verdicts), (
+        f"energy per episode behind the layer [J], means over seeds: {means}; " + "; ".join(parts)
+    )
+
+
+def claim_eb8_as_fast(data: Tables) -> tuple[str, str]:
+    """Eb8 reaches the exit slightly faster than agnostic behind the layer (Sec. 5.3, its
+    completion-time histogram): the probability that an eb8 seed's mean episode is shorter
+    than an agnostic one's, above 0.5."""
+    seeds = _layer_seeds(data, "mean_duration_s")
+    if not {"eb8", "agnostic"} <= set(seeds):
+        return UNTESTED, f"needs eb8 and agnostic deployed; have {sorted(seeds) or 'none'}"
+    pi = probability_of_improvement([-x for x in seeds["eb8"]], [-x for x in seeds["agnostic"]])
+    v = verdict(pi, 0.5)
+    return v, (
+        f"mean episode duration behind the layer: eb8 {np.mean(seeds['eb8']):.2f} s, agnostic "
+        f"{np.mean(seeds['agnostic']):.2f} s (over {len(seeds['eb8'])} and "
+        f"{len(seeds['agnostic'])} seeds); P(eb8 faster) {pi} ({v})"
+    )
+
+
 CLAIMS = (
     (
         "Without the passivity layer the passivity-agnostic policy violates the energy-flow "
@@ -648,5 +715,20 @@ CLAIMS = (
         "A smaller tank gives more tank violations in the model test: Eb4 more than Eb8 (Table 3).",
         "model-test",
         claim_small_tank_violates,
+    ),
+    (
+        "Eb4 had fewer training successes than Eb8-Ef7 (Sec. 5.2).",
+        "sweep",
+        claim_eb4_fewer_than_flow,
+    ),
+    (
+        "Eb4 is the most energy-efficient policy in deployment (Sec. 5.3).",
+        "deploy",
+        claim_eb4_most_efficient,
+    ),
+    (
+        "Eb8 reaches the exit slightly faster than agnostic in deployment (Sec. 5.3).",
+        "deploy",
+        claim_eb8_as_fast,
     ),
 )

@@ -227,3 +227,38 @@ def test_report_sets_every_comparison_sweep_beside_ours(tmp_path):
     ).read_text()
     assert "| eb8 | sac (sac) | 5 |" in text and "| eb8 | sac (sac-offline) | 5 |" in text
     assert "recovery-rl 0.50 against sac (sac-offline) 2.00 violations per success (fewer)" in text
+
+
+def test_eb4_fewer_than_eb8_ef7_reads_the_seeds():
+    fewer = _tables({"eb4": [(5, 0), (6, 0), (7, 0)], "eb8-ef7": [(20, 0), (21, 0), (22, 0)]})
+    verdict, text = report_claims.claim_eb4_fewer_than_flow(fewer)
+    assert verdict == report_claims.HOLDS and "eb4 6.0, eb8-ef7 21.0" in text
+    more = _tables({"eb4": [(20, 0), (21, 0), (22, 0)], "eb8-ef7": [(5, 0), (6, 0), (7, 0)]})
+    assert report_claims.claim_eb4_fewer_than_flow(more)[0] == report_claims.FAILS
+    assert report_claims.claim_eb4_fewer_than_flow(_tables({"eb4": [(1, 0)]}))[0] == "not tested"
+
+
+def _deployed(per_config: dict[str, list[tuple[float, float]]]):
+    """deploy_runs rows from (energy per episode, duration) per seed, with the layer (and a
+    no-layer row each, which the claims leave out)."""
+    rows = []
+    for c, seeds in per_config.items():
+        for k, (e, d) in enumerate(seeds):
+            for mode, scale in (("layer", 1.0), ("no-layer", 0.01)):
+                rows.append({"config": c, "seed": str(k), "mode": mode,
+                             "mean_energy_used": str(e * scale),
+                             "mean_duration_s": str(d * scale)})  # fmt: skip
+    return {"deploy_runs": rows}
+
+
+def test_deployment_claims_read_each_seed_behind_the_layer():
+    data = _deployed({"agnostic": [(2.0, 3.8), (2.1, 3.9), (2.2, 3.7)],
+                      "eb4": [(1.0, 4.5), (1.1, 4.6), (1.2, 4.4)],
+                      "eb8": [(1.5, 3.5), (1.6, 3.4), (1.4, 3.6)]})  # fmt: skip
+    verdict, text = report_claims.claim_eb4_most_efficient(data)
+    assert verdict == report_claims.HOLDS and "agnostic 2.10, eb4 1.10, eb8 1.50" in text
+    verdict, text = report_claims.claim_eb8_as_fast(data)
+    assert verdict == report_claims.HOLDS and "eb8 3.50 s, agnostic 3.80 s" in text
+    slow = _deployed({"agnostic": [(2.0, 3.0)] * 3, "eb8": [(1.0, 4.0)] * 3})
+    assert report_claims.claim_eb8_as_fast(slow)[0] == report_claims.FAILS
+    assert report_claims.claim_eb4_most_efficient(slow)[0] == "not tested"
