@@ -54,7 +54,7 @@ from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from deploy import protocol
 from deploy.transport import (
@@ -104,12 +104,19 @@ class ServeSettings(PeerSettings):
     """stop after this many seconds (default: until SIGINT/SIGTERM)"""
     reload_s: float = 0.5
     """poll the checkpoint this often [s] and hot-switch to changed weights (0 disables)"""
+    task: Literal["maze", "peg-in-hole"] | None = None
+    """serve only a policy trained on this task (maze, peg-in-hole; also at every hot switch);
+    default: any, named in the ready line and policy/info"""
 
     def __post_init__(self) -> None:
         if self.duration is not None and not self.duration > 0:
             raise ValueError(f"--duration={self.duration} must be > 0")
         if not self.reload_s >= 0:
             raise ValueError(f"--reload-s={self.reload_s} must be >= 0")
+        if self.task is not None:
+            from maze.tasks import task
+
+            task(self.task)  # ValueError naming the tasks
 
 
 @dataclass(frozen=True)
@@ -144,6 +151,7 @@ class PolicyServer:
         prefix: str = protocol.DEFAULT_PREFIX,
         endpoint: str = protocol.DEFAULT_ENDPOINT,
         auth: protocol.MessageAuth = protocol.NO_AUTH,
+        task: str | None = None,
     ) -> None:
         import torch
 
@@ -153,6 +161,7 @@ class PolicyServer:
         # The same for NumPy's BLAS, which the compiled policy runs on.
         single_thread_blas()
         self.checkpoint = str(Path(checkpoint).resolve())
+        self.task = task  # the task a served policy must be of (None: any)
         self.served = self._load()
         self._pending: Served | None = None
         self.reloads = 0
@@ -209,7 +218,13 @@ class PolicyServer:
             engine = "numpy"
             for _ in range(8):  # warm-up of the buffers and the BLAS code paths
                 policy.act(zero)
-        return Served(agent, meta, policy, engine)
+        served = Served(agent, meta, policy, engine)
+        if self.task is not None and served.task != self.task:
+            raise CheckpointError(
+                f"{self.checkpoint}: a policy of the {served.task} task; this server serves "
+                f"--task {self.task} only"
+            )
+        return served
 
     def _fingerprint(self) -> tuple[int, int, int]:
         st = os.stat(Path(self.checkpoint) / "meta.json")
@@ -390,6 +405,7 @@ def serve(
     auth: protocol.MessageAuth | None = None,
     allow_remote: bool = False,
     realtime: str = "auto",
+    task: str | None = None,
 ) -> dict[str, Any]:
     """Run the server until ``stop`` is set, SIGINT/SIGTERM, or ``duration`` seconds.
 
@@ -414,7 +430,7 @@ def serve(
     with session_cm as session, stop_on_signals(stop):
         # The checkpoint loads with the endpoint already held: no other process can take it
         # meanwhile, and a failing load still closes the session on the way out.
-        server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint, auth=auth)
+        server = PolicyServer(checkpoint, prefix=prefix, endpoint=endpoint, auth=auth, task=task)
         return _serve(server, session, stop, duration, reload_s, realtime)
 
 
@@ -439,6 +455,7 @@ def run_server(settings: ServeSettings, stop: threading.Event | None = None) -> 
         reload_s=settings.reload_s or None,  # 0: no hot switching
         auth=auth,
         allow_remote=settings.allow_remote,
+        task=settings.task,
     )
 
 

@@ -208,3 +208,32 @@ def test_a_checkpoint_replaced_before_the_watcher_starts_is_still_loaded(tmp_pat
     finally:
         stop.set()
         watcher.join(timeout=5)
+
+
+def test_a_server_of_one_task_refuses_another_s_policy_also_at_a_hot_switch(tmp_path, checkpoint):
+    """``serve --task``: the checkpoint's task (its run metadata; older ones: the maze) must be
+    the server's, at start and at every switch; the server names it in its info."""
+    from actors.agents import env_spaces_meta, maze_agent_config
+    from learner import Agent, CheckpointError, save_checkpoint
+
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, ckpt)
+    assert PolicyServer(ckpt).info()["task"] == "maze"
+    with pytest.raises(CheckpointError, match="a policy of the maze task; this server serves "
+                       "--task peg-in-hole only"):  # fmt: skip
+        PolicyServer(ckpt, task="peg-in-hole")
+    server = PolicyServer(ckpt, task="maze")
+    peg = {"env": env_spaces_meta("peg-in-hole"), "run": {"task": "peg-in-hole"}}
+    save_checkpoint(ckpt, Agent(maze_agent_config(seed=1, task="peg-in-hole")), peg)
+    stop = threading.Event()
+    watcher = threading.Thread(target=server.watch, args=(stop, 0.05))
+    watcher.start()
+    try:
+        deadline = time.monotonic() + 10
+        while server.reload_errors == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        watcher.join()
+    assert server.reload_errors == 1 and "peg-in-hole task" in server.last_reload_error
+    assert not server.swap() and server.info()["task"] == "maze"  # still the maze's policy
