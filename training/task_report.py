@@ -33,11 +33,32 @@ COMPARED = (
 
 
 def _rows(dirs: Sequence[Path], name: str) -> list[dict[str, str]]:
+    """The rows of `name` in every directory, each learner named apart by its sweep where one
+    learner and config come from two sweeps (e.g. plain SAC with and without offline data)."""
     rows: list[dict[str, str]] = []
     for d in dirs:
         if (d / name).is_file():
-            rows += read_csv(d / name)
+            rows += [{**r, SOURCE: _source(r, d)} for r in read_csv(d / name)]
+    sources: dict[tuple[str, str], set[str]] = {}
+    for r in rows:
+        sources.setdefault((r["learner"], r["config"]), set()).add(r[SOURCE])
+    for r in rows:
+        if len(sources[r["learner"], r["config"]]) > 1:
+            r["learner"] = f"{r['learner']} ({r[SOURCE]})"
     return rows
+
+
+#: The key of a row's sweep, which tells two sweeps of one learner apart.
+SOURCE = "_sweep"
+
+
+def _source(row: dict[str, str], directory: Path) -> str:
+    """A row's sweep: the directory above its run's config directory (``run_dir``:
+    SWEEP/<config>/seed<k>), else the table's own directory (a sweep's summary.csv); without
+    the ``sweep-`` of its name."""
+    parts = Path(row["run_dir"]).parts if row.get("run_dir") else ()
+    name = parts[-3] if len(parts) >= 3 else directory.name
+    return name.removeprefix("sweep-")
 
 
 def _groups(rows: list[dict[str, str]]) -> dict[tuple[str, str], list[dict[str, str]]]:

@@ -66,3 +66,23 @@ def test_an_unknown_task_is_named(tmp_path):
 
     with pytest.raises(ValueError, match="cube"):
         task_report_markdown("cube", [], [], [])
+
+
+def test_two_sweeps_of_one_learner_stay_apart(tmp_path):
+    """Plain SAC with and without offline data: the same learner and configs, told apart by
+    their sweeps (the runs' directories), each compared with its own agnostic."""
+    from training.task_report import task_report_markdown
+
+    mt = tmp_path / "model-test"
+    mt.mkdir()
+    rows = []
+    for sweep, found in (("sweep-sac", 0), ("sweep-sac-offline", 90)):
+        for config, energy in (("agnostic", 0.4), ("eb4", 0.2)):
+            for s in range(2):
+                r = _run("sac", config, s, "model-test", found, energy + 0.01 * s, 10.0)
+                rows.append({**r, "run_dir": f"runs/peg/{sweep}/{config}/seed{s}"})
+    write_csv(mt / "model_test_runs.csv", RUN_COLUMNS, rows)
+    text = "\n".join(task_report_markdown("peg-in-hole", [], [mt], []))
+    assert "| sac (sac) | eb4 | 2 | 0, 0 |" in text
+    assert "| sac (sac-offline) | eb4 | 2 | 90, 90 |" in text
+    assert "| sac (sac-offline) | eb4 - agnostic | -0.2" in text
