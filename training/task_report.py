@@ -43,7 +43,7 @@ def _rows(dirs: Sequence[Path], name: str) -> list[dict[str, str]]:
     for r in rows:
         sources.setdefault((r["learner"], r["config"]), set()).add(r[SOURCE])
     for r in rows:
-        if len(sources[r["learner"], r["config"]]) > 1:
+        if len(sources[r["learner"], r["config"]]) > 1 and r[SOURCE] != r["learner"]:
             r["learner"] = f"{r['learner']} ({r[SOURCE]})"
     return rows
 

@@ -83,6 +83,6 @@ def test_two_sweeps_of_one_learner_stay_apart(tmp_path):
                 rows.append({**r, "run_dir": f"runs/peg/{sweep}/{config}/seed{s}"})
     write_csv(mt / "model_test_runs.csv", RUN_COLUMNS, rows)
     text = "\n".join(task_report_markdown("peg-in-hole", [], [mt], []))
-    assert "| sac (sac) | eb4 | 2 | 0, 0 |" in text
+    assert "| sac | eb4 | 2 | 0, 0 |" in text  # the sweep named as its learner: no suffix
     assert "| sac (sac-offline) | eb4 | 2 | 90, 90 |" in text
     assert "| sac (sac-offline) | eb4 - agnostic | -0.2" in text
