@@ -30,8 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--task",
         choices=["maze", *sorted(TASK_SCALES)],
         default="maze",
-        help="the task (default maze: the paper's experiments; peg-in-hole: Recovery RL and "
-        "plain SAC on agnostic and eb4, 3 seeds, scale small only)",
+        help="the task (default maze: the paper's experiments; peg-in-hole: Recovery RL on "
+        "agnostic, eb4 and eb4-ef5 and plain SAC on agnostic and eb4, 3 seeds, scale small "
+        "only)",
     )
     p.add_argument(
         "--out",

@@ -96,16 +96,18 @@ SCALES: dict[str, dict[str, object]] = {
         "comparison_args": [],
     },
 }
-#: The other tasks' experiment (``reproduce --task``): Recovery RL and plain SAC on agnostic
-#: and one budgeted config, the model test and the deployment of both, and the task's report
+#: The other tasks' experiment (``reproduce --task``): Recovery RL on agnostic, a budget and a
+#: budget with a flow limit, plain SAC on the first two, the model test and the deployment of
+#: both, and the task's report
 #: (`training.task_report`); no efficiency stage (claim 3 is the maze's).
 TASK_SCALES: dict[str, dict[str, dict[str, object]]] = {
     "peg-in-hole": {
-        # docs/results/peg_in_hole: Recovery RL learned eb4 in 3 of 3 seeds at 20,000 steps,
-        # 23 min for the three seeds on 2 cores.
+        # docs/results/peg_in_hole: Recovery RL learned every config in 3 of 3 seeds at
+        # 20,000 steps, 13 to 23 min for the three seeds on 2 cores; the budget does not bind
+        # on this task, the flow limit (eb4-ef5) does.
         "small": {
             "transitions": 40_000,
-            "configs": "agnostic,eb4",
+            "configs": "agnostic,eb4,eb4-ef5",
             "seeds": 3,
             "env_steps": 20_000,
             "episodes": 100,

@@ -91,7 +91,7 @@ def test_the_peg_s_plan_trains_both_learners_on_its_own_data_and_reports_the_tas
     names = ["offline", "sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "report"]
     assert [line.split()[1] for line in lines] == names
     assert "offline collect --task peg-in-hole --transitions 40000" in lines[0]
-    assert "sweep --task peg-in-hole --configs agnostic,eb4 --seeds 0-2" in lines[1]
+    assert "sweep --task peg-in-hole --configs agnostic,eb4,eb4-ef5 --seeds 0-2" in lines[1]
     assert "--pretrain-data" in lines[1] and "--learner" not in lines[1]
     assert "--learner sac" in lines[2] and "--configs agnostic,eb4" in lines[2]
     # Both learners' runs are evaluated: the model test reads all of OUT, the deployment
