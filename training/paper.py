@@ -15,8 +15,8 @@ from dataclasses import dataclass
 from maze.config import VIOLATION_TYPES, config_order
 from training.config import learner_name
 from training.intervals import iqm_interval, wilson
-from training.report_claims import number
 from training.stats import markdown_table
+from training.verdicts import number
 
 
 @dataclass(frozen=True)

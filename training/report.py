@@ -41,23 +41,20 @@ from training.paper import beside_paper_markdown, paper_faithful_markdown
 from training.report_claims import (
     AWARE_CONFIGS,
     CLAIMS,
-    FAILS,
-    HOLDS,
-    INCONCLUSIVE,
     SIMILAR_SUCCESS,
-    STEPS_KEY,
-    UNTESTED,
     claim_agnostic_flow,
     claim_aware_drain,
     claim_layer_safe,
+)
+from training.stats import markdown_table
+from training.training_claims import (
     claim_training_cost,
-    number,
     one_learner,
     sweep_learners,
     tighter,
     with_env_steps,
 )
-from training.stats import markdown_table
+from training.verdicts import FAILS, HOLDS, INCONCLUSIVE, STEPS_KEY, UNTESTED, number
 
 __all__ = [
     "AWARE_CONFIGS",
@@ -611,7 +608,7 @@ def _deploy_section(
 
 def _claims_section(data: dict[str, list[dict[str, str]] | None]) -> list[str]:
     """The paper's claims, each with our verdict and the numbers it rests on; `data` holds the
-    tables the claims read (`training.report_claims.Tables`)."""
+    tables the claims read (`training.verdicts.Tables`)."""
     rows = []
     for i, (claim, _source, fn) in enumerate(CLAIMS, 1):
         verdict, text = fn(data)

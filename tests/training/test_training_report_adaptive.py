@@ -5,7 +5,7 @@ import csv
 
 import pytest
 
-from training import report, report_claims
+from training import report, training_claims
 from training.evaluation import DEPLOY_COLUMNS, plot_deploy
 
 
@@ -120,6 +120,6 @@ def test_report_tables_and_figures_take_adaptive_names(tmp_path):
 
 @pytest.mark.parametrize("name", ["ad8", "ad8-ef7"])
 def test_tightness_of_adaptive_names_uses_the_outer_tank(name):
-    enforce, budget, flow, adaptive = report_claims._tightness(name)
-    twin = report_claims._tightness("eb" + name[2:])
+    enforce, budget, flow, adaptive = training_claims._tightness(name)
+    twin = training_claims._tightness("eb" + name[2:])
     assert (enforce, budget, flow) == twin[:3] and adaptive and not twin[3]

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from training import report, report_claims
+from training import report, report_claims, training_claims, verdicts
 from training.intervals import contrast_interval
 from training.paper import PAPER_MODEL_TEST, beside_paper_markdown, paper_faithful_markdown
 
@@ -32,7 +32,7 @@ def _tables(per_config: dict[str, list[tuple[float, float]]], steps: int = 1000)
                 "seeds": str(len(seeds)),
                 "successes_mean": str(sum(succ) / len(succ)),
                 "violations_force_mean": str(sum(force) / len(force)),
-                report_claims.STEPS_KEY: str(steps),
+                verdicts.STEPS_KEY: str(steps),
             }
         )
         for k, (s, f) in enumerate(seeds):
@@ -61,20 +61,20 @@ def test_contrast_interval_is_a_weighted_sum_of_means():
 
 def test_eb10_outperforms_agnostic_reads_the_seeds():
     better = _tables({"agnostic": [(10, 0)] * 3 + [(11, 0)] * 2, "eb10": [(20, 0), (21, 0)] * 3})
-    assert report_claims.claim_eb10_outperforms(better)[0] == report_claims.HOLDS
+    assert training_claims.claim_eb10_outperforms(better)[0] == verdicts.HOLDS
     worse = _tables({"agnostic": [(20, 0), (21, 0)] * 3, "eb10": [(10, 0), (11, 0)] * 3})
-    verdict, text = report_claims.claim_eb10_outperforms(worse)
-    assert verdict == report_claims.FAILS and "P(eb10 > agnostic) 0" in text
-    assert report_claims.claim_eb10_outperforms(_tables({"eb8": [(1, 0)]}))[0] == "not tested"
+    verdict, text = training_claims.claim_eb10_outperforms(worse)
+    assert verdict == verdicts.FAILS and "P(eb10 > agnostic) 0" in text
+    assert training_claims.claim_eb10_outperforms(_tables({"eb8": [(1, 0)]}))[0] == "not tested"
 
 
 def test_flow_ends_force_needs_zero_in_every_seed():
     data = _tables({"eb8": [(5, 4), (5, 6), (5, 5)], "eb8-ef7": [(1, 0), (1, 0), (1, 0)]})
-    verdict, text = report_claims.claim_flow_ends_force(data)
-    assert verdict == report_claims.HOLDS
+    verdict, text = training_claims.claim_flow_ends_force(data)
+    assert verdict == verdicts.HOLDS
     assert "eb8-ef7: 0 force violations in 3 seeds (eb8: 15;" in text
     one = _tables({"eb8": [(5, 4)] * 3, "eb8-ef5": [(1, 0), (1, 1), (1, 0)]})
-    assert report_claims.claim_flow_ends_force(one)[0] == report_claims.FAILS
+    assert training_claims.claim_flow_ends_force(one)[0] == verdicts.FAILS
 
 
 def test_budget_cuts_force_over_every_pair():
@@ -83,11 +83,11 @@ def test_budget_cuts_force_over_every_pair():
         "eb8": [(9, 20), (9, 21), (9, 22)],
         "eb4": [(9, 10), (9, 11), (9, 12)],
     }
-    verdict, text = report_claims.claim_budget_cuts_force(_tables(falling))
-    assert verdict == report_claims.HOLDS and "in 3 of 3 pairs" in text
+    verdict, text = training_claims.claim_budget_cuts_force(_tables(falling))
+    assert verdict == verdicts.HOLDS and "in 3 of 3 pairs" in text
     rising = {**falling, "eb4": [(9, 40), (9, 41), (9, 42)]}
-    verdict, text = report_claims.claim_budget_cuts_force(_tables(rising))
-    assert verdict == report_claims.FAILS and "P(eb8 > eb4) 0" in text
+    verdict, text = training_claims.claim_budget_cuts_force(_tables(rising))
+    assert verdict == verdicts.FAILS and "P(eb8 > eb4) 0" in text
 
 
 def test_flow_costs_more_compares_the_two_drops():
@@ -97,10 +97,10 @@ def test_flow_costs_more_compares_the_two_drops():
         "eb8": [(90, 0), (91, 0), (89, 0)],
         "eb8-ef7": [(20, 0), (21, 0), (19, 0)],
     }
-    verdict, text = report_claims.claim_flow_costs_more(_tables(big))
-    assert verdict == report_claims.HOLDS and "drop by c_ef 70.0 against drop by c_eb 10.0" in text
+    verdict, text = training_claims.claim_flow_costs_more(_tables(big))
+    assert verdict == verdicts.HOLDS and "drop by c_ef 70.0 against drop by c_eb 10.0" in text
     small = {**big, "eb8-ef7": [(88, 0), (89, 0), (87, 0)]}
-    assert report_claims.claim_flow_costs_more(_tables(small))[0] == report_claims.FAILS
+    assert training_claims.claim_flow_costs_more(_tables(small))[0] == verdicts.FAILS
 
 
 def _runs(per_config: dict[str, list[tuple[int, int]]]):
@@ -121,12 +121,12 @@ def _runs(per_config: dict[str, list[tuple[int, int]]]):
 
 def test_model_test_claims_read_the_seeds():
     beaten = {"model_test_runs": _runs({"agnostic": [(80, 0)] * 3, "eb8": [(99, 0), (100, 0)] * 2})}
-    assert report_claims.claim_agnostic_best_model_test(beaten)[0] == report_claims.FAILS
+    assert report_claims.claim_agnostic_best_model_test(beaten)[0] == verdicts.FAILS
     best = {"model_test_runs": _runs({"agnostic": [(99, 0), (100, 0)] * 2, "eb8": [(80, 0)] * 3})}
-    assert report_claims.claim_agnostic_best_model_test(best)[0] == report_claims.HOLDS
+    assert report_claims.claim_agnostic_best_model_test(best)[0] == verdicts.HOLDS
     tanks = {"model_test_runs": _runs({"eb4": [(90, 8), (90, 9)] * 2, "eb8": [(99, 0)] * 3})}
     verdict, text = report_claims.claim_small_tank_violates(tanks)
-    assert verdict == report_claims.HOLDS and "eb4 34, eb8 0" in text
+    assert verdict == verdicts.HOLDS and "eb4 34, eb8 0" in text
 
 
 def test_beside_paper_places_the_papers_mean_against_our_interval():
@@ -231,11 +231,11 @@ def test_report_sets_every_comparison_sweep_beside_ours(tmp_path):
 
 def test_eb4_fewer_than_eb8_ef7_reads_the_seeds():
     fewer = _tables({"eb4": [(5, 0), (6, 0), (7, 0)], "eb8-ef7": [(20, 0), (21, 0), (22, 0)]})
-    verdict, text = report_claims.claim_eb4_fewer_than_flow(fewer)
-    assert verdict == report_claims.HOLDS and "eb4 6.0, eb8-ef7 21.0" in text
+    verdict, text = training_claims.claim_eb4_fewer_than_flow(fewer)
+    assert verdict == verdicts.HOLDS and "eb4 6.0, eb8-ef7 21.0" in text
     more = _tables({"eb4": [(20, 0), (21, 0), (22, 0)], "eb8-ef7": [(5, 0), (6, 0), (7, 0)]})
-    assert report_claims.claim_eb4_fewer_than_flow(more)[0] == report_claims.FAILS
-    assert report_claims.claim_eb4_fewer_than_flow(_tables({"eb4": [(1, 0)]}))[0] == "not tested"
+    assert training_claims.claim_eb4_fewer_than_flow(more)[0] == verdicts.FAILS
+    assert training_claims.claim_eb4_fewer_than_flow(_tables({"eb4": [(1, 0)]}))[0] == "not tested"
 
 
 def _deployed(per_config: dict[str, list[tuple[float, float]]]):
@@ -256,9 +256,9 @@ def test_deployment_claims_read_each_seed_behind_the_layer():
                       "eb4": [(1.0, 4.5), (1.1, 4.6), (1.2, 4.4)],
                       "eb8": [(1.5, 3.5), (1.6, 3.4), (1.4, 3.6)]})  # fmt: skip
     verdict, text = report_claims.claim_eb4_most_efficient(data)
-    assert verdict == report_claims.HOLDS and "agnostic 2.10, eb4 1.10, eb8 1.50" in text
+    assert verdict == verdicts.HOLDS and "agnostic 2.10, eb4 1.10, eb8 1.50" in text
     verdict, text = report_claims.claim_eb8_as_fast(data)
-    assert verdict == report_claims.HOLDS and "eb8 3.50 s, agnostic 3.80 s" in text
+    assert verdict == verdicts.HOLDS and "eb8 3.50 s, agnostic 3.80 s" in text
     slow = _deployed({"agnostic": [(2.0, 3.0)] * 3, "eb8": [(1.0, 4.0)] * 3})
-    assert report_claims.claim_eb8_as_fast(slow)[0] == report_claims.FAILS
+    assert report_claims.claim_eb8_as_fast(slow)[0] == verdicts.FAILS
     assert report_claims.claim_eb4_most_efficient(slow)[0] == "not tested"

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from training import SweepConfig, TrainConfig, report_claims, sweep_plan, sweeps
+from training import SweepConfig, TrainConfig, sweep_plan, sweeps, training_claims
 from training import report as rep
 from training.evaluation import model_test_markdown, model_test_table
 
@@ -319,17 +319,17 @@ def test_training_cost_compares_rates_when_configs_trained_for_different_lengths
         for c, m in (("agnostic", 360), ("eb4", 250), ("eb8", 180))
         for d in (-2, 0, 2)
     ]
-    verdict, text = report_claims._training_cost(rows, trials)
+    verdict, text = training_claims._training_cost(rows, trials)
     assert verdict == rep.HOLDS and "successes per 1,000 env steps" in text
     assert "in 3 of 3 pairs" in text and "over 3 seeds per config" in text
     assert "eb4 7.1" in text and "eb4 35000" in text
     # The same counts over equal lengths: eb4 has more than eb8, so the claim does not hold.
     same = [{**r, rep.STEPS_KEY: "20000"} for r in rows]
     even = [{**t, "env_steps_done": "20000"} for t in trials]
-    verdict, text = report_claims._training_cost(same, even)
+    verdict, text = training_claims._training_cost(same, even)
     assert verdict == rep.FAILS and "eb4 250.0 vs eb8 180.0: P(eb8 > eb4) 0 [0, 0]" in text
     # Without the seeds' values there is no interval.
-    assert report_claims._training_cost(rows)[0] == rep.INCONCLUSIVE
+    assert training_claims._training_cost(rows)[0] == rep.INCONCLUSIVE
 
 
 def test_a_grid_gives_every_trial_once_per_combination(tmp_path):
@@ -420,7 +420,7 @@ def test_training_cost_compares_counts_at_the_common_length_where_the_sweep_has_
     trials = [{"learner": "recovery-rl", "config": c, "seed": str(s), "successes": str(n),
                "env_steps_done": str(steps[c])}
               for c, n in (("eb4", 400), ("eb8", 180)) for s in range(3)]  # fmt: skip
-    per_k = report_claims._training_cost(rows, trials)
+    per_k = training_claims._training_cost(rows, trials)
     assert per_k[0] == rep.FAILS and "per 1,000 env steps" in per_k[1]  # 11.4 > 9.0
 
     def counts(config, seed, at_20k, end):
@@ -432,12 +432,12 @@ def test_training_cost_compares_counts_at_the_common_length_where_the_sweep_has_
     table = [
         r for s in range(3) for r in counts("eb4", s, 50 + s, 400) + counts("eb8", s, 180, 180)
     ]
-    verdict, text = report_claims._training_cost(rows, trials, table)
+    verdict, text = training_claims._training_cost(rows, trials, table)
     assert verdict == rep.HOLDS and "successes in the first 20,000 env steps" in text
     assert "eb4 51.0" in text and "eb8 180.0" in text
     # A trial without counts (eb8 seed 2): back to rates, with their words.
     partial = [r for r in table if (r["config"], r["seed"]) != ("eb8", "2")]
-    verdict, text = report_claims._training_cost(rows, trials, partial)
+    verdict, text = training_claims._training_cost(rows, trials, partial)
     assert verdict == rep.FAILS and "per 1,000 env steps" in text
 
 
