@@ -43,24 +43,30 @@ class Trial:
         return self.label or self.config
 
 
-def energy_per_episode(run_dir: Path) -> float | None:
-    """Mean ``energy_used`` [J] of the episode rows of a run's ``metrics.jsonl`` (None without
-    any)."""
-    path = RunDir(run_dir).metrics
-    total, n = 0.0, 0
+def episode_rows(run_dir: Path) -> list[dict[str, Any]]:
+    """The episode rows of a run's ``metrics.jsonl``, in the file's order ([] without the
+    file; a line cut short by a crash is left out)."""
+    rows = []
     try:
-        with open(path, encoding="utf-8") as f:
+        with open(RunDir(run_dir).metrics, encoding="utf-8") as f:
             for line in f:
                 try:
                     row = json.loads(line)
                 except json.JSONDecodeError:
                     continue
-                e = row.get("energy_used") if isinstance(row, dict) else None
-                if row.get("kind") == "episode" and isinstance(e, (int, float)):
-                    total, n = total + float(e), n + 1
+                if isinstance(row, dict) and row.get("kind") == "episode":
+                    rows.append(row)
     except OSError:
-        return None
-    return total / n if n else None
+        return []
+    return rows
+
+
+def energy_per_episode(run_dir: Path) -> float | None:
+    """Mean ``energy_used`` [J] of the episode rows of a run's ``metrics.jsonl`` (None without
+    any)."""
+    used = [float(e) for r in episode_rows(run_dir)
+            if isinstance(e := r.get("energy_used"), (int, float))]  # fmt: skip
+    return sum(used) / len(used) if used else None
 
 
 #: The env steps between two rows of a trial's cumulative training counts (``counts.csv``).
@@ -74,25 +80,10 @@ def training_counts(run_dir: Path, every: int = COUNTS_EVERY) -> list[dict[str, 
     over its ``metrics.jsonl`` episode rows, at every `every` env steps up to its last episode
     ([] without any). Configs trained for different lengths compare at a common length with
     them."""
-    eps = []
-    try:
-        with open(RunDir(run_dir).metrics, encoding="utf-8") as f:
-            for line in f:
-                try:
-                    row = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if (
-                    isinstance(row, dict)
-                    and row.get("kind") == "episode"
-                    and isinstance(row.get("env_steps"), (int, float))
-                ):
-                    eps.append(row)
-    except OSError:
-        return []
+    eps = [r for r in episode_rows(run_dir) if isinstance(r.get("env_steps"), (int, float))]
+    eps.sort(key=lambda r: int(r["env_steps"]))
     if not eps:
         return []
-    eps.sort(key=lambda r: int(r["env_steps"]))
     out, i = [], 0
     total = dict.fromkeys(COUNTED, 0)
     last = int(eps[-1]["env_steps"])
