@@ -1,5 +1,6 @@
-"""The files of an evaluation: CSV tables written and read back the same on every platform, and
-``run_info.json`` (the command line that reproduces it, the runs, the library versions)."""
+"""The files of an evaluation: CSV tables written and read back the same on every platform,
+``run_info.json`` (the command line that reproduces it, the runs, the library versions), and
+the reports' inputs (one directory or several, `input_dirs`)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,33 @@ from training.eval_runs import Run
 #: The file every evaluation writes next to its CSVs (command line, versions), which the report
 #: quotes.
 RUN_INFO = "run_info.json"
+
+#: One input directory of a report, several (a sequence, or one string of comma-separated
+#: paths: the breadth's one directory per config), or none.
+Dirs = str | Path | Sequence[str | Path] | None
+
+
+def input_dirs(spec: Dirs) -> list[Path]:
+    """The directories of a report's input, in their order."""
+    if spec is None:
+        return []
+    if isinstance(spec, Path):
+        return [spec]
+    if isinstance(spec, str):
+        return [Path(x.strip()) for x in spec.split(",") if x.strip()]
+    return [Path(x) for x in spec]
+
+
+def read_run_info(directory: Path) -> dict[str, Any] | None:
+    """A directory's ``run_info.json`` (None where it has none, or an unreadable one)."""
+    path = directory / RUN_INFO
+    if not path.is_file():
+        return None
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except ValueError:
+        return None
+    return info if isinstance(info, dict) else None
 
 
 def _fmt(v: Any) -> Any:

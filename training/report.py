@@ -28,14 +28,13 @@ import json
 import math
 import os
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES, config_order
 from training.config import LEARNERS, TrainConfig, learner_name
 from training.deployment_tables import deploy_markdown
-from training.eval_files import RUN_INFO, read_csv, versions
+from training.eval_files import Dirs, input_dirs, read_csv, read_run_info, versions
 from training.model_test import model_test_markdown
 from training.paper import beside_paper_markdown, paper_faithful_markdown
 from training.report_claims import (
@@ -79,26 +78,10 @@ VERSION_KEYS = ("python", "torch", "mujoco", "ray")
 CONFIG_KEY = "_config"
 
 
-#: One input directory of the report, several (a sequence, or one string of comma-separated
-#: paths: the breadth's one directory per config), or none.
-Dirs = str | Path | Sequence[str | Path] | None
-
-
-def _dirs(spec: Dirs) -> list[Path]:
-    """The directories of an input, in their order."""
-    if spec is None:
-        return []
-    if isinstance(spec, Path):
-        return [spec]
-    if isinstance(spec, str):
-        return [Path(x.strip()) for x in spec.split(",") if x.strip()]
-    return [Path(x) for x in spec]
-
-
 def _csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
     """The rows of the file `name` in every directory of `spec` that has it, one after the
     other (None where none has it)."""
-    tables = [read_csv(d / name) for d in _dirs(spec) if (d / name).is_file()]
+    tables = [read_csv(d / name) for d in input_dirs(spec) if (d / name).is_file()]
     return [r for t in tables for r in t] if tables else None
 
 
@@ -110,7 +93,7 @@ def _tagged_csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
     """`_csv` with each row tagged with its directory's name among the others (`_label`),
     so that two sweeps of one learner (e.g. plain SAC with and without offline data) stay
     apart."""
-    dirs = _dirs(spec)
+    dirs = input_dirs(spec)
     rows = [
         {**r, SOURCE_KEY: _label(d, dirs)}
         for d in dirs
@@ -122,15 +105,7 @@ def _tagged_csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
 
 def _run_info(spec: Dirs) -> dict[str, Any] | None:
     """The run info of the first directory of `spec` that has a readable one."""
-    for d in _dirs(spec):
-        path = d / RUN_INFO
-        if not path.is_file():
-            continue
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except ValueError:
-            continue
-    return None
+    return next((i for d in input_dirs(spec) if (i := read_run_info(d)) is not None), None)
 
 
 def _label(d: Path, dirs: list[Path]) -> str:
@@ -142,13 +117,13 @@ def _label(d: Path, dirs: list[Path]) -> str:
 def _figure(report_dir: Path, spec: Dirs, name: str, alt: str) -> list[str]:
     """A figure of the input: the image of one directory; for several, one line of links to
     each directory's figure (a page of 8 copies of one plot reads worse than the links)."""
-    dirs = [d for d in _dirs(spec) if (d / name).is_file()]
+    dirs = [d for d in input_dirs(spec) if (d / name).is_file()]
     if not dirs:
         return []
     rels = [Path(os.path.relpath(d / name, report_dir)).as_posix() for d in dirs]
-    if len(_dirs(spec)) == 1:
+    if len(input_dirs(spec)) == 1:
         return [f"![{alt}]({rels[0]})", ""]
-    all_dirs = _dirs(spec)
+    all_dirs = input_dirs(spec)
     links = ", ".join(f"[{_label(d, all_dirs)}]({r})" for d, r in zip(dirs, rels, strict=True))
     return [f"Figure, {alt}, per run: {links}.", ""]
 
@@ -273,7 +248,7 @@ def _trial_params(sweep_dir: Dirs) -> list[dict[str, Any]]:
     known = {f.name for f in dataclasses.fields(TrainConfig)}
     params = []
     markers: list[Path] = []
-    for d in _dirs(sweep_dir):
+    for d in input_dirs(sweep_dir):
         markers += sorted([*d.glob("*/seed*/trial.json"), *d.glob("*/*/seed*/trial.json")])
     for marker in markers:
         try:
@@ -520,7 +495,7 @@ def _efficiency_section(report_dir: Path, efficiency_dir: Dirs, shaping_dir: Dir
         ("training_energy.png", "tank energy of an early and a late training episode"),
     ):
         out += _figure(report_dir, efficiency_dir, name, alt)
-    for d in _dirs(efficiency_dir):
+    for d in input_dirs(efficiency_dir):
         if (d / "efficiency.md").is_file():
             rel = Path(os.path.relpath(d / "efficiency.md", report_dir)).as_posix()
             out += [f"Every figure per config and setting: [{rel}]({rel}).", ""]
@@ -528,7 +503,7 @@ def _efficiency_section(report_dir: Path, efficiency_dir: Dirs, shaping_dir: Dir
         out += [
             "### Constraint or reward shaping (2 x 2)",
             "",
-            *shaping_markdown(_dirs(shaping_dir)),
+            *shaping_markdown(input_dirs(shaping_dir)),
             "",
         ]
     if not out:

@@ -20,7 +20,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from training.eval_files import read_csv
+from training.eval_files import Dirs, input_dirs, read_csv, read_run_info
 from training.intervals import contrast_interval, wilson
 from training.stats import markdown_table, mean_sd
 
@@ -173,13 +173,10 @@ def _comparison_table(groups: dict[tuple[str, str], list[dict[str, str]]]) -> li
 
 def _deploy_tank(deploys: Sequence[Path]) -> str:
     """The deployment tank's E_up and flow limit, from the deploy runs' `run_info.json`."""
-    import json
-
     tanks = set()
     for d in deploys:
-        info = d / "run_info.json"
-        if info.is_file():
-            args = json.loads(info.read_text(encoding="utf-8")).get("arguments", {})
+        args = (read_run_info(d) or {}).get("arguments", {})
+        if args:
             tanks.add(f"E_up {args.get('budget', '?')} J, flow limit {args.get('flow', '?')} W")
     return "; ".join(sorted(tanks)) or "settings not recorded"
 
@@ -241,22 +238,20 @@ def task_report_markdown(
 def build_task_report(
     path: str | Path,
     task: str,
-    sweep_dir: str | None = None,
-    model_test_dir: str | None = None,
-    deploy_dir: str | None = None,
-    commands_file: str | None = None,
+    sweep_dir: Dirs = None,
+    model_test_dir: Dirs = None,
+    deploy_dir: Dirs = None,
+    commands_file: str | Path | None = None,
 ) -> Path:
     """Write the report of `task` to `path` from the given directories (each may be several,
     comma-separated, read as one table); returns the path."""
-    from training.report import _dirs
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = task_report_markdown(
         task,
-        _dirs(sweep_dir),
-        _dirs(model_test_dir),
-        _dirs(deploy_dir),
+        input_dirs(sweep_dir),
+        input_dirs(model_test_dir),
+        input_dirs(deploy_dir),
         Path(commands_file) if commands_file else None,
     )
     tmp = path.with_suffix(path.suffix + ".tmp")
