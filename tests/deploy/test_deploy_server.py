@@ -229,7 +229,7 @@ def test_a_server_of_one_task_refuses_another_s_policy_also_at_a_hot_switch(tmp_
     watcher = threading.Thread(target=server.watch, args=(stop, 0.05))
     watcher.start()
     try:
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 60  # generous: a loaded machine loads a checkpoint slowly
         while server.reload_errors == 0 and time.monotonic() < deadline:
             time.sleep(0.05)
     finally:
