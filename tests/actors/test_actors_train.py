@@ -228,6 +228,10 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
                 self._submit_collects()  # a request in flight on actor 0 ...
                 pid = ray.get(self.actors[0].__ray_call__.remote(lambda actor: os.getpid()))
                 os.kill(pid, signal.SIGKILL)  # ... dies with its worker process
+                # Let Ray notice the death before the driver goes on: on a loaded machine the
+                # other actor could otherwise collect every remaining step first.
+                lost = [r for r, p in self.pending.items() if p[0] == "collect" and p[1] == 0]
+                ray.wait(lost, timeout=120)
 
     out = tmp_path / "ft"
     cfg = TrainConfig(
