@@ -6,10 +6,10 @@ wall-time estimate built on it is `bench.estimate`).
 * collection only: env steps/s of 1 and 2 rollout actors (one outstanding ``collect`` each,
   as in training; learner not in the loop), next to one env stepped in this process;
 * learner only: updates/s of one learner in chunks (as in training) and seed-updates/s of a
-  group learner of 5 seeds, on replays filled with collected fragments;
+  group learner of `group` seeds (5 by default), on replays filled with collected fragments;
 * training end to end: env steps/s of a real `train` run of one seed, and seed-env-steps/s of
-  `train_group` with 5 seeds (one learner, 5 rollout actors sharing a CPU), with the group's
-  learner on every CPU (as training runs it) and on one thread. Each rate is the steady one,
+  `train_group` with that group (one learner, one rollout actor per seed, sharing a CPU), with the
+  group's learner on every CPU (as training runs it) and on one thread. Each rate is the steady one,
   from the first train chunk's result to the last; the run's other seconds (actors starting,
   random warm-up, the final evaluation) are reported apart, since a short run would otherwise
   measure mostly them.
@@ -272,11 +272,16 @@ def record_rate(out: dict[str, float], key: str, unit: str, wall: float, steps: 
 
 
 def print_bench_train(
-    seconds: float, config: str = "agnostic", fragment: int = 50, precision: str = "auto"
+    seconds: float,
+    config: str = "agnostic",
+    fragment: int = 50,
+    group: int = 5,
+    precision: str = "auto",
 ) -> dict[str, Any]:
     """`bench_train`, printed: collection only, learner only and training end
-    to end, for one seed and for a group of 5 seeds in one learner."""
-    out = bench_train(seconds, config=config, fragment=fragment, precision=precision)
+    to end, for one seed and for a group of `group` seeds in one learner."""
+    out = bench_train(seconds, config=config, fragment=fragment, group=group, precision=precision)
+    g = group
     print(
         f"bench train [{config}, fragment {fragment}, untrained policy, {out['cpus']:.0f} Ray "
         f"CPUs, {seconds:g} s each; learner in {out['precision']['precision']} (asked "
@@ -287,16 +292,19 @@ def print_bench_train(
         ("", "1 rollout actor", "collect_1_actor_steps_per_s", "env steps/s"),
         ("", "2 rollout actors", "collect_2_actors_steps_per_s", "env steps/s"),
         ("learner only", "1 seed", "learner_updates_per_s", "updates/s"),
-        ("", "5 seeds in one learner", "group5_learner_seed_updates_per_s", "seed-updates/s"),
-        ("", "5 seeds, pre-training", "group5_pretrain_seed_updates_per_s", "seed-updates/s"),
+        ("", f"{g} seeds in one learner", f"group{g}_learner_seed_updates_per_s",
+         "seed-updates/s"),
+        ("", f"{g} seeds, pre-training", f"group{g}_pretrain_seed_updates_per_s",
+         "seed-updates/s"),
     ]  # fmt: skip
     for part, what, key, unit in rows:
         print(f"  {part:<16} {what:<28} {out[key]:>10,.1f} {unit}")
     # Training runs: (label, the run's key prefix as record_rate writes it, rate).
     runs = [
         ("1 seed", "train_1_seed", "env_steps_per_s", "env steps/s"),
-        ("5 seeds in one learner", "train_group5", "seed_env_steps_per_s", "seed-env-steps/s"),
-        ("5 seeds, learner on 1 thread", "train_group5_1_thread", "seed_env_steps_per_s",
+        (f"{g} seeds in one learner", f"train_group{g}", "seed_env_steps_per_s",
+         "seed-env-steps/s"),
+        (f"{g} seeds, learner on 1 thread", f"train_group{g}_1_thread", "seed_env_steps_per_s",
          "seed-env-steps/s"),
     ]  # fmt: skip
     for i, (what, run, rate, unit) in enumerate(runs):
@@ -306,6 +314,6 @@ def print_bench_train(
             f"{out[f'{run}_startup_s']:.0f} s start-up, {out[f'{run}_final_eval_s']:.0f} s final "
             "evaluation)"
         )
-    print(f"  group of 5 / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
+    print(f"  group of {g} / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     print("  (training rates: steady, from the first train chunk to the last)")
     return out

@@ -28,6 +28,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train: env steps per collect request (default: 50)",
     )
     p.add_argument(
+        "--group",
+        type=int,
+        default=5,
+        help="train: seeds in the grouped runs, one learner for all (default: 5)",
+    )
+    p.add_argument(
         "--duration",
         type=float,
         default=60.0,
@@ -49,12 +55,18 @@ def run(args: argparse.Namespace) -> int:
     if args.what == "train":
         if args.fragment < 1:
             raise ValueError(f"--fragment={args.fragment} must be >= 1")
+        if args.group < 2:
+            raise ValueError(f"--group={args.group} must be >= 2 (a group of seeds)")
         from bench.train import print_bench_train
         from maze.config import ExperimentConfig
 
         config = ExperimentConfig.parse(args.config).name
         print_bench_train(
-            args.seconds, config=config, fragment=args.fragment, precision=args.precision
+            args.seconds,
+            config=config,
+            fragment=args.fragment,
+            group=args.group,
+            precision=args.precision,
         )
     elif args.what == "sb3":
         from bench.sb3 import print_bench_sb3

@@ -15,9 +15,9 @@ TRAIN_ROWS = (
     "1 rollout actor",
     "2 rollout actors",
     "learner only",
-    "5 seeds in one learner",
-    "5 seeds, learner on 1 thread",
-    "5 seeds, pre-training",
+    "2 seeds in one learner",
+    "2 seeds, learner on 1 thread",
+    "2 seeds, pre-training",
     "training",
 )
 
@@ -30,7 +30,9 @@ def _no_cluster(monkeypatch):
 def test_bench_train_prints_every_key(capsys):
     import ray
 
-    assert cli.main(["bench", "train", "--seconds", "0.2", "--fragment", "10"]) == 0
+    # A group of 2 (5 by default) keeps the test short; the labels follow the group.
+    args = ["bench", "train", "--seconds", "0.2", "--fragment", "10", "--group", "2"]
+    assert cli.main(args) == 0
     assert not ray.is_initialized()  # the local Ray it started is stopped again
     out = capsys.readouterr().out
     assert out.startswith("bench train [agnostic, fragment 10")
@@ -41,7 +43,7 @@ def test_bench_train_prints_every_key(capsys):
     for line in rates:
         value = next(t for t in line.split() if t.replace(",", "").replace(".", "").isdigit())
         assert float(value.replace(",", "")) > 0, line
-    assert "group of 5 / 1 seed, training end to end:" in out
+    assert "group of 2 / 1 seed, training end to end:" in out
 
 
 def test_bench_bad_input_exit_2(capsys):
@@ -49,6 +51,8 @@ def test_bench_bad_input_exit_2(capsys):
     assert "--fragment=0" in capsys.readouterr().err
     assert cli.main(["bench", "train", "--config", "nope", "--seconds", "0.1"]) == 2
     assert cli.main(["bench", "train", "--seconds", "0"]) == 2
+    assert cli.main(["bench", "train", "--group", "1"]) == 2
+    assert "--group=1" in capsys.readouterr().err
 
 
 def test_bench_choices_keep_sim_and_learner():

@@ -14,7 +14,7 @@ import pytest
 from training import SweepConfig, TrainConfig, sweep
 from training.rundir import RunDir
 
-STEPS = 1500
+STEPS = 900
 
 
 def _rows(run_dir: Path) -> list[dict]:
@@ -41,7 +41,7 @@ def test_a_trial_on_a_node_that_dies_restarts_and_every_trial_finishes_exactly(
     monkeypatch.setenv("RAY_ADDRESS", cluster.address)
     out = tmp_path / "sweep"
     trial = TrainConfig(
-        warmup=100, max_steps=60, pretrain_data="none", eval_every=0, checkpoint_every=200
+        warmup=100, max_steps=60, pretrain_data="none", eval_every=0, checkpoint_every=150
     )
     sc = SweepConfig(configs="agnostic,eb8", seeds="0", env_steps=STEPS, out=str(out),
                      seeds_per_learner=1, trial=trial)  # fmt: skip

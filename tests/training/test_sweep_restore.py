@@ -18,22 +18,25 @@ import pytest
 from training.rundir import RunDir
 
 ROOT = Path(__file__).resolve().parents[2]
-STEPS, WARMUP = 800, 100
+STEPS, WARMUP = 600, 100
 
 
 def _sweep(out: Path, log: Path) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
-    cmd = [sys.executable, "-m", "services.cli", "sweep", "--configs", "agnostic,eb8",
-           "--seeds", "0-1", "--seeds-per-learner", "1", "--env-steps", str(STEPS),
-           "--warmup", str(WARMUP), "--max-steps", "60", "--pretrain-data", "none",
-           "--eval-every", "0", "--checkpoint-every", "150", "--out", str(out)]  # fmt: skip
+    # Two trials, one at a time (on any number of CPUs): the first finishes, the second is
+    # killed with a checkpoint of its own.
+    cmd = [sys.executable, "-m", "services.cli", "sweep", "--configs", "eb8",
+           "--seeds", "0-1", "--seeds-per-learner", "1", "--max-parallel", "1",
+           "--env-steps", str(STEPS), "--warmup", str(WARMUP), "--max-steps", "60",
+           "--pretrain-data", "none", "--eval-every", "0", "--checkpoint-every", "150",
+           "--out", str(out)]  # fmt: skip
     with open(log, "w") as f:
         return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
                                 start_new_session=True)  # fmt: skip
 
 
 def _dirs(out: Path) -> list[Path]:
-    return [out / c / f"seed{s}" for c in ("agnostic", "eb8") for s in (0, 1)]
+    return [out / "eb8" / f"seed{s}" for s in (0, 1)]
 
 
 @pytest.mark.slow

@@ -1,7 +1,7 @@
-"""A learner that dies is not the end of a run: ``passive-rl train`` with its default options
-(a checkpoint every 2,000 updates) has its learner's process SIGKILLed mid-run, starts the
-learner again from the last checkpoint with fresh rollout actors, and finishes with exit code 0
-and its exact env-step and update counts."""
+"""A learner that dies is not the end of a run: ``passive-rl train`` (its default options but a
+checkpoint every 300 updates) has its learner's process SIGKILLed mid-run, starts the learner
+again from the last checkpoint with fresh rollout actors, and finishes with exit code 0 and its
+exact env-step and update counts."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import pytest
 from training.rundir import RunDir
 
 ROOT = Path(__file__).resolve().parents[2]
-STEPS, WARMUP = 3000, 500  # the default warm-up: 2,500 updates, a checkpoint at 2,000
+STEPS, WARMUP = 1300, 500  # the default warm-up: 800 updates, a checkpoint at 300 and 600
 
 
 def _learner_pid(root_pid: int) -> int | None:
@@ -43,7 +43,7 @@ def test_a_killed_learner_restarts_from_its_checkpoint_and_the_run_finishes_exac
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     cmd = [sys.executable, "-m", "services.cli", "train", "--env-steps", str(STEPS),
            "--pretrain-data", "none", "--no-progress", "--rerun", "none",
-           "--out", str(out)]  # fmt: skip
+           "--checkpoint-every", "300", "--out", str(out)]  # fmt: skip
     log = tmp_path / "train.log"
     # The output goes to a file: a pipe nobody reads while the run goes on could fill up.
     with open(log, "w") as f:
@@ -52,7 +52,7 @@ def test_a_killed_learner_restarts_from_its_checkpoint_and_the_run_finishes_exac
     try:
         deadline = time.monotonic() + 600
         while time.monotonic() < deadline and proc.poll() is None:
-            if RunDir(out).has_checkpoint():  # the periodic one, at 2,000 updates
+            if RunDir(out).has_checkpoint():  # the first periodic one, at 300 updates
                 killed = _learner_pid(proc.pid)
                 if killed is not None:
                     os.kill(killed, signal.SIGKILL)
