@@ -262,14 +262,39 @@ def _layer_seeds(data: Tables, key: str) -> dict[str, list[float]]:
     return out
 
 
+#: The share of deployment episodes behind the layer that a config must end at the exit to
+#: enter the energy comparison: the paper compares energy at similar success, and a policy
+#: that stands still until the time limit drains little without being efficient.
+SIMILAR_SUCCESS = 0.9
+
+
+def _layer_success_rates(data: Tables) -> dict[str, float]:
+    """Each config's pooled success rate behind the layer, where deploy_runs.csv has the
+    successes and episodes columns."""
+    done: dict[str, list[float]] = {}
+    for r in data.get("deploy_runs") or []:
+        s, n = number(r.get("successes")), number(r.get("episodes"))
+        if r.get("mode") == "layer" and not (math.isnan(s) or math.isnan(n)):
+            acc = done.setdefault(r["config"], [0.0, 0.0])
+            acc[0], acc[1] = acc[0] + s, acc[1] + n
+    return {c: s / n for c, (s, n) in done.items() if n > 0}
+
+
 def claim_eb4_most_efficient(data: Tables) -> tuple[str, str]:
     """Eb4 is the most energy-efficient policy in deployment (Sec. 5.3): behind the layer at
     the deployment settings, for every other config the probability that an eb4 seed uses less
-    energy per episode than one of it, above 0.5 (every episode of these models ends at the
-    exit, so this is the energy per success)."""
+    energy per episode than one of it, above 0.5. Only configs that end at least
+    `SIMILAR_SUCCESS` of their episodes at the exit take part, so that the energy compared is
+    about that of a success; the others are named apart."""
     seeds = _layer_seeds(data, "mean_energy_used")
+    rates = _layer_success_rates(data)
+    low = {c: rates[c] for c in seeds if rates.get(c, 1.0) < SIMILAR_SUCCESS}
+    seeds = {c: v for c, v in seeds.items() if c not in low}
     if "eb4" not in seeds or len(seeds) < 2:
-        return UNTESTED, f"needs eb4 and another config deployed; have {sorted(seeds) or 'none'}"
+        return UNTESTED, (
+            f"needs eb4 and another config deployed, each reaching the exit in at least "
+            f"{SIMILAR_SUCCESS:.0%} of its episodes; have {sorted(seeds) or 'none'}"
+        )
     verdicts, parts = [], []
     for c in config_order(seeds):
         if c == "eb4":
@@ -279,8 +304,17 @@ def claim_eb4_most_efficient(data: Tables) -> tuple[str, str]:
         verdicts.append(v)
         parts.append(f"P(eb4 uses less than {c}) {pi} ({v})")
     means = ", ".join(f"{c} {np.mean(seeds[c]):.2f}" for c in config_order(seeds))
+    left_out = ""
+    if low:
+        rates_text = ", ".join(f"{c} {low[c]:.2f}" for c in config_order(low))
+        left_out = (
+            f"; left out, reaching the exit in under {SIMILAR_SUCCESS:.0%} of their episodes "
+            f"behind the layer: {rates_text}"
+        )
     return combine(verdicts), (
-        f"energy per episode behind the layer [J], means over seeds: {means}; " + "; ".join(parts)
+        f"energy per episode behind the layer [J], means over seeds: {means}; "
+        + "; ".join(parts)
+        + left_out
     )
 
 

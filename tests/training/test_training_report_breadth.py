@@ -259,6 +259,16 @@ def test_deployment_claims_read_each_seed_behind_the_layer():
     assert verdict == verdicts.HOLDS and "agnostic 2.10, eb4 1.10, eb8 1.50" in text
     verdict, text = report_claims.claim_eb8_as_fast(data)
     assert verdict == verdicts.HOLDS and "eb8 3.50 s, agnostic 3.80 s" in text
+    # A config that seldom reaches the exit drains little by standing still: it is left out
+    # of the energy comparison, and named.
+    still = _deployed({"eb4": [(1.0, 4.5)] * 3, "agnostic": [(2.0, 3.8)] * 3,
+                       "eb8-ef3": [(0.5, 20.0)] * 3})  # fmt: skip
+    for r in still["deploy_runs"]:
+        r["episodes"], r["successes"] = "100", "20" if r["config"] == "eb8-ef3" else "100"
+    verdict, text = report_claims.claim_eb4_most_efficient(still)
+    assert verdict == verdicts.HOLDS and "agnostic 2.00, eb4 1.00;" in text
+    assert "left out, reaching the exit in under 90% of their episodes" in text
+    assert text.endswith("behind the layer: eb8-ef3 0.20")
     slow = _deployed({"agnostic": [(2.0, 3.0)] * 3, "eb8": [(1.0, 4.0)] * 3})
     assert report_claims.claim_eb8_as_fast(slow)[0] == verdicts.FAILS
     assert report_claims.claim_eb4_most_efficient(slow)[0] == "not tested"
