@@ -182,7 +182,10 @@ def training_energy(recording: Path, out: Path) -> Path:
         ax.axhline(e_up[0], color="r", ls="--", lw=1, label="E_up")
     ax.set_xlabel("time in the episode [s]")
     ax.set_ylabel("tank energy [J]")
-    ax.set_title(f"{recording.parent.name}: tank energy of an early and a late training episode")
+    run = recording.parent
+    # A sweep's seed directory (OUT/<config>/seed<k>) says which config it trained.
+    name = f"{run.parent.name} {run.name}" if run.name.startswith("seed") else run.name
+    ax.set_title(f"{name}: tank energy of an early and a late training episode")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
