@@ -148,6 +148,11 @@ class ProtocolError(ValueError):
     def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
+        self.detail = detail
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        # Copies and pickles rebuild it from both arguments (the default passes the message).
+        return (type(self), (self.reason, self.detail))
 
 
 class MessageAuth:

@@ -73,6 +73,10 @@ class DatasetError(ValueError):
         self.problem = problem
         super().__init__(f"{path}: {problem}")
 
+    def __reduce__(self) -> tuple[type, tuple[Path, str]]:
+        # Ray copies and pickles a worker's exception: rebuild it from both arguments.
+        return (type(self), (self.path, self.problem))
+
 
 def check_table(arrays: dict[str, np.ndarray]) -> int:
     """Check that a transition table has every column with the right shape and a well-formed

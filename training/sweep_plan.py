@@ -152,6 +152,9 @@ def _trial_config(sc: SweepConfig, config: str, seed: int, d: Path, resume: bool
     }
     if resume:
         changes["pretrain_data"] = None  # a resumed trial was pre-trained when it started
+    elif sc.trial.pretrain_data not in (None, "auto", "none"):
+        # A trial runs in its own working directory: a relative data path would not be found.
+        changes["pretrain_data"] = str(Path(sc.trial.pretrain_data).resolve())
     return sc.trial.replace(**changes)
 
 

@@ -118,6 +118,17 @@ def test_malformed_actions_are_rejected_with_reason(reason):
         assert e.value.reason == reason, (payload, e.value)
 
 
+def test_a_protocol_error_survives_a_copy_and_a_pickle():
+    import copy
+    import pickle
+
+    with pytest.raises(P.ProtocolError) as e:
+        P.decode_action(b"short", AUTH)
+    for again in (copy.copy(e.value), pickle.loads(pickle.dumps(e.value))):
+        assert type(again) is P.ProtocolError and str(again) == str(e.value)
+        assert (again.reason, again.detail) == (e.value.reason, e.value.detail)
+
+
 def test_without_a_key_nothing_is_verified_and_with_one_everything_is():
     # The insecure reader takes any well-formed message, signed or not.
     assert P.decode_action(_action()).seq == 7

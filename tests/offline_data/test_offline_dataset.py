@@ -146,6 +146,19 @@ def test_truncated_array_file_is_refused(written, tmp_path):
     assert str(target) in str(exc.value) and f.relative_to(target).as_posix() in str(exc.value)
 
 
+def test_the_error_survives_a_copy_and_a_pickle(tmp_path):
+    # Ray copies and pickles an exception raised in a trial; a copy that lost `problem` made
+    # Ray report a TypeError instead of the dataset's own message.
+    import copy
+    import pickle
+
+    with pytest.raises(DatasetError) as exc:
+        load(tmp_path / "nothing")
+    for again in (copy.copy(exc.value), pickle.loads(pickle.dumps(exc.value))):
+        assert type(again) is DatasetError and str(again) == str(exc.value)
+        assert (again.path, again.problem) == (exc.value.path, exc.value.problem)
+
+
 def test_corrupted_array_file_is_refused(written, tmp_path):
     target = _copy(written, tmp_path / "data")
     f = _arrow_files(target)[-1]

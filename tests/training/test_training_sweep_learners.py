@@ -74,6 +74,18 @@ def test_learners_nest_run_dirs_and_set_each_trial(tmp_path):
     ]
 
 
+def test_a_relative_data_path_reaches_each_trial_absolute(tmp_path, monkeypatch):
+    """Trials run in their own working directories: `--pretrain-data data` must reach them as
+    the directory the user meant, not a path relative to wherever a trial runs."""
+    from offline_data.collect import collect
+
+    monkeypatch.chdir(tmp_path)
+    collect(200, "data", workers=1, seed=1, progress=False, in_process=True)
+    sc = _sc(tmp_path, configs="agnostic,eb8", seeds="0", trial=QUIET.replace(pretrain_data="data"))
+    trials = _plan(sc)
+    assert [t.cfg.pretrain_data for t in trials] == [str(tmp_path / "data")] * 2
+
+
 def test_a_marker_from_before_learner_is_reused_as_plain_sac(tmp_path):
     """A finished trial whose marker says ``no_recovery: true`` (next to the default learner)
     is a plain SAC trial: reused by a sweep of --learner sac, refused by one of Recovery RL."""
