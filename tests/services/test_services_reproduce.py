@@ -254,7 +254,18 @@ def test_the_peg_s_experiment_runs_end_to_end_at_a_tiny_scale(tmp_path, monkeypa
     }  # fmt: skip
     monkeypatch.setitem(plan.TASK_SCALES["peg-in-hole"], "small", tiny)
     out = tmp_path / "peg"
-    assert cli.main(["reproduce", "--task", "peg-in-hole", "--out", str(out)]) == 0
+    import ray
+
+    # One Ray for every stage, as on a cluster (each stage starting its own is tested by the
+    # stages' own commands); it saves a Ray start per stage.
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        assert cli.main(["reproduce", "--task", "peg-in-hole", "--out", str(out)]) == 0
+    finally:
+        if started:
+            ray.shutdown()
     text = (out / "README.md").read_text()
     assert text.startswith("# PassivePegInHole-v0")
     for learner in ("recovery-rl", "sac"):
