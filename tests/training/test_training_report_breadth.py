@@ -220,6 +220,18 @@ def test_report_sets_every_comparison_sweep_beside_ours(tmp_path):
         _write(tmp_path / name / "summary.csv", cols,
                [{"learner": "sac", "config": "eb8", "seeds": 5, "successes_mean": 50,
                  "successes_sd": 1, "violations_per_success": per}])  # fmt: skip
+    # Seed by seed: Recovery RL succeeds in 60-64 % of its episodes with 10-14 % ended by a
+    # violation; plain SAC without data 10-14 % and 40-44 %, with data as Recovery RL.
+    tcols = ["learner", "config", "seed", "episodes", "successes", "terminal_violations"]
+    seeds = range(5)
+    _write(tmp_path / "ours" / "trials.csv", tcols,
+           [{"learner": "recovery-rl", "config": "eb8", "seed": k, "episodes": 100,
+             "successes": 60 + k, "terminal_violations": 10 + k} for k in seeds])  # fmt: skip
+    for name, succ, viol in (("sac", 10, 40), ("sac-offline", 60, 10)):
+        rows = [{"learner": "sac", "config": "eb8", "seed": k, "episodes": 100,
+                 "successes": succ + k, "terminal_violations": viol + k}
+                for k in seeds]  # fmt: skip
+        _write(tmp_path / name / "trials.csv", tcols, rows)
     text = report.build_report(
         tmp_path / "docs" / "README.md",
         sweep_dir=tmp_path / "ours",
@@ -227,6 +239,15 @@ def test_report_sets_every_comparison_sweep_beside_ours(tmp_path):
     ).read_text()
     assert "| eb8 | sac (sac) | 5 |" in text and "| eb8 | sac (sac-offline) | 5 |" in text
     assert "recovery-rl 0.50 against sac (sac-offline) 2.00 violations per success (fewer)" in text
+    rows = {tuple(c.strip() for c in ln.split("|")[2:4]): ln for ln in text.splitlines()
+            if ln.startswith("| eb8 | sac (")}  # fmt: skip
+    success = rows[("sac (sac)", "training success rate")]
+    assert "0.62 [" in success and success.rstrip(" |").endswith("recovery-rl better")
+    ended = rows[("sac (sac)", "episodes ended by a violation, per episode")]
+    assert "| 1 [1, 1] (n=10) |" in ended and ended.rstrip(" |").endswith("recovery-rl better")
+    # The same seeds: no difference either way.
+    same = rows[("sac (sac-offline)", "training success rate")]
+    assert "| 0.5 [" in same and same.rstrip(" |").endswith("inconclusive")
 
 
 def test_eb4_fewer_than_eb8_ef7_reads_the_seeds():
