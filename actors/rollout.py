@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import uuid
 from collections.abc import Mapping
 from typing import Any
 
@@ -153,6 +154,9 @@ class RolloutActor:
         self.seed = actor_seed(seed, index)
         self._make_agent(_as_config(agent_config))
         self.version = -1  # no weights from the learner yet
+        # A new token each time the constructor runs: the driver tells a restarted actor by it
+        # even where the restart left no other trace (weights resent before it collected).
+        self.incarnation = uuid.uuid4().hex
         env_kwargs: dict[str, Any] = {
             "task": task,
             "config": config,
@@ -435,6 +439,7 @@ class RolloutActor:
             "steps": len(rew),
             "actor": self.index,
             "version": self.version,
+            "incarnation": self.incarnation,
         }
         if self.cost_names:
             n_costs = len(self.cost_names)

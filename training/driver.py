@@ -167,6 +167,7 @@ class Driver:
         self.steps_per_actor = [0] * len(actors)  # arrived, this session
         self.train_inflight = 0
         self.sent_version = [-1] * len(actors)
+        self.incarnations: list[str | None] = [None] * len(actors)  # each actor's last
         self.version, self.weights = backend.publish(learner)
         ev = eval_every
         self.next_eval = (self.updates // ev + 1) * ev if ev else None
@@ -254,9 +255,12 @@ class Driver:
         except self.backend.actor_errors as e:
             self._on_actor_failure(i, e)
             return
-        if frag["version"] < expected_version:
+        seen, self.incarnations[i] = self.incarnations[i], frag.get("incarnation")
+        if frag["version"] < expected_version or seen not in (None, self.incarnations[i]):
             # The actor was restarted in between (its constructor ran again): resend weights.
             # Its fragment is still a valid transition stream (acting with initial weights).
+            # A restart that no request failed for and whose actor got the weights anyway
+            # (sent after it came back) shows only in its new incarnation.
             self.sent_version[i] = -1
             self.restarts += 1
             print(f"rollout actor {i} was restarted; weights are sent again", file=sys.stderr)
@@ -325,6 +329,7 @@ class Driver:
         self.failures += 1
         self.restarts += 1
         self.sent_version[i] = -1
+        self.incarnations[i] = None  # counted here: the next fragment names the new one
         print(
             f"rollout actor {i} failed ({type(err).__name__}); its fragment is dropped",
             file=sys.stderr,

@@ -83,6 +83,11 @@ def test_set_weights_by_version_and_seeding():
     fa, fb, fc = a.collect(5), b.collect(5), c.collect(5)
     np.testing.assert_array_equal(fa["task"]["action"], fb["task"]["action"])
     assert not np.array_equal(fa["task"]["action"], fc["task"]["action"])
+    # The same actor built again (as Ray restarts one) names a new incarnation in its
+    # fragments, which the driver tells a restart by; one actor keeps its own.
+    assert (
+        fa["incarnation"] != fb["incarnation"] and a.collect(1)["incarnation"] == fa["incarnation"]
+    )
     assert actor_seed(3, 1) != actor_seed(3, 2)
 
     other = Agent(maze_agent_config(7))

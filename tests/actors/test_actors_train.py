@@ -215,6 +215,7 @@ def test_more_actors_than_cpus_is_a_clear_error(ray_local, tmp_path, capsys):
 def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_path, capsys):
     import os
     import signal
+    import time
 
     ray = ray_local
 
@@ -228,10 +229,15 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
                 self._submit_collects()  # a request in flight on actor 0 ...
                 pid = ray.get(self.actors[0].__ray_call__.remote(lambda actor: os.getpid()))
                 os.kill(pid, signal.SIGKILL)  # ... dies with its worker process
-                # Let Ray notice the death before the driver goes on: on a loaded machine the
-                # other actor could otherwise collect every remaining step first.
-                lost = [r for r, p in self.pending.items() if p[0] == "collect" and p[1] == 0]
-                ray.wait(lost, timeout=120)
+                # Let Ray bring the actor back before the driver goes on: on a loaded machine
+                # the other actor could otherwise collect every remaining step first.
+                deadline = time.monotonic() + 120
+                while time.monotonic() < deadline:
+                    try:
+                        ray.get(self.actors[0].ping.remote(), timeout=10)
+                        break
+                    except Exception:  # still restarting: its requests fail at once
+                        time.sleep(0.5)
 
     out = tmp_path / "ft"
     cfg = TrainConfig(
@@ -246,8 +252,9 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     assert "rollout actor 0 " in captured.err and "gone for good" not in captured.err
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
     counters = meta["extra"]["counters"]
-    # Whether the request in flight failed with the actor or Ray re-delivered it to the
-    # restarted actor is a race; either way the restart is noticed and the count exact.
+    # Whether a request was in flight to fail with the actor (the rate limit may hold it back)
+    # is a race; either way the restart is noticed (by the failure or by the new incarnation
+    # of the actor) and the count exact.
     assert counters["actor_restarts"] >= 1 and counters["actor_failures"] in (0, 1)
     assert counters["env_steps"] == 400 and sum(counters["steps_per_actor"]) == 400
     assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (400, 9)
@@ -255,7 +262,10 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     assert counters["episodes"] == len(rows)
     # The restarted actor collected again after the kill, with the weights sent again ...
     assert any(r["actor"] == 0 and r["env_steps"] > KillOnce.killed_at + 50 for r in rows)
-    assert all(r["version"] >= 0 for r in rows)
+    # Only a request that was queued when actor 0 died can have run on it before the weights
+    # came again (the driver then counts the restart and sends them): one fragment at most.
+    unweighted = [(r["actor"], r["env_steps"]) for r in rows if r["version"] < 0]
+    assert len(set(unweighted)) <= 1 and all(a == 0 for a, _ in unweighted), unweighted
     # ... and the final checkpoint holds both actors' streams, so a resume can continue them.
     assert (out / CHECKPOINT_DIR / ACTORS_FILE).is_file()
 
