@@ -122,12 +122,18 @@ def beside_paper_markdown(
     ]
 
 
-def _rates(rows: list[dict[str, str]] | None, config: str, num: str, den: str) -> list[float]:
-    """Per seed, ``num / den`` of the rows of one config (Recovery RL's where rows of several
-    learners are mixed), seeds without episodes left out."""
+def seed_rates(
+    rows: list[dict[str, str]] | None,
+    config: str,
+    num: str,
+    den: str,
+    learner: str | None = "recovery-rl",
+) -> list[float]:
+    """Per seed, ``num / den`` of the rows of one config (of `learner` where rows of several
+    learners are mixed; None: every row), seeds without episodes left out."""
     out = []
     for r in rows or []:
-        if r.get("config") != config or learner_name(r) != "recovery-rl":
+        if r.get("config") != config or (learner is not None and learner_name(r) != learner):
             continue
         n, d = number(r.get(num)), number(r.get(den))
         if d > 0 and not math.isnan(n):
@@ -174,7 +180,7 @@ def paper_faithful_markdown(
             if table == "deploy_runs":
                 rows_d = [r for r in rows_d or [] if r.get("mode") == "layer"]
                 rows_f = [r for r in rows_f or [] if r.get("mode") == "layer"]
-            d, f = _rates(rows_d, c, num, den), _rates(rows_f, c, num, den)
+            d, f = seed_rates(rows_d, c, num, den), seed_rates(rows_f, c, num, den)
             if not d or not f:
                 cells.append([c, label, "-" if not d else iqm_interval([d]), "-", "-", "-"])
                 continue

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from maze.config import VIOLATION_TYPES, config_order
+from training.comparison_tables import SOURCE_KEY, arm_name, comparison_intervals_markdown
 from training.config import LEARNERS, TrainConfig, learner_name
 from training.deployment_tables import deploy_markdown
 from training.eval_files import Dirs, input_dirs, read_csv, read_run_info, versions
@@ -83,10 +84,6 @@ def _csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
     other (None where none has it)."""
     tables = [read_csv(d / name) for d in input_dirs(spec) if (d / name).is_file()]
     return [r for t in tables for r in t] if tables else None
-
-
-#: The key under which `_tagged_csv` keeps each row's source directory.
-SOURCE_KEY = "_source"
 
 
 def _tagged_csv(spec: Dirs, name: str) -> list[dict[str, str]] | None:
@@ -219,7 +216,7 @@ def _comparison_section(
         rows.append(a)
         va = number(a.get("violations_per_success"))
         for r in theirs[c]:
-            b = {**r, "learner": _arm_name(r, several)}
+            b = {**r, "learner": arm_name(r, several)}
             rows.append(b)
             vb = number(b.get("violations_per_success"))
             fewer = not math.isnan(va) and (math.isnan(vb) or va < vb)
@@ -230,14 +227,6 @@ def _comparison_section(
             )
     learners = list(dict.fromkeys(r["learner"] for r in rows))
     return [*_learners_section(rows, learners), "; ".join(verdicts) + ".", ""]
-
-
-def _arm_name(row: dict[str, str], several: bool) -> str:
-    """A comparison row's learner, with its grid point where it has one, and its sweep's
-    directory where there are several."""
-    name = learner_name(row)
-    name = f"{name} {row['variant']}" if row.get("variant") else name
-    return f"{name} ({row[SOURCE_KEY]})" if several and row.get(SOURCE_KEY) else name
 
 
 def _trial_params(sweep_dir: Dirs) -> list[dict[str, Any]]:
@@ -554,73 +543,10 @@ def _training_section(
         comparison = _tagged_csv(comparison_dir, "summary.csv")
         out += ["## Training violations against a comparison learner", ""]
         out += _comparison_section(sweep, comparison)
-        out += _comparison_intervals(
+        out += comparison_intervals_markdown(
             _csv(sweep_dir, "trials.csv"), _tagged_csv(comparison_dir, "trials.csv")
         )
     return out
-
-
-#: The per-seed measures `_comparison_intervals` compares: label, numerator column of
-#: trials.csv (over the seed's episodes), and whether higher is better.
-_COMPARED = (
-    ("training success rate", "successes", True),
-    ("episodes ended by a violation, per episode", "terminal_violations", False),
-)
-
-
-def _comparison_intervals(
-    trials: list[dict[str, str]] | None, comparison: list[dict[str, str]] | None
-) -> list[str]:
-    """Per config, the sweep's learner (Recovery RL) seed by seed against each comparison
-    learner's seeds (trials.csv): the training success rate and the share of episodes a
-    violation ended, each as the IQM over seeds with its bootstrap interval, and the
-    probability that a seed of the sweep's learner does better, with its verdict. [] without
-    both tables."""
-    from training.intervals import iqm_interval, probability_of_improvement, verdict
-
-    if not trials or not comparison:
-        return []
-    ours, _ = one_learner(trials)
-    several = len({r.get(SOURCE_KEY) for r in comparison}) > 1
-    arms: dict[tuple[str, str], list[dict[str, str]]] = {}
-    for r in comparison:
-        arms.setdefault((r["config"], _arm_name(r, several)), []).append(r)
-
-    def rates(rows: list[dict[str, str]], config: str, column: str) -> list[float]:
-        out = []
-        for r in rows:
-            n, k = number(r.get("episodes")), number(r.get(column))
-            if r["config"] == config and n > 0 and not math.isnan(k):
-                out.append(k / n)
-        return out
-
-    mine = learner_name(ours[0]) if ours else "recovery-rl"
-    cells = []
-    for config in config_order({c for c, _ in arms}):
-        for (c, name), rows in arms.items():
-            if c != config:
-                continue
-            for label, column, higher in _COMPARED:
-                a, b = rates(ours, c, column), rates(rows, c, column)
-                if not a or not b:
-                    continue
-                sign = 1.0 if higher else -1.0  # "better": higher, or fewer violations
-                pi = probability_of_improvement([sign * v for v in a], [sign * v for v in b])
-                v = verdict(pi, 0.5)
-                text = {"holds": f"{mine} better", "does not hold": f"{mine} not better"}
-                cells.append([c, name, label, iqm_interval([a]), iqm_interval([b]), pi,
-                              text.get(v, "inconclusive")])  # fmt: skip
-    if not cells:
-        return []
-    header = ["config", "against", "measure", f"{mine}: IQM [95 %] (n)",
-              "against: IQM [95 %] (n)", f"P(a {mine} seed better) [95 %]", "verdict"]  # fmt: skip
-    return [
-        "Seed by seed (each seed's rate over its training episodes), with 95 % bootstrap "
-        "intervals:",
-        "",
-        *markdown_table(header, cells),
-        "",
-    ]
 
 
 def _deploy_section(
