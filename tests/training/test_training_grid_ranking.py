@@ -12,12 +12,12 @@ from training.sweep_plan import Trial
 from training.sweep_tables import write_table
 
 
-def _trial(variant: str, seed: int, ratio: float, successes: int = 10) -> Trial:
+def _trial(variant: str, seed: int, ratio: float, successes: int = 10, ended: int = 2) -> Trial:
     record = {
         "episodes": 20, "successes": successes, "success_violation_ratio": ratio,
         "violations_total": 5, "env_steps_done": 1000, "updates": 900,
         **{f"violations_{k}": 1 for k in ("force", "tank", "flow")},
-        "terminal_violations": 2, "energy_per_episode": 3.0,
+        "terminal_violations": ended, "energy_per_episode": 3.0,
     }  # fmt: skip
     return Trial(
         "eb8", seed, Path(f"/x/{variant}/eb8/seed{seed}"), {"env_steps": 1000},
@@ -40,6 +40,24 @@ def test_grid_points_are_ranked_by_the_ratio_with_the_papers_score():
     assert any(
         "| sac-lag | eb8 | 1 | cost_limit=0.5 | 3 |" in ln and "| best |" in ln for ln in lines
     )
+
+
+def test_equal_scores_are_ordered_by_the_share_of_episodes_a_violation_ended():
+    # No seed of any point reached the exit (ratio 0 everywhere): the safer point comes first,
+    # whatever the grid's order.
+    ended = {"kp=0.5": (19, 18), "kp=1": (12, 11), "kp=2": (15, 16)}
+    trials = [
+        _trial(v, s, 0.0, successes=0, ended=e) for v, es in ended.items() for s, e in enumerate(es)
+    ]
+    rows = rank(trials)
+    assert [r["variant"] for r in rows] == ["kp=1", "kp=2", "kp=0.5"]
+    assert rows[0]["violation_ended_share_iqm"] == pytest.approx(11.5 / 20)
+    # The score still comes first: a point with a success beats a safer one without.
+    trials.append(_trial("kp=4", 0, 0.1, successes=1, ended=20))
+    trials.append(_trial("kp=4", 1, 0.1, successes=1, ended=20))
+    assert rank(trials)[0]["variant"] == "kp=4"
+    lines = ranking_markdown(rank(trials))
+    assert any("fewer" in ln and "first" in ln for ln in lines)
 
 
 def test_no_grid_no_ranking(tmp_path):
