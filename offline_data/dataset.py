@@ -229,6 +229,26 @@ class OfflineDataset:
         alone."""
         return risk_records(self.for_config(config), cost, self.task)
 
+    def cost_records(
+        self, config: str | ExperimentConfig | dict[str, Any], constraints: tuple[str, ...]
+    ) -> dict[str, np.ndarray]:
+        """``config``'s transitions as SAC-Lagrangian cost records (`learner.CostReplay`'s
+        layout): as `risk_records`, with ``cost`` (N, len(constraints)), one column per
+        constraint, 1 where the transition violates it at ``config``'s thresholds, as the
+        rollout actor records its online costs."""
+        unknown = [k for k in constraints if k not in ("force", "tank", "flow")]
+        if not constraints or unknown:
+            raise ValueError(
+                f"constraints={list(constraints)!r}: expected one or more of "
+                "['force', 'tank', 'flow']"
+            )
+        cfg = ExperimentConfig.parse(config)
+        _, valid = self.labels_for(cfg)
+        viol = self.violations_for(cfg)
+        out = risk_records(self.for_config(cfg), "enforced", self.task)
+        out["cost"] = np.stack([viol[k][valid] for k in constraints], axis=1).astype(np.float32)
+        return out
+
     def task_records(
         self,
         config: str | ExperimentConfig | dict[str, Any],

@@ -277,13 +277,14 @@ class TrainConfig:
         default=None, metadata=_meta("pretrain", "train", metavar="DIR")
     )
     """offline data: DIR, auto (collect to OUT/offline), none; unset: auto for recovery-rl
-    (plain SAC: the data only seed its task replay, without pre-training)"""
+    (plain SAC: the data only seed its task replay; SAC-Lagrangian: its task and cost replays;
+    neither pre-trains)"""
     offline_replay: Literal["auto", "none", "risk", "task", "both"] = field(
         default="auto", metadata=_meta("pretrain", "train")
     )
-    """after pre-training the offline data stay in the risk replay (the reference's), seed the
-    task replay (reward recomputed in the run's form), both, or neither; auto: both when the
-    run pre-trains on offline data"""
+    """after pre-training the offline data stay in the risk replay (the reference's;
+    SAC-Lagrangian: its cost replay), seed the task replay (reward recomputed in the run's
+    form), both, or neither; auto: both when the run reads offline data (plain SAC: task)"""
 
     # -- evaluation -----------------------------------------------------------------------
     eval_every: int = field(default=5000, metadata=_meta("eval", "output", at_least=0))
@@ -344,11 +345,6 @@ class TrainConfig:
                     f"--offline-replay={self.offline_replay} with --learner sac: plain SAC "
                     "has no risk replay; its offline data seed the task replay (auto or task)"
                 )
-            if self.learner == "sac-lag":
-                raise ValueError(
-                    "--pretrain-data with --learner sac-lag: SAC-Lagrangian has no safety "
-                    "critic or recovery policy to pre-train"
-                )
         if (
             self.offline_replay not in ("auto", "none")
             and self.pretrain_source == "none"
@@ -380,6 +376,7 @@ class TrainConfig:
         if self.pretrain_source == "none":
             return "none"
         # Plain SAC has no risk replay and nothing to pre-train: the data seed its task replay.
+        # SAC-Lagrangian's cost replay takes them as its costs (one column per constraint).
         return "task" if self.learner == "sac" else "both"
 
     @property

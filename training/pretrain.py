@@ -52,8 +52,11 @@ def offline_risk_records(
     energy_cost: float = 0.0,
     flow_cost: float = 0.0,
     task: str | None = None,
+    constraints: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """The risk records of experiment `config` in the offline dataset at `path`, with counts;
+    with `constraints` also SAC-Lagrangian's cost records (``cost_records``, one cost column
+    per constraint);
     with `reward` (a ``maze.reward.REWARDS`` form) also its task records (``task_records``, with
     `energy_cost` per joule the step drew and `flow_cost`, as the env's);
     `cost` "force" makes the records' cost the force violation alone (``--risk-cost``).
@@ -85,6 +88,7 @@ def offline_risk_records(
         "task_records": None
         if reward is None
         else dataset.task_records(config, reward, energy_cost, flow_cost),
+        "cost_records": None if constraints is None else dataset.cost_records(config, constraints),
         "path": str(path),
         "transitions": len(records["cost"]),
         "violations": n_viol,

@@ -195,6 +195,13 @@ def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, A
     run's risk cost, reward form and energy cost."""
     from training.pretrain import offline_risk_records
 
+    constraints = None
+    if cfg.learner == "sac-lag":
+        from maze.config import VIOLATION_TYPES
+
+        # Its cost critics learn from one cost column per enforced constraint, online and
+        # offline alike (`actors.rollout`).
+        constraints = tuple(k for k in VIOLATION_TYPES if k in exp.enforce)
     return offline_risk_records(
         path,
         exp.with_budget_margin(cfg.budget_margin),
@@ -204,6 +211,7 @@ def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, A
         cfg.effective_energy_cost,
         cfg.effective_flow_cost,
         task=cfg.task,
+        constraints=constraints,
     )
 
 
@@ -522,7 +530,9 @@ class SeedRun:
         after the pre-training (``--offline-replay``); None for what does not."""
         keep = self.cfg.offline_kept
         task = pretrain["task_records"] if keep in ("task", "both") else None
-        risk = pretrain["records"] if keep in ("risk", "both") else None
+        # SAC-Lagrangian's second replay is its cost replay, with a column per constraint.
+        second = pretrain["cost_records"] if self.cfg.learner == "sac-lag" else pretrain["records"]
+        risk = second if keep in ("risk", "both") else None
         return task, risk
 
     def pretrain_record(
@@ -530,7 +540,7 @@ class SeedRun:
     ) -> dict[str, Any]:
         """The run metadata of a pre-training (and its log line)."""
         cfg = self.cfg
-        sac = cfg.learner == "sac"  # the data only seed its task replay
+        sac = cfg.learner in ("sac", "sac-lag")  # the data only seed the replays
         meta = {
             "data": pretrain["path"],
             "transitions": pretrain["transitions"],
@@ -541,9 +551,14 @@ class SeedRun:
             "seconds": round(seconds, 2),
         }
         if sac:
+            replays = {
+                "task": "task replay",
+                "risk": "cost replay",
+                "both": "task and cost replays",
+            }
             self.log(
-                f"seeded the task replay with {pretrain['transitions']} offline transitions "
-                f"({pretrain['violations']} violations), {meta['seconds']} s"
+                f"seeded the {replays[cfg.offline_kept]} with {pretrain['transitions']} offline "
+                f"transitions ({pretrain['violations']} violations), {meta['seconds']} s"
             )
             return meta
         self.log(

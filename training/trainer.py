@@ -297,8 +297,9 @@ def _pretrain(
     """Every seed's safety critic and recovery policy pre-trained on the offline records, which
     then join the learner's replays as the config keeps them."""
     t = time.perf_counter()
-    if runs[0].cfg.learner == "sac":
-        # Plain SAC has no safety critic to pre-train: the data only seed its task replay.
+    if runs[0].cfg.learner in ("sac", "sac-lag"):
+        # Plain SAC and SAC-Lagrangian have no safety critic to pre-train: the data only seed
+        # their replays (SAC-Lagrangian's cost replay too, where the config keeps it).
         per_seed = [{"risk_loss": math.nan} for _ in runs]
     else:
         per_seed = backend.get(backend.base.call(learner, "pretrain", records["records"], updates))

@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from maze.config import ExperimentConfig
 from offline_data.collect import collect
 from offline_data.dataset import load
 from training import TrainConfig, train
@@ -87,3 +88,38 @@ def test_plain_sac_with_offline_data_seeds_its_task_replay(data, tmp_path):
     )
     with pytest.raises(ValueError, match="no risk replay"):
         cfg.replace(offline_replay="both").validate()
+
+
+@pytest.mark.slow
+def test_sac_lagrangian_with_offline_data_seeds_its_task_and_cost_replays(data, tmp_path):
+    out = tmp_path / "sac-lag"
+    cfg = TrainConfig(
+        learner="sac-lag", config="eb8", ray=False, env_steps=60, warmup=30, random_warmup=30,
+        max_steps=30, pretrain_data=str(data), progress=False, out=str(out), rerun="none",
+        eval_every=0,
+    )  # fmt: skip
+    assert cfg.validate().offline_kept == "both"  # its cost replay takes the costs
+    dataset = load(data)
+    # Labelled as the training env ends its episodes: at the budget less its margin.
+    eb8 = ExperimentConfig.parse("eb8").with_budget_margin(cfg.budget_margin)
+    costs = dataset.cost_records(eb8, ("force", "tank"))
+    n = len(costs["cost"])
+    assert costs["cost"].shape == (n, 2) and costs["cost"].any()
+    # A column per constraint: the force column is the force-only risk cost, and a row costs
+    # where any enforced constraint is violated.
+    np.testing.assert_array_equal(costs["cost"][:, 0], dataset.risk_records(eb8, "force")["cost"])
+    np.testing.assert_array_equal(
+        costs["cost"].any(axis=1), dataset.risk_records(eb8)["cost"] > 0
+    )
+    result = train(cfg)
+    assert result.env_steps == 60
+    task_n, _ = _replay_rows(out, "task_replay")
+    cost_n, cost = _replay_rows(out, "risk_replay")
+    assert (task_n, cost_n) == (60 + n, 60 + n)
+    np.testing.assert_array_equal(cost["cost"][:n], costs["cost"])
+    meta = json.loads((out / "checkpoint" / "meta.json").read_text())
+    assert meta["config"]["constraints"] == ["force", "tank"]
+    pretrain = meta["extra"]["run"]["pretrain"]
+    assert (pretrain["updates"], pretrain["kept_in_replay"]) == (0, "both")  # no pre-training
+    with pytest.raises(ValueError, match="constraints=\\['wall'\\]"):
+        dataset.cost_records("eb8", ("wall",))

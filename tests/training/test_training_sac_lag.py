@@ -127,13 +127,14 @@ def test_the_learner_option_and_its_checks():
     cfg = from_namespace(TrainConfig, ns)
     assert (cfg.learner, cfg.cost_limit, cfg.lagrange_ki) == ("sac-lag", 0.2, 0.5)
     assert cfg.validate().pretrain_source == "none"
+    # Offline data seed its task and cost replays (nothing to pre-train).
+    assert cfg.replace(pretrain_data="d").validate().offline_kept == "both"
     with pytest.raises(SystemExit):
         p.parse_args(["--learner", "ppo"])
     assert TrainConfig(learner="sac").pretrain_source == "none"
     with pytest.raises(ValueError, match="cannot be combined with --learner sac-lag"):
         from_namespace(TrainConfig, p.parse_args(["--no-recovery", "--learner", "sac-lag"]))
     for changes, message in [
-        ({"learner": "sac-lag", "pretrain_data": "d"}, "nothing|no safety critic"),
         ({"learner": "sac", "pretrain_data": "d", "offline_replay": "risk"}, "no risk replay"),
         ({"cost_limit": -0.1}, "--cost-limit=-0.1"),
         ({"lagrange_kd": float("inf")}, "--lagrange-kd=inf"),
