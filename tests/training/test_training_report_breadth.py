@@ -293,3 +293,8 @@ def test_deployment_claims_read_each_seed_behind_the_layer():
     slow = _deployed({"agnostic": [(2.0, 3.0)] * 3, "eb8": [(1.0, 4.0)] * 3})
     assert report_claims.claim_eb8_as_fast(slow)[0] == verdicts.FAILS
     assert report_claims.claim_eb4_most_efficient(slow)[0] == "not tested"
+
+
+def test_a_directory_is_named_by_itself_unless_another_shares_its_name(tmp_path):
+    dirs = [tmp_path / "sweep-sac", tmp_path / "sac-lag" / "sweep", tmp_path / "sac-data" / "sweep"]
+    assert [report._label(d, dirs) for d in dirs] == ["sweep-sac", "sac-lag", "sac-data"]
