@@ -106,9 +106,10 @@ def _run_info(spec: Dirs) -> dict[str, Any] | None:
 
 
 def _label(d: Path, dirs: list[Path]) -> str:
-    """A directory's name among several: its own where no other has it, else its parent's (the
-    breadth's ``<config>/sweep``)."""
-    return d.name if [x.name for x in dirs].count(d.name) == 1 else d.parent.name
+    """A directory's name among several: its own where no other has it, else its parent's, and
+    the parent's for the breadth's layout ``<name>/sweep`` too."""
+    unique = [x.name for x in dirs].count(d.name) == 1
+    return d.name if unique and d.name != "sweep" else d.parent.name
 
 
 def _figure(report_dir: Path, spec: Dirs, name: str, alt: str) -> list[str]:

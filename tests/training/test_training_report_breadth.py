@@ -298,3 +298,5 @@ def test_deployment_claims_read_each_seed_behind_the_layer():
 def test_a_directory_is_named_by_itself_unless_another_shares_its_name(tmp_path):
     dirs = [tmp_path / "sweep-sac", tmp_path / "sac-lag" / "sweep", tmp_path / "sac-data" / "sweep"]
     assert [report._label(d, dirs) for d in dirs] == ["sweep-sac", "sac-lag", "sac-data"]
+    # The breadth's layout names the parent even where one "sweep" is among other names.
+    assert [report._label(d, dirs[:2]) for d in dirs[:2]] == ["sweep-sac", "sac-lag"]
