@@ -108,9 +108,7 @@ def test_sac_lagrangian_with_offline_data_seeds_its_task_and_cost_replays(data, 
     # A column per constraint: the force column is the force-only risk cost, and a row costs
     # where any enforced constraint is violated.
     np.testing.assert_array_equal(costs["cost"][:, 0], dataset.risk_records(eb8, "force")["cost"])
-    np.testing.assert_array_equal(
-        costs["cost"].any(axis=1), dataset.risk_records(eb8)["cost"] > 0
-    )
+    np.testing.assert_array_equal(costs["cost"].any(axis=1), dataset.risk_records(eb8)["cost"] > 0)
     result = train(cfg)
     assert result.env_steps == 60
     task_n, _ = _replay_rows(out, "task_replay")
