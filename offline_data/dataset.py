@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from maze.config import ExperimentConfig
+from maze.config import VIOLATION_TYPES, ExperimentConfig
 from offline_data.behaviour import BehaviourParams
 from offline_data.labels import (
     REPORTED_CONFIGS,
@@ -236,11 +236,11 @@ class OfflineDataset:
         layout): as `risk_records`, with ``cost`` (N, len(constraints)), one column per
         constraint, 1 where the transition violates it at ``config``'s thresholds, as the
         rollout actor records its online costs."""
-        unknown = [k for k in constraints if k not in ("force", "tank", "flow")]
+        unknown = [k for k in constraints if k not in VIOLATION_TYPES]
         if not constraints or unknown:
             raise ValueError(
                 f"constraints={list(constraints)!r}: expected one or more of "
-                "['force', 'tank', 'flow']"
+                f"{list(VIOLATION_TYPES)}"
             )
         cfg = ExperimentConfig.parse(config)
         _, valid = self.labels_for(cfg)

@@ -340,6 +340,11 @@ class TrainConfig:
                     "--pretrain-data cannot be combined with --resume (the resumed "
                     "agent was already trained)"
                 )
+            if not self.pretrains and self.offline_replay == "none":
+                raise ValueError(
+                    f"--offline-replay=none with --learner {self.learner}: it pre-trains "
+                    "nothing, so its offline data would go unused; leave --pretrain-data out"
+                )
             if self.learner == "sac" and self.offline_replay not in ("auto", "task"):
                 raise ValueError(
                     f"--offline-replay={self.offline_replay} with --learner sac: plain SAC "
@@ -355,6 +360,12 @@ class TrainConfig:
                 f"--offline-replay={self.offline_replay}: this run reads no offline data "
                 "(it needs Recovery RL with --pretrain-data DIR or auto)"
             )
+
+    @property
+    def pretrains(self) -> bool:
+        """Whether offline data pre-train the learner (Recovery RL's safety critic and recovery
+        policy); plain SAC and SAC-Lagrangian only keep them in their replays."""
+        return self.learner == "recovery-rl"
 
     @property
     def pretrain_source(self) -> str:

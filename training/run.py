@@ -121,11 +121,8 @@ def agent_config(cfg: TrainConfig, experiment: Any) -> Any:
     }
     derived: dict[str, Any] = {"use_recovery": cfg.learner == "recovery-rl"}
     if sac_lag:
-        from maze.config import VIOLATION_TYPES
-
-        enforced = experiment.enforce
         derived["algorithm"] = "sac-lag"
-        derived["constraints"] = tuple(k for k in VIOLATION_TYPES if k in enforced)
+        derived["constraints"] = cost_constraints(experiment)
     return maze_agent_config(risk_state=cfg.risk_state, task=cfg.task, **shared, **derived)
 
 
@@ -189,19 +186,23 @@ def prepare(cfg: TrainConfig) -> Plan:
     return Plan(cfg, exp, run_dir, resume, pretrain, collect_into, sink)
 
 
+def cost_constraints(experiment: Any) -> tuple[str, ...]:
+    """SAC-Lagrangian's constraints in an experiment: those it enforces, in `VIOLATION_TYPES`
+    order (one cost critic and one cost column each)."""
+    from maze.config import VIOLATION_TYPES
+
+    return tuple(k for k in VIOLATION_TYPES if k in experiment.enforce)
+
+
 def offline_records(cfg: TrainConfig, exp: Any, path: str | Path) -> dict[str, Any]:
     """The run's pre-training records from the offline data at `path`: labelled as the
     training env ends its episodes (at the budget tightened by `budget_margin`), with the
     run's risk cost, reward form and energy cost."""
     from training.pretrain import offline_risk_records
 
-    constraints = None
-    if cfg.learner == "sac-lag":
-        from maze.config import VIOLATION_TYPES
-
-        # Its cost critics learn from one cost column per enforced constraint, online and
-        # offline alike (`actors.rollout`).
-        constraints = tuple(k for k in VIOLATION_TYPES if k in exp.enforce)
+    # SAC-Lagrangian's cost critics learn from one cost column per enforced constraint, online
+    # and offline alike (`actors.rollout`).
+    constraints = cost_constraints(exp) if cfg.learner == "sac-lag" else None
     return offline_risk_records(
         path,
         exp.with_budget_margin(cfg.budget_margin),
@@ -540,7 +541,7 @@ class SeedRun:
     ) -> dict[str, Any]:
         """The run metadata of a pre-training (and its log line)."""
         cfg = self.cfg
-        sac = cfg.learner in ("sac", "sac-lag")  # the data only seed the replays
+        sac = not cfg.pretrains  # the data only seed the replays
         meta = {
             "data": pretrain["path"],
             "transitions": pretrain["transitions"],

@@ -297,7 +297,7 @@ def _pretrain(
     """Every seed's safety critic and recovery policy pre-trained on the offline records, which
     then join the learner's replays as the config keeps them."""
     t = time.perf_counter()
-    if runs[0].cfg.learner in ("sac", "sac-lag"):
+    if not runs[0].cfg.pretrains:
         # Plain SAC and SAC-Lagrangian have no safety critic to pre-train: the data only seed
         # their replays (SAC-Lagrangian's cost replay too, where the config keeps it).
         per_seed = [{"risk_loss": math.nan} for _ in runs]

@@ -129,6 +129,8 @@ def test_the_learner_option_and_its_checks():
     assert cfg.validate().pretrain_source == "none"
     # Offline data seed its task and cost replays (nothing to pre-train).
     assert cfg.replace(pretrain_data="d").validate().offline_kept == "both"
+    with pytest.raises(ValueError, match="--offline-replay=none with --learner sac-lag"):
+        cfg.replace(pretrain_data="d", offline_replay="none").validate()
     with pytest.raises(SystemExit):
         p.parse_args(["--learner", "ppo"])
     assert TrainConfig(learner="sac").pretrain_source == "none"
