@@ -461,6 +461,7 @@ def build_report(
             "counts": _csv(sweep_dir, "counts.csv"),
             "model_test_runs": model_test_runs,
             "efficiency_claims": _csv(efficiency_dir, "efficiency_claims.csv"),
+            "shaping_effects": _shaping_effects(shaping_dir),
         }
     )
     out += [
@@ -469,6 +470,13 @@ def build_report(
     ]
     path.write_text("\n".join(out), encoding="utf-8")
     return path
+
+
+def _shaping_effects(shaping_dir: Dirs) -> list[dict[str, Any]] | None:
+    """The 2 x 2's effects (`training.shaping.effects`), which claim 3 quotes; None without it."""
+    from training.shaping import effects, read_cells
+
+    return None if shaping_dir is None else effects(read_cells(input_dirs(shaping_dir)))
 
 
 def _efficiency_section(report_dir: Path, efficiency_dir: Dirs, shaping_dir: Dirs) -> list[str]:

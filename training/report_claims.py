@@ -26,6 +26,7 @@ parts combines them with `training.verdicts.combine`. Config names are ordered w
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -142,7 +143,26 @@ def claim_aware_efficiency(data: Tables) -> tuple[str, str]:
         "behind the layer over tank budgets and flow limits, paired episodes, the seed as the "
         "unit (docs/results/efficiency): " + "; ".join(parts)
     )
-    return combine(verdicts), text
+    return combine(verdicts), text + _shaping_words(data.get("shaping_effects") or [])
+
+
+def _shaping_words(effects: list[dict[str, Any]]) -> str:
+    """What the 2 x 2 of constraint and reward shaping (`training.shaping`) says of the
+    commanded power: in how many settings each factor alone lowers it; "" without the 2 x 2."""
+    power = [e for e in effects if e["figure"] == "commanded_power_w"]
+    if not power:
+        return ""
+
+    def lowers(prefix: str) -> str:
+        mine = [e for e in power if e["effect"].startswith(prefix)]
+        return f"{sum(e['words'] == 'lowers' for e in mine)} of {len(mine)}"
+
+    return (
+        "; the 2 x 2 of constraint and reward shaping (agnostic and the aware config, each "
+        "trained with and without the energy cost): the training constraint alone lowers the "
+        f"commanded power in {lowers('constraint')} settings, the energy cost in the reward "
+        f"in {lowers('shaping')}"
+    )
 
 
 def claim_aware_drain_rate(data: Tables) -> tuple[str, str]:

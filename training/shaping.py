@@ -161,8 +161,9 @@ def shaping_markdown(dirs: Sequence[Path]) -> list[str]:
     header = ["E_up [J]", "flow limit [W]", "figure",
               *(f"{c}, energy cost {k:g}" for c, k in cells)]  # fmt: skip
     lines += [*markdown_table(header, body), ""]
-    eff = [[e["budget"], e["flow"], e["figure"], e["effect"], str(e["interval"]), e["words"]]
-           for e in effects(rows)]  # fmt: skip
+    label = {col: f"{words} [{unit}]" for col, words, unit in FIGURES}
+    eff = [[e["budget"], e["flow"], label[e["figure"]], e["effect"], str(e["interval"]),
+            e["words"]] for e in effects(rows)]  # fmt: skip
     lines += markdown_table(
         ["E_up [J]", "flow limit [W]", "figure", "effect", "difference [95 %]", "reading"], eff
     )

@@ -6,14 +6,17 @@ otherwise)."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 HOLDS, FAILS, INCONCLUSIVE, UNTESTED = "holds", "does not hold", "inconclusive", "not tested"
 
 #: The tables the claims read, by name: ``deploy`` (deploy_summary.csv), ``deploy_runs``
 #: (deploy_runs.csv: one row per model and mode), ``sweep`` (summary.csv, with each row's
 #: mean env steps), ``trials`` (trials.csv: one row per seed), ``counts`` (counts.csv: each
-#: seed's cumulative training counts), ``model_test_runs`` and ``efficiency_claims``.
-Tables = dict[str, list[dict[str, str]] | None]
+#: seed's cumulative training counts), ``model_test_runs``, ``efficiency_claims`` and
+#: ``shaping_effects`` (the 2 x 2's effects, `training.shaping.effects`: rows of values, not
+#: of CSV cells).
+Tables = dict[str, list[dict[str, Any]] | None]
 
 
 #: The key under which the report keeps a sweep row's mean env steps per trial.

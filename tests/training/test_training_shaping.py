@@ -51,7 +51,9 @@ def test_the_shaping_not_the_constraint_lowers_the_power_here(tmp_path):
     assert constraint["words"] == "inconclusive"
     text = "\n".join(shaping_markdown(_tables(tmp_path / "again")))
     assert "| 6 | -0.5 | commanded power [W] | 3.03 [" in text  # agnostic, energy cost 0
-    assert "agnostic, energy cost 25" in text and "| lowers |" in text
+    assert "agnostic, energy cost 25" in text
+    assert "| commanded power [W] | shaping (energy cost - none) | -1 " in text
+    assert "| lowers |" in text
 
 
 def test_missing_cells_are_named(tmp_path):
@@ -76,3 +78,21 @@ def test_the_efficiency_experiment_keeps_two_trainings_of_a_config_apart(tmp_pat
     with pytest.raises(ValueError, match=r"runs of \['agnostic'\] were trained with different"):
         efficiency(runs, tmp_path / "out", 1, [Setting(6.0, -0.5)], local=True)
     assert Run("eb8", 0, tmp_path).energy_cost is None  # an older run: not recorded
+
+
+def test_claim_3_quotes_what_each_factor_alone_does(tmp_path):
+    from training.report_claims import claim_aware_drain
+    from training.shaping import read_cells
+
+    claims = [
+        {"config": "eb8", "metric": "commanded_power_w", "budget": "6", "flow": "-0.5",
+         "verdict": "holds", "p_ci_low": "0.9"},
+    ]  # fmt: skip
+    data = {"efficiency_claims": claims, "shaping_effects": effects(read_cells(_tables(tmp_path)))}
+    verdict, text = claim_aware_drain(data)
+    assert verdict == "holds"
+    # In these tables the power follows the energy cost alone (see the test above).
+    assert "the training constraint alone lowers the commanded power in 0 of 1 settings" in text
+    assert "the energy cost in the reward in 1 of 1" in text
+    _, without = claim_aware_drain({"efficiency_claims": claims})
+    assert "2 x 2" not in without
