@@ -51,7 +51,12 @@ def estimate_wall_time(
     parallel = max(1, cpus // (actors_per_trial + 1))
     groups_per_config = math.ceil(seeds / seeds_per_learner)
     group_size = min(seeds, seeds_per_learner)
-    learners = (n_configs + n_cmp) * groups_per_config
+    # The further rows on the comparison configs (reproduce's `_more_stages`): more learners
+    # there, the paper's own settings, and the 2 x 2's two one-config sweeps.
+    n_more = len(scale.get("more_comparisons", [])) + bool(scale.get("paper_faithful"))
+    n_shaping = 2 if scale.get("shaping") else 0
+    cmp_learners = n_cmp * (1 + n_more) + n_shaping
+    learners = (n_configs + cmp_learners) * groups_per_config
     waves = math.ceil(learners / parallel)
     # A learner is the bottleneck: it moves its seeds together at about the seed-steps rate
     # measured for a group, whatever the group's size (one seed alone: the lone rate).
@@ -64,7 +69,7 @@ def estimate_wall_time(
     steps_for = dict(scale.get("env_steps_for", {}))  # type: ignore[arg-type]
     every = [
         *(int(steps_for.get(c, scale["env_steps"])) for c in str(scale["configs"]).split(",")),
-        *[int(scale["env_steps"])] * n_cmp,
+        *[int(scale["env_steps"])] * cmp_learners,
     ]
     mean_steps = sum(every) / len(every)
     per_learner_steps = group_size * mean_steps
@@ -74,9 +79,13 @@ def estimate_wall_time(
         waves * group_size * int(scale["pretrain_updates"]) / rates["pretrain_seed_updates_per_s"]
     )
     offline_s = int(scale["transitions"]) / (rates["collect_steps_per_s_per_core"] * min(cpus, 2))
-    episodes = (n_configs + n_cmp) * int(scale["test_seeds"]) * int(scale["episodes"])
-    # The efficiency experiment: two configs behind the layer in 8 settings (reproduce's stage).
-    efficiency = 2 * int(scale["test_seeds"]) * 8 * int(scale.get("deploy_episodes", 100))
+    tested = n_configs + n_cmp * (1 + bool(scale.get("paper_faithful")))
+    episodes = tested * int(scale["test_seeds"]) * int(scale["episodes"])
+    # The efficiency experiment: two configs behind the layer in 8 settings (reproduce's stage),
+    # and as many again for the 2 x 2's trainings.
+    efficiency = (
+        (2 + n_shaping) * int(scale["test_seeds"]) * 8 * int(scale.get("deploy_episodes", 100))
+    )
     eval_s = (3 * episodes + efficiency) * 200 / (rates["collect_steps_per_s_per_core"] * cpus)
     return {
         "offline_s": offline_s,

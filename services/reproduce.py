@@ -59,7 +59,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from services import cli
     from services.curves import plot_sweep_curves
-    from training.reproduce import run_stages, stages
+    from training.reproduce import check_scale, report_inputs, run_stages, stages
 
     # Absolute paths: the stage commands are exact wherever they are run from (and
     # `offline collect` needs an absolute --out).
@@ -76,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
 
             print_estimates(args.estimate_seconds, SCALES)
         return 0
-    rc = run_stages(plan, out, report, cli.main, plot_sweep_curves)
+    inputs = report_inputs(check_scale(args.scale, args.task)) if args.task == "maze" else None
+    rc = run_stages(plan, out, report, cli.main, plot_sweep_curves, inputs)
     if rc == 0:
         print(f"reproduce: report {report}")
     return rc

@@ -17,8 +17,15 @@ command module runs each in its own process, through ``services.cli.main``):
 5. ``efficiency``: ``evaluate efficiency`` of agnostic and eb8 behind the layer over tank
    budgets and flow limits -> ``OUT/efficiency`` (done when ``efficiency_claims.csv``
    exists), which claim 3 reads;
-6. ``report``: ``evaluate report`` -> ``OUT/README.md`` (or another report file), never done
-   (it only reads CSVs, and is always rebuilt).
+6. scale ``breadth`` only, on the comparison configs (agnostic, eb8): plain SAC with the
+   offline data and SAC-Lagrangian without and with it (``sweep-sac-data``,
+   ``sweep-sac-lag``, ``sweep-sac-lag-data``); the paper's own settings (``--grid
+   variant=paper-faithful`` -> ``OUT/paper-faithful/{sweep,model-test,deploy}``); and the 2 x 2
+   of constraint and reward shaping (agnostic with eb8's energy cost, eb8 without it ->
+   ``sweep-shaping-agnostic``, ``sweep-shaping-eb8``, their ``efficiency-shaping``);
+7. ``report``: ``evaluate report`` -> ``OUT/README.md`` (or another report file), never done
+   (it only reads CSVs, and is always rebuilt); at scale ``breadth`` with every comparison,
+   the paper-faithful rows and the 2 x 2.
 
 `run_stages` runs the plan: it writes ``OUT/commands.txt`` (the stage commands, which the
 report quotes), skips the stages that are done, records each stage's wall time in
@@ -36,12 +43,21 @@ import shlex
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from training.config import LearnerName
+
+#: SAC-Lagrangian at the point its search on eb8 picked (docs/results/breadth/sac-lag-search).
+SAC_LAGRANGIAN_ARGS = ["--learner", "sac-lag", "--lagrange-kp", "2.0", "--lagrange-ki", "0.2",
+                       "--cost-limit", "0.02"]  # fmt: skip
+#: The grid point of the paper's own settings (`training.sweep_config`); its sweep, model test
+#: and deployment go to OUT/paper-faithful/{sweep,model-test,deploy}.
+PAPER_FAITHFUL = "paper-faithful"
+#: The efficiency experiment of the 2 x 2 of constraint and reward shaping.
+SHAPING_EFFICIENCY = "efficiency-shaping"
 
 #: Sizes per scale. small: about 3 h on 2 CPU cores (Recovery RL on four configs, plain SAC
 #: on two); breadth: every config of the paper at 5 seeds; paper: the paper's sizes.
@@ -81,6 +97,17 @@ SCALES: dict[str, dict[str, object]] = {
         "train_args": [],
         "comparison_configs": "agnostic,eb8",
         "comparison_args": ["--learner", "sac"],
+        # On the comparison configs, beside plain SAC without data: plain SAC with the offline
+        # data, SAC-Lagrangian at its searched point without and with it (each a comparison
+        # row of the report), the paper's own settings (`paper_faithful`) and the 2 x 2 of
+        # constraint and reward shaping (`shaping`); docs/results/breadth.
+        "more_comparisons": [
+            ("sweep-sac-data", ["--learner", "sac"], True),
+            ("sweep-sac-lag", SAC_LAGRANGIAN_ARGS, False),
+            ("sweep-sac-lag-data", SAC_LAGRANGIAN_ARGS, True),
+        ],
+        "paper_faithful": True,
+        "shaping": True,
     },
     "paper": {
         "transitions": 40_000,
@@ -189,11 +216,14 @@ def _learner(train_args: list[str]) -> LearnerName:
     return from_namespace(TrainConfig, known).learner
 
 
-def _sweep_done(sweep: Path, configs: list[str], seeds: int) -> bool:
+def _sweep_done(sweep: Path, configs: list[str], seeds: int, point: str = "") -> bool:
+    """Whether `sweep` has its summary and every trial's marker (under the grid `point`'s
+    directory for a grid sweep)."""
     if not (sweep / "summary.csv").is_file():
         return False
+    runs = sweep / point if point else sweep
     return all(
-        (sweep / c / f"seed{s}" / "trial.json").is_file() for c in configs for s in range(seeds)
+        (runs / c / f"seed{s}" / MARKER_FILE).is_file() for c in configs for s in range(seeds)
     )
 
 
@@ -205,10 +235,13 @@ def _sweep_stage(
     extra: object,
     offline: Path,
     task: str = "maze",
+    data: bool = False,
+    point: str = "",
 ) -> Stage:
     """A sweep of `configs` over the scale's seeds into `dest`, with the training options
     `extra`; Recovery RL pre-trains on the `offline` data (the other learners have nothing to
-    pre-train)."""
+    pre-train, and get the data in their replays only with `data`). `point`: the grid point
+    the options name (``--grid variant=POINT``), under whose directory the runs land."""
     seeds = int(sz["seeds"])
     argv = ["sweep", *_task_args(task), "--configs", configs, "--seeds", f"0-{seeds - 1}"]
     argv += ["--env-steps", str(sz["env_steps"])]
@@ -222,7 +255,9 @@ def _sweep_stage(
     if _learner(train_args) == "recovery-rl":  # pre-training only matters to it
         argv += ["--pretrain-data", str(offline)]
         argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
-    return Stage(name, argv, _sweep_done(dest, configs.split(","), seeds))
+    elif data:
+        argv += ["--pretrain-data", str(offline)]
+    return Stage(name, argv, _sweep_done(dest, configs.split(","), seeds, point))
 
 
 def _offline_stage(sz: dict[str, Any], offline: Path, task: str = "maze") -> Stage:
@@ -285,8 +320,86 @@ def _evaluation_stages(
     ]
 
 
-def _report_stage(src: Path, report: Path, comparison: bool, task: str = "maze") -> Stage:
-    """The report from the CSVs in `src` (OUT, or the copies next to a report outside it)."""
+def _shaping_sweeps() -> list[tuple[str, str, float]]:
+    """The 2 x 2's two trainings beside the efficiency configs' own (`training.shaping`):
+    agnostic with the aware config's energy cost, the aware config without it, as (stage
+    and directory name, config, energy cost per J)."""
+    from training.config import TrainConfig
+
+    baseline, aware = EFFICIENCY_CONFIGS
+    cost = TrainConfig(config=aware).effective_energy_cost
+    return [(f"sweep-shaping-{baseline}", baseline, cost), (f"sweep-shaping-{aware}", aware, 0.0)]
+
+
+def _more_stages(sz: dict[str, Any], out: Path, offline: Path) -> list[Stage]:
+    """The scale's rows beside the main sweep and plain SAC (scale ``breadth``): the further
+    comparison sweeps (`more_comparisons`), the paper's own settings with their model test and
+    deployment (`paper_faithful`), and the 2 x 2 of constraint and reward shaping (`shaping`):
+    its two sweeps and their efficiency experiment."""
+    configs = str(sz["comparison_configs"])
+    plan = [
+        _sweep_stage(name, sz, configs, out / name, args, offline, data=data)
+        for name, args, data in sz.get("more_comparisons", [])
+    ]
+    seeds = ["--seeds", str(sz["test_seeds"])]
+    deploy_episodes = ["--episodes", str(sz.get("deploy_episodes", sz["episodes"]))]
+    if sz.get("paper_faithful"):
+        pf = out / PAPER_FAITHFUL
+        grid = ["--grid", f"variant={PAPER_FAITHFUL}"]
+        plan.append(
+            _sweep_stage(
+                "sweep-paper-faithful", sz, configs, pf / "sweep", grid, offline,
+                point=PAPER_FAITHFUL,
+            )
+        )  # fmt: skip
+        runs = ["--runs", str(pf / "sweep" / PAPER_FAITHFUL), *seeds]
+        mt, dep = pf / "model-test", pf / "deploy"
+        plan += [
+            Stage(
+                "model-test-paper-faithful",
+                ["evaluate", "model-test", *runs, "--episodes", str(sz["episodes"]), "--out",
+                 str(mt)],
+                (mt / "model_test.csv").is_file(),
+            ),
+            Stage(
+                "deploy-paper-faithful",
+                ["evaluate", "deploy", *runs, *deploy_episodes, "--out", str(dep)],
+                (dep / "deploy_summary.csv").is_file(),
+            ),
+        ]  # fmt: skip
+    if sz.get("shaping"):
+        shaping = _shaping_sweeps()
+        for name, config, cost in shaping:
+            plan.append(
+                _sweep_stage(name, sz, config, out / name, ["--energy-cost", f"{cost:g}"], offline)
+            )
+        eff = out / SHAPING_EFFICIENCY
+        argv = ["evaluate", "efficiency", "--runs", ",".join(str(out / n) for n, _, _ in shaping)]
+        argv += [*seeds, *deploy_episodes, "--budgets", "6,10", "--flows=-0.5,-1,-2,none"]
+        plan.append(
+            Stage(SHAPING_EFFICIENCY, [*argv, "--out", str(eff)],
+                  (eff / "efficiency_claims.csv").is_file())
+        )  # fmt: skip
+    return plan
+
+
+def report_inputs(sz: dict[str, Any]) -> list[str]:
+    """The directories of OUT, relative to it, whose tables and figures the report of a scale
+    reads (what `publish` copies next to a report outside OUT)."""
+    dirs = ["sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "efficiency"]
+    dirs += [name for name, _, _ in sz.get("more_comparisons", [])]
+    if sz.get("paper_faithful"):
+        dirs += [f"{PAPER_FAITHFUL}/{d}" for d in ("sweep", "model-test", "deploy")]
+    if sz.get("shaping"):
+        dirs += [name for name, _, _ in _shaping_sweeps()] + [SHAPING_EFFICIENCY]
+    return dirs
+
+
+def _report_stage(
+    src: Path, report: Path, comparison: bool, task: str = "maze", sz: dict[str, Any] | None = None
+) -> Stage:
+    """The report from the CSVs in `src` (OUT, or the copies next to a report outside it);
+    `sz`: the scale, whose further rows (`_more_stages`) the report then reads too."""
     if task != "maze":  # the task's report: both sweeps as one table, no paper
         sweeps = ",".join(str(src / d) for d in ("sweep", "sweep-sac")[: 1 + comparison])
         argv = ["evaluate", "report", "--task", task, "--sweep", sweeps]
@@ -296,9 +409,15 @@ def _report_stage(src: Path, report: Path, comparison: bool, task: str = "maze")
         return Stage("report", argv, False)
     argv = ["evaluate", "report", "--sweep", str(src / "sweep")]
     argv += ["--model-test", str(src / "model-test"), "--deploy", str(src / "deploy")]
+    sz = sz or {}
     if comparison:
-        argv += ["--comparison", str(src / "sweep-sac")]
+        more = [name for name, _, _ in sz.get("more_comparisons", [])]
+        argv += ["--comparison", ",".join(str(src / d) for d in ["sweep-sac", *more])]
+    if sz.get("paper_faithful"):
+        argv += ["--paper-faithful", str(src / PAPER_FAITHFUL)]
     argv += ["--efficiency", str(src / "efficiency")]
+    if sz.get("shaping"):
+        argv += ["--shaping", f"{src / 'efficiency'},{src / SHAPING_EFFICIENCY}"]
     argv += ["--commands", str(src / COMMANDS_FILE), "--out", str(report)]
     return Stage("report", argv, False)
 
@@ -324,22 +443,29 @@ def stages(scale: str, out: Path, report: Path | None = None, task: str = "maze"
         main,
         *comparison,
         *_evaluation_stages(sz, out, task, bool(comparison)),
-        _report_stage(src, report or out / REPORT_FILE, bool(comparison), task),
+        *(_more_stages(sz, out, offline) if comparison and task == "maze" else []),
+        _report_stage(src, report or out / REPORT_FILE, bool(comparison), task, sz),
     ]
 
 
-def publish(out: Path, dest: Path, draw_curves: Callable[[Path, Path], Any]) -> None:
+def publish(
+    out: Path,
+    dest: Path,
+    draw_curves: Callable[[Path, Path], Any],
+    inputs: Sequence[str] = ("sweep", "sweep-sac", "model-test", "deploy", "deploy-sac",
+                             "efficiency"),
+) -> None:  # fmt: skip
     """Draw the sweep's training curves (`draw_curves(sweep, png)`), then, where DEST is not
-    OUT, copy what the report reads (tables, figures, run info, trial markers, commands,
-    stage times; no checkpoints, replay buffers or data sets) from OUT to DEST, in the same
-    layout."""
+    OUT, copy what the report reads (the tables, figures and run info of the `inputs`
+    directories, `report_inputs`; the trial markers, commands, stage times; no checkpoints,
+    replay buffers or data sets) from OUT to DEST, in the same layout."""
     sweep = out / "sweep"
     if any(sweep.glob("*/seed*/metrics.jsonl")):
         draw_curves(sweep, sweep / CURVES_FILE)
     if dest.resolve() == out.resolve():
         return
     files = [out / COMMANDS_FILE, out / TIMES_FILE, *sweep.glob(f"*/seed*/{MARKER_FILE}")]
-    for sub in ("sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "efficiency"):
+    for sub in inputs:
         shutil.rmtree(dest / sub, ignore_errors=True)  # no stale files from an older run
         if (out / sub).is_dir():
             files += [f for f in (out / sub).iterdir() if f.is_file() and f.suffix in LIGHT]
@@ -366,9 +492,11 @@ def run_stages(
     report: Path,
     run_command: Callable[[list[str]], int],
     draw_curves: Callable[[Path, Path], Any],
+    inputs: Sequence[str] | None = None,
 ) -> int:
     """Run the stages that are not done, in order, each with `run_command(argv)` (its exit
-    status); see the module docstring. Progress goes to stderr. Returns 0, or the exit
+    status); see the module docstring. `inputs`: what the report reads (`report_inputs`;
+    default `publish`'s). Progress goes to stderr. Returns 0, or the exit
     status of the stage that failed."""
     out.mkdir(parents=True, exist_ok=True)
     commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"
@@ -378,7 +506,10 @@ def run_stages(
             print(f"reproduce: stage {i} {st.name}: outputs exist, skipped", file=sys.stderr)
             continue
         if st.name == "report":
-            publish(out, report.parent, draw_curves)
+            if inputs is None:
+                publish(out, report.parent, draw_curves)
+            else:
+                publish(out, report.parent, draw_curves, inputs)
         print(f"reproduce: stage {i} {st.name}: {st.command}", file=sys.stderr)
         t0 = time.time()
         rc = run_command(st.argv)

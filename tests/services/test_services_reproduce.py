@@ -74,13 +74,39 @@ def test_dry_run_prints_the_stages_in_order(tmp_path, capsys):
     args = ["reproduce", "--scale", "breadth", "--out", str(out), "--dry-run"]
     assert cli.main([*args, "--estimate-seconds", "0"]) == 0
     lines = _stage_lines(capsys.readouterr().out)
-    assert [line.split()[1] for line in lines] == STAGES
+    more = ["sweep-sac-data", "sweep-sac-lag", "sweep-sac-lag-data", "sweep-paper-faithful",
+            "model-test-paper-faithful", "deploy-paper-faithful", "sweep-shaping-agnostic",
+            "sweep-shaping-eb8", "efficiency-shaping"]  # fmt: skip
+    assert [line.split()[1] for line in lines] == [*STAGES[:-1], *more, "report"]
     assert "--configs agnostic,eb4,eb6,eb8,eb10,eb8-ef3,eb8-ef5,eb8-ef7 --seeds 0-4" in lines[1]
     assert (
         "--env-steps-for eb4=35000,eb6=35000,eb8-ef3=35000,eb8-ef5=35000,eb8-ef7=35000"
         in (lines[1])
     )
     assert "--episodes 100" in lines[4] and "--seeds 5" in lines[4]  # the deployment
+    by = {line.split()[1]: line for line in lines}
+    # Plain SAC gets the offline data in its replay only where asked; SAC-Lagrangian runs at
+    # its searched point.
+    assert "--learner sac --pretrain-data" in by["sweep-sac-data"]
+    assert "--pretrain-data" not in by["sweep-sac-lag"]
+    assert "--lagrange-kp 2.0 --lagrange-ki 0.2 --cost-limit 0.02" in by["sweep-sac-lag-data"]
+    assert "--pretrain-data" in by["sweep-sac-lag-data"]
+    assert "--grid variant=paper-faithful --pretrain-data" in by["sweep-paper-faithful"]
+    faithful_runs = out / "paper-faithful" / "sweep" / "paper-faithful"
+    assert f"--runs {faithful_runs}" in by["model-test-paper-faithful"]
+    # The 2 x 2: agnostic with eb8's energy cost, eb8 without it, then their efficiency runs.
+    assert "--configs agnostic --seeds 0-4" in by["sweep-shaping-agnostic"]
+    assert "--energy-cost 25 " in by["sweep-shaping-agnostic"]
+    assert "--configs eb8 --seeds 0-4" in by["sweep-shaping-eb8"]
+    assert "--energy-cost 0 " in by["sweep-shaping-eb8"]
+    assert "sweep-shaping-agnostic," in by["efficiency-shaping"]
+    report = by["report"]
+    comparisons = report.split("--comparison ")[1].split()[0].split(",")
+    assert [c.rsplit("/", 1)[1] for c in comparisons] == [
+        "sweep-sac", "sweep-sac-data", "sweep-sac-lag", "sweep-sac-lag-data"
+    ]  # fmt: skip
+    assert f"--paper-faithful {out / 'paper-faithful'}" in report
+    assert f"--shaping {out / 'efficiency'},{out / 'efficiency-shaping'}" in report
 
 
 def test_the_peg_s_plan_trains_both_learners_on_its_own_data_and_reports_the_task(tmp_path, capsys):
@@ -275,3 +301,25 @@ def test_the_peg_s_experiment_runs_end_to_end_at_a_tiny_scale(tmp_path, monkeypa
     assert "| recovery-rl | eb4 |" in deployment and "| sac | eb4 |" in deployment
     assert "| recovery-rl | eb4 - agnostic |" in text and "| sac | eb4 - agnostic |" in text
     assert "passive-rl offline collect --task peg-in-hole" in text  # the commands, quoted
+
+
+def test_publish_copies_the_breadth_s_further_rows(tmp_path):
+    from training.reproduce import SCALES, publish, report_inputs
+
+    out, dest = tmp_path / "rep", tmp_path / "docs"
+    files = ["paper-faithful/model-test/model_test_runs.csv",
+             "efficiency-shaping/efficiency_runs.csv", "sweep-sac-lag-data/summary.csv",
+             "sweep-shaping-eb8/trials.csv"]  # fmt: skip
+    for f in files:
+        (out / f).parent.mkdir(parents=True, exist_ok=True)
+        (out / f).write_text("x\n")
+    heavy = out / "sweep-sac-lag-data" / "eb8" / "seed0" / "checkpoint" / "meta.json"
+    heavy.parent.mkdir(parents=True)
+    heavy.write_text("{}")
+    inputs = report_inputs(SCALES["breadth"])
+    assert "paper-faithful/deploy" in inputs and "efficiency-shaping" in inputs
+    publish(out, dest, lambda *_: None, inputs)
+    assert all((dest / f).is_file() for f in files)
+    assert not (dest / "sweep-sac-lag-data" / "eb8").exists()
+    # The small scale reads none of them.
+    assert "efficiency-shaping" not in report_inputs(SCALES["small"])

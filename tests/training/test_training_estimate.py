@@ -71,3 +71,17 @@ def test_steady_rate_counts_only_the_seconds_between_the_first_and_last_chunk():
     assert got["startup_s"] == pytest.approx(40.0 - 20.0 - 5.0)
     with pytest.raises(RuntimeError, match="too few train chunks"):
         steady_rates([SimpleNamespace(marks=[(10.0, 300)], eval_span=[])], wall_s=20.0)
+
+
+def test_the_breadth_s_further_rows_add_learners_and_evaluations():
+    from training.reproduce import SCALES
+
+    breadth = SCALES["breadth"]
+    plain = {k: v for k, v in breadth.items() if k not in ("more_comparisons", "paper_faithful",
+                                                              "shaping")}  # fmt: skip
+    base = estimate_wall_time(plain, RATES, cpus=16)
+    full = estimate_wall_time(breadth, RATES, cpus=16)
+    # 8 configs + plain SAC on 2 = 10 learners; then 3 more comparisons and the paper's
+    # settings on 2 configs each, and the 2 x 2's two sweeps: 20 learners.
+    assert base["parallel_learners"] == full["parallel_learners"] == 8
+    assert full["train_s"] > base["train_s"] and full["eval_s"] > base["eval_s"]
