@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
             print_estimates(args.estimate_seconds, SCALES)
         return 0
-    inputs = report_inputs(check_scale(args.scale, args.task)) if args.task == "maze" else None
+    inputs = report_inputs(check_scale(args.scale, args.task))
     rc = run_stages(plan, out, report, cli.main, plot_sweep_curves, inputs)
     if rc == 0:
         print(f"reproduce: report {report}")

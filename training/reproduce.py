@@ -48,8 +48,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from training.config import LearnerName
-
 #: SAC-Lagrangian at the point its search on eb8 picked (docs/results/breadth/sac-lag-search).
 SAC_LAGRANGIAN_ARGS = ["--learner", "sac-lag", "--lagrange-kp", "2.0", "--lagrange-ki", "0.2",
                        "--cost-limit", "0.02"]  # fmt: skip
@@ -150,9 +148,13 @@ TASK_SCALES: dict[str, dict[str, dict[str, object]]] = {
 COMMANDS_FILE = "commands.txt"
 #: The configs the efficiency experiment compares: the agnostic baseline and one aware config.
 EFFICIENCY_CONFIGS = ("agnostic", "eb8")
+#: The tank budgets and flow limits the efficiency experiments deploy behind.
+EFFICIENCY_SETTINGS = ("--budgets", "6,10", "--flows=-0.5,-1,-2,none")
 REPORT_FILE = "README.md"
 #: Training success over env steps per config, drawn from the sweep's metrics.
 CURVES_FILE = "training_curves.png"
+#: The directories every report reads (`report_inputs` adds a scale's further rows).
+REPORT_INPUTS = ("sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "efficiency")
 #: What `publish` copies next to a report outside OUT.
 LIGHT = {".csv", ".md", ".png", ".json"}
 MARKER_FILE = "trial.json"
@@ -204,16 +206,17 @@ def _args(value: object) -> list[str]:
     return [str(a) for a in value] if isinstance(value, list) else []
 
 
-def _learner(train_args: list[str]) -> LearnerName:
-    """The learner a scale's training options pick, read as ``passive-rl sweep`` reads them
-    (its own options left aside)."""
+def _pretrains(train_args: list[str]) -> bool:
+    """Whether the learner a scale's training options pick pre-trains on offline data
+    (`TrainConfig.pretrains`), the options read as ``passive-rl sweep`` reads them (its own
+    options left aside)."""
     from training.config import TrainConfig
     from training.options import add_options, from_namespace
 
     parser = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     add_options(parser, TrainConfig, TrainConfig.fields_with_role("train", "output"))
     known, _ = parser.parse_known_args(train_args)
-    return from_namespace(TrainConfig, known).learner
+    return from_namespace(TrainConfig, known).pretrains
 
 
 def _sweep_done(sweep: Path, configs: list[str], seeds: int, point: str = "") -> bool:
@@ -252,7 +255,7 @@ def _sweep_stage(
         argv += ["--env-steps-for", ",".join(f"{c}={n}" for c, n in steps_for.items())]
     train_args = _args(extra)
     argv += ["--out", str(dest), *train_args]
-    if _learner(train_args) == "recovery-rl":  # pre-training only matters to it
+    if _pretrains(train_args):
         argv += ["--pretrain-data", str(offline)]
         argv += ["--pretrain-updates", str(sz["pretrain_updates"])]
     elif data:
@@ -309,9 +312,7 @@ def _evaluation_stages(
                 *deploy_episodes,
                 "--configs",
                 ",".join(EFFICIENCY_CONFIGS),
-                "--budgets",
-                "6,10",
-                "--flows=-0.5,-1,-2,none",
+                *EFFICIENCY_SETTINGS,
                 "--out",
                 str(efficiency),
             ],
@@ -375,7 +376,7 @@ def _more_stages(sz: dict[str, Any], out: Path, offline: Path) -> list[Stage]:
             )
         eff = out / SHAPING_EFFICIENCY
         argv = ["evaluate", "efficiency", "--runs", ",".join(str(out / n) for n, _, _ in shaping)]
-        argv += [*seeds, *deploy_episodes, "--budgets", "6,10", "--flows=-0.5,-1,-2,none"]
+        argv += [*seeds, *deploy_episodes, *EFFICIENCY_SETTINGS]
         plan.append(
             Stage(SHAPING_EFFICIENCY, [*argv, "--out", str(eff)],
                   (eff / "efficiency_claims.csv").is_file())
@@ -386,7 +387,7 @@ def _more_stages(sz: dict[str, Any], out: Path, offline: Path) -> list[Stage]:
 def report_inputs(sz: dict[str, Any]) -> list[str]:
     """The directories of OUT, relative to it, whose tables and figures the report of a scale
     reads (what `publish` copies next to a report outside OUT)."""
-    dirs = ["sweep", "sweep-sac", "model-test", "deploy", "deploy-sac", "efficiency"]
+    dirs = list(REPORT_INPUTS)
     dirs += [name for name, _, _ in sz.get("more_comparisons", [])]
     if sz.get("paper_faithful"):
         dirs += [f"{PAPER_FAITHFUL}/{d}" for d in ("sweep", "model-test", "deploy")]
@@ -452,9 +453,8 @@ def publish(
     out: Path,
     dest: Path,
     draw_curves: Callable[[Path, Path], Any],
-    inputs: Sequence[str] = ("sweep", "sweep-sac", "model-test", "deploy", "deploy-sac",
-                             "efficiency"),
-) -> None:  # fmt: skip
+    inputs: Sequence[str] = REPORT_INPUTS,
+) -> None:
     """Draw the sweep's training curves (`draw_curves(sweep, png)`), then, where DEST is not
     OUT, copy what the report reads (the tables, figures and run info of the `inputs`
     directories, `report_inputs`; the trial markers, commands, stage times; no checkpoints,
@@ -492,12 +492,11 @@ def run_stages(
     report: Path,
     run_command: Callable[[list[str]], int],
     draw_curves: Callable[[Path, Path], Any],
-    inputs: Sequence[str] | None = None,
+    inputs: Sequence[str] = REPORT_INPUTS,
 ) -> int:
     """Run the stages that are not done, in order, each with `run_command(argv)` (its exit
-    status); see the module docstring. `inputs`: what the report reads (`report_inputs`;
-    default `publish`'s). Progress goes to stderr. Returns 0, or the exit
-    status of the stage that failed."""
+    status); see the module docstring. `inputs`: what the report reads (`report_inputs`).
+    Progress goes to stderr. Returns 0, or the exit status of the stage that failed."""
     out.mkdir(parents=True, exist_ok=True)
     commands = "\n".join(st.shown(Path.cwd()) for st in plan) + "\n"
     (out / COMMANDS_FILE).write_text(commands, encoding="utf-8")
@@ -506,10 +505,7 @@ def run_stages(
             print(f"reproduce: stage {i} {st.name}: outputs exist, skipped", file=sys.stderr)
             continue
         if st.name == "report":
-            if inputs is None:
-                publish(out, report.parent, draw_curves)
-            else:
-                publish(out, report.parent, draw_curves, inputs)
+            publish(out, report.parent, draw_curves, inputs)
         print(f"reproduce: stage {i} {st.name}: {st.command}", file=sys.stderr)
         t0 = time.time()
         rc = run_command(st.argv)
