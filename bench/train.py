@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
+import numpy as np
+
 from bench.sim import rate_of
 from training.driver import Driver
 
@@ -43,8 +45,8 @@ class TimedDriver(Driver):
         self.eval_span: list[float] = []
         TimedDriver.runs.append(self)
 
-    def after_train(self, metrics: dict[str, Any]) -> None:
-        super().after_train(metrics)
+    def after_train(self, metrics: dict[str, Any], published: tuple[int, Any]) -> None:
+        super().after_train(metrics, published)
         self.marks.append((time.perf_counter(), self.env_steps))
 
     def submit_final_evaluation(self) -> None:
@@ -81,34 +83,54 @@ def bench_train(
     fragment: int = 50,
     group: int = 5,
     precision: str = "auto",
+    rounds: int = 1,
 ) -> dict[str, Any]:
     """The rates of the module docstring, each measured for about `seconds`, with the
     learner's update in `precision` (`learner.precision`); ValueError when Ray has fewer
-    than 2 CPUs."""
+    than 2 CPUs.
+
+    rounds: how often the learner-alone rates and the training runs are measured, in
+    alternation. Each round gives its own ratios of training to learner alone (in
+    ``rounds``); the rates and ratios reported are the medians over the rounds, so that a
+    shared machine's slower minutes do not decide a ratio whose two rates came apart.
+    """
     from actors.agents import maze_agent_config
     from training.session import ray_session
 
+    if rounds < 1:
+        raise ValueError(f"rounds={rounds} must be >= 1")
     cfg = maze_agent_config(seed=0, precision=precision)
     max_steps = 200
-    out = {"plain_loop_steps_per_s": _plain_loop_rate(cfg, config, max_steps, seconds)}
+    out: dict[str, Any] = {
+        "plain_loop_steps_per_s": _plain_loop_rate(cfg, config, max_steps, seconds)
+    }
+    per_round: list[dict[str, Any]] = []
     with ray_session() as session:
         cpus = session.cpus
         if cpus < 2:
             raise ValueError(f"bench train needs 2 CPUs in Ray for 2 rollout actors, has {cpus}")
         frags = _collection_rates(out, cfg, config, max_steps, fragment, seconds)
-        _learner_rates(out, cfg, cpus, frags, group, seconds)
-        _training_rates(out, config, fragment, max_steps, group, seconds, precision)
+        for _ in range(rounds):
+            r: dict[str, Any] = {}
+            _learner_rates(r, cfg, cpus, frags, group, seconds)
+            _training_rates(r, config, fragment, max_steps, group, seconds, precision)
+            # Training makes one update per env step, so these are the shares of the
+            # learner's own rate that the actors, the driver and Ray leave it end to end.
+            r["train_1_seed_to_learner"] = (
+                r["train_1_seed_env_steps_per_s"] / r["learner_updates_per_s"]
+            )
+            r[f"train_group{group}_to_learner"] = (
+                r[f"train_group{group}_seed_env_steps_per_s"]
+                / r[f"group{group}_learner_seed_updates_per_s"]
+            )
+            per_round.append(r)
+    out["precision"] = per_round[0]["precision"]
+    for key, value in per_round[0].items():
+        if isinstance(value, float):
+            out[key] = float(np.median([r[key] for r in per_round]))
+    out["rounds"] = per_round
     out["speedup_group_to_1_seed"] = (
         out[f"train_group{group}_seed_env_steps_per_s"] / out["train_1_seed_env_steps_per_s"]
-    )
-    # Training makes one update per env step, so these are the shares of the learner's own
-    # rate that the actors, the driver and Ray leave it end to end.
-    out["train_1_seed_to_learner"] = (
-        out["train_1_seed_env_steps_per_s"] / out["learner_updates_per_s"]
-    )
-    out[f"train_group{group}_to_learner"] = (
-        out[f"train_group{group}_seed_env_steps_per_s"]
-        / out[f"group{group}_learner_seed_updates_per_s"]
     )
     out["cpus"] = float(cpus)
     return out
@@ -187,7 +209,6 @@ def _learner_rates(
 ) -> None:
     """Updates/s of one learner, and seed-updates/s of a group learner (training and
     pre-training), on replays filled with `frags`, into `out`."""
-    import numpy as np
     import ray
 
     from actors.agents import maze_agent_config
@@ -286,15 +307,19 @@ def print_bench_train(
     fragment: int = 50,
     group: int = 5,
     precision: str = "auto",
+    rounds: int = 1,
 ) -> dict[str, Any]:
     """`bench_train`, printed: collection only, learner only and training end
     to end, for one seed and for a group of `group` seeds in one learner."""
-    out = bench_train(seconds, config=config, fragment=fragment, group=group, precision=precision)
+    out = bench_train(
+        seconds, config=config, fragment=fragment, group=group, precision=precision,
+        rounds=rounds,
+    )  # fmt: skip
     g = group
     print(
         f"bench train [{config}, fragment {fragment}, untrained policy, {out['cpus']:.0f} Ray "
         f"CPUs, {seconds:g} s each; learner in {out['precision']['precision']} (asked "
-        f"{precision})]"
+        f"{precision})" + (f"; medians of {rounds} rounds" if rounds > 1 else "") + "]"
     )
     rows = [
         ("collection only", "plain loop in this process", "plain_loop_steps_per_s", "env steps/s"),
@@ -328,5 +353,10 @@ def print_bench_train(
         f"  end to end over the learner alone: 1 seed {out['train_1_seed_to_learner']:.2f}, "
         f"{g} seeds {out[f'train_group{g}_to_learner']:.2f} (one update per env step)"
     )
+    if rounds > 1:
+        for name, key in (("1 seed", "train_1_seed_to_learner"),
+                          (f"{g} seeds", f"train_group{g}_to_learner")):  # fmt: skip
+            each = ", ".join(f"{r[key]:.2f}" for r in out["rounds"])
+            print(f"    {name}, round by round: {each}")
     print("  (training rates: steady, from the first train chunk to the last)")
     return out

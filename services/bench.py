@@ -34,6 +34,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="train: seeds in the grouped runs, one learner for all (default: 5)",
     )
     p.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="train: learner-alone and training measurements, alternated this many times; "
+        "the rates and ratios printed are the medians (default: 1)",
+    )
+    p.add_argument(
         "--duration",
         type=float,
         default=60.0,
@@ -57,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--fragment={args.fragment} must be >= 1")
         if args.group < 2:
             raise ValueError(f"--group={args.group} must be >= 2 (a group of seeds)")
+        if args.rounds < 1:
+            raise ValueError(f"--rounds={args.rounds} must be >= 1")
         from bench.train import print_bench_train
         from maze.config import ExperimentConfig
 
@@ -67,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             fragment=args.fragment,
             group=args.group,
             precision=args.precision,
+            rounds=args.rounds,
         )
     elif args.what == "sb3":
         from bench.sb3 import print_bench_sb3

@@ -53,7 +53,12 @@ class RayBackend:
         return ready
 
     def publish(self, learner: Any, lane: int) -> tuple[int, Any]:
-        return self.ray.get(learner.publish.remote(lane))
+        return self.ray.get(self.request_publish(learner, lane))
+
+    def request_publish(self, learner: Any, lane: int) -> Any:
+        """A reference to (version, weights) as the learner has them once the calls already
+        sent to it have run: sent right behind a train chunk, it runs right after it."""
+        return learner.publish.remote(lane)
 
     def feed(self, learner: Any, lane: int, fragment_ref: Any) -> None:
         learner.add_fragment.remote(lane, fragment_ref)  # the learner pulls the data itself
@@ -103,6 +108,9 @@ class InProcessBackend:
     def publish(self, learner: Any, lane: int) -> tuple[int, Any]:
         return learner.get_weights(lane)
 
+    def request_publish(self, learner: Any, lane: int) -> _Result:
+        return _Result(learner.get_weights(lane))
+
     def feed(self, learner: Any, lane: int, fragment_ref: Any) -> None:
         learner.add_fragment(lane, self.get(fragment_ref))
 
@@ -141,6 +149,9 @@ class LaneBackend:
 
     def publish(self, handle: LaneHandle) -> tuple[int, Any]:
         return self.base.publish(handle.learner, handle.lane)
+
+    def request_publish(self, handle: LaneHandle) -> Any:
+        return self.base.request_publish(handle.learner, handle.lane)
 
     def feed(self, handle: LaneHandle, fragment_ref: Any) -> None:
         # On Ray the reference goes on as it is: the learner fetches the data itself.

@@ -11,9 +11,12 @@ the samples-per-insert rule.
   ``floor((env_steps - warmup) * updates_per_step)`` updates. Updates run in chunks while the
   actors collect; an actor gets its next request only while the learner is at most one round
   of fragments behind, so the ratio holds whatever the number of actors, and the final count
-  is exact.
-* After each chunk the learner publishes its weights (once per version); every actor gets
-  them once per version.
+  is exact. A chunk counts as done from the moment it is requested: the collect it allows
+  goes out at once and runs while the learner trains, with the weights from before that
+  chunk (at most one chunk older than waiting for its result would give).
+* After each chunk the learner publishes its weights (once per version; asked for together
+  with the chunk, so they come without a round trip of their own); every actor gets them
+  once per version.
 * Fault tolerance: a request lost with an actor is dropped and re-issued; a restarted actor
   (noticed by its failed request or by a fragment acting with older weights than it was
   sent) gets the weights again.
@@ -351,8 +354,9 @@ class Driver:
         if all(a is None for a in self.actors):
             raise RuntimeError("all rollout actors died") from err
 
-    def after_train(self, metrics: dict[str, Any]) -> None:
-        """A train chunk's result (its mean metrics and the learner's counters) arrived."""
+    def after_train(self, metrics: dict[str, Any], published: tuple[int, Any]) -> None:
+        """A train chunk's result (its mean metrics and the learner's counters) arrived, with
+        the weights the learner published after it (version, weights)."""
         self.train_inflight = 0
         done = int(metrics["updates"]) - self.updates
         self.updates = int(metrics["updates"])
@@ -360,7 +364,7 @@ class Driver:
         self._log_train(metrics, done)
         if self.recorder is not None:
             self.recorder.learner(self.env_steps, metrics)
-        self.version, self.weights = self.backend.publish(self.learner)
+        self.version, self.weights = published
         for i in range(len(self.actors)):
             if self._busy(i):
                 self._send_weights(i)  # queued behind the current request
@@ -439,16 +443,23 @@ def run_lanes(backend: Any, learner: Any, lanes: list[Driver]) -> None:
     learner when every lane owes it, so the rule holds for every seed. Then every seed's final
     evaluation at once, each on its own rollout actor."""
     train_ref: Any = None
+    published: list[Any] = []
     while True:
-        for d in lanes:
-            d._submit_collects()
         if train_ref is None:
             # Every lane owes at least k updates: no seed gets ahead of its own ratio.
             k = min(d.rule.next_chunk(d.env_steps, d.updates) for d in lanes)
             if k > 0:
                 train_ref = backend.base.call(learner, "train", k)
+                # Asked now, the weights are published right after the chunk, without a
+                # round trip per seed between its result and the next chunk.
+                published = [backend.request_publish(d.learner) for d in lanes]
                 for d in lanes:
                     d.train_inflight = k
+        # After the chunk's request, which the rule counts as done: the collects it allows
+        # overlap the chunk. Asked before it, they would wait for its result, and the learner
+        # for their fragments (on 2 cores it sat idle 12 to 15 % of the time).
+        for d in lanes:
+            d._submit_collects()
         owner: dict[Any, Driver | None] = {r: d for d in lanes for r in d.pending}
         if train_ref is not None:
             owner[train_ref] = None
@@ -468,8 +479,8 @@ def run_lanes(backend: Any, learner: Any, lanes: list[Driver]) -> None:
             if lane is None:
                 results = backend.get(ref)
                 train_ref = None
-                for d, metrics in zip(lanes, results, strict=True):
-                    d.after_train(metrics)
+                for d, metrics, pub in zip(lanes, results, published, strict=True):
+                    d.after_train(metrics, backend.get(pub))
             else:
                 lane._dispatch(ref)
         if not ready:

@@ -32,10 +32,11 @@ def test_bench_train_prints_every_key(capsys):
 
     # A group of 2 (5 by default) keeps the test short; the labels follow the group.
     args = ["bench", "train", "--seconds", "0.2", "--fragment", "10", "--group", "2"]
-    assert cli.main(args) == 0
+    assert cli.main([*args, "--rounds", "2"]) == 0
     assert not ray.is_initialized()  # the local Ray it started is stopped again
     out = capsys.readouterr().out
     assert out.startswith("bench train [agnostic, fragment 10")
+    assert "; medians of 2 rounds]" in out.splitlines()[0]
     rates = [line for line in out.splitlines()[1:] if "/s" in line]
     assert len(rates) == 9
     for label in TRAIN_ROWS:
@@ -45,6 +46,11 @@ def test_bench_train_prints_every_key(capsys):
         assert float(value.replace(",", "")) > 0, line
     assert "group of 2 / 1 seed, training end to end:" in out
     assert "end to end over the learner alone: 1 seed " in out
+    # Each round's own ratios, two of them, beside the medians.
+    for name in ("1 seed", "2 seeds"):
+        line = next(x for x in out.splitlines() if f"{name}, round by round:" in x)
+        ratios = [float(v) for v in line.split(":")[1].split(",")]
+        assert len(ratios) == 2 and all(v > 0 for v in ratios), line
 
 
 def test_bench_bad_input_exit_2(capsys):
@@ -54,6 +60,8 @@ def test_bench_bad_input_exit_2(capsys):
     assert cli.main(["bench", "train", "--seconds", "0"]) == 2
     assert cli.main(["bench", "train", "--group", "1"]) == 2
     assert "--group=1" in capsys.readouterr().err
+    assert cli.main(["bench", "train", "--rounds", "0"]) == 2
+    assert "--rounds=0" in capsys.readouterr().err
 
 
 def test_bench_choices_keep_sim_and_learner():

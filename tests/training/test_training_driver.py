@@ -1,10 +1,14 @@
-"""The samples-per-insert rule and the episode counters (pure, no Ray)."""
+"""The samples-per-insert rule and the episode counters (pure, no Ray), and the order in
+which the loop asks for collects and chunks (in process)."""
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import pytest
 
-from training.driver import TRAIN_CHUNK, EpisodeStats, SamplesPerInsert
+from training import TrainConfig, train
+from training.driver import TRAIN_CHUNK, Driver, EpisodeStats, SamplesPerInsert
 
 
 def test_no_update_is_owed_during_the_warmup():
@@ -57,3 +61,33 @@ def test_episode_stats_count_and_restore():
     assert d == {"episodes": 2, "successes": 1, "terminal_violations": 1,
                  "violations": {"force": 1, "tank": 2, "flow": 2}}  # fmt: skip
     assert EpisodeStats(d).to_dict() == d
+
+
+class _RecordingDriver(Driver):
+    """A Driver that notes, for every collect it requests, the updates in flight then."""
+
+    requests: ClassVar[list[tuple[int, int]]] = []
+
+    def _submit_collects(self) -> None:
+        before = self.inflight_steps
+        super()._submit_collects()
+        if self.inflight_steps > before:
+            _RecordingDriver.requests.append((self.env_steps, self.train_inflight))
+
+
+def test_a_collect_goes_out_while_the_learner_trains_the_chunk_that_allows_it(tmp_path):
+    # Real MuJoCo and torch, in process. Past the warm-up every fragment's request is made
+    # with a chunk in flight: the chunk's request is what lets it go, and it does not wait
+    # for the chunk's result (the learner would sit idle while the actor collects).
+    _RecordingDriver.requests = []
+    cfg = TrainConfig(
+        ray=False, env_steps=500, warmup=100, random_warmup=100, max_steps=30, fragment=50,
+        pretrain_data="none", progress=False, out=str(tmp_path / "run"), rerun="none",
+        eval_every=0,
+    )  # fmt: skip
+    result = train(cfg, driver_cls=_RecordingDriver)
+    assert (result.env_steps, result.updates) == (500, 400)
+    steady = [inflight for steps, inflight in _RecordingDriver.requests if steps >= 150]
+    assert len(steady) == 7 and all(inflight == TRAIN_CHUNK for inflight in steady), (
+        _RecordingDriver.requests
+    )
