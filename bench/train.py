@@ -42,12 +42,15 @@ class TimedDriver(Driver):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.marks: list[tuple[float, int]] = []
+        self.busy_s: list[float] = []  # the learner's own seconds of each chunk
         self.eval_span: list[float] = []
         TimedDriver.runs.append(self)
 
     def after_train(self, metrics: dict[str, Any], published: tuple[int, Any]) -> None:
+        done = int(metrics["updates"]) - self.updates
         super().after_train(metrics, published)
         self.marks.append((time.perf_counter(), self.env_steps))
+        self.busy_s.append(1e-3 * float(metrics.get("update_ms", 0.0)) * done)
 
     def submit_final_evaluation(self) -> None:
         self.eval_span = [time.perf_counter()]
@@ -61,8 +64,10 @@ class TimedDriver(Driver):
 
 def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
     """From the `TimedDriver`s of one run (one lane per seed): seed-env-steps/s between the
-    first and the last train chunk's result, the final evaluation's seconds (all lanes
-    together) and the rest of the run's wall time (start-up and random warm-up)."""
+    first and the last train chunk's result, the share of that time the learner spent in its
+    chunks (one learner for every lane: lane 0's chunks), the final evaluation's seconds
+    (all lanes together) and the rest of the run's wall time (start-up and random
+    warm-up)."""
     first = min(d.marks[0][0] for d in lanes)
     last = max(d.marks[-1][0] for d in lanes)
     steps = sum(d.marks[-1][1] - d.marks[0][1] for d in lanes)
@@ -70,8 +75,11 @@ def steady_rates(lanes: list[Any], wall_s: float) -> dict[str, float]:
         raise RuntimeError("bench train: the run had too few train chunks for a steady rate")
     spans = [d.eval_span for d in lanes if len(d.eval_span) == 2]
     eval_s = max(e for _, e in spans) - min(b for b, _ in spans) if spans else 0.0
+    # The chunks whose results came after the first mark, up to the last.
+    busy = sum(lanes[0].busy_s[1:])
     return {
         "steps_per_s": steps / (last - first),
+        "learner_busy": busy / (last - first),
         "eval_s": eval_s,
         "startup_s": max(0.0, wall_s - (last - first) - eval_s),
     }
@@ -296,6 +304,7 @@ def record_rate(out: dict[str, float], key: str, unit: str, wall: float, steps: 
     start-up and final evaluation seconds."""
     steady = steady_rates(TimedDriver.runs, wall)
     out[f"{key}_{unit}"] = steady["steps_per_s"]
+    out[f"{key}_learner_busy"] = steady["learner_busy"]
     out[f"{key}_overall_{unit}"] = steps / max(wall, 1e-9)
     out[f"{key}_startup_s"] = steady["startup_s"]
     out[f"{key}_final_eval_s"] = steady["eval_s"]
@@ -346,7 +355,7 @@ def print_bench_train(
             f"  {'training' if i == 0 else '':<16} {what:<28} {out[f'{run}_{rate}']:>10,.1f} "
             f"{unit}   (overall {out[f'{run}_overall_{rate}']:,.1f}: "
             f"{out[f'{run}_startup_s']:.0f} s start-up, {out[f'{run}_final_eval_s']:.0f} s final "
-            "evaluation)"
+            f"evaluation; learner busy {100 * out[f'{run}_learner_busy']:.0f} %)"
         )
     print(f"  group of {g} / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     print(
@@ -358,5 +367,8 @@ def print_bench_train(
                           (f"{g} seeds", f"train_group{g}_to_learner")):  # fmt: skip
             each = ", ".join(f"{r[key]:.2f}" for r in out["rounds"])
             print(f"    {name}, round by round: {each}")
-    print("  (training rates: steady, from the first train chunk to the last)")
+    print(
+        "  (training rates: steady, from the first train chunk to the last; learner busy: "
+        "the share of that time it spent in its chunks)"
+    )
     return out

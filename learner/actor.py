@@ -21,6 +21,7 @@ a checkpoint of seed i needs, as tensors and NumPy arrays (no pickle on disk).
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -146,7 +147,8 @@ class LearnerActor:
 
     def train(self, n_updates: int, batch_size: int | None = None) -> list[dict[str, float]]:
         """n_updates updates of every seed, each on fresh batches from its own replays; per
-        seed the mean metrics of the chunk plus its counters.
+        seed the mean metrics of the chunk plus its counters, and ``update_ms``: the
+        chunk's milliseconds per update, for all seeds together.
 
         The chunk runs without a host round trip per update: batches go from the replays
         straight into the learner, and the metrics are read once at the end.
@@ -161,11 +163,17 @@ class LearnerActor:
         # a third less work per update. sac-lag trains its cost critics on the cost replay.
         trains_risk = self.configs[0].use_recovery or self.lagrangian
         risks = [risk for _, risk in self.replays] if trains_risk else None
+        t0 = time.perf_counter()
         per_seed = (
             self.agent.train_on(tasks, risks, n, batch_size, self.rngs)
             if n
             else [{} for _ in self.configs]
         )
+        if n:
+            # The whole learner's time per update (all seeds at once), measured in here: what
+            # the update costs while actors share the machine, beside its rate alone.
+            update_ms = 1e3 * (time.perf_counter() - t0) / n
+            per_seed = [{**m, "update_ms": update_ms} for m in per_seed]
         return [{**m, **self.counters(i)} for i, m in enumerate(per_seed)]
 
     def pretrain(

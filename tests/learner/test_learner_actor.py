@@ -61,6 +61,7 @@ def test_learner_trains_publishes_and_actors_pick_up_weights(ray_local):
         [m] = ray.get(learner.train.remote(5))
         assert m["updates"] == 5 and m["version"] == 5
         assert np.isfinite(m["critic_loss"]) and np.isfinite(m["risk_loss"])
+        assert m["update_ms"] > 0  # the learner's own time per update
         v1, ref1 = ray.get(learner.publish.remote(0))
         assert v1 == 5 and ref1 != ref0
         assert ray.get(actor.set_weights.remote(ref1, v1)) == 5

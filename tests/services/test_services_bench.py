@@ -44,6 +44,9 @@ def test_bench_train_prints_every_key(capsys):
     for line in rates:
         value = next(t for t in line.split() if t.replace(",", "").replace(".", "").isdigit())
         assert float(value.replace(",", "")) > 0, line
+    # Every training run says how much of its steady time the learner spent in its chunks.
+    busy = [line.split("learner busy ")[1] for line in rates if "learner busy " in line]
+    assert len(busy) == 3 and all(0 < float(b.split()[0]) <= 100 for b in busy), busy
     assert "group of 2 / 1 seed, training end to end:" in out
     assert "end to end over the learner alone: 1 seed " in out
     # Each round's own ratios, two of them, beside the medians.
