@@ -60,13 +60,17 @@ def test_steady_rate_counts_only_the_seconds_between_the_first_and_last_chunk():
     from bench.train import steady_rates
 
     # Two lanes: chunks answered at 10 s and 30 s, each lane 400 env steps further; the final
-    # evaluation of both ran from 31 s to 36 s; the run took 40 s.
+    # evaluation of both ran from 31 s to 36 s; the run took 40 s. The learner (one for both
+    # lanes) spent 3 s in the first chunk, before the steady time, then 4 s and 6 s.
     lanes = [
-        SimpleNamespace(marks=[(10.0, 300), (20.0, 500), (30.0, 700)], eval_span=[31.0, 35.0]),
-        SimpleNamespace(marks=[(10.0, 250), (30.0, 650)], eval_span=[31.5, 36.0]),
-    ]
+        SimpleNamespace(marks=[(10.0, 300), (20.0, 500), (30.0, 700)], eval_span=[31.0, 35.0],
+                        busy_s=[3.0, 4.0, 6.0]),
+        SimpleNamespace(marks=[(10.0, 250), (30.0, 650)], eval_span=[31.5, 36.0],
+                        busy_s=[3.0, 4.0, 6.0]),
+    ]  # fmt: skip
     got = steady_rates(lanes, wall_s=40.0)
     assert got["steps_per_s"] == pytest.approx(800 / 20.0)
+    assert got["learner_busy"] == pytest.approx(10.0 / 20.0)
     assert got["eval_s"] == pytest.approx(5.0)
     assert got["startup_s"] == pytest.approx(40.0 - 20.0 - 5.0)
     with pytest.raises(RuntimeError, match="too few train chunks"):
