@@ -222,6 +222,13 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     class KillOnce(Driver):
         killed_at: int | None = None
 
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            # Both actors up before the first collect: where actor 0 came up late, actor 1
+            # collected nearly every step first, and no request was left for actor 0 after
+            # its kill to show the restart.
+            ray.get([a.ping.remote() for a in self.actors])
+
         def _on_collect(self, ref, i, n, expected_version):
             super()._on_collect(ref, i, n, expected_version)
             if i == 0 and KillOnce.killed_at is None:
@@ -240,14 +247,16 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
                         time.sleep(0.5)
 
     out = tmp_path / "ft"
+    # 600 steps: actor 0 is asked again after its kill as long as its first fragment arrives
+    # before step 500 (the kill leaves one request of each actor in flight).
     cfg = TrainConfig(
-        actors=2, env_steps=400, warmup=350, max_steps=40, pretrain_data="none",
+        actors=2, env_steps=600, warmup=550, max_steps=40, pretrain_data="none",
         progress=False, out=str(out), eval_every=0,
     )  # fmt: skip
     result = train(cfg, driver_cls=KillOnce)
     captured = capsys.readouterr()
     assert KillOnce.killed_at is not None
-    assert (result.env_steps, result.updates) == (400, 50) and not result.interrupted
+    assert (result.env_steps, result.updates) == (600, 50) and not result.interrupted
     assert result.lost_actors == 0 and "lost" not in result.summary()
     assert "rollout actor 0 " in captured.err and "gone for good" not in captured.err
     _, meta = load_checkpoint(out / CHECKPOINT_DIR)
@@ -256,8 +265,8 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     # is a race; either way the restart is noticed (by the failure or by the new incarnation
     # of the actor) and the count exact.
     assert counters["actor_restarts"] >= 1 and counters["actor_failures"] in (0, 1)
-    assert counters["env_steps"] == 400 and sum(counters["steps_per_actor"]) == 400
-    assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (400, 9)
+    assert counters["env_steps"] == 600 and sum(counters["steps_per_actor"]) == 600
+    assert load_replays(out / CHECKPOINT_DIR)["task_replay"]["obs"].shape == (600, 9)
     rows = [json.loads(line) for line in (out / METRICS_FILE).read_text().splitlines()]
     assert counters["episodes"] == len(rows)
     # The restarted actor collected again after the kill, with the weights sent again ...
