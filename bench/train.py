@@ -50,7 +50,7 @@ class TimedDriver(Driver):
         done = int(metrics["updates"]) - self.updates
         super().after_train(metrics, published)
         self.marks.append((time.perf_counter(), self.env_steps))
-        self.busy_s.append(1e-3 * float(metrics.get("update_ms", 0.0)) * done)
+        self.busy_s.append(1e-3 * float(metrics["update_ms"]) * done)
 
     def submit_final_evaluation(self) -> None:
         self.eval_span = [time.perf_counter()]

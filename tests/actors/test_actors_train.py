@@ -222,12 +222,12 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
     class KillOnce(Driver):
         killed_at: int | None = None
 
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            # Both actors up before the first collect: where actor 0 came up late, actor 1
-            # collected nearly every step first, and no request was left for actor 0 after
-            # its kill to show the restart.
-            ray.get([a.ping.remote() for a in self.actors])
+        def _busy(self, i):
+            # Actor 1 waits for actor 0's first fragment, so the kill comes at step 50
+            # whichever actor starts first: where actor 0 came up late, actor 1 had asked for
+            # nearly every step by then, and no request was left for actor 0 to show the
+            # restart.
+            return super()._busy(i) or (i == 1 and KillOnce.killed_at is None)
 
         def _on_collect(self, ref, i, n, expected_version):
             super()._on_collect(ref, i, n, expected_version)
@@ -247,15 +247,15 @@ def test_a_sigkilled_rollout_actor_is_waited_for_and_used_again(ray_local, tmp_p
                         time.sleep(0.5)
 
     out = tmp_path / "ft"
-    # 600 steps: actor 0 is asked again after its kill as long as its first fragment arrives
-    # before step 500 (the kill leaves one request of each actor in flight).
+    # 600 steps: after the kill at step 50, actor 0 is asked again unless actor 1 collects
+    # ten fragments while actor 0 collects one.
     cfg = TrainConfig(
         actors=2, env_steps=600, warmup=550, max_steps=40, pretrain_data="none",
         progress=False, out=str(out), eval_every=0,
     )  # fmt: skip
     result = train(cfg, driver_cls=KillOnce)
     captured = capsys.readouterr()
-    assert KillOnce.killed_at is not None
+    assert KillOnce.killed_at == 50
     assert (result.env_steps, result.updates) == (600, 50) and not result.interrupted
     assert result.lost_actors == 0 and "lost" not in result.summary()
     assert "rollout actor 0 " in captured.err and "gone for good" not in captured.err
