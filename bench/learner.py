@@ -357,7 +357,32 @@ def _measure_arms(
         fp32 = arms["fp32"]
         out["fp32_best_steps_per_s"] = 1.0 / fp32.best_step
         out["speedup_over_fp32"] = fp32.best_step / main.best_step
+        fp32_share = gemm_time_share(fp32.train, _PROFILED_STEPS, cuda=is_cuda)
+        out["fp32_gemm_share"] = fp32_share
+        out.update(bf16_ceiling(fp32.best_step / seeds, fp32_share, 1.0 / limits["bf16"]))
     return out
+
+
+def bf16_ceiling(fp32_step_s: float, fp32_gemm_share: float, bf16_gemm_s: float) -> dict:
+    """How close to the bf16 limit a bf16 update can come while the work beside its products
+    stays in fp32, as `learner.precision` keeps it (Adam, losses, activations, biases).
+
+    fp32_step_s: one seed's fp32 update; fp32_gemm_share: the products' share of it (the
+    profiler's); bf16_gemm_s: one seed's products at the bf16 limit. The rest of the fp32
+    update, ``fp32_step_s * (1 - share)``, is the part bf16 does not speed up; with the
+    products at the bf16 limit on top of it, the update reaches
+    ``bf16_gemm_s / (bf16_gemm_s + rest)`` of that limit, and no more: the casts a bf16
+    update adds only lower it.
+    """
+    if not 0.0 <= fp32_gemm_share <= 1.0:
+        raise ValueError(f"fp32_gemm_share={fp32_gemm_share} must be in [0, 1]")
+    if fp32_step_s <= 0 or bf16_gemm_s <= 0:
+        raise ValueError(f"fp32_step_s={fp32_step_s} and bf16_gemm_s={bf16_gemm_s} must be > 0")
+    rest = fp32_step_s * (1.0 - fp32_gemm_share)
+    return {
+        "fp32_rest_ms_per_update": 1e3 * rest,
+        "bf16_ceiling_ratio": bf16_gemm_s / (bf16_gemm_s + rest),
+    }
 
 
 def gemm_time_share(train: Callable[[int], Any], steps: int, cuda: bool = False) -> float:
@@ -565,6 +590,12 @@ def _ratios_line(res: dict, seeds: int) -> str:
         line += (
             f"; {res['speedup_over_fp32']:.2f}x the fp32 update of this run "
             f"({seeds * res['fp32_best_steps_per_s']:,.1f}/s)"
+        )
+    if "bf16_ceiling_ratio" in res:
+        line += (
+            f"\n{'':28}bf16 ceiling {res['bf16_ceiling_ratio']:.2f} of the bf16 limit "
+            f"(products at the limit, the other {res['fp32_rest_ms_per_update']:.2f} ms of "
+            f"the fp32 update unchanged; its products {res['fp32_gemm_share']:.0%} of it)"
         )
     return line
 

@@ -106,7 +106,7 @@ def _own_rates(
             tensorboard=False, precision=precision, env_steps=steps,
         )  # fmt: skip
         for key, use_ray in (("no_ray", False), ("ray", True)):
-            TimedDriver.runs = []
+            TimedDriver.reset()
             run_cfg = base.replace(ray=use_ray, out=str(Path(tmp) / key))
             if use_ray:
                 with ray_session():

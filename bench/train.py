@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from bench.cpu import ROLES, ProcessTime, cores_by_role, cpu_snapshot
 from bench.sim import rate_of
 from training.driver import Driver
 
@@ -38,6 +39,9 @@ class TimedDriver(Driver):
     and when its final evaluation starts and ends; every instance is kept in `runs`."""
 
     runs: ClassVar[list[TimedDriver]] = []
+    # The session's CPU times (`bench.cpu`) at the first train chunk's result of the run and
+    # when its first lane starts the final evaluation, each with its perf_counter time.
+    cpu_window: ClassVar[list[tuple[float, dict[int, ProcessTime]]]] = []
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -46,14 +50,24 @@ class TimedDriver(Driver):
         self.eval_span: list[float] = []
         TimedDriver.runs.append(self)
 
+    @classmethod
+    def reset(cls) -> None:
+        """Forget the runs timed so far: the next run's lanes start a new record."""
+        cls.runs = []
+        cls.cpu_window = []
+
     def after_train(self, metrics: dict[str, Any], published: tuple[int, Any]) -> None:
         done = int(metrics["updates"]) - self.updates
         super().after_train(metrics, published)
         self.marks.append((time.perf_counter(), self.env_steps))
         self.busy_s.append(1e-3 * float(metrics["update_ms"]) * done)
+        if not TimedDriver.cpu_window:
+            TimedDriver.cpu_window.append((time.perf_counter(), cpu_snapshot()))
 
     def submit_final_evaluation(self) -> None:
         self.eval_span = [time.perf_counter()]
+        if len(TimedDriver.cpu_window) == 1:
+            TimedDriver.cpu_window.append((time.perf_counter(), cpu_snapshot()))
         super().submit_final_evaluation()
 
     def finish_evaluations(self) -> None:
@@ -134,7 +148,7 @@ def bench_train(
             per_round.append(r)
     out["precision"] = per_round[0]["precision"]
     for key, value in per_round[0].items():
-        if isinstance(value, float):
+        if isinstance(value, float) and all(key in r for r in per_round):
             out[key] = float(np.median([r[key] for r in per_round]))
     out["rounds"] = per_round
     out["speedup_group_to_1_seed"] = (
@@ -275,7 +289,7 @@ def _training_rates(
             precision=precision,
         )  # fmt: skip
         steps = warmup + max(least, int(seconds * out["learner_updates_per_s"]))
-        TimedDriver.runs = []
+        TimedDriver.reset()
         one = train(
             base.replace(env_steps=steps, out=str(Path(tmp) / "one")), driver_cls=TimedDriver
         )
@@ -286,7 +300,7 @@ def _training_rates(
         # The group as training runs it (its learner on every CPU), then with its learner
         # on one thread, as it ran before: what the threads give, side by side.
         for key, threads in (("", 0), ("_1_thread", 1)):
-            TimedDriver.runs = []
+            TimedDriver.reset()
             results = train_group(
                 [base.replace(seed=s, env_steps=steps, learner_threads=threads,
                               out=str(Path(tmp) / f"g{key}{s}"))
@@ -308,6 +322,11 @@ def record_rate(out: dict[str, float], key: str, unit: str, wall: float, steps: 
     out[f"{key}_overall_{unit}"] = steps / max(wall, 1e-9)
     out[f"{key}_startup_s"] = steady["startup_s"]
     out[f"{key}_final_eval_s"] = steady["eval_s"]
+    window = TimedDriver.cpu_window
+    if len(window) == 2 and window[1][0] > window[0][0]:
+        cores = cores_by_role(window[0][1], window[1][1], window[1][0] - window[0][0])
+        for role in ROLES:
+            out[f"{key}_cores_{role.replace(' ', '_')}"] = cores[role]
 
 
 def print_bench_train(
@@ -357,6 +376,10 @@ def print_bench_train(
             f"{out[f'{run}_startup_s']:.0f} s start-up, {out[f'{run}_final_eval_s']:.0f} s final "
             f"evaluation; learner busy {100 * out[f'{run}_learner_busy']:.0f} %)"
         )
+        cores = {r: out.get(f"{run}_cores_{r.replace(' ', '_')}") for r in ROLES}
+        if None not in cores.values():
+            used = ", ".join(f"{r} {c:.2f}" for r, c in cores.items())
+            print(f"{'':47}cores used: {used}; of {out['cpus']:.0f}")
     print(f"  group of {g} / 1 seed, training end to end: {out['speedup_group_to_1_seed']:.2f}x")
     print(
         f"  end to end over the learner alone: 1 seed {out['train_1_seed_to_learner']:.2f}, "
@@ -369,6 +392,7 @@ def print_bench_train(
             print(f"    {name}, round by round: {each}")
     print(
         "  (training rates: steady, from the first train chunk to the last; learner busy: "
-        "the share of that time it spent in its chunks)"
+        "the share of that time it spent in its chunks; cores used: CPU seconds per second of "
+        "that time, by role, from /proc)"
     )
     return out

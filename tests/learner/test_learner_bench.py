@@ -8,6 +8,7 @@ import torch
 from bench.learner import (
     bench_learner,
     bench_multi_learner,
+    bf16_ceiling,
     matmul_seconds,
     update_flops,
     update_gemms,
@@ -84,3 +85,26 @@ def test_bench_reports_the_matrix_products_share_of_an_update() -> None:
     assert result["gemm_efficiency"] == pytest.approx(
         result["ratio_to_limit"] / result["gemm_share"]
     )
+
+
+def test_the_bf16_ceiling_keeps_the_fp32_work_beside_the_products() -> None:
+    # 10 ms fp32 update, 70 % of it products: 3 ms of other work stays when the products
+    # shrink to the bf16 limit's 3.5 ms, so bf16 reaches 3.5 / 6.5 of that limit at most.
+    got = bf16_ceiling(0.010, 0.7, 0.0035)
+    assert got["fp32_rest_ms_per_update"] == pytest.approx(3.0)
+    assert got["bf16_ceiling_ratio"] == pytest.approx(3.5 / 6.5)
+    assert bf16_ceiling(0.010, 1.0, 0.0035)["bf16_ceiling_ratio"] == pytest.approx(1.0)
+    with pytest.raises(ValueError, match=r"fp32_gemm_share=1\.5 must be in \[0, 1\]"):
+        bf16_ceiling(0.010, 1.5, 0.0035)
+    with pytest.raises(ValueError, match=r"fp32_step_s=0\.0"):
+        bf16_ceiling(0.0, 0.5, 0.0035)
+
+
+def test_a_bf16_bench_reports_its_ceiling_from_the_fp32_update_of_the_same_run() -> None:
+    res = bench_learner(seconds=0.2, batch_size=32, hidden=32, precision="bf16")
+    assert res["precision"]["precision"] == "bf16" and 0 < res["fp32_gemm_share"] < 1
+    rest = (1 - res["fp32_gemm_share"]) / res["fp32_best_steps_per_s"]
+    bf16_gemm = 1 / res["limit_bf16_updates_per_s"]
+    assert res["fp32_rest_ms_per_update"] == pytest.approx(1e3 * rest)
+    assert res["bf16_ceiling_ratio"] == pytest.approx(bf16_gemm / (bf16_gemm + rest))
+    assert "bf16_ceiling_ratio" not in bench_learner(seconds=0.05, batch_size=8, hidden=8)

@@ -47,6 +47,14 @@ def test_bench_train_prints_every_key(capsys):
     # Every training run says how much of its steady time the learner spent in its chunks.
     busy = [line.split("learner busy ")[1] for line in rates if "learner busy " in line]
     assert len(busy) == 3 and all(0 < float(b.split()[0]) <= 100 for b in busy), busy
+    # ... and the cores each role used in that time: the learner trained through all of it.
+    lines = [line.strip() for line in out.splitlines()]
+    cores = [line.split(": ", 1)[1] for line in lines if line.startswith("cores used: ")]
+    assert len(cores) == 3, out
+    for line in cores:
+        used = dict(part.rsplit(" ", 1) for part in line.split(";")[0].split(", "))
+        assert set(used) == {"learner", "rollout actors", "driver", "Ray"}, line
+        assert float(used["learner"]) > 0 and all(float(v) >= 0 for v in used.values()), line
     assert "group of 2 / 1 seed, training end to end:" in out
     assert "end to end over the learner alone: 1 seed " in out
     # Each round's own ratios, two of them, beside the medians.
