@@ -145,6 +145,15 @@ def bench_train(
                 r[f"train_group{group}_seed_env_steps_per_s"]
                 / r[f"group{group}_learner_seed_updates_per_s"]
             )
+            # The same ratios per core the learner had: over the share of the cores it used
+            # alone that it used in training (the rest went to actors, driver and Ray).
+            pairs = (("train_1_seed", "learner"), (f"train_group{group}", f"group{group}_learner"))
+            for run, alone in pairs:
+                had = r.get(f"{run}_cores_learner")
+                if had and r[f"{alone}_cores"] > 0:
+                    r[f"{run}_to_learner_per_core"] = r[f"{run}_to_learner"] / (
+                        had / r[f"{alone}_cores"]
+                    )
             per_round.append(r)
     out["precision"] = per_round[0]["precision"]
     for key, value in per_round[0].items():
@@ -243,17 +252,21 @@ def _learner_rates(
     learner = remote_learner_actor(num_cpus=1).remote([cfg.to_dict()], "cpu", threads)
     out["precision"] = ray.get(learner.precision.remote())
     ray.get([learner.add_fragment.remote(0, f) for f in frags])
+    before, t0 = cpu_snapshot(), time.perf_counter()
     out["learner_updates_per_s"] = rate_of(
         lambda: ray.get(learner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK
     )
+    out["learner_cores"] = _learner_cores(before, t0)
     ray.kill(learner)
     configs = [maze_agent_config(seed=s, precision=cfg.precision).to_dict() for s in range(group)]
     threads = learner_threads(TrainConfig(), cpus)
     glearner = remote_learner_actor(num_cpus=1).remote(configs, None, threads)
     ray.get([glearner.add_fragment.remote(i, f) for f in frags for i in range(group)])
+    before, t0 = cpu_snapshot(), time.perf_counter()
     out[f"group{group}_learner_seed_updates_per_s"] = rate_of(
         lambda: ray.get(glearner.train.remote(TRAIN_CHUNK)), seconds, TRAIN_CHUNK * group
     )
+    out[f"group{group}_learner_cores"] = _learner_cores(before, t0)
     risk = {k: np.concatenate([ray.get(f)["risk"][k] for f in frags]) for k in
             ("obs", "action", "cost", "next_obs", "done")}  # fmt: skip
     risk["cost"][::20] = 1.0  # some violations, as offline data has
@@ -262,6 +275,11 @@ def _learner_rates(
         TRAIN_CHUNK * group,
     )  # fmt: skip
     ray.kill(glearner)
+
+
+def _learner_cores(before: dict[int, ProcessTime], t0: float) -> float:
+    """Cores the learner actor used since the snapshot `before`, taken at `t0`."""
+    return cores_by_role(before, cpu_snapshot(), time.perf_counter() - t0)["learner"]
 
 
 def _training_rates(
@@ -385,6 +403,15 @@ def print_bench_train(
         f"  end to end over the learner alone: 1 seed {out['train_1_seed_to_learner']:.2f}, "
         f"{g} seeds {out[f'train_group{g}_to_learner']:.2f} (one update per env step)"
     )
+    per_core = [
+        out.get(f"{run}_to_learner_per_core") for run in ("train_1_seed", f"train_group{g}")
+    ]
+    if None not in per_core:
+        print(
+            f"    per core the learner had: 1 seed {per_core[0]:.2f}, {g} seeds {per_core[1]:.2f} "
+            f"(cores it used alone: {out['learner_cores']:.2f} and "
+            f"{out[f'group{g}_learner_cores']:.2f}; in training: see cores used)"
+        )
     if rounds > 1:
         for name, key in (("1 seed", "train_1_seed_to_learner"),
                           (f"{g} seeds", f"train_group{g}_to_learner")):  # fmt: skip

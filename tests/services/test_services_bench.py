@@ -57,6 +57,8 @@ def test_bench_train_prints_every_key(capsys):
         assert float(used["learner"]) > 0 and all(float(v) >= 0 for v in used.values()), line
     assert "group of 2 / 1 seed, training end to end:" in out
     assert "end to end over the learner alone: 1 seed " in out
+    per_core = next(x for x in out.splitlines() if "per core the learner had: 1 seed " in x)
+    assert float(per_core.split("1 seed ")[1].split(",")[0]) > 0, per_core
     # Each round's own ratios, two of them, beside the medians.
     for name in ("1 seed", "2 seeds"):
         line = next(x for x in out.splitlines() if f"{name}, round by round:" in x)
