@@ -13,7 +13,9 @@ least disturbed round is the closest to the true cost, and interleaving exposes 
 and the limit to the same load. A profiled chunk of updates then gives the share of the
 update's time spent in matrix products; the ratio over that share is how fast the products run
 inside the update against the same products timed alone (1.0 when nothing evicts their
-operands from the cache). Prints nothing; services/ formats the result.
+operands from the cache). For a bf16 update, the fp32 update of the same rounds gives the
+bf16 ceiling (`bf16_ceiling`): how near the bf16 limit an update can come whose work beside
+the products stays in fp32. Prints nothing; services/ formats the result.
 """
 
 from __future__ import annotations

@@ -14,6 +14,10 @@ wall-time estimate built on it is `bench.estimate`).
   random warm-up, the final evaluation) are reported apart, since a short run would otherwise
   measure mostly them.
 
+For each training run it also reports the cores each role of the session used in that steady
+time (`bench.cpu`: learner, rollout actors, driver, Ray) and, against the cores the learner
+used alone, the end-to-end ratio per core the learner had.
+
 The lowest rate of a row names the bottleneck.
 """
 
