@@ -13,7 +13,8 @@ moments, tell how many cores each role kept busy in between:
 On a machine with as many cores as the session uses, the shares say how much of them the
 learner had; what the others took is what it could not have. Linux only (``/proc``);
 elsewhere, or for a driver that joined a cluster (whose raylet is not its child), the tree
-holds the driver alone and the figures say so.
+holds the driver alone, and `bench train` prints no cores for a run whose learner it does not
+find in the tree.
 """
 
 from __future__ import annotations

@@ -345,7 +345,10 @@ def record_rate(out: dict[str, float], key: str, unit: str, wall: float, steps: 
     out[f"{key}_startup_s"] = steady["startup_s"]
     out[f"{key}_final_eval_s"] = steady["eval_s"]
     window = TimedDriver.cpu_window
-    if len(window) == 2 and window[1][0] > window[0][0]:
+    # Only where the session's workers descend from this process (a local Ray): a driver
+    # that joined a cluster sees none of them.
+    tree_has_learner = len(window) == 2 and any(p.role == "learner" for p in window[1][1].values())
+    if tree_has_learner and window[1][0] > window[0][0]:
         cores = cores_by_role(window[0][1], window[1][1], window[1][0] - window[0][0])
         for role in ROLES:
             out[f"{key}_cores_{role.replace(' ', '_')}"] = cores[role]
