@@ -128,10 +128,11 @@ def print_estimates(seconds: float, scales: dict[str, dict[str, Any]]) -> None:
             cells = []
             for cpus in (here, 16):
                 est = estimate_wall_time(scale, rates, cpus)
+                n = round(est["parallel_learners"])
                 cells.append(
                     f"{cpus} cores {est['total_s'] / 3600:.1f} h (training "
                     f"{est['train_s'] / 3600:.1f} h, pre-training "
-                    f"{est['pretrain_s'] / 3600:.1f} h, {est['parallel_learners']:.0f} learners "
+                    f"{est['pretrain_s'] / 3600:.1f} h, {n} learner{'' if n == 1 else 's'} "
                     "at once)"
                 )
             print(f"  {name:<6} " + "; ".join(cells))
