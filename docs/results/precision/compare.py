@@ -40,6 +40,12 @@ def _overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return not (a[1] < b[0] or b[1] < a[0])
 
 
+def _first_seed(summary: Path) -> int:
+    """The first seed of a sweep's summary file: 0 for summary.csv, N for summary-sN.csv."""
+    tail = summary.stem.removeprefix("summary")
+    return int(tail.removeprefix("-s")) if tail else 0
+
+
 def compare(configs: list[str]) -> list[dict[str, object]]:
     out: list[dict[str, object]] = []
     for config in configs:
@@ -55,11 +61,9 @@ def compare(configs: list[str]) -> list[dict[str, object]]:
             rate_iqm = iqm_interval([rates[p]])
             summaries = [
                 {r["config"]: r for r in _rows(path)}[config]
-                # summary.csv (seeds 0 to 4) first, then the later sweeps' in name order.
-                for path in sorted(
-                    (HERE / p / config).glob("summary*.csv"),
-                    key=lambda f: (f.name != "summary.csv", f.name),
-                )
+                # summary.csv (seeds 0 to 4) first, then summary-s<first seed>.csv in seed
+                # order (summary-s5 before summary-s10).
+                for path in sorted((HERE / p / config).glob("summary*.csv"), key=_first_seed)
             ]
             out.append(
                 {
