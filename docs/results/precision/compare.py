@@ -148,12 +148,11 @@ def plot_curves(configs: list[str]) -> None:
             if not path.is_file():
                 continue
             rows = _rows(path)
-            seeds = sorted({r["seed"] for r in rows})
-            at = sorted({int(r["env_steps"]) for r in rows})
-            grid = np.array(
-                [[next(float(r["success"]) for r in rows if r["seed"] == s and
-                       int(r["env_steps"]) == a) for a in at] for s in seeds]
-            )  # fmt: skip
+            curve = {(r["seed"], int(r["env_steps"])): float(r["success"]) for r in rows}
+            seeds = sorted({s for s, _ in curve})
+            # The points every seed has: a seed's curve ends at its last finished episode.
+            at = sorted(set.intersection(*({a for t, a in curve if t == s} for s in seeds)))
+            grid = np.array([[curve[(s, a)] for a in at] for s in seeds])
             ax.plot(at, grid.mean(0), label=f"{p} (mean of {len(seeds)} seeds)")
             ax.fill_between(at, grid.min(0), grid.max(0), alpha=0.2)
         ax.set_title(config)
