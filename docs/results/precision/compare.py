@@ -1,6 +1,6 @@
 """fp32 against bf16 learning: the model tests and training summaries of the same configs and
-seeds trained in each precision, as a Markdown table (``comparison.md``) and a CSV, and the
-training curves side by side (``curves.png``).
+seeds trained in each precision, as a Markdown table (``comparison.md``, and the same table in
+this page's README.md) and a CSV, and the training curves side by side (``curves.png``).
 
     python docs/results/precision/compare.py          # reads and writes next to this file
     python docs/results/precision/compare.py --runs fp32:eb8=DIR ...   # also (re)writes
@@ -169,6 +169,18 @@ def _fmt(x: object) -> str:
     return "n/a" if isinstance(x, float) and math.isnan(x) else f"{x:.3f}"
 
 
+def _replace_table(page: Path, table: list[str]) -> None:
+    """The page's comparison table (its first table, from its header row) becomes `table`, so
+    that the page cannot go on showing an older comparison than comparison.md."""
+    lines = page.read_text(encoding="utf-8").split("\n")
+    start = next(i for i, line in enumerate(lines) if line.startswith(table[0][:20]))
+    end = start
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    lines[start:end] = table
+    page.write_text("\n".join(lines), encoding="utf-8")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", nargs="*", default=[], metavar="P:C=DIR")
@@ -200,6 +212,7 @@ def main() -> None:
             f"[{_fmt(r['p_bf16_better_low'])}, {_fmt(r['p_bf16_better_high'])}] |"
         )
     (HERE / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    _replace_table(HERE / "README.md", lines)
     print("\n".join(lines))
 
 
